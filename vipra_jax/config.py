@@ -1,0 +1,360 @@
+"""Configs as code: one frozen dataclass per pipeline stage, named presets, typed overrides.
+
+A `Config` holds one section per stage (DESIGN §3). A stage's artifact id covers only the sections it declares,
+so changing `finetune.lr` never invalidates a `latent` artifact. Overrides are dotted keys (`latent.lr=3e-4`),
+parsed against the field's annotated type; unknown keys and values of the wrong type are refused with the key's
+name. The `paper` preset carries the official code's published hyperparameters (reference/anchors.md §1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+SIMPLER_TASKS = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
+
+
+class ConfigError(ValueError):
+    """A config key or value that cannot be accepted; the message names the key."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Frames, horizons and encodings shared by every stage that reads episodes."""
+
+    image_size: int = 64  # square frames, pixels
+    camera: str = "3rd_view"
+    fps: float = 5.0  # SIMPLER Bridge control rate
+    horizon: int = 14  # H: future frame t+H and action chunk t..t+H-1
+    action_dim: int = 7  # dx dy dz droll dpitch dyaw gripper
+    jpeg_quality: int = 90
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Scripted-expert data collection in the MJX WidowX suite."""
+
+    tasks: tuple[str, ...] = SIMPLER_TASKS
+    video_episodes_per_task: int = 8  # actionless videos (robot + human-proxy embodiments)
+    demo_episodes_per_task: int = 4  # demonstrations with actions, for finetuning
+    max_steps: int = 60  # eggplant uses 120 in SIMPLER; the env config scales it
+    num_envs: int = 8
+    action_noise: float = 0.01
+
+
+@dataclass(frozen=True)
+class LatentConfig:
+    """Latent action model (LAQ): ST-transformer IDM encoder, NSVQ, causal FiLM decoder."""
+
+    frames: int = 8
+    patch_size: int = 8
+    dim: int = 64
+    enc_depth: int = 1
+    dec_depth: int = 1
+    heads: int = 4
+    dim_head: int = 16
+    quant_dim: int = 32
+    codebook_size: int = 8
+    code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
+    discard_threshold: float = 0.015
+    max_codebook_update_step: int = 120_000
+    lpips_weight: float = 0.5
+    lpips_net: Literal["alex", "vgg"] = "alex"
+    flow_weight: float = 0.1
+    flow_kickin_step: int = 60_000
+    flow_warmup_steps: int = 10_000
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    max_grad_norm: float = 6.0
+    batch_size: int = 8
+    steps: int = 30
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """Image VQ tokenizer trained in-project (frames -> grid of discrete tokens)."""
+
+    codebook_size: int = 64
+    embed_dim: int = 16
+    channels: int = 32
+    downsample: int = 8  # image_size / downsample tokens per side
+    lr: float = 1e-3
+    batch_size: int = 16
+    steps: int = 30
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Multimodal LLaMA-style transformer: predicts future-frame tokens and latent action chunks."""
+
+    width: int = 64
+    depth: int = 2
+    heads: int = 4
+    mlp_dim: int = 128
+    rope_theta: float = 10_000.0
+    text_encoder: Literal["minilm", "bpe"] = "minilm"
+    latent_action_weight: float = 0.48
+    latent_state_weight: float = 0.48
+    text_weight: float = 0.02
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 8
+    steps: int = 30
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Flow-matching action decoder over the pretrained transformer."""
+
+    init: Literal["pretrained", "scratch"] = "pretrained"
+    num_demos: int = 16
+    flow_steps: int = 10  # Euler steps at inference
+    time_beta_a: float = 1.5  # s ~ Beta(a, b); u_s = s*noise + (1-s)*action
+    time_beta_b: float = 1.0
+    sigma_min: float = 0.001
+    future_frame_loss: bool = True
+    execute_steps: int = 7  # actions executed per chunk before replanning
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 8
+    steps: int = 30
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation on the four SIMPLER Bridge tasks."""
+
+    tasks: tuple[str, ...] = SIMPLER_TASKS
+    episodes_per_task: int = 24  # SIMPLER's grid
+    num_envs: int = 24
+    max_steps: int = 60
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "tiny"
+    data: DataConfig = field(default_factory=DataConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    latent: LatentConfig = field(default_factory=LatentConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
+
+
+def _tiny() -> Config:
+    return Config(preset="tiny")
+
+
+def _small() -> Config:
+    return Config(
+        preset="small",
+        data=DataConfig(image_size=64),
+        collect=CollectConfig(video_episodes_per_task=256, demo_episodes_per_task=50, num_envs=256),
+        latent=LatentConfig(
+            patch_size=8, dim=256, enc_depth=4, dec_depth=4, heads=8, dim_head=32, code_grid=2, lr=3e-4,
+            batch_size=64, steps=20_000, flow_kickin_step=8_000, flow_warmup_steps=2_000,
+            max_codebook_update_step=16_000,
+        ),
+        tokenizer=TokenizerConfig(codebook_size=512, embed_dim=32, channels=128, lr=3e-4, batch_size=128, steps=10_000),
+        pretrain=PretrainConfig(width=512, depth=8, heads=8, mlp_dim=1536, lr=3e-4, batch_size=64, steps=10_000),
+        finetune=FinetuneConfig(num_demos=200, lr=1e-4, batch_size=64, steps=5_000),
+        eval=EvalConfig(num_envs=96),
+    )
+
+
+def _paper() -> Config:
+    # reference/anchors.md §1.2 (LAQ), §1.6-1.8 (policy); not trainable here, but must build, shard and step.
+    return Config(
+        preset="paper",
+        data=DataConfig(image_size=224),
+        collect=CollectConfig(video_episodes_per_task=25_460, demo_episodes_per_task=100, num_envs=1024),
+        latent=LatentConfig(
+            frames=8, patch_size=14, dim=768, enc_depth=6, dec_depth=8, heads=16, dim_head=64, quant_dim=32,
+            codebook_size=8, code_grid=4, discard_threshold=0.015, max_codebook_update_step=120_000,
+            lpips_weight=0.5, lpips_net="vgg", flow_weight=0.1, flow_kickin_step=60_000, flow_warmup_steps=10_000,
+            lr=1e-4, weight_decay=0.0, max_grad_norm=6.0, batch_size=18, steps=300_000,
+        ),
+        tokenizer=TokenizerConfig(codebook_size=8192, embed_dim=64, channels=128, downsample=14, lr=1e-4,
+                                  batch_size=64, steps=100_000),
+        pretrain=PretrainConfig(
+            width=4096, depth=32, heads=32, mlp_dim=11008, rope_theta=50_000_000.0, latent_action_weight=0.48,
+            latent_state_weight=0.48, text_weight=0.02, lr=4e-5, weight_decay=0.0, batch_size=320, steps=50_001,
+        ),
+        finetune=FinetuneConfig(num_demos=100, lr=4e-4, batch_size=512, steps=30_001),
+        eval=EvalConfig(num_envs=96),
+    )
+
+
+PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper}
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+# ---------------------------------------------------------------- typed values
+
+
+def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if typing.get_origin(tp) is tuple:
+        return f"tuple of {_type_name(typing.get_args(tp)[0])}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(key: str, tp: Any, value: Any) -> Any:
+    """Convert `value` (a CLI string or a JSON value) to the annotated type `tp`, or refuse naming `key`."""
+    origin = typing.get_origin(tp)
+    bad = ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value in choices:
+            return value
+        raise bad
+    if origin in (types.UnionType, typing.Union):
+        for arm in typing.get_args(tp):
+            if arm is type(None) and value in (None, "none", "None"):
+                return None
+        arms = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(key, arms[0], value)
+    if origin is tuple:
+        (item_tp, _ellipsis) = typing.get_args(tp)
+        if isinstance(value, str):
+            items = [v.strip() for v in value.split(",") if v.strip()]
+        elif isinstance(value, Sequence):
+            items = list(value)
+        else:
+            raise bad
+        return tuple(_coerce(key, item_tp, v) for v in items)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no"):
+            return False
+        raise bad
+    if tp is int:
+        if isinstance(value, bool):
+            raise bad
+        if isinstance(value, int):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value.replace("_", ""))
+            except ValueError:
+                raise bad from None
+        raise bad
+    if tp is float:
+        if isinstance(value, bool):
+            raise bad
+        if isinstance(value, int | float):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                raise bad from None
+        raise bad
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")
+
+
+def _unknown(key: str, name: str, known: Sequence[str]) -> ConfigError:
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(f"{key}: unknown key{hint}; expected one of {', '.join(known)}")
+
+
+def _section_fields(section_cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(section_cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(section_cls)}
+
+
+def override(cfg: Config, overrides: Mapping[str, Any]) -> Config:
+    """Return `cfg` with dotted-key overrides applied (`{"latent.lr": "3e-4"}`); refuses unknown keys."""
+    updates: dict[str, dict[str, Any]] = {}
+    for key, raw in overrides.items():
+        section, _, name = key.partition(".")
+        if section not in SECTIONS:
+            raise _unknown(key, section, SECTIONS)
+        if not name:
+            raise ConfigError(f"{key}: expected a dotted key like {section}.<field>")
+        fields = _section_fields(type(getattr(cfg, section)))
+        if name not in fields:
+            raise _unknown(key, name, list(fields))
+        updates.setdefault(section, {})[name] = _coerce(key, fields[name], raw)
+    return dataclasses.replace(
+        cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv) for s, kv in updates.items()}
+    )
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config or a section (tuples become lists)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def from_dict(d: Mapping[str, Any]) -> Config:
+    """Rebuild a Config from `to_dict` output (a manifest's config), refusing unknown or mistyped keys."""
+    d = dict(d)
+    base = preset(d.pop("preset", "tiny"))
+    flat = {}
+    for section, values in d.items():
+        if section not in SECTIONS:
+            raise _unknown(section, section, SECTIONS)
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{section}: expected a mapping of fields, got {values!r}")
+        flat.update({f"{section}.{k}": v for k, v in values.items()})
+    return override(base, flat)
+
+
+def parse_args(argv: Sequence[str], default_preset: str = "tiny") -> tuple[Config, list[str]]:
+    """Parse `--preset NAME` and `--section.key VALUE` / `--section.key=VALUE`; return (config, other args).
+
+    The preset is applied first wherever it appears, then overrides in order. Arguments that are not config
+    keys (no dot after `--`) are returned untouched for the caller's own parser.
+    """
+    name = default_preset
+    pairs: list[tuple[str, str]] = []
+    rest: list[str] = []
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        key, eq, val = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        if key == "preset" or "." in key:
+            if not eq:
+                if i + 1 >= len(args):
+                    raise ConfigError(f"{key}: missing value")
+                val = args[i + 1]
+                i += 1
+            if key == "preset":
+                name = val
+            else:
+                pairs.append((key, val))
+        else:
+            rest.append(arg)
+        i += 1
+    cfg = preset(name)
+    for key, val in pairs:  # one at a time so a repeated key takes the last value
+        cfg = override(cfg, {key: val})
+    return cfg, rest
