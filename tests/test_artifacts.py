@@ -1,0 +1,235 @@
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stages import cli
+from vipra_jax.artifacts import ArtifactCorrupted, ArtifactError, Store, artifact_id, canonical_json
+
+WORKER = Path(__file__).with_name("store_worker.py")
+
+leaf = st.one_of(st.integers(-(10**6), 10**6), st.floats(allow_nan=False, allow_infinity=False),
+                 st.text(max_size=8), st.booleans())
+configs = st.dictionaries(st.text(min_size=1, max_size=6), st.one_of(leaf, st.dictionaries(
+    st.text(min_size=1, max_size=6), leaf, max_size=4)), max_size=6)
+ids = st.dictionaries(st.sampled_from(["videos", "demos", "vq", "lam"]), st.text("0123456789abcdef", min_size=16,
+                                                                             max_size=16), max_size=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(cfg=configs, inputs=ids, seed=st.integers(0, 2**31))
+def test_id_is_deterministic_and_ignores_key_order(cfg, inputs, seed):
+    a = artifact_id("latent", 1, cfg, inputs, seed)
+    reordered = json.loads(json.dumps(dict(reversed(list(cfg.items())))))
+    b = artifact_id("latent", 1, reordered, dict(reversed(list(inputs.items()))), seed)
+    assert a == b and len(a) == 16 and int(a, 16) >= 0
+    recipe = {"stage": "latent", "schema_version": 1, "config": cfg, "inputs": inputs, "seed": seed}
+    assert a == hashlib.sha256(canonical_json(recipe).encode()).hexdigest()[:16]
+
+
+@settings(max_examples=200, deadline=None)
+@given(cfg=configs, inputs=ids, seed=st.integers(0, 2**31), data=st.data())
+def test_id_changes_with_every_part_of_the_recipe(cfg, inputs, seed, data):
+    base = artifact_id("latent", 1, cfg, inputs, seed)
+    assert artifact_id("pretrain", 1, cfg, inputs, seed) != base
+    assert artifact_id("latent", 2, cfg, inputs, seed) != base
+    assert artifact_id("latent", 1, cfg, inputs, seed + 1) != base
+    assert artifact_id("latent", 1, {**cfg, "extra_key": 0}, inputs, seed) != base
+    if cfg:
+        key = data.draw(st.sampled_from(sorted(cfg)))
+        new = data.draw(leaf.filter(lambda v: canonical_json(v) != canonical_json(cfg[key])))
+        assert artifact_id("latent", 1, {**cfg, key: new}, inputs, seed) != base
+    if inputs:
+        role = data.draw(st.sampled_from(sorted(inputs)))
+        other = "f" * 16 if inputs[role] != "f" * 16 else "0" * 16
+        assert artifact_id("latent", 1, cfg, {**inputs, role: other}, seed) != base
+
+
+def test_id_refuses_non_int_seed_and_nan():
+    with pytest.raises(ArtifactError, match="seed: expected an int"):
+        artifact_id("x", 1, {}, {}, 1.5)
+    with pytest.raises(ValueError):
+        artifact_id("x", 1, {"lr": float("nan")}, {}, 0)
+
+
+def _produce(build_dir: Path, content: bytes = b"hello") -> dict:
+    (build_dir / "weights.bin").write_bytes(content)
+    (build_dir / "nested").mkdir()
+    (build_dir / "nested" / "stats.json").write_text('{"mean": 0}')
+    return {"loss": 0.5}
+
+
+def test_build_writes_manifest_with_hashes_and_recipe(tmp_path):
+    store = Store(tmp_path)
+    src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce)
+    art, built = store.build("latent", 3, {"lr": 0.1}, {"videos": src}, 7, _produce)
+    assert built
+    m = json.loads((art.path / "manifest.json").read_text())
+    assert m["stage"] == "latent" and m["schema_version"] == 3 and m["seed"] == 7
+    assert m["config"] == {"lr": 0.1} and m["inputs"] == {"videos": src.id}
+    assert m["id"] == artifact_id("latent", 3, {"lr": 0.1}, {"videos": src.id}, 7) == art.path.name
+    assert m["files"] == {
+        "weights.bin": {"sha256": hashlib.sha256(b"hello").hexdigest(), "bytes": 5},
+        "nested/stats.json": {"sha256": hashlib.sha256(b'{"mean": 0}').hexdigest(), "bytes": 11},
+    }
+    assert m["metrics"]["loss"] == 0.5 and m["metrics"]["build_seconds"] >= 0
+    assert m["package_version"] == "0.1.0" and "hostname" in m["host"] and m["created"].endswith("+00:00")
+    assert art.path == tmp_path / "latent" / m["id"]
+    assert list((tmp_path / ".tmp").iterdir()) == []
+
+
+def test_cache_hit_skips_the_build_and_force_rebuilds(tmp_path):
+    store, calls = Store(tmp_path), []
+
+    def produce(d):
+        calls.append(d)
+        return _produce(d, content=f"build {len(calls)}".encode())
+
+    a1, built1 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce)
+    a2, built2 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce)
+    assert (built1, built2, len(calls)) == (True, False, 1)
+    assert a1.path == a2.path and a2.manifest == a1.manifest
+    a3, built3 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce, force=True)
+    assert built3 and len(calls) == 2 and a3.path == a1.path
+    assert (a3.path / "weights.bin").read_bytes() == b"build 2"
+    assert store.load("latent", a3.id).manifest["files"]["weights.bin"]["bytes"] == 7
+    assert sorted(p.name for p in (tmp_path / ".tmp").iterdir()) == []
+    _, built4 = store.build("latent", 1, {"lr": 0.2}, {}, 0, produce)
+    assert built4 and len(store.list("latent")) == 2
+
+
+def test_failed_build_leaves_nothing_behind(tmp_path):
+    store = Store(tmp_path)
+
+    def broken(d):
+        (d / "half.bin").write_bytes(b"x")
+        raise RuntimeError("training diverged")
+
+    with pytest.raises(RuntimeError, match="training diverged"):
+        store.build("latent", 1, {}, {}, 0, broken)
+    assert store.list() == [] and list((tmp_path / ".tmp").iterdir()) == []
+    art, built = store.build("latent", 1, {}, {}, 0, _produce)  # the lock was released
+    assert built and store.load("latent", art.id).id == art.id
+
+
+@pytest.mark.parametrize("deep", [False, True])
+def test_flipping_one_byte_is_detected_and_names_the_file(tmp_path, deep):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)))
+    store.load("latent", art.id)  # warms the size+mtime record
+    target = art.path / "weights.bin"
+    data = bytearray(target.read_bytes())
+    data[500] ^= 0x01
+    target.write_bytes(bytes(data))
+    with pytest.raises(ArtifactCorrupted, match=r"weights\.bin: sha256 .* does not match"):
+        store.verify("latent", art.id, deep=deep)
+
+
+def test_deep_verify_catches_a_flip_that_kept_its_mtime(tmp_path):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)))
+    target = art.path / "weights.bin"
+    st = target.stat()
+    target.write_bytes(b"\x01" + bytes(999))
+    os.utime(target, ns=(st.st_atime_ns, st.st_mtime_ns))
+    store.load("latent", art.id)  # the fast path trusts the unchanged size+mtime ...
+    with pytest.raises(ArtifactCorrupted, match="weights.bin"):  # ... a deep verify does not
+        store.verify("latent", art.id, deep=True)
+
+
+def test_missing_extra_and_edited_manifest_are_refused(tmp_path):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, _produce)
+    (art.path / "stray.txt").write_text("?")
+    with pytest.raises(ArtifactCorrupted, match=r"stray\.txt: file not in manifest\.json"):
+        store.load("latent", art.id)
+    (art.path / "stray.txt").unlink()
+    (art.path / "nested" / "stats.json").unlink()
+    with pytest.raises(ArtifactCorrupted, match=r"nested/stats\.json: payload file is missing"):
+        store.load("latent", art.id)
+    m = json.loads((art.path / "manifest.json").read_text())
+    m["seed"] = 1
+    (art.path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ArtifactCorrupted, match="recipe hashes to"):
+        store.load("latent", art.id)
+    with pytest.raises(ArtifactError, match="latent/0000000000000000: no such artifact"):
+        store.load("latent", "0" * 16)
+
+
+def _start_worker(tmp_path: Path, calls: Path, delay: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(WORKER), str(tmp_path / "store"), str(calls), str(delay)],
+                            stdout=subprocess.PIPE, text=True)
+
+
+def test_two_processes_building_one_id_end_with_one_good_artifact(tmp_path):
+    calls = tmp_path / "calls.log"
+    procs = [_start_worker(tmp_path, calls, 1.0) for _ in range(2)]
+    outs = [p.communicate(timeout=120)[0].split("\n") for p in procs]
+    assert [p.returncode for p in procs] == [0, 0]
+    results = sorted(line.split() for out in outs for line in out if line and not line.startswith("producing"))
+    assert len(calls.read_text().split()) == 1  # only one process ran the build
+    (path_a, built_a), (path_b, built_b) = results
+    assert path_a == path_b and sorted([built_a, built_b]) == ["False", "True"]
+    store = Store(tmp_path / "store")
+    (only,) = store.list()
+    assert store.verify("toy", only.id, deep=True).files == ["payload.bin", "sub/second.txt"]
+    assert list((tmp_path / "store" / ".tmp").iterdir()) == []
+
+
+def test_a_builder_killed_midway_leaves_no_artifact_and_gc_cleans_up(tmp_path):
+    calls = tmp_path / "calls.log"
+    proc = _start_worker(tmp_path, calls, 60.0)
+    assert proc.stdout.readline().strip() == "producing"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    store = Store(tmp_path / "store")
+    assert store.list() == []
+    (orphan,) = (tmp_path / "store" / ".tmp").iterdir()
+    assert store.gc(dry_run=True) == [orphan] and orphan.exists()
+    assert store.gc() == [orphan] and not orphan.exists()
+    t0 = time.monotonic()
+    proc = _start_worker(tmp_path, calls, 0.0)  # the dead process's lock does not block a new build
+    out = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 0 and out.strip().endswith("True") and time.monotonic() - t0 < 60
+    assert len(store.list()) == 1
+
+
+def test_gc_keep_prunes_old_unreferenced_artifacts_but_keeps_inputs(tmp_path):
+    store = Store(tmp_path)
+    old_src, _ = store.build("collect", 1, {"n": 1}, {}, 0, _produce)
+    new_src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce)
+    user, _ = store.build("latent", 1, {}, {"videos": old_src}, 0, _produce)
+    removed = store.gc(keep=1)
+    assert new_src.path not in removed and user.path not in removed and old_src.path not in removed
+    orphan, _ = store.build("latent", 1, {"lr": 2}, {"videos": new_src}, 0, _produce)
+    removed = store.gc(keep=1)  # the orphan is the newest latent now, so `user` and then old_src go
+    assert user.path in removed and old_src.path in removed
+    assert {a.id for a in store.list()} == {new_src.id, orphan.id}
+
+
+def test_cli_ls_show_verify_gc(tmp_path, capsys):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {"lr": 0.1}, {}, 5, _produce)
+    base = ["artifacts", "--store", str(tmp_path)]
+    assert cli.main([*base, "ls"]) == 0
+    out = capsys.readouterr().out
+    assert art.id in out and "latent" in out
+    assert cli.main([*base, "show", art.id[:6]]) == 0
+    assert json.loads(capsys.readouterr().out)["seed"] == 5
+    assert cli.main([*base, "verify"]) == 0
+    assert "1 ok, 0 corrupt" in capsys.readouterr().out
+    (art.path / "weights.bin").write_bytes(b"HELLO")
+    assert cli.main([*base, "verify", f"latent/{art.id}"]) == 1
+    assert "CORRUPT  latent/" in capsys.readouterr().out
+    assert cli.main([*base, "show", "ffff"]) == 2
+    assert "no artifact id starts with" in capsys.readouterr().err
+    assert cli.main([*base, "gc", "--dry-run"]) == 0
+    assert "would remove 0 paths" in capsys.readouterr().out

@@ -1,0 +1,402 @@
+"""Content-addressed artifact store: the contract between stages (DESIGN §2).
+
+An artifact is `<root>/<stage>/<id>/` with `manifest.json` and payload files. The id is the first 16 hex digits
+of sha256 over the canonical JSON of {stage, schema_version, config, inputs, seed}, so the same recipe always
+lands in the same place and is built once. A build runs in `<root>/.tmp/`, is hashed, fsynced and renamed into
+place; a per-id lock makes a second concurrent builder wait and then reuse the first one's result. Loading
+checks every payload file against the manifest (size + sha256; the hash is skipped when a file's size and
+mtime match a record made when it was last hashed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import hashlib
+import json
+import os
+import platform
+import shutil
+import re
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+MANIFEST = "manifest.json"
+ID_LEN = 16
+_HASH_CHUNK = 1 << 20
+_STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
+
+
+class ArtifactError(RuntimeError):
+    """A store operation that cannot go ahead (missing artifact, bad id, failed build)."""
+
+
+class ArtifactCorrupted(ArtifactError):
+    """A payload file does not match the manifest; the message names the file."""
+
+
+def canonical_json(obj: Any) -> str:
+    """JSON with sorted keys and no whitespace: one text per value, the basis of ids."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def artifact_id(stage: str, schema_version: int, config: Mapping[str, Any], inputs: Mapping[str, str], seed: int) -> str:
+    """Deterministic id of the artifact a stage would build from this recipe."""
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ArtifactError(f"seed: expected an int, got {seed!r}")
+    recipe = {"stage": stage, "schema_version": schema_version, "config": config, "inputs": dict(inputs), "seed": seed}
+    return hashlib.sha256(canonical_json(recipe).encode()).hexdigest()[:ID_LEN]
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(_HASH_CHUNK):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _payload_files(root: Path) -> list[str]:
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST)
+
+
+def payload_digest(files: Mapping[str, Mapping[str, Any]]) -> str:
+    """One hash over all payload hashes: equal digests mean byte-identical payloads."""
+    return hashlib.sha256(canonical_json({k: v["sha256"] for k, v in files.items()}).encode()).hexdigest()
+
+
+def _fsync_tree(root: Path) -> None:
+    for p in sorted(root.rglob("*"), reverse=True):
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def host_info() -> dict[str, str]:
+    info = {"hostname": platform.node(), "machine": platform.machine(), "python": platform.python_version()}
+    jax = sys.modules.get("jax")  # only if the stage already uses it: the store itself never imports jax
+    if jax is not None:
+        with contextlib.suppress(Exception):
+            dev = jax.devices()[0]
+            info["device"] = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    return info
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """A verified, immutable artifact on disk."""
+
+    path: Path
+    manifest: Mapping[str, Any]
+
+    @property
+    def id(self) -> str:
+        return self.manifest["id"]
+
+    @property
+    def stage(self) -> str:
+        return self.manifest["stage"]
+
+    @property
+    def config(self) -> Mapping[str, Any]:
+        return self.manifest["config"]
+
+    @property
+    def inputs(self) -> Mapping[str, str]:
+        return self.manifest["inputs"]
+
+    @property
+    def seed(self) -> int:
+        return self.manifest["seed"]
+
+    @property
+    def metrics(self) -> Mapping[str, Any]:
+        return self.manifest["metrics"]
+
+    @property
+    def files(self) -> list[str]:
+        return sorted(self.manifest["files"])
+
+    def file(self, rel: str) -> Path:
+        if rel not in self.manifest["files"]:
+            raise ArtifactError(f"{self.stage}/{self.id}: no payload file {rel!r}; it has {self.files[:10]}")
+        return self.path / rel
+
+
+class Store:
+    """An artifact store rooted at a directory (created on first build)."""
+
+    def __init__(self, root: str | os.PathLike[str]):
+        self.root = Path(root)
+
+    # ---------------------------------------------------------------- paths
+    def path_of(self, stage: str, id_: str) -> Path:
+        return self.root / stage / id_
+
+    def _lock_path(self, stage: str, id_: str) -> Path:
+        return self.root / ".locks" / f"{stage}-{id_}.lock"
+
+    def _verified_path(self, stage: str, id_: str) -> Path:
+        return self.root / ".verified" / stage / f"{id_}.json"
+
+    @contextlib.contextmanager
+    def _lock(self, stage: str, id_: str) -> Iterator[None]:
+        path = self._lock_path(stage, id_)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a+") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, also if the process dies
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    # ---------------------------------------------------------------- reading
+    def exists(self, stage: str, id_: str) -> bool:
+        return (self.path_of(stage, id_) / MANIFEST).is_file()
+
+    def _read_manifest(self, path: Path) -> dict[str, Any]:
+        mpath = path / MANIFEST
+        if not mpath.is_file():
+            raise ArtifactError(f"{path}: no {MANIFEST}; not an artifact (or an unfinished build)")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise ArtifactCorrupted(f"{mpath}: not valid JSON ({e})") from None
+        for key in ("stage", "id", "schema_version", "config", "inputs", "seed", "files", "metrics", "created"):
+            if key not in manifest:
+                raise ArtifactCorrupted(f"{mpath}: missing field {key!r}")
+        if manifest["id"] != path.name or manifest["stage"] != path.parent.name:
+            raise ArtifactCorrupted(f"{mpath}: names {manifest['stage']}/{manifest['id']} but lies at {path}")
+        recipe_id = artifact_id(manifest["stage"], manifest["schema_version"], manifest["config"],
+                                manifest["inputs"], manifest["seed"])
+        if recipe_id != manifest["id"]:
+            raise ArtifactCorrupted(f"{mpath}: recipe hashes to {recipe_id}, not its id {manifest['id']}")
+        return manifest
+
+    def verify(self, stage: str, id_: str, *, deep: bool = True) -> Artifact:
+        """Check every payload file (hash each one if `deep`; else trust unchanged size+mtime records)."""
+        path = self.path_of(stage, id_)
+        manifest = self._read_manifest(path)
+        files: Mapping[str, Mapping[str, Any]] = manifest["files"]
+        cache = {} if deep else self._read_verified(stage, id_)
+        fresh: dict[str, list[Any]] = {}
+        for rel, rec in files.items():
+            fpath = path / rel
+            try:
+                st = fpath.stat()
+            except FileNotFoundError:
+                raise ArtifactCorrupted(f"{fpath}: payload file is missing (listed in {MANIFEST})") from None
+            if st.st_size != rec["bytes"]:
+                raise ArtifactCorrupted(f"{fpath}: {st.st_size} bytes, manifest says {rec['bytes']}")
+            seen = cache.get(rel)
+            if seen == [st.st_size, st.st_mtime_ns, rec["sha256"]]:
+                fresh[rel] = seen
+                continue
+            digest = sha256_file(fpath)
+            if digest != rec["sha256"]:
+                raise ArtifactCorrupted(f"{fpath}: sha256 {digest[:16]}… does not match the manifest's {rec['sha256'][:16]}…")
+            fresh[rel] = [st.st_size, st.st_mtime_ns, digest]
+        extra = sorted(set(_payload_files(path)) - set(files))
+        if extra:
+            raise ArtifactCorrupted(f"{path / extra[0]}: file not in {MANIFEST} ({len(extra)} unlisted)")
+        if fresh != cache:
+            self._write_verified(stage, id_, fresh)
+        return Artifact(path, manifest)
+
+    def load(self, stage: str, id_: str) -> Artifact:
+        """A verified artifact; raises ArtifactError if it does not exist, ArtifactCorrupted if it is damaged."""
+        if not self.exists(stage, id_):
+            known = [a.id for a in self.list(stage)]
+            raise ArtifactError(f"{stage}/{id_}: no such artifact in {self.root} (have: {known[:8] or 'none'})")
+        return self.verify(stage, id_, deep=False)
+
+    def _read_verified(self, stage: str, id_: str) -> dict[str, list[Any]]:
+        try:
+            return json.loads(self._verified_path(stage, id_).read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return {}
+
+    def _write_verified(self, stage: str, id_: str, records: Mapping[str, list[Any]]) -> None:
+        path = self._verified_path(stage, id_)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")
+        tmp.write_text(json.dumps(records))
+        os.replace(tmp, path)
+
+    def list(self, stage: str | None = None) -> list[Artifact]:
+        """All artifacts (manifest read, payload not verified), oldest first."""
+        if not self.root.is_dir():
+            return []
+        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        out = []
+        for s in stages:
+            sdir = self.root / s
+            if not sdir.is_dir():
+                continue
+            for d in sorted(sdir.iterdir()):
+                if (d / MANIFEST).is_file():
+                    with contextlib.suppress(ArtifactError):
+                        out.append(Artifact(d, self._read_manifest(d)))
+        return sorted(out, key=lambda a: (a.manifest["created"], a.stage, a.id))
+
+    def latest(self, stage: str) -> Artifact:
+        found = self.list(stage)
+        if not found:
+            raise ArtifactError(f"{stage}: no artifact in {self.root}; build it first (make {stage})")
+        return self.load(stage, found[-1].id)
+
+    def find(self, prefix: str, *, verify: bool = True) -> Artifact:
+        """The one artifact whose id starts with `prefix` (or `stage/prefix`), across stages."""
+        stage, _, pre = prefix.rpartition("/")
+        matches = [a for a in self.list(stage or None) if a.id.startswith(pre)]
+        if not matches:
+            raise ArtifactError(f"{prefix}: no artifact id starts with this in {self.root}")
+        if len(matches) > 1:
+            raise ArtifactError(f"{prefix}: ambiguous, matches {[f'{a.stage}/{a.id}' for a in matches]}")
+        return self.load(matches[0].stage, matches[0].id) if verify else matches[0]
+
+    # ---------------------------------------------------------------- building
+    def build(
+        self,
+        stage: str,
+        schema_version: int,
+        config: Mapping[str, Any],
+        inputs: Mapping[str, Artifact],
+        seed: int,
+        produce: Callable[[Path], Mapping[str, Any]],
+        *,
+        force: bool = False,
+    ) -> tuple[Artifact, bool]:
+        """Build (or reuse) the artifact for this recipe; returns (artifact, built).
+
+        `produce(build_dir)` writes the payload into an empty directory and returns metrics (JSON values).
+        A cache hit returns the existing artifact without calling it, unless `force`.
+        """
+        if not _STAGE_NAME.fullmatch(stage):
+            raise ArtifactError(f"stage: {stage!r} is not a valid stage name (lowercase letters, digits, _)")
+        input_ids = {role: a.id for role, a in inputs.items()}
+        id_ = artifact_id(stage, schema_version, config, input_ids, seed)
+        final = self.path_of(stage, id_)
+        with self._lock(stage, id_):
+            if self.exists(stage, id_) and not force:
+                return self.load(stage, id_), False
+            tmp_root = self.root / ".tmp"
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            build_dir = tmp_root / f"{stage}-{id_}-{uuid.uuid4().hex[:8]}"
+            build_dir.mkdir()
+            try:
+                t0 = time.perf_counter()
+                metrics = dict(produce(build_dir) or {})
+                metrics.setdefault("build_seconds", round(time.perf_counter() - t0, 3))
+                files = {}
+                for rel in _payload_files(build_dir):
+                    p = build_dir / rel
+                    files[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+                from vipra_jax import __version__  # noqa: PLC0415 (avoid an import cycle at module load)
+
+                manifest = {
+                    "stage": stage,
+                    "id": id_,
+                    "schema_version": schema_version,
+                    "config": config,
+                    "inputs": input_ids,
+                    "seed": seed,
+                    "package_version": __version__,
+                    "git_commit": _git_commit(),
+                    "created": dt.datetime.now(dt.UTC).isoformat(timespec="microseconds"),
+                    "files": files,
+                    "payload_digest": payload_digest(files),
+                    "metrics": metrics,
+                    "host": host_info(),
+                }
+                (build_dir / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False))
+                _fsync_tree(build_dir)
+                final.parent.mkdir(parents=True, exist_ok=True)
+                if final.exists():  # --force: move the old one aside, then swap in the new one
+                    trash = tmp_root / f"replaced-{stage}-{id_}-{uuid.uuid4().hex[:8]}"
+                    os.rename(final, trash)
+                    os.rename(build_dir, final)
+                    shutil.rmtree(trash)
+                else:
+                    os.rename(build_dir, final)
+            except BaseException:
+                shutil.rmtree(build_dir, ignore_errors=True)
+                raise
+            self._verified_path(stage, id_).unlink(missing_ok=True)
+            return self.verify(stage, id_, deep=True), True
+
+    # ---------------------------------------------------------------- maintenance
+    def gc(self, *, keep: int | None = None, dry_run: bool = False) -> list[Path]:
+        """Remove leftovers of dead builds, stale records and (with `keep`) old unreferenced artifacts.
+
+        With `keep=N`, each stage keeps its N newest artifacts and everything they (transitively) use as
+        inputs; the rest goes. Returns the paths removed (or that would be, with `dry_run`).
+        """
+        doomed: list[Path] = []
+        tmp_root = self.root / ".tmp"
+        if tmp_root.is_dir():
+            for d in sorted(tmp_root.iterdir()):
+                parts = d.name.split("-")
+                if d.name.startswith("replaced-") or len(parts) < 3 or self._lock_free(parts[0], parts[1]):
+                    doomed.append(d)
+        arts = self.list()
+        if keep is not None:
+            by_id = {a.id: a for a in arts}
+            live: set[str] = set()
+            stack = [a.id for s in {a.stage for a in arts} for a in self.list(s)[-keep:]] if keep > 0 else []
+            while stack:
+                i = stack.pop()
+                if i in live or i not in by_id:
+                    continue
+                live.add(i)
+                stack.extend(by_id[i].inputs.values())
+            doomed += [a.path for a in arts if a.id not in live]
+        vroot = self.root / ".verified"
+        if vroot.is_dir():
+            for rec in sorted(vroot.rglob("*.json")):
+                if not self.exists(rec.parent.name, rec.stem) or self.path_of(rec.parent.name, rec.stem) in doomed:
+                    doomed.append(rec)
+        if not dry_run:
+            for p in doomed:
+                if p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+        return doomed
+
+    def _lock_free(self, stage: str, id_: str) -> bool:
+        path = self._lock_path(stage, id_)
+        if not path.exists():
+            return True
+        with open(path, "a+") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+            fcntl.flock(f, fcntl.LOCK_UN)
+            return True
