@@ -1,0 +1,302 @@
+"""Write, read and validate episodes as MCAP files (zstd-compressed chunks, JSON-encoded messages).
+
+Every failure on read raises `EpisodeError` with the file name and the topic (or metadata field) at fault.
+Encoding is deterministic: the same episode gives the same bytes, so artifact hashes are reproducible.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import uuid
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from vipra_jax.data.episode import (
+    ACTION_JSON_SCHEMA,
+    ACTION_SCHEMA_NAME,
+    ACTION_TOPIC,
+    IMAGE_JSON_SCHEMA,
+    IMAGE_SCHEMA_NAME,
+    META_TYPES,
+    METADATA_NAME,
+    PROPRIO_JSON_SCHEMA,
+    PROPRIO_SCHEMA_NAME,
+    PROPRIO_TOPIC,
+    SCHEMA_VERSION,
+    Episode,
+    EpisodeError,
+    EpisodeMeta,
+    check_episode,
+    image_topic,
+)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+LIBRARY = "vipra-jax"
+DEFAULT_CHUNK_BYTES = 1 << 20
+
+
+def _stamp(step: int, fps: float) -> int:
+    return round(step * 1e9 / fps)
+
+
+def encode_jpeg(frame: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", frame[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise EpisodeError(f"frame of shape {frame.shape}: OpenCV could not JPEG-encode it")
+    return buf.tobytes()
+
+
+def _meta_record(ep: Episode) -> dict[str, str]:
+    m = ep.meta
+    h, w = ep.image_hw
+    record = {
+        "schema_version": SCHEMA_VERSION,
+        "task": m.task,
+        "instruction": m.instruction,
+        "embodiment": m.embodiment,
+        "fps": float(m.fps),
+        "seed": m.seed,
+        "success": m.success,
+        "camera": m.camera,
+        "num_steps": ep.num_steps,
+        "image_height": h,
+        "image_width": w,
+        "action_dim": 0 if ep.actions is None else int(ep.actions.shape[1]),
+        "proprio_dim": 0 if ep.proprio is None else int(ep.proprio.shape[1]),
+    }
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in record.items()}
+
+
+def encode_episode(
+    ep: Episode, *, jpeg_quality: int = 90, chunk_bytes: int = DEFAULT_CHUNK_BYTES, compression: str = "zstd"
+) -> bytes:
+    """The episode as MCAP bytes (deterministic for a given episode and settings)."""
+    check_episode(ep, where="episode")
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=chunk_bytes, compression=comp)
+    w.start(profile="", library=LIBRARY)
+    img_ch = w.register_channel(
+        image_topic(ep.meta.camera), MessageEncoding.JSON,
+        w.register_schema(IMAGE_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(IMAGE_JSON_SCHEMA).encode()),
+    )
+    vec_channels = []
+    for topic, name, schema, field, arr in (
+        (ACTION_TOPIC, ACTION_SCHEMA_NAME, ACTION_JSON_SCHEMA, "action", ep.actions),
+        (PROPRIO_TOPIC, PROPRIO_SCHEMA_NAME, PROPRIO_JSON_SCHEMA, "state", ep.proprio),
+    ):
+        if arr is not None:
+            sid = w.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
+            vec_channels.append((w.register_channel(topic, MessageEncoding.JSON, sid), field, arr))
+    w.add_metadata(METADATA_NAME, _meta_record(ep))
+    for t in range(ep.num_steps):
+        ns = _stamp(t, ep.meta.fps)
+        img = {
+            "timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9},
+            "frame_id": ep.meta.camera,
+            "format": "jpeg",
+            "data": base64.b64encode(encode_jpeg(ep.frames[t], jpeg_quality)).decode(),
+        }
+        w.add_message(img_ch, log_time=ns, publish_time=ns, data=json.dumps(img).encode(), sequence=t)
+        for ch, field, arr in vec_channels:
+            # float32 -> float64 repr -> float32 is exact, so actions round-trip bit for bit.
+            msg = {"step": t, field: [float(x) for x in arr[t]]}
+            w.add_message(ch, log_time=ns, publish_time=ns, data=json.dumps(msg, allow_nan=False).encode(), sequence=t)
+    w.finish()
+    return buf.getvalue()
+
+
+def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, *, overwrite: bool = False) -> Path:
+    """Write via a temporary file + rename; refuses to replace an existing file unless `overwrite`."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; refusing to overwrite it (pass overwrite=True)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def write_episode(path: str | os.PathLike[str], ep: Episode, *, overwrite: bool = False, **encode_kw: Any) -> Path:
+    return write_bytes_atomic(path, encode_episode(ep, **encode_kw), overwrite=overwrite)
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+
+def _parse_meta(path: Path, record: dict[str, str]) -> tuple[EpisodeMeta, dict[str, int]]:
+    where = f"{path}: metadata {METADATA_NAME!r}"
+    sizes = {}
+    for key in ("schema_version", "num_steps", "image_height", "image_width", "action_dim", "proprio_dim"):
+        if key not in record:
+            raise EpisodeError(f"{where}: missing field {key!r}")
+        try:
+            sizes[key] = int(json.loads(record[key]))
+        except (ValueError, TypeError):
+            raise EpisodeError(f"{where}: field {key!r}: expected an integer, got {record[key]!r}") from None
+    if sizes["schema_version"] != SCHEMA_VERSION:
+        raise EpisodeError(f"{where}: schema_version {sizes['schema_version']}, this reader knows {SCHEMA_VERSION}")
+    values: dict[str, Any] = {}
+    for key, tp in META_TYPES.items():
+        if key not in record:
+            raise EpisodeError(f"{where}: missing field {key!r}")
+        raw = record[key]
+        try:
+            if tp is str:
+                values[key] = raw
+            elif tp is bool:
+                values[key] = {"true": True, "false": False}[raw]
+            else:
+                values[key] = tp(json.loads(raw))
+        except (KeyError, ValueError, TypeError):
+            raise EpisodeError(f"{where}: field {key!r}: expected {tp.__name__}, got {raw!r}") from None
+    return EpisodeMeta(**values), sizes
+
+
+def _check_channel(path: Path, channels: dict[str, tuple[str, str, str]], topic: str, schema_name: str) -> None:
+    if topic not in channels:
+        raise EpisodeError(f"{path}: {topic}: channel missing (have {sorted(channels) or 'none'})")
+    got_schema, got_schema_enc, got_msg_enc = channels[topic]
+    if (got_schema, got_schema_enc, got_msg_enc) != (schema_name, SchemaEncoding.JSONSchema, MessageEncoding.JSON):
+        raise EpisodeError(
+            f"{path}: {topic}: wrong schema: expected {schema_name!r} ({SchemaEncoding.JSONSchema}/"
+            f"{MessageEncoding.JSON}), got {got_schema!r} ({got_schema_enc}/{got_msg_enc})"
+        )
+
+
+def _decode_frame(path: Path, topic: str, step: int, payload: dict[str, Any], hw: tuple[int, int]) -> np.ndarray:
+    where = f"{path}: {topic}: step {step}"
+    if payload.get("format") != "jpeg":
+        raise EpisodeError(f"{where}: expected format 'jpeg', got {payload.get('format')!r}")
+    try:
+        jpg = base64.b64decode(payload["data"], validate=True)
+    except (KeyError, ValueError, TypeError):
+        raise EpisodeError(f"{where}: field 'data' is not base64 image data") from None
+    bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise EpisodeError(f"{where}: JPEG data does not decode")
+    if bgr.shape[:2] != hw:
+        raise EpisodeError(f"{where}: wrong image size {bgr.shape[1]}x{bgr.shape[0]} (WxH), "
+                           f"metadata says {hw[1]}x{hw[0]}")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def read_episode(path: str | os.PathLike[str]) -> Episode:
+    """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise EpisodeError(f"{path}: no such file") from None
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+        f.seek(max(0, size - len(MCAP_MAGIC)))
+        tail = f.read()
+        if head != MCAP_MAGIC:
+            raise EpisodeError(f"{path}: not an MCAP file (bad leading magic)")
+        if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
+            raise EpisodeError(f"{path}: truncated MCAP file (no trailing magic; was the write interrupted?)")
+        f.seek(0)
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+        except Exception as e:  # the mcap library raises many types for damaged records
+            raise EpisodeError(f"{path}: damaged MCAP summary ({type(e).__name__}: {e})") from None
+        if summary is None:
+            raise EpisodeError(f"{path}: MCAP file has no summary section")
+        if len(records) != 1:
+            raise EpisodeError(f"{path}: metadata {METADATA_NAME!r}: expected exactly one record, found {len(records)}")
+        meta, sizes = _parse_meta(path, dict(records[0].metadata))
+        channels = {
+            ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
+                       summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
+                       ch.message_encoding)
+            for ch in summary.channels.values()
+        }
+        img_topic = image_topic(meta.camera)
+        wanted = {img_topic: IMAGE_SCHEMA_NAME}
+        if sizes["action_dim"]:
+            wanted[ACTION_TOPIC] = ACTION_SCHEMA_NAME
+        if sizes["proprio_dim"]:
+            wanted[PROPRIO_TOPIC] = PROPRIO_SCHEMA_NAME
+        for topic, schema_name in wanted.items():
+            _check_channel(path, channels, topic, schema_name)
+
+        by_topic: dict[str, list[tuple[int, dict[str, Any]]]] = {t: [] for t in wanted}
+        topic = "?"
+        try:
+            for _schema, channel, message in reader.iter_messages(topics=list(wanted)):
+                topic = channel.topic
+                by_topic[topic].append((message.sequence, json.loads(message.data)))
+        except json.JSONDecodeError as e:
+            raise EpisodeError(f"{path}: {topic}: message is not valid JSON ({e})") from None
+        except Exception as e:
+            raise EpisodeError(f"{path}: {topic}: damaged MCAP data ({type(e).__name__}: {e})") from None
+
+    n = sizes["num_steps"]
+    hw = (sizes["image_height"], sizes["image_width"])
+    for topic, msgs in by_topic.items():
+        if len(msgs) != n:
+            raise EpisodeError(f"{path}: {topic}: {len(msgs)} messages, metadata says num_steps={n}")
+        msgs.sort(key=lambda sm: sm[0])
+        if [s for s, _ in msgs] != list(range(n)):
+            raise EpisodeError(f"{path}: {topic}: message sequence numbers are not 0..{n - 1}")
+    frames = np.stack([_decode_frame(path, img_topic, s, p, hw) for s, p in by_topic[img_topic]])
+    actions = _vectors(path, ACTION_TOPIC, "action", by_topic.get(ACTION_TOPIC), sizes["action_dim"])
+    proprio = _vectors(path, PROPRIO_TOPIC, "state", by_topic.get(PROPRIO_TOPIC), sizes["proprio_dim"])
+    try:
+        return Episode(frames=frames, actions=actions, proprio=proprio, meta=meta)
+    except EpisodeError as e:
+        raise EpisodeError(f"{path}: {e}") from None
+
+
+def _vectors(path: Path, topic: str, field: str, msgs: list[tuple[int, dict]] | None, dim: int) -> np.ndarray | None:
+    if msgs is None:
+        return None
+    rows = []
+    for step, payload in msgs:
+        vec = payload.get(field)
+        if not isinstance(vec, list) or len(vec) != dim or not all(isinstance(x, int | float) for x in vec):
+            raise EpisodeError(f"{path}: {topic}: step {step}: field {field!r}: expected {dim} numbers, got {vec!r}")
+        row = np.asarray(vec, dtype=np.float64)
+        if not np.isfinite(row).all():
+            raise EpisodeError(f"{path}: {topic}: step {step}: non-finite value in {field!r}: {vec}")
+        rows.append(row.astype(np.float32))
+    return np.stack(rows)
+
+
+def validate_episode(path: str | os.PathLike[str]) -> EpisodeMeta:
+    """Fully read `path` (all frames decoded and checked); returns its metadata or raises EpisodeError."""
+    return read_episode(path).meta
+
+
+def episode_paths(root: str | os.PathLike[str]) -> list[Path]:
+    """The episode files under a directory, in a stable order."""
+    root = Path(root)
+    if not root.is_dir():
+        raise EpisodeError(f"{root}: not a directory of episodes")
+    return sorted(root.rglob("*.mcap"))
+
+
+def read_episodes(paths: Iterable[str | os.PathLike[str]]) -> list[Episode]:
+    return [read_episode(p) for p in paths]
+
+
+def write_episodes(root: str | os.PathLike[str], episodes: Sequence[Episode], **encode_kw: Any) -> list[Path]:
+    """Write `episodes` as `root/episode_000000.mcap`, ... (refuses to overwrite)."""
+    return [write_episode(Path(root) / f"episode_{i:06d}.mcap", ep, **encode_kw) for i, ep in enumerate(episodes)]
