@@ -1,0 +1,1 @@
+"""Pipeline stages: one module per stage (`run(cfg, inputs, seed) -> Payload` + `main`), and the shared runner."""

@@ -1,0 +1,134 @@
+"""`vipra`: manage the artifact store and check episode files.
+
+vipra artifacts ls [--stage S]          one line per artifact, oldest first
+vipra artifacts show ID                 the manifest (ID may be a prefix or stage/prefix)
+vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
+vipra artifacts gc [--keep N] [--dry-run]
+vipra episodes validate PATH ...        read and check MCAP episode files (or directories of them)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from stages.runner import DEFAULT_STORE_ENV, default_store
+from vipra_jax.artifacts import ArtifactCorrupted, ArtifactError, Store
+
+
+def _store(args: argparse.Namespace) -> Store:
+    return Store(args.store) if args.store else default_store()
+
+
+def _cmd_ls(args: argparse.Namespace) -> int:
+    arts = _store(args).list(args.stage)
+    if not arts:
+        print(f"no artifacts in {_store(args).root}")
+        return 0
+    print(f"{'stage':<12} {'id':<16} {'created (UTC)':<19} {'seed':>5}  {'files':>5}  {'MiB':>8}  inputs")
+    for a in arts:
+        size = sum(f["bytes"] for f in a.manifest["files"].values()) / 2**20
+        ins = ", ".join(f"{r}={i}" for r, i in a.inputs.items()) or "-"
+        created = a.manifest["created"][:19]
+        print(f"{a.stage:<12} {a.id:<16} {created:<19} {a.seed:>5}  {len(a.files):>5}  {size:>8.2f}  {ins}")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    art = _store(args).find(args.id, verify=False)
+    print(json.dumps(art.manifest, indent=2, sort_keys=True))
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    store = _store(args)
+    targets = [store.find(i, verify=False) for i in args.ids] if args.ids else store.list()
+    bad = 0
+    for a in targets:
+        try:
+            store.verify(a.stage, a.id, deep=True)
+            print(f"ok       {a.stage}/{a.id} ({len(a.files)} files)")
+        except ArtifactCorrupted as e:
+            bad += 1
+            print(f"CORRUPT  {a.stage}/{a.id}: {e}")
+    print(f"{len(targets) - bad} ok, {bad} corrupt")
+    return 1 if bad else 0
+
+
+def _cmd_gc(args: argparse.Namespace) -> int:
+    removed = _store(args).gc(keep=args.keep, dry_run=args.dry_run)
+    verb = "would remove" if args.dry_run else "removed"
+    for p in removed:
+        print(f"{verb} {p}")
+    print(f"{verb} {len(removed)} paths")
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from vipra_jax.data import EpisodeError, episode_paths, read_episode  # noqa: PLC0415 (cv2 import is slow)
+
+    paths: list[Path] = []
+    for p in map(Path, args.paths):
+        paths += episode_paths(p) if p.is_dir() else [p]
+    bad = 0
+    for p in paths:
+        try:
+            ep = read_episode(p)
+        except EpisodeError as e:
+            bad += 1
+            print(f"INVALID  {e}")
+            continue
+        h, w = ep.image_hw
+        print(
+            f"ok       {p}: {ep.num_steps} steps {w}x{h}, task={ep.meta.task!r}, embodiment={ep.meta.embodiment}, "
+            f"actions={'yes' if ep.actions is not None else 'no'}, success={ep.meta.success}"
+        )
+    print(f"{len(paths) - bad} ok, {bad} invalid")
+    return 1 if bad or not paths else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vipra", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="group", required=True)
+
+    arts = sub.add_parser("artifacts", help="manage the artifact store")
+    arts.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    asub = arts.add_subparsers(dest="cmd", required=True)
+    p = asub.add_parser("ls", help="list artifacts")
+    p.add_argument("--stage", default=None)
+    p.set_defaults(fn=_cmd_ls)
+    p = asub.add_parser("show", help="print an artifact's manifest")
+    p.add_argument("id")
+    p.set_defaults(fn=_cmd_show)
+    p = asub.add_parser("verify", help="re-hash payload files against manifests")
+    p.add_argument("ids", nargs="*")
+    p.set_defaults(fn=_cmd_verify)
+    p = asub.add_parser("gc", help="remove dead builds; with --keep N also old unreferenced artifacts")
+    p.add_argument("--keep", type=int, default=None, help="keep the N newest per stage (and their inputs)")
+    p.add_argument("--dry-run", action="store_true")
+    p.set_defaults(fn=_cmd_gc)
+
+    eps = sub.add_parser("episodes", help="check MCAP episode files")
+    esub = eps.add_subparsers(dest="cmd", required=True)
+    p = esub.add_parser("validate", help="read and check episode files or directories")
+    p.add_argument("paths", nargs="+")
+    p.set_defaults(fn=_cmd_validate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except ArtifactError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

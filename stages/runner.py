@@ -1,0 +1,181 @@
+"""The shared stage runner: resolve inputs, build or reuse the artifact, report progress.
+
+A stage module defines `run(cfg, inputs, seed) -> Payload`, a pure function of its config sections, its input
+artifacts and the seed, and `STAGE = Stage(...)` naming those, plus `main = STAGE.main`. The runner does all the IO:
+it picks the input artifacts (the latest of each producing stage, or the ids given), asks the store for the
+artifact id, and only on a miss (or `--force`) calls `run` and writes its payload into the build directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data.episode import EpisodeError
+
+DEFAULT_STORE_ENV = "VIPRA_ARTIFACTS"
+
+FileContent = bytes | Callable[[Path], None]
+
+
+@dataclass(frozen=True)
+class Payload:
+    """What `run` returns: files (bytes, or a writer called with the destination path) and metrics."""
+
+    files: Mapping[str, FileContent]
+    metrics: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    schema_version: int
+    sections: tuple[str, ...]  # the config sections this stage reads; only they enter the artifact id
+    inputs: Mapping[str, str]  # role -> name of the producing stage
+    run: Callable[[Config, Mapping[str, Artifact], int], Payload]
+    doc: str = ""
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.sections if s not in config_lib.SECTIONS]
+        if unknown:
+            raise ConfigError(f"stage {self.name}: sections {unknown} are not config sections {config_lib.SECTIONS}")
+
+    def config_of(self, cfg: Config) -> dict[str, Any]:
+        return {s: config_lib.to_dict(getattr(cfg, s)) for s in self.sections}
+
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        return main(self, argv)
+
+
+def default_store() -> Store:
+    return Store(os.environ.get(DEFAULT_STORE_ENV, "artifacts"))
+
+
+def resolve_inputs(
+    stage: Stage, store: Store, chosen: Mapping[str, str | Artifact] | None = None
+) -> dict[str, Artifact]:
+    """Each input role as an artifact: the given one (object, id or id prefix) or the producer's latest."""
+    chosen = dict(chosen or {})
+    unknown = sorted(set(chosen) - set(stage.inputs))
+    if unknown:
+        raise ArtifactError(
+            f"--input {unknown[0]}: stage {stage.name} has no such input; its inputs: "
+            f"{', '.join(stage.inputs) or 'none'}"
+        )
+    out = {}
+    for role, producer in stage.inputs.items():
+        ref = chosen.get(role, "latest")
+        if isinstance(ref, Artifact):
+            art = ref
+        elif ref == "latest":
+            art = store.latest(producer)
+        else:
+            art = store.find(f"{producer}/{ref}")
+        if art.stage != producer:
+            raise ArtifactError(f"--input {role}: expected an artifact of stage {producer}, got {art.stage}/{art.id}")
+        out[role] = art
+    return out
+
+
+def _write_payload(payload: Payload, build_dir: Path) -> None:
+    if not isinstance(payload, Payload):
+        raise ArtifactError(f"run returned {type(payload).__name__}, expected a Payload")
+    for rel, content in payload.files.items():
+        pure = PurePosixPath(rel)
+        if pure.is_absolute() or ".." in pure.parts or not pure.parts or rel == MANIFEST:
+            raise ArtifactError(f"payload file {rel!r}: expected a relative path inside the artifact")
+        dest = build_dir / pure
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, bytes | bytearray):
+            dest.write_bytes(content)
+        else:
+            content(dest)
+
+
+def build(
+    stage: Stage,
+    cfg: Config,
+    seed: int,
+    store: Store,
+    inputs: Mapping[str, str | Artifact] | None = None,
+    *,
+    force: bool = False,
+    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
+) -> Artifact:
+    """Build (or reuse) `stage`'s artifact for this config, inputs and seed."""
+    resolved = resolve_inputs(stage, store, inputs)
+    called = []
+
+    def produce(build_dir: Path) -> Mapping[str, Any]:
+        called.append(True)
+        names = ", ".join(f"{r}={a.stage}/{a.id}" for r, a in resolved.items()) or "no inputs"
+        log(f"[{stage.name}] building (preset {cfg.preset}, seed {seed}, {names})")
+        payload = stage.run(cfg, resolved, seed)
+        _write_payload(payload, build_dir)
+        return payload.metrics
+
+    art, built = store.build(
+        stage.name, stage.schema_version, stage.config_of(cfg), resolved, seed, produce, force=force
+    )
+    if built:
+        log(f"[{stage.name}] built {art.id} in {art.metrics['build_seconds']:.1f}s -> {art.path}")
+    else:
+        log(f"[{stage.name}] cache hit {art.id} -> {art.path} (use --force to rebuild)")
+    return art
+
+
+def _parse_inputs(pairs: Sequence[str]) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        role, eq, ref = pair.partition("=")
+        if not eq or not role or not ref:
+            raise ArtifactError(f"--input {pair!r}: expected ROLE=ID (or ROLE=latest)")
+        out[role] = ref
+    return out
+
+
+def main(stage: Stage, argv: Sequence[str] | None = None) -> int:
+    """Command line of one stage: `python -m stages.<name> --preset tiny --seed 0 [--section.key value ...]`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog=f"python -m stages.{stage.name}",
+        description=stage.doc or f"Build the {stage.name} artifact.",
+        epilog="Config: --preset {tiny,small,paper} and --SECTION.KEY VALUE overrides, e.g. --latent.lr 3e-4. "
+        f"This stage reads sections: {', '.join(stage.sections)}.",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed (part of the artifact id); default 0")
+    parser.add_argument(
+        "--store", default=None, help=f"artifact store root (default ${DEFAULT_STORE_ENV} or ./artifacts)"
+    )
+    parser.add_argument("--force", action="store_true", help="rebuild even if the artifact exists")
+    parser.add_argument(
+        "--input",
+        action="append",
+        default=[],
+        metavar="ROLE=ID",
+        help=f"input artifact by id (default: latest); roles: {', '.join(stage.inputs) or 'none'}",
+    )
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    try:
+        cfg, rest = config_lib.parse_args(argv)
+        args = parser.parse_args(rest)
+        if args.print_config:
+            import json  # noqa: PLC0415
+
+            print(json.dumps(stage.config_of(cfg), indent=2))
+            return 0
+        store = Store(args.store) if args.store else default_store()
+        art = build(stage, cfg, args.seed, store, _parse_inputs(args.input), force=args.force)
+    except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(art.path)
+    return 0
