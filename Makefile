@@ -17,6 +17,7 @@ test: ## the test suite (tiny configs, CPU)
 
 lint: ## ruff
 	$(VENV)/bin/ruff check vipra_jax stages tests
+	$(VENV)/bin/ruff format --check vipra_jax stages tests
 
 clean: ## remove the local artifact store's contents (keeps artifacts/README.md) and caches
 	find artifacts -mindepth 1 -not -name README.md -exec rm -rf {} + 2>/dev/null || true

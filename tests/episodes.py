@@ -19,14 +19,27 @@ def blob_frames(num_steps: int, size: int, seed: int = 0) -> np.ndarray:
     return np.stack(frames)
 
 
-def make_episode(num_steps: int = 100, size: int = 64, seed: int = 0, *, actions: bool = True,
-                 proprio_dim: int = 8, task: str = "stack_cube") -> Episode:
+def make_episode(
+    num_steps: int = 100,
+    size: int = 64,
+    seed: int = 0,
+    *,
+    actions: bool = True,
+    proprio_dim: int = 8,
+    task: str = "stack_cube",
+) -> Episode:
     rng = np.random.default_rng(seed + 1000)
     act = None
     if actions:
         act = rng.normal(0, 0.01, (num_steps, 7)).astype(np.float32)
         act[:, 6] = np.where(np.arange(num_steps) < num_steps // 2, 1.0, -1.0)
     prop = rng.normal(size=(num_steps, proprio_dim)).astype(np.float32) if proprio_dim else None
-    meta = EpisodeMeta(task=task, instruction="stack the green block on the yellow block",
-                       embodiment="widowx250s" if actions else "human_proxy", fps=5.0, seed=seed, success=seed % 2 == 0)
+    meta = EpisodeMeta(
+        task=task,
+        instruction="stack the green block on the yellow block",
+        embodiment="widowx250s" if actions else "human_proxy",
+        fps=5.0,
+        seed=seed,
+        success=seed % 2 == 0,
+    )
     return Episode(frames=blob_frames(num_steps, size, seed), actions=act, proprio=prop, meta=meta)

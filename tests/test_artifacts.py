@@ -16,12 +16,17 @@ from vipra_jax.artifacts import ArtifactCorrupted, ArtifactError, Store, artifac
 
 WORKER = Path(__file__).with_name("store_worker.py")
 
-leaf = st.one_of(st.integers(-(10**6), 10**6), st.floats(allow_nan=False, allow_infinity=False),
-                 st.text(max_size=8), st.booleans())
-configs = st.dictionaries(st.text(min_size=1, max_size=6), st.one_of(leaf, st.dictionaries(
-    st.text(min_size=1, max_size=6), leaf, max_size=4)), max_size=6)
-ids = st.dictionaries(st.sampled_from(["videos", "demos", "vq", "lam"]), st.text("0123456789abcdef", min_size=16,
-                                                                             max_size=16), max_size=3)
+leaf = st.one_of(
+    st.integers(-(10**6), 10**6), st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=8), st.booleans()
+)
+configs = st.dictionaries(
+    st.text(min_size=1, max_size=6),
+    st.one_of(leaf, st.dictionaries(st.text(min_size=1, max_size=6), leaf, max_size=4)),
+    max_size=6,
+)
+ids = st.dictionaries(
+    st.sampled_from(["videos", "demos", "vq", "lam"]), st.text("0123456789abcdef", min_size=16, max_size=16), max_size=3
+)
 
 
 @settings(max_examples=200, deadline=None)
@@ -165,8 +170,11 @@ def test_missing_extra_and_edited_manifest_are_refused(tmp_path):
 
 
 def _start_worker(tmp_path: Path, calls: Path, delay: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(WORKER), str(tmp_path / "store"), str(calls), str(delay)],
-                            stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(WORKER), str(tmp_path / "store"), str(calls), str(delay)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_two_processes_building_one_id_end_with_one_good_artifact(tmp_path):

@@ -19,10 +19,20 @@ def test_paper_preset_carries_published_hyperparameters():
     assert (lat.dim, lat.patch_size, lat.enc_depth, lat.dec_depth, lat.heads, lat.dim_head) == (768, 14, 6, 8, 16, 64)
     assert (lat.codebook_size, lat.quant_dim, lat.code_grid**2) == (8, 32, 16)
     assert (lat.lr, lat.batch_size, lat.steps, lat.max_grad_norm) == (1e-4, 18, 300_000, 6.0)
-    assert (lat.flow_kickin_step, lat.flow_warmup_steps, lat.flow_weight, lat.lpips_weight) == (60_000, 10_000, 0.1, 0.5)
+    assert (lat.flow_kickin_step, lat.flow_warmup_steps, lat.flow_weight, lat.lpips_weight) == (
+        60_000,
+        10_000,
+        0.1,
+        0.5,
+    )
     pre = C.preset("paper").pretrain
     assert (pre.lr, pre.batch_size, pre.latent_action_weight, pre.latent_state_weight, pre.text_weight) == (
-        4e-5, 320, 0.48, 0.48, 0.02)
+        4e-5,
+        320,
+        0.48,
+        0.48,
+        0.02,
+    )
     ft = C.preset("paper").finetune
     assert (ft.lr, ft.batch_size, ft.flow_steps, ft.time_beta_a, ft.time_beta_b) == (4e-4, 512, 10, 1.5, 1.0)
     assert C.preset("paper").data.horizon == 14
@@ -35,8 +45,19 @@ def test_configs_are_frozen():
 
 
 def test_cli_overrides_preset_then_keys():
-    cfg, rest = C.parse_args(["--preset", "small", "--latent.lr", "3e-4", "--finetune.future_frame_loss=false",
-                              "--collect.tasks", "stack_cube,carrot_on_plate", "--seed", "3"])
+    cfg, rest = C.parse_args(
+        [
+            "--preset",
+            "small",
+            "--latent.lr",
+            "3e-4",
+            "--finetune.future_frame_loss=false",
+            "--collect.tasks",
+            "stack_cube,carrot_on_plate",
+            "--seed",
+            "3",
+        ]
+    )
     assert cfg.preset == "small"
     assert cfg.latent.lr == 3e-4
     assert cfg.latent.dim == C.preset("small").latent.dim  # untouched keys keep the preset's values

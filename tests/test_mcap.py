@@ -41,8 +41,11 @@ def test_plain_mcap_reader_sees_foxglove_images_and_metadata(tmp_path, episode, 
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
-        assert topics == {"/camera/3rd_view": "foxglove.CompressedImage", "/action": "vipra.Action",
-                          "/proprio": "vipra.Proprio"}
+        assert topics == {
+            "/camera/3rd_view": "foxglove.CompressedImage",
+            "/action": "vipra.Action",
+            "/proprio": "vipra.Proprio",
+        }
         assert summary.statistics.message_count == 300
         assert summary.chunk_indexes and {c.compression for c in summary.chunk_indexes} == {"zstd"}
         (meta,) = [m.metadata for m in reader.iter_metadata()]
@@ -87,8 +90,12 @@ def test_writer_refuses_to_overwrite(tmp_path, episode):
     ],
 )
 def test_bad_arrays_are_refused_in_memory(change, fragment):
-    good = dict(frames=np.zeros((4, 8, 8, 3), np.uint8), actions=np.zeros((4, 7), np.float32), proprio=None,
-                meta=EpisodeMeta("t", "i", "widowx250s", 5.0, 0, True))
+    good = dict(
+        frames=np.zeros((4, 8, 8, 3), np.uint8),
+        actions=np.zeros((4, 7), np.float32),
+        proprio=None,
+        meta=EpisodeMeta("t", "i", "widowx250s", 5.0, 0, True),
+    )
     with pytest.raises(EpisodeError) as e:
         Episode(**{**good, **change})
     assert fragment in str(e.value)
@@ -117,7 +124,9 @@ def rewrite(src: bytes, *, meta=None, drop_meta=False, drop_topics=(), schema_na
             continue
         schema = summary.schemas[ch.schema_id]
         name = (schema_names or {}).get(ch.topic, schema.name)
-        chan[cid] = w.register_channel(ch.topic, ch.message_encoding, w.register_schema(name, schema.encoding, schema.data))
+        chan[cid] = w.register_channel(
+            ch.topic, ch.message_encoding, w.register_schema(name, schema.encoding, schema.data)
+        )
     for m in reader.iter_metadata():
         if not drop_meta:  # a None in `meta` deletes that field
             merged = {**m.metadata, **(meta or {})}
@@ -125,8 +134,13 @@ def rewrite(src: bytes, *, meta=None, drop_meta=False, drop_topics=(), schema_na
     for _, ch, msg in reader.iter_messages():
         if msg.channel_id in chan:
             data = edit(ch.topic, msg.sequence, msg.data) if edit else msg.data
-            w.add_message(chan[msg.channel_id], log_time=msg.log_time, publish_time=msg.publish_time,
-                          data=data, sequence=msg.sequence)
+            w.add_message(
+                chan[msg.channel_id],
+                log_time=msg.log_time,
+                publish_time=msg.publish_time,
+                data=data,
+                sequence=msg.sequence,
+            )
     w.finish()
     return out.getvalue()
 
@@ -158,15 +172,22 @@ def smaller_image(topic, seq, data):
         (lambda b: rewrite(b, meta={"instruction": None}), "metadata 'vipra.episode': missing field 'instruction'"),
         (lambda b: rewrite(b, meta={"seed": "three"}), "field 'seed': expected int, got 'three'"),
         (lambda b: rewrite(b, meta={"schema_version": "9"}), "schema_version 9, this reader knows 1"),
-        (lambda b: rewrite(b, schema_names={"/camera/3rd_view": "sensor_msgs/Image"}),
-         "/camera/3rd_view: wrong schema: expected 'foxglove.CompressedImage'"),
+        (
+            lambda b: rewrite(b, schema_names={"/camera/3rd_view": "sensor_msgs/Image"}),
+            "/camera/3rd_view: wrong schema: expected 'foxglove.CompressedImage'",
+        ),
         (lambda b: rewrite(b, drop_topics=("/action",)), "/action: channel missing"),
         (lambda b: rewrite(b, edit=nan_action_at_10), "/action: step 10: non-finite value in 'action'"),
         (lambda b: rewrite(b, meta={"image_width": "48"}), "/camera/3rd_view: step 0: wrong image size 64x64"),
         (lambda b: rewrite(b, edit=smaller_image), "/camera/3rd_view: step 0: wrong image size 48x64"),
-        (lambda b: rewrite(b, meta={"num_steps": "101"}), "/camera/3rd_view: 100 messages, metadata says num_steps=101"),
-        (lambda b: rewrite(b, edit=lambda t, s, d: d[:-2] if t == "/proprio" else d),
-         "/proprio: message is not valid JSON"),
+        (
+            lambda b: rewrite(b, meta={"num_steps": "101"}),
+            "/camera/3rd_view: 100 messages, metadata says num_steps=101",
+        ),
+        (
+            lambda b: rewrite(b, edit=lambda t, s, d: d[:-2] if t == "/proprio" else d),
+            "/proprio: message is not valid JSON",
+        ),
     ],
 )
 def test_bad_files_fail_with_one_clear_error(tmp_path, good_bytes, make_bad, fragment):
@@ -182,3 +203,15 @@ def test_bad_files_fail_with_one_clear_error(tmp_path, good_bytes, make_bad, fra
 def test_missing_file():
     with pytest.raises(EpisodeError, match="nope.mcap: no such file"):
         read_episode("/nonexistent/nope.mcap")
+
+
+def test_cli_validate_reports_each_file(tmp_path, capsys, episode, good_bytes):
+    from stages import cli
+
+    write_episode(tmp_path / "a.mcap", episode)
+    (tmp_path / "b.mcap").write_bytes(good_bytes[:-100])
+    assert cli.main(["episodes", "validate", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "ok       " in out and "a.mcap: 100 steps 64x64, task='stack_cube'" in out
+    assert "INVALID  " in out and "b.mcap: truncated MCAP file" in out and "1 ok, 1 invalid" in out
+    assert cli.main(["episodes", "validate", str(tmp_path / "a.mcap")]) == 0

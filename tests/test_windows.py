@@ -48,8 +48,9 @@ def test_first_step_repeats_frame_zero_as_history(episodes):
 def test_pad_action_chunk_at_last_step_and_open_gripper():
     acts = np.arange(3 * 7, dtype=np.float32).reshape(3, 7)
     chunk, mask = pad_action_chunk(acts, 2, 4)
-    np.testing.assert_array_equal(chunk, [acts[2], [0, 0, 0, 0, 0, 0, 20], [0, 0, 0, 0, 0, 0, 20],
-                                          [0, 0, 0, 0, 0, 0, 20]])
+    np.testing.assert_array_equal(
+        chunk, [acts[2], [0, 0, 0, 0, 0, 0, 20], [0, 0, 0, 0, 0, 0, 20], [0, 0, 0, 0, 0, 0, 20]]
+    )
     np.testing.assert_array_equal(mask, [True, False, False, False])
 
 

@@ -17,8 +17,8 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -47,7 +47,9 @@ def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
-def artifact_id(stage: str, schema_version: int, config: Mapping[str, Any], inputs: Mapping[str, str], seed: int) -> str:
+def artifact_id(
+    stage: str, schema_version: int, config: Mapping[str, Any], inputs: Mapping[str, str], seed: int
+) -> str:
     """Deterministic id of the artifact a stage would build from this recipe."""
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ArtifactError(f"seed: expected an int, got {seed!r}")
@@ -89,7 +91,10 @@ def _fsync_tree(root: Path) -> None:
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
             cwd=Path(__file__).resolve().parent,
         )
     except (OSError, subprocess.SubprocessError):
@@ -192,8 +197,9 @@ class Store:
                 raise ArtifactCorrupted(f"{mpath}: missing field {key!r}")
         if manifest["id"] != path.name or manifest["stage"] != path.parent.name:
             raise ArtifactCorrupted(f"{mpath}: names {manifest['stage']}/{manifest['id']} but lies at {path}")
-        recipe_id = artifact_id(manifest["stage"], manifest["schema_version"], manifest["config"],
-                                manifest["inputs"], manifest["seed"])
+        recipe_id = artifact_id(
+            manifest["stage"], manifest["schema_version"], manifest["config"], manifest["inputs"], manifest["seed"]
+        )
         if recipe_id != manifest["id"]:
             raise ArtifactCorrupted(f"{mpath}: recipe hashes to {recipe_id}, not its id {manifest['id']}")
         return manifest
@@ -219,7 +225,9 @@ class Store:
                 continue
             digest = sha256_file(fpath)
             if digest != rec["sha256"]:
-                raise ArtifactCorrupted(f"{fpath}: sha256 {digest[:16]}… does not match the manifest's {rec['sha256'][:16]}…")
+                raise ArtifactCorrupted(
+                    f"{fpath}: sha256 {digest[:16]}… does not match the manifest's {rec['sha256'][:16]}…"
+                )
             fresh[rel] = [st.st_size, st.st_mtime_ns, digest]
         extra = sorted(set(_payload_files(path)) - set(files))
         if extra:
@@ -252,7 +260,11 @@ class Store:
         """All artifacts (manifest read, payload not verified), oldest first."""
         if not self.root.is_dir():
             return []
-        stages = [stage] if stage else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        stages = (
+            [stage]
+            if stage
+            else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        )
         out = []
         for s in stages:
             sdir = self.root / s

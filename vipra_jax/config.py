@@ -160,8 +160,18 @@ def _small() -> Config:
         data=DataConfig(image_size=64),
         collect=CollectConfig(video_episodes_per_task=256, demo_episodes_per_task=50, num_envs=256),
         latent=LatentConfig(
-            patch_size=8, dim=256, enc_depth=4, dec_depth=4, heads=8, dim_head=32, code_grid=2, lr=3e-4,
-            batch_size=64, steps=20_000, flow_kickin_step=8_000, flow_warmup_steps=2_000,
+            patch_size=8,
+            dim=256,
+            enc_depth=4,
+            dec_depth=4,
+            heads=8,
+            dim_head=32,
+            code_grid=2,
+            lr=3e-4,
+            batch_size=64,
+            steps=20_000,
+            flow_kickin_step=8_000,
+            flow_warmup_steps=2_000,
             max_codebook_update_step=16_000,
         ),
         tokenizer=TokenizerConfig(codebook_size=512, embed_dim=32, channels=128, lr=3e-4, batch_size=128, steps=10_000),
@@ -178,16 +188,45 @@ def _paper() -> Config:
         data=DataConfig(image_size=224),
         collect=CollectConfig(video_episodes_per_task=25_460, demo_episodes_per_task=100, num_envs=1024),
         latent=LatentConfig(
-            frames=8, patch_size=14, dim=768, enc_depth=6, dec_depth=8, heads=16, dim_head=64, quant_dim=32,
-            codebook_size=8, code_grid=4, discard_threshold=0.015, max_codebook_update_step=120_000,
-            lpips_weight=0.5, lpips_net="vgg", flow_weight=0.1, flow_kickin_step=60_000, flow_warmup_steps=10_000,
-            lr=1e-4, weight_decay=0.0, max_grad_norm=6.0, batch_size=18, steps=300_000,
+            frames=8,
+            patch_size=14,
+            dim=768,
+            enc_depth=6,
+            dec_depth=8,
+            heads=16,
+            dim_head=64,
+            quant_dim=32,
+            codebook_size=8,
+            code_grid=4,
+            discard_threshold=0.015,
+            max_codebook_update_step=120_000,
+            lpips_weight=0.5,
+            lpips_net="vgg",
+            flow_weight=0.1,
+            flow_kickin_step=60_000,
+            flow_warmup_steps=10_000,
+            lr=1e-4,
+            weight_decay=0.0,
+            max_grad_norm=6.0,
+            batch_size=18,
+            steps=300_000,
         ),
-        tokenizer=TokenizerConfig(codebook_size=8192, embed_dim=64, channels=128, downsample=14, lr=1e-4,
-                                  batch_size=64, steps=100_000),
+        tokenizer=TokenizerConfig(
+            codebook_size=8192, embed_dim=64, channels=128, downsample=14, lr=1e-4, batch_size=64, steps=100_000
+        ),
         pretrain=PretrainConfig(
-            width=4096, depth=32, heads=32, mlp_dim=11008, rope_theta=50_000_000.0, latent_action_weight=0.48,
-            latent_state_weight=0.48, text_weight=0.02, lr=4e-5, weight_decay=0.0, batch_size=320, steps=50_001,
+            width=4096,
+            depth=32,
+            heads=32,
+            mlp_dim=11008,
+            rope_theta=50_000_000.0,
+            latent_action_weight=0.48,
+            latent_state_weight=0.48,
+            text_weight=0.02,
+            lr=4e-5,
+            weight_decay=0.0,
+            batch_size=320,
+            steps=50_001,
         ),
         finetune=FinetuneConfig(num_demos=100, lr=4e-4, batch_size=512, steps=30_001),
         eval=EvalConfig(num_envs=96),
@@ -299,9 +338,7 @@ def override(cfg: Config, overrides: Mapping[str, Any]) -> Config:
         if name not in fields:
             raise _unknown(key, name, list(fields))
         updates.setdefault(section, {})[name] = _coerce(key, fields[name], raw)
-    return dataclasses.replace(
-        cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv) for s, kv in updates.items()}
-    )
+    return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv) for s, kv in updates.items()})
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

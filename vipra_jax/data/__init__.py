@@ -13,7 +13,19 @@ from vipra_jax.data.mcap_io import (
 from vipra_jax.data.windows import Window, WindowedDataset, collate, pad_action_chunk, to_device
 
 __all__ = [
-    "Episode", "EpisodeError", "EpisodeMeta", "Window", "WindowedDataset", "collate", "encode_episode",
-    "episode_paths", "pad_action_chunk", "read_episode", "read_episodes", "to_device", "validate_episode",
-    "write_episode", "write_episodes",
+    "Episode",
+    "EpisodeError",
+    "EpisodeMeta",
+    "Window",
+    "WindowedDataset",
+    "collate",
+    "encode_episode",
+    "episode_paths",
+    "pad_action_chunk",
+    "read_episode",
+    "read_episodes",
+    "to_device",
+    "validate_episode",
+    "write_episode",
+    "write_episodes",
 ]

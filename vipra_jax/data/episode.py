@@ -35,8 +35,10 @@ IMAGE_JSON_SCHEMA = {
         "timestamp": {
             "type": "object",
             "title": "time",
-            "properties": {"sec": {"type": "integer", "minimum": 0},
-                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
             "description": "Timestamp of image",
         },
         "frame_id": {"type": "string", "description": "Frame of reference for the image"},
@@ -57,8 +59,9 @@ def _vector_schema(title: str, field: str, doc: str) -> dict:
     }
 
 
-ACTION_JSON_SCHEMA = _vector_schema(ACTION_SCHEMA_NAME, "action",
-                                    "end-effector delta: dx dy dz droll dpitch dyaw (m, rad), gripper (+1 open, -1 close)")
+ACTION_JSON_SCHEMA = _vector_schema(
+    ACTION_SCHEMA_NAME, "action", "end-effector delta: dx dy dz droll dpitch dyaw (m, rad), gripper (+1 open, -1 close)"
+)
 PROPRIO_JSON_SCHEMA = _vector_schema(PROPRIO_SCHEMA_NAME, "state", "proprioceptive state")
 
 

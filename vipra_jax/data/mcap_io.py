@@ -87,7 +87,8 @@ def encode_episode(
     w = Writer(buf, chunk_size=chunk_bytes, compression=comp)
     w.start(profile="", library=LIBRARY)
     img_ch = w.register_channel(
-        image_topic(ep.meta.camera), MessageEncoding.JSON,
+        image_topic(ep.meta.camera),
+        MessageEncoding.JSON,
         w.register_schema(IMAGE_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(IMAGE_JSON_SCHEMA).encode()),
     )
     vec_channels = []
@@ -190,8 +191,9 @@ def _decode_frame(path: Path, topic: str, step: int, payload: dict[str, Any], hw
     if bgr is None:
         raise EpisodeError(f"{where}: JPEG data does not decode")
     if bgr.shape[:2] != hw:
-        raise EpisodeError(f"{where}: wrong image size {bgr.shape[1]}x{bgr.shape[0]} (WxH), "
-                           f"metadata says {hw[1]}x{hw[0]}")
+        raise EpisodeError(
+            f"{where}: wrong image size {bgr.shape[1]}x{bgr.shape[0]} (WxH), metadata says {hw[1]}x{hw[0]}"
+        )
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
@@ -223,9 +225,11 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
             raise EpisodeError(f"{path}: metadata {METADATA_NAME!r}: expected exactly one record, found {len(records)}")
         meta, sizes = _parse_meta(path, dict(records[0].metadata))
         channels = {
-            ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
-                       summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
-                       ch.message_encoding)
+            ch.topic: (
+                summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
+                summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
+                ch.message_encoding,
+            )
             for ch in summary.channels.values()
         }
         img_topic = image_topic(meta.camera)

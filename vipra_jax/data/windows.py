@@ -53,7 +53,9 @@ class WindowedDataset:
         hw = episodes[0].image_hw
         for i, ep in enumerate(episodes):
             if ep.image_hw != hw:
-                raise EpisodeError(f"dataset: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}")
+                raise EpisodeError(
+                    f"dataset: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}"
+                )
         has_actions = {ep.actions is not None for ep in episodes}
         if len(has_actions) > 1:
             raise EpisodeError("dataset: mixes episodes with and without actions; split them into two datasets")
@@ -62,14 +64,17 @@ class WindowedDataset:
                 raise EpisodeError(f"dataset: latents: {len(latents)} arrays for {len(episodes)} episodes")
             for i, (lat, ep) in enumerate(zip(latents, episodes, strict=True)):
                 if lat.ndim != 3 or lat.shape[:2] != (ep.num_steps, horizon):
-                    raise EpisodeError(f"dataset: latents[{i}]: expected [T={ep.num_steps}, H={horizon}, C], got {lat.shape}")
+                    raise EpisodeError(
+                        f"dataset: latents[{i}]: expected [T={ep.num_steps}, H={horizon}, C], got {lat.shape}"
+                    )
         self.episodes = list(episodes)
         self.horizon = horizon
         self.latents = None if latents is None else [np.asarray(x, np.int32) for x in latents]
         self.has_actions = has_actions.pop()
         lengths = np.array([ep.num_steps for ep in self.episodes])
-        self.index = np.stack([np.repeat(np.arange(len(lengths)), lengths),
-                               np.concatenate([np.arange(n) for n in lengths])], axis=1)
+        self.index = np.stack(
+            [np.repeat(np.arange(len(lengths)), lengths), np.concatenate([np.arange(n) for n in lengths])], axis=1
+        )
 
     def __len__(self) -> int:
         return len(self.index)
