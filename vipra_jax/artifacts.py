@@ -353,7 +353,7 @@ class Store:
                     trash = tmp_root / f"replaced-{stage}-{id_}-{uuid.uuid4().hex[:8]}"
                     os.rename(final, trash)
                     os.rename(build_dir, final)
-                    shutil.rmtree(trash)
+                    shutil.rmtree(trash, ignore_errors=True)
                 else:
                     os.rename(build_dir, final)
             except BaseException:
