@@ -1,0 +1,249 @@
+"""The MJX Bridge suite: control, metrics, renderer, determinism, scripted expert (tiny resolution, CPU)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig, check_action
+from vipra_jax.envs.control import euler_to_mat, mat_to_quat, rotation_error, top_down
+from vipra_jax.envs.metrics import step_metrics
+from vipra_jax.envs.render import Camera, look_at
+from vipra_jax.envs.rollout import expert_rollout
+from vipra_jax.envs.scene import OBJECT_INDEX, OBJECTS
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def env():
+    return BridgeEnv(EnvConfig(image_size=SIZE))
+
+
+@pytest.fixture(scope="module")
+def reset(env):
+    return jax.jit(env.reset, static_argnums=2)
+
+
+@pytest.fixture(scope="module")
+def step(env):
+    return jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def forward_metrics(env):
+    """Metrics of a hand-made state: qpos -> mjx.forward -> step_metrics (one compile for all the cases)."""
+
+    @jax.jit
+    def fn(qpos, layout):
+        data = mjx.forward(env.mjx_model, mjx.make_data(env.mjx_model).replace(qpos=qpos))
+        settled = jnp.zeros((len(OBJECTS), 3)).at[:, :2].set(layout_xy(layout))
+        return step_metrics(env.tables, data, layout, settled, jnp.int32(0)), data
+
+    return fn
+
+
+def layout_xy(layout):
+    xy = jnp.zeros((len(OBJECTS), 2))
+    return (
+        xy.at[jnp.asarray(T.SOURCE)[layout.task]]
+        .set(layout.source_pose[:2])
+        .at[jnp.asarray(T.TARGET)[layout.task]]
+        .set(layout.target_pose[:2])
+    )
+
+
+# ------------------------------------------------------------------ pure helpers
+
+
+def test_rotation_helpers_round_trip():
+    rpy = jnp.array([0.3, -0.2, 1.1])
+    rot = euler_to_mat(rpy)
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-6)
+    q = mat_to_quat(rot)
+    w, x, y, z = np.asarray(q)
+    back = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    np.testing.assert_allclose(back, rot, atol=1e-5)
+    down = top_down(jnp.float32(0.5))
+    np.testing.assert_allclose(down[:, 0], [0, 0, -1], atol=1e-6)  # approach axis points down
+    assert float(rotation_error(down, down)) < 1e-3 and abs(float(rotation_error(down, top_down(0.7))) - 0.2) < 1e-3
+
+
+def test_grid_matches_simpler_layouts():
+    assert T.GRIDS.shape == (4, 24, 6)
+    spoon = T.GRIDS[T.TASK_INDEX["spoon_on_towel"]]
+    # 12 ordered corner pairs x 2 yaws; SIMPLER's first episode: spoon at (-0.235, -0.075) -> robot frame
+    np.testing.assert_allclose(spoon[0, :2], [0.147 + 0.235, 0.028 + 0.075], atol=1e-6)
+    assert len({tuple(r[:2]) for r in spoon}) == 4 and len({tuple(np.round(r, 5)) for r in spoon}) == 24
+    cube = T.GRIDS[T.TASK_INDEX["stack_cube"]]
+    assert np.isclose(np.abs(cube[:12, 0] - cube[:12, 0].mean()).max(), 0.05)
+    assert np.isclose(np.abs(cube[12:, 0] - cube[12:, 0].mean()).max(), 0.10)
+    egg = T.GRIDS[T.TASK_INDEX["eggplant_in_basket"]]
+    assert len({tuple(r[3:5]) for r in egg}) == 1  # the basket never moves
+
+
+def test_random_and_held_out_variants_differ_in_appearance():
+    key = jax.random.PRNGKey(3)
+    tints = {}
+    for variant in (T.RANDOM, T.HELD_OUT):
+        lays = [T.sample_layout(jax.random.fold_in(key, i), 1, variant, 0) for i in range(16)]
+        tints[variant] = np.abs(np.stack([np.asarray(lay.tint) for lay in lays]) - 1)
+    assert tints[T.RANDOM].max() <= 0.12 + 1e-6 and tints[T.HELD_OUT].min() >= 0.15 - 1e-6
+    a = T.sample_layout(key, 1, T.RANDOM, 0)
+    b = T.sample_layout(key, 1, T.RANDOM, 0)
+    np.testing.assert_array_equal(np.asarray(a.source_pose), np.asarray(b.source_pose))
+
+
+def test_bad_actions_are_refused_on_the_host():
+    assert check_action(np.zeros((3, 7)), batch=3).dtype == np.float32
+    with pytest.raises(ValueError, match=r"action: expected shape \[4, 7\].*got \(4, 6\)"):
+        check_action(np.zeros((4, 6)), batch=4)
+    with pytest.raises(ValueError, match=r"action: non-finite value nan at index \(1, 2\)"):
+        check_action(np.array([[0.0] * 7, [0, 0, np.nan, 0, 0, 0, 1]]))
+    with pytest.raises(ValueError, match="expected floats"):
+        check_action(np.zeros(7, np.int32))
+
+
+# ------------------------------------------------------------------ renderer and metrics on constructed states
+
+
+def _place(env, qpos, name, xyz, yaw=0.0):
+    adr = env.object_qpos[OBJECT_INDEX[name]]
+    return qpos.at[adr : adr + 7].set(jnp.array([*xyz, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]))
+
+
+def test_renderer_draws_each_object_at_its_projected_pixel(env, reset):
+    state = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
+    layout = state.info["layout"]
+    render = jax.jit(lambda d, lay: env.render(d, lay))
+    rgb, depth, seg = (np.asarray(x) for x in render(state.data, layout))
+    assert rgb.shape == (SIZE, SIZE, 3) and rgb.dtype == np.uint8
+    cam = Camera(layout.camera_pos, layout.camera_target, 45.0)
+    rot = np.asarray(look_at(cam.pos, cam.target))
+    for name in ("green_cube", "yellow_cube"):
+        centre = np.asarray(state.data.xpos[env.object_body[OBJECT_INDEX[name]]])
+        p = rot.T @ (centre - np.asarray(cam.pos))  # camera frame: x right, y up, -z forward
+        f = 1 / np.tan(np.deg2rad(45.0) / 2)
+        col = int((p[0] / -p[2] * f + 1) / 2 * SIZE)
+        row = int((1 - p[1] / -p[2] * f) / 2 * SIZE)
+        gid = env.object_geoms[OBJECT_INDEX[name]]
+        assert seg[row, col] in gid, name
+        colour = rgb[row, col].astype(float)
+        want = np.asarray(OBJECTS[OBJECT_INDEX[name]].rgba[:3])
+        cos = colour @ want / (np.linalg.norm(colour) * np.linalg.norm(want))
+        assert cos > 0.97, (name, colour, want)
+        assert 0.2 < depth[row, col] < 1.0
+    assert (seg == -1).sum() > 0 and (seg == env.tables.table).sum() > SIZE * SIZE // 4  # background and table
+
+
+def test_metrics_on_constructed_states(env, forward_metrics):
+    task = T.TASK_INDEX["stack_cube"]
+    layout = T.sample_layout(jax.random.PRNGKey(0), task, T.GRID, 0)
+    tx, ty = (float(v) for v in layout.target_pose[:2])
+    base = jnp.asarray(env.home_qpos)
+    base = _place(env, base, "yellow_cube", (tx, ty, 0.015))
+
+    on_top, _ = forward_metrics(_place(env, base, "green_cube", (tx + 0.004, ty, 0.0449)), layout)
+    assert on_top["success"] == 1 and on_top["src_on_target"] == 1 and on_top["moved_correct"] == 1
+
+    beside, _ = forward_metrics(_place(env, base, "green_cube", (tx + 0.06, ty, 0.015)), layout)
+    assert beside["success"] == 0 and beside["src_on_target"] == 0
+
+    hovering, _ = forward_metrics(_place(env, base, "green_cube", (tx, ty, 0.09)), layout)
+    assert hovering["success"] == 0  # above the target but not on it (dz rule)
+
+    # Held: the cube between the pads at the TCP, fingers closed onto it (3 cm cube, pads 4 mm in from the joint).
+    data = mjx.forward(env.mjx_model, mjx.make_data(env.mjx_model).replace(qpos=base))
+    tcp_pos = np.asarray(data.site_xpos[env.tcp_site])
+    held = _place(env, base, "green_cube", tuple(tcp_pos))
+    held = held.at[env.finger_qpos].set(0.0235).at[env.finger_qpos + 1].set(-0.0235)
+    grasped, _ = forward_metrics(held, layout)
+    assert grasped["grasp"] == 1
+    open_ = held.at[env.finger_qpos].set(0.037).at[env.finger_qpos + 1].set(-0.037)
+    assert forward_metrics(open_, layout)[0]["grasp"] == 0
+
+
+def test_carrot_touching_the_table_is_not_on_the_plate(env, forward_metrics):
+    task = T.TASK_INDEX["carrot_on_plate"]
+    layout = T.sample_layout(jax.random.PRNGKey(0), task, T.GRID, 0)
+    tx, ty = (float(v) for v in layout.target_pose[:2])
+    base = _place(env, jnp.asarray(env.home_qpos), "plate", (tx, ty, 0.006))
+    on_plate, _ = forward_metrics(_place(env, base, "carrot", (tx, ty, 0.0279)), layout)
+    assert on_plate["success"] == 1
+    # Tilted so one end rests on the table beyond the plate's collision box: xy and dz pass, the contact check fails.
+    tilted = _place(env, base, "carrot", (tx + 0.07, ty, 0.0161))
+    result, _ = forward_metrics(tilted, layout)
+    assert result["success"] == 0
+
+
+def test_eggplant_in_basket(env, forward_metrics):
+    task = T.TASK_INDEX["eggplant_in_basket"]
+    layout = T.sample_layout(jax.random.PRNGKey(0), task, T.GRID, 0)
+    tx, ty = (float(v) for v in layout.target_pose[:2])
+    base = _place(env, jnp.asarray(env.home_qpos), "basket", (tx, ty, 0.04))
+    inside, _ = forward_metrics(_place(env, base, "eggplant", (tx, ty, 0.035)), layout)
+    assert inside["success"] == 1
+    outside, _ = forward_metrics(_place(env, base, "eggplant", (tx + 0.2, ty, 0.022)), layout)
+    assert outside["success"] == 0
+
+
+# ------------------------------------------------------------------ dynamics
+
+
+def test_control_moves_the_tcp_by_the_commanded_delta(env, reset, step):
+    state = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
+    start = np.asarray(state.data.site_xpos[env.tcp_site])
+    deltas = [(0.02, 0, 0), (0.02, 0, 0), (0, -0.02, 0), (0, 0, -0.02), (0, 0, -0.02)]
+    for d in deltas:
+        state = step(state, jnp.array([*d, 0, 0, 0, 1.0]))
+    state = step(state, jnp.array([0, 0, 0, 0, 0, 0, 1.0]))  # one still step to settle
+    moved = np.asarray(state.data.site_xpos[env.tcp_site]) - start
+    np.testing.assert_allclose(moved, np.sum(deltas, 0), atol=0.003)
+    rot = state.data.site_xmat[env.tcp_site].reshape(3, 3)
+    assert float(rotation_error(rot, top_down(0.0))) < 0.03
+    state = step(state, jnp.array([0, 0, 0, 0, 0, 0.2, 1.0]))  # yaw by 0.2 rad about the world z axis
+    state = step(state, jnp.array([0, 0, 0, 0, 0, 0.0, 1.0]))
+    rot = state.data.site_xmat[env.tcp_site].reshape(3, 3)
+    assert float(rotation_error(rot, top_down(0.2))) < 0.03
+
+
+def test_same_seed_same_states_and_pixels(env, reset, step):
+    action = jnp.array([0.01, -0.01, -0.02, 0.0, 0.0, 0.1, -1.0])
+    runs = []
+    for _ in range(2):
+        s = reset(jax.random.PRNGKey(7), T.TASK_INDEX["carrot_on_plate"], T.RANDOM, 0)
+        s = step(step(s, action), action)
+        runs.append(s)
+    np.testing.assert_array_equal(np.asarray(runs[0].data.qpos), np.asarray(runs[1].data.qpos))
+    np.testing.assert_array_equal(np.asarray(runs[0].obs["image"]), np.asarray(runs[1].obs["image"]))
+    other = step(reset(jax.random.PRNGKey(8), T.TASK_INDEX["carrot_on_plate"], T.RANDOM, 0), action)
+    assert not np.array_equal(np.asarray(other.obs["image"]), np.asarray(runs[0].obs["image"]))
+
+
+def test_non_finite_action_holds_still_inside_the_jit(env, reset, step):
+    s = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
+    s2 = step(s, jnp.full(7, jnp.nan))
+    assert np.isfinite(np.asarray(s2.data.qpos)).all()
+    np.testing.assert_allclose(np.asarray(s2.info["target_pos"]), np.asarray(s.info["target_pos"]))
+
+
+@pytest.mark.slow
+def test_scripted_expert_solves_each_task(env):
+    """One grid episode per task at 32x32; the >= 90 % table over full grids is a benchmark (RESULTS.md)."""
+    tasks = jnp.arange(4)
+    episodes = jnp.array([2, 5, 9, 13])
+    traj = jax.jit(lambda k: expert_rollout(env, k, tasks, episodes, 60, T.GRID))(jax.random.PRNGKey(0))
+    success = np.asarray(traj.final.reward)
+    assert success.tolist() == [1.0, 1.0, 1.0, 1.0], success
+    ever = {k: np.asarray(v) for k, v in traj.final.info["ever"].items()}
+    assert ever["grasp"].all() and ever["consecutive_grasp"].all() and ever["moved_correct"].all()
+    assert traj.image.shape == (4, 60, SIZE, SIZE, 3) and traj.action.shape == (4, 60, 7)
+    assert np.abs(traj.action[..., :3]).max() <= 0.05 and set(np.unique(traj.action[..., 6])) <= {-1.0, 1.0}

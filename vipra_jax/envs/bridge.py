@@ -1,0 +1,247 @@
+"""The MJX WidowX Bridge environment: pure `reset(rng, task, ...) -> State` and `step(State, action) -> State`.
+
+In the style of MuJoCo Playground's `MjxEnv`: a `State(data, obs, reward, done, metrics, info)` pytree, batched with
+`jax.vmap`, physics substeps in `lax.scan`, pixels rendered in the same jit. Brax's `PipelineEnv` was not used: its
+MJX pipeline converts every substep's `mjx.Data` into brax's own state (extra transforms per substep) and brax itself
+warns that it is unmaintained; nothing else of brax fits an env that owns its model and renderer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Float, Int
+from mujoco import mjx
+
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.control import ControlLimits, apply_action, mat_to_quat, top_down
+from vipra_jax.envs.metrics import MetricTables, step_metrics
+from vipra_jax.envs.render import Camera, RayCaster
+from vipra_jax.envs.scene import (
+    ARM_JOINTS,
+    OBJECTS,
+    RENDER_GROUPS,
+    PhysicsConfig,
+    object_collision_geoms,
+    park_position,
+    scene_xml,
+)
+
+HAND_RGB = (0.87, 0.68, 0.56)
+ROBOT_BODIES = (
+    "base_link",
+    "shoulder_link",
+    "upper_arm_link",
+    "upper_forearm_link",
+    "lower_forearm_link",
+    "wrist_link",
+    "gripper_link",
+    "left_finger_link",
+    "right_finger_link",
+)
+ACTION_DIM = 7
+PROPRIO_DIM = 8  # tcp position (3), tcp quaternion (4), gripper opening (0 closed .. 1 open)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    image_size: int = 64
+    render: bool = True
+    shadows: bool = False
+    control_hz: float = 5.0
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    limits: ControlLimits = field(default_factory=ControlLimits)
+    home_tcp: tuple[float, float, float] = (0.22, 0.0, 0.16)
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: dict[str, Array]
+    reward: Float[Array, ""]
+    done: Float[Array, ""]
+    metrics: dict[str, Array]
+    info: dict[str, Any]
+
+
+def _yaw_quat(yaw):
+    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+
+
+class BridgeEnv:
+    """All four Bridge tasks in one model; `task` is an argument of `reset`, so one compiled step serves them all."""
+
+    def __init__(self, cfg: EnvConfig = EnvConfig()):
+        self.cfg = cfg
+        self.mj_model = mujoco.MjModel.from_xml_string(scene_xml(cfg.physics))
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        m = self.mj_model
+        self.substeps = int(round(1.0 / cfg.control_hz / m.opt.timestep))
+        self.object_body = np.array([m.body(o.name).id for o in OBJECTS])
+        self.object_qpos = np.array([m.jnt_qposadr[m.joint(o.name).id] for o in OBJECTS])
+        self.object_dof = np.array([m.jnt_dofadr[m.joint(o.name).id] for o in OBJECTS])
+        self.tcp_site = m.site("tcp").id
+        self.finger_qpos = m.jnt_qposadr[m.joint("left_finger").id]
+        self.renderer = RayCaster(m, cfg.image_size, cfg.image_size, groups=RENDER_GROUPS, shadows=cfg.shadows)
+        geom_object = -np.ones(m.ngeom, np.int32)
+        for i, o in enumerate(OBJECTS):
+            geom_object[[m.geom(g).id for g in object_collision_geoms(o.name)]] = i
+        self.tables = MetricTables.build(m, geom_object)
+        self.object_geoms = [np.where(m.geom_bodyid == b)[0] for b in self.object_body]
+        self.home_qpos = self._settle_home()
+        hand_bodies = [m.body(b).id for b in ("gripper_link", "left_finger_link", "right_finger_link")]
+        robot = np.isin(m.geom_bodyid, [m.body(b).id for b in ROBOT_BODIES])
+        self.hand_geoms = np.where(np.isin(m.geom_bodyid, hand_bodies))[0]
+        self.arm_geoms = np.where(robot & ~np.isin(m.geom_bodyid, hand_bodies))[0]
+
+    # ------------------------------------------------------------------ set-up (host side, once)
+    def _settle_home(self) -> np.ndarray:
+        """Arm joints that put the TCP at `home_tcp`, pointing down: let the weld pull the arm there (native MuJoCo)."""
+        m = self.mj_model
+        d = mujoco.MjData(m)
+        for i in range(len(OBJECTS)):
+            d.qpos[self.object_qpos[i] : self.object_qpos[i] + 3] = park_position(i)
+        d.qpos[[m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS]] = [0.0, -0.6, 0.9, 0.0, 1.2, 0.0]
+        d.mocap_pos[0] = self.cfg.home_tcp
+        d.mocap_quat[0] = np.asarray(mat_to_quat(top_down(jnp.float32(0.0))))
+        d.ctrl[0] = 0.037
+        for _ in range(int(3.0 / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+        tcp = d.site_xpos[self.tcp_site]
+        if np.linalg.norm(tcp - self.cfg.home_tcp) > 0.01:
+            raise RuntimeError(f"home pose: the TCP settled at {tcp}, not at {self.cfg.home_tcp}")
+        return d.qpos.copy()
+
+    # ------------------------------------------------------------------ reset / step (pure, jittable)
+    def reset(
+        self,
+        rng: Array,
+        task: Int[Array, ""],
+        variant: int = T.GRID,
+        episode: Int[Array, ""] = 0,
+        embodiment: Int[Array, ""] = 0,
+    ) -> State:
+        """A new episode of `task` (index into `tasks.TASKS`); see `tasks.sample_layout` for the variants."""
+        key_layout, key_next = jax.random.split(rng)
+        layout = T.sample_layout(key_layout, task, variant, episode, embodiment)
+        qpos = jnp.asarray(self.home_qpos)
+        src, tgt = jnp.asarray(T.SOURCE)[layout.task], jnp.asarray(T.TARGET)[layout.task]
+        for i, spec in enumerate(OBJECTS):
+            z = spec.half_extents[2] + 0.001
+            pose = jnp.where(
+                i == src,
+                jnp.concatenate([layout.source_pose[:2], jnp.array([z]), _yaw_quat(layout.source_pose[2])]),
+                jnp.where(
+                    i == tgt,
+                    jnp.concatenate([layout.target_pose[:2], jnp.array([z]), _yaw_quat(layout.target_pose[2])]),
+                    jnp.concatenate([jnp.asarray(park_position(i), jnp.float32), jnp.array([1.0, 0, 0, 0])]),
+                ),
+            )
+            qpos = qpos.at[self.object_qpos[i] : self.object_qpos[i] + 7].set(pose)
+        target_pos = jnp.asarray(self.cfg.home_tcp, jnp.float32)
+        target_rot = top_down(jnp.float32(0.0))
+        data = mjx.make_data(self.mjx_model).replace(
+            qpos=qpos,
+            ctrl=jnp.array([0.037]),
+            mocap_pos=target_pos[None],
+            mocap_quat=mat_to_quat(target_rot)[None],
+        )
+        # Objects are placed resting on their supports (1 mm above), so no settling period is simulated.
+        data = mjx.forward(self.mjx_model, data)
+        settled = data.xpos[self.object_body]
+        info = {
+            "layout": layout,
+            "step": jnp.int32(0),
+            "target_pos": target_pos,
+            "target_rot": target_rot,
+            "settled_pos": settled,
+            "grasp_run": jnp.int32(0),
+            "first_success": jnp.int32(-1),
+            "rng": key_next,
+        }
+        metrics = step_metrics(self.tables, data, layout, settled, jnp.int32(0))
+        info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp", "moved_correct", "moved_wrong")}
+        zero = jnp.float32(0.0)
+        return State(data, self._observe(data, layout), zero, zero, metrics, info)
+
+    def step(self, state: State, action: Float[Array, "7"]) -> State:
+        """One 5 Hz control step: move the welded target by the action, run the physics substeps, observe."""
+        info = dict(state.info)
+        finite = jnp.all(jnp.isfinite(action))
+        action = jnp.where(finite, action, jnp.zeros(ACTION_DIM).at[6].set(1.0))  # see `check_action`
+        pos, rot, finger = apply_action(info["target_pos"], info["target_rot"], action, self.cfg.limits)
+        data = state.data.replace(mocap_pos=pos[None], mocap_quat=mat_to_quat(rot)[None], ctrl=finger[None])
+        data = self._physics(data)
+        step = info["step"] + 1
+        layout = info["layout"]
+        metrics = step_metrics(self.tables, data, layout, info["settled_pos"], info["grasp_run"])
+        success = metrics["success"]
+        info.update(
+            step=step,
+            target_pos=pos,
+            target_rot=rot,
+            grasp_run=metrics["grasp_run"],
+            first_success=jnp.where((info["first_success"] < 0) & (success > 0), step, info["first_success"]),
+            ever={k: jnp.maximum(v, metrics[k]) for k, v in info["ever"].items()},
+        )
+        done = (step >= jnp.asarray(T.TASK_MAX_STEPS)[layout.task]).astype(jnp.float32)
+        return state.replace(
+            data=data, obs=self._observe(data, layout), reward=success, done=done, metrics=metrics, info=info
+        )
+
+    def _physics(self, data: mjx.Data) -> mjx.Data:
+        return jax.lax.scan(lambda d, _: (mjx.step(self.mjx_model, d), None), data, None, length=self.substeps)[0]
+
+    def _observe(self, data: mjx.Data, layout: T.Layout) -> dict[str, Array]:
+        opening = (data.qpos[self.finger_qpos] - 0.015) / 0.022
+        proprio = jnp.concatenate(
+            [data.site_xpos[self.tcp_site], mat_to_quat(data.site_xmat[self.tcp_site].reshape(3, 3)), opening[None]]
+        )
+        obs = {"proprio": proprio.astype(jnp.float32)}
+        if self.cfg.render:
+            obs["image"] = self.render(data, layout)[0]
+        return obs
+
+    def geom_rgb(self, layout: T.Layout) -> Float[Array, "ngeom 3"]:
+        rgb = self.renderer.default_rgb
+        for i, idx in enumerate(self.object_geoms):
+            rgb = rgb.at[idx].multiply(layout.tint[i])
+        hand = layout.embodiment == 1
+        rgb = rgb.at[self.hand_geoms].set(jnp.where(hand, jnp.asarray(HAND_RGB), rgb[self.hand_geoms]))
+        return jnp.clip(rgb, 0.0, 1.0)
+
+    def render(self, data: mjx.Data, layout: T.Layout):
+        """(rgb uint8 [H, W, 3], depth [H, W], segmentation [H, W]) from the layout's camera.
+
+        The floating-hand embodiment is the same gripper drawn skin-coloured with the arm hidden: the arm has no
+        contact pairs with the objects, so what the camera sees is a two-finger hand moving without an arm.
+        """
+        camera = Camera(layout.camera_pos, layout.camera_target, jnp.float32(45.0))
+        visible = jnp.ones(self.mj_model.ngeom, bool).at[self.arm_geoms].set(layout.embodiment != 1)
+        return self.renderer.render(
+            data.geom_xpos, data.geom_xmat, camera, layout.light_dir, self.geom_rgb(layout), visible
+        )
+
+
+def check_action(action: np.ndarray | Array, batch: int | None = None) -> np.ndarray:
+    """Refuse actions that are not finite float [..., 7] on the host, before they reach the jitted step.
+
+    Inside the jit a non-finite action is replaced by "hold still, open", so physics never sees NaN; this check is
+    what tells the caller.
+    """
+    a = np.asarray(action)
+    if a.ndim < 1 or a.shape[-1] != ACTION_DIM or (batch is not None and a.shape != (batch, ACTION_DIM)):
+        want = f"[{batch}, 7]" if batch is not None else "[..., 7]"
+        raise ValueError(f"action: expected shape {want} (dx dy dz droll dpitch dyaw gripper), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"action: expected floats, got dtype {a.dtype}")
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        raise ValueError(f"action: non-finite value {a[tuple(bad[0])]} at index {tuple(int(i) for i in bad[0])}")
+    return a.astype(np.float32)

@@ -1,0 +1,274 @@
+"""The Bridge tabletop as one MJCF model: a primitive WidowX 250s, a table and every object of the four tasks.
+
+One model structure serves all four SIMPLER tasks: objects a task does not use are parked on the table far outside
+the workspace, so one compiled step runs every task and one batch can hold a whole evaluation.
+
+Robot: kinematic tree, joint axes and ranges, inertials and actuator gains copied from MuJoCo Menagerie's
+`trossen_wx250s/wx250s.xml` (BSD-3-Clause, derived from Trossen Robotics' Interbotix URDF); every mesh is replaced by
+a primitive (boxes, capsules) so MJX collides it and the ray caster draws it. Fingers open over SIMPLER's range
+[0.015, 0.037] m. A `tcp` site sits between the finger pads. The end effector is driven by a mocap body welded to
+the gripper (see `vipra_jax/envs/control.py`); the arm joints are passive with damping and gravity compensation.
+
+Contacts: `contype=conaffinity=0` everywhere and explicit `<pair>`s for the contacts that matter, because default
+filtering went NaN in MJX and MJX has no cylinder-box collider (reference/sim_notes.md §2, §6). Cylinders are
+visual only (the plate); their collision stand-ins are boxes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TCP_OFFSET = 0.096  # gripper_link -> midpoint of the finger pads, along the gripper's x axis (m)
+FINGER_RANGE = (0.015, 0.037)  # left finger slide (m); the right one mirrors it
+TABLE_HALF = (0.6, 0.6)
+
+GRIP_CLOSED = 0.014  # closing command (m): 1 mm past the finger joint limit, so a held object stays squeezed
+RENDER_GROUPS = (0, 2)  # geom groups the ray caster draws; group 3 holds collision-only stand-ins
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """A free object. `half_extents` is the axis-aligned half size in its own frame (SIMPLER's bbox rule)."""
+
+    name: str
+    half_extents: tuple[float, float, float]
+    mass: float
+    rgba: tuple[float, float, float, float]
+    graspable: bool
+
+
+# Sizes follow the SIMPLER assets approximately (spoon ~15 cm, carrot ~11 cm, 3 cm cubes, eggplant ~12 cm,
+# plate ~18 cm, towel ~20x16 cm, basket ~22x17x8 cm); masses are plausible for the real objects.
+OBJECTS: tuple[ObjectSpec, ...] = (
+    ObjectSpec("spoon", (0.075, 0.018, 0.008), 0.04, (0.75, 0.75, 0.78, 1), True),
+    ObjectSpec("towel", (0.10, 0.08, 0.003), 0.08, (0.25, 0.35, 0.75, 1), False),
+    ObjectSpec("carrot", (0.056, 0.016, 0.016), 0.05, (0.95, 0.45, 0.08, 1), True),
+    ObjectSpec("plate", (0.09, 0.09, 0.006), 0.20, (0.92, 0.92, 0.88, 1), False),
+    ObjectSpec("green_cube", (0.015, 0.015, 0.015), 0.03, (0.10, 0.75, 0.15, 1), True),
+    ObjectSpec("yellow_cube", (0.015, 0.015, 0.015), 0.03, (0.95, 0.85, 0.10, 1), False),
+    ObjectSpec("eggplant", (0.060, 0.022, 0.022), 0.06, (0.35, 0.12, 0.45, 1), True),
+    ObjectSpec("basket", (0.11, 0.085, 0.04), 0.30, (0.95, 0.80, 0.15, 1), False),
+)
+OBJECT_NAMES = tuple(o.name for o in OBJECTS)
+OBJECT_INDEX = {o.name: i for i, o in enumerate(OBJECTS)}
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+PARK_X = 1.5  # parked objects rest on the (infinite) table plane here, far beyond reach
+
+
+CAMERA_POS = (0.68, -0.26, 0.38)  # Bridge-like third-person view: in front of the robot, to its right, above
+CAMERA_TARGET = (0.26, 0.01, 0.02)
+CAMERA_FOVY = 45.0
+
+
+def _vec(v) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+def lookat_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """MJCF `xyaxes` of a camera at `pos` looking at `target` (cameras look along their -z)."""
+    pos, target, up = (np.asarray(v, float) for v in (pos, target, up))
+    forward = (target - pos) / np.linalg.norm(target - pos)
+    x = np.cross(forward, up)
+    x /= np.linalg.norm(x)
+    return np.concatenate([x, np.cross(x, forward)])
+
+
+def park_position(index: int) -> np.ndarray:
+    """Where object `index` rests when its task does not use it (x = 1.5 m, spread along y)."""
+    spec = OBJECTS[index]
+    return np.array([PARK_X, -0.9 + 0.26 * index, spec.half_extents[2] + 0.001])
+
+
+def _object_geoms(o: ObjectSpec) -> str:
+    """Geoms of one object body; collision geoms are named `<name>` or `<name>_<part>`."""
+    c = " ".join(f"{v:g}" for v in o.rgba)
+    hx, hy, hz = o.half_extents
+    if o.name == "spoon":  # a flat handle (two flat faces for the pads) + a wider, thicker bowl
+        return (
+            f'<geom name="spoon" type="box" size="0.055 0.008 0.005" pos="-0.02 0 -0.003" rgba="{c}" mass="0.025"/>'
+            f'<geom name="spoon_bowl" type="box" size="0.022 0.018 0.008" pos="0.053 0 0" rgba="{c}"'
+            ' mass="0.015"/>'
+        )
+    if o.name in ("carrot", "eggplant"):  # a capsule along x
+        r = hy
+        tip = (  # leaves / stem: drawn, never collided
+            f'<geom type="sphere" size="{0.6 * r:g}" pos="{-hx + 0.3 * r:g} 0 0" rgba="0.2 0.6 0.15 1" group="2"'
+            ' contype="0" conaffinity="0" mass="0"/>'
+        )
+        return (
+            f'<geom name="{o.name}" type="capsule" size="{r:g}" fromto="{-(hx - r):g} 0 0 {hx - r:g} 0 0"'
+            f' rgba="{c}" mass="{o.mass:g}"/>{tip}'
+        )
+    if o.name == "plate":  # round to the eye, a box to the collider
+        return (
+            f'<geom type="cylinder" size="{hx:g} {hz:g}" rgba="{c}" group="2" contype="0" conaffinity="0" mass="0"/>'
+            f'<geom name="plate" type="box" size="{hx * 0.8:g} {hy * 0.8:g} {hz:g}" rgba="{c}" group="3"'
+            f' mass="{o.mass:g}"/>'
+        )
+    if o.name == "basket":  # floor + four walls
+        t = 0.006
+        walls = [
+            ("floor", (hx, hy, t), (0, 0, -hz + t)),
+            ("wall_px", (t, hy, hz), (hx - t, 0, 0)),
+            ("wall_nx", (t, hy, hz), (-hx + t, 0, 0)),
+            ("wall_py", (hx, t, hz), (0, hy - t, 0)),
+            ("wall_ny", (hx, t, hz), (0, -hy + t, 0)),
+        ]
+        m = o.mass / len(walls)
+        return "".join(
+            f'<geom name="basket_{n}" type="box" size="{s[0]:g} {s[1]:g} {s[2]:g}" pos="{p[0]:g} {p[1]:g} {p[2]:g}"'
+            f' rgba="{c}" mass="{m:g}"/>'
+            for n, s, p in walls
+        )
+    return f'<geom name="{o.name}" type="box" size="{hx:g} {hy:g} {hz:g}" rgba="{c}" mass="{o.mass:g}"/>'
+
+
+def object_collision_geoms(name: str) -> tuple[str, ...]:
+    return {
+        "spoon": ("spoon", "spoon_bowl"),
+        "basket": ("basket_floor", "basket_wall_px", "basket_wall_nx", "basket_wall_py", "basket_wall_ny"),
+    }.get(name, (name,))
+
+
+# Which collision pairs exist besides robot/table contacts: the source-target pairs of the four tasks.
+TASK_PAIRS = (("spoon", "towel"), ("carrot", "plate"), ("green_cube", "yellow_cube"), ("eggplant", "basket"))
+
+_ARM = """
+    <body name="base_link" childclass="wx250s">
+      <inertial pos="-0.0380446 0.000613892 0.0193354" quat="0.509292 0.490887 -0.496359 0.503269" mass="0.538736"
+                diaginertia="0.00252518 0.00211519 0.000690737"/>
+      <geom class="arm" type="box" size="0.055 0.055 0.036" pos="-0.02 0 0.036"/>
+      <body name="shoulder_link" pos="0 0 0.072" gravcomp="1">
+        <inertial pos="2.23482e-05 4.14609e-05 0.0066287" quat="0.0130352 0.706387 0.012996 0.707586" mass="0.480879"
+                  diaginertia="0.000588946 0.000555655 0.000378999"/>
+        <joint name="waist" axis="0 0 1" range="-3.14158 3.14158"/>
+        <geom class="arm" type="cylinder" size="0.045 0.02" pos="0 0 0.015"/>
+        <body name="upper_arm_link" pos="0 0 0.03865" gravcomp="1">
+          <inertial pos="0.0171605 2.725e-07 0.191323" quat="0.705539 0.0470667 -0.0470667 0.705539" mass="0.430811"
+                    diaginertia="0.00364425 0.003463 0.000399348"/>
+          <joint name="shoulder" range="-1.88496 1.98968"/>
+          <geom class="arm" type="capsule" size="0.025" fromto="0 0 0 0.04975 0 0.25"/>
+          <body name="upper_forearm_link" pos="0.04975 0 0.25" gravcomp="1">
+            <inertial pos="0.107963 0.000115876 0" quat="0.000980829 0.707106 -0.000980829 0.707106" mass="0.234589"
+                      diaginertia="0.000888 0.000887807 3.97035e-05"/>
+            <joint name="elbow" range="-2.14675 1.6057"/>
+            <geom class="arm" type="capsule" size="0.022" fromto="0 0 0 0.175 0 0"/>
+            <body name="lower_forearm_link" pos="0.175 0 0" gravcomp="1">
+              <inertial pos="0.0374395 0.00522252 0" quat="-0.0732511 0.703302 0.0732511 0.703302" mass="0.220991"
+                        diaginertia="0.0001834 0.000172527 5.88633e-05"/>
+              <joint name="forearm_roll" axis="1 0 0" range="-3.14158 3.14158"/>
+              <geom class="arm" type="capsule" size="0.02" fromto="0 0 0 0.075 0 0"/>
+              <body name="wrist_link" pos="0.075 0 0" gravcomp="1">
+                <inertial pos="0.04236 -1.0663e-05 0.010577" quat="0.608721 0.363497 -0.359175 0.606895" mass="0.084957"
+                          diaginertia="3.29057e-05 3.082e-05 2.68343e-05"/>
+                <joint name="wrist_angle" axis="0 1 0" range="-1.74533 2.14675"/>
+                <geom class="arm" type="capsule" size="0.018" fromto="0 0 0 0.045 0 0"/>
+                <body name="gripper_link" pos="0.065 0 0" gravcomp="1">
+                  <inertial pos="0.0325296 4.2061e-07 0.0090959" quat="0.546081 0.419626 0.62801 0.362371"
+                            mass="0.110084" diaginertia="0.00307592 0.00307326 0.0030332"/>
+                  <joint name="wrist_rotate" axis="1 0 0" range="-3.14158 3.14158"/>
+                  <geom class="arm" name="palm" type="box" size="0.02 0.045 0.018" pos="0.035 0 0"/>
+                  <site name="tcp" pos="{tcp} 0 0" size="0.004" group="4"/>
+                  <body name="left_finger_link" pos="0.066 0 0" gravcomp="1">
+                    <inertial pos="0.013816 0 0" quat="0.705384 0.705384 -0.0493271 -0.0493271" mass="0.016246"
+                              diaginertia="4.79509e-06 3.7467e-06 1.48651e-06"/>
+                    <joint name="left_finger" type="slide" range="{f0} {f1}"/>
+                    <geom class="finger" name="left_pad" type="box" size="0.022 0.005 0.014" pos="0.03 -0.004 0"/>
+                  </body>
+                  <body name="right_finger_link" pos="0.066 0 0" gravcomp="1">
+                    <inertial pos="0.013816 0 0" quat="0.705384 0.705384 0.0493271 0.0493271" mass="0.016246"
+                              diaginertia="4.79509e-06 3.7467e-06 1.48651e-06"/>
+                    <joint name="right_finger" type="slide" range="-{f1} -{f0}"/>
+                    <geom class="finger" name="right_pad" type="box" size="0.022 0.005 0.014" pos="0.03 0.004 0"/>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>"""
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    timestep: float = 0.005
+    iterations: int = 4
+    ls_iterations: int = 8
+    solver: str = "Newton"
+    cone: str = "pyramidal"
+    finger_kp: float = 1000.0
+
+
+def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
+    pads = ("left_pad", "right_pad")
+    out = []
+    names = {o.name for o in objects}
+    graspable_geoms = [g for o in objects if o.graspable for g in object_collision_geoms(o.name)]
+    for pad in pads:
+        out += [
+            f'<pair geom1="{pad}" geom2="{g}" condim="3" friction="1.5 1.5 0.01 0.001 0.001"/>' for g in graspable_geoms
+        ]
+        out.append(f'<pair geom1="{pad}" geom2="table"/>')
+    out += [f'<pair geom1="palm" geom2="{g}"/>' for g in graspable_geoms]
+    for o in objects:  # basket walls never touch the table; its floor does
+        for g in object_collision_geoms(o.name):
+            if not g.startswith("basket_wall"):
+                out.append(f'<pair geom1="{g}" geom2="table"/>')
+    for src, tgt in [p for p in TASK_PAIRS if set(p) <= names]:
+        out += [
+            f'<pair geom1="{a}" geom2="{b}"/>' for a in object_collision_geoms(src) for b in object_collision_geoms(tgt)
+        ]
+    return out
+
+
+def scene_xml(physics: PhysicsConfig = PhysicsConfig(), objects: tuple[str, ...] | None = None) -> str:
+    """The MJCF of the Bridge scene (robot at the origin facing +x, table top at z = 0).
+
+    `objects` keeps only those objects (a per-task scene, for measuring the one-model design against it); the
+    environment itself always uses the full scene.
+    """
+    arm = _ARM.format(tcp=TCP_OFFSET, f0=FINGER_RANGE[0], f1=FINGER_RANGE[1])
+    kept = tuple(o for o in OBJECTS if objects is None or o.name in objects)
+    bodies = "\n".join(
+        f'    <body name="{o.name}" pos="{_vec(park_position(OBJECT_INDEX[o.name]))}">'
+        f'<freejoint name="{o.name}"/>{_object_geoms(o)}</body>'
+        for o in kept
+    )
+    camera_axes = _vec(lookat_xyaxes(CAMERA_POS, CAMERA_TARGET))
+    f0, f1 = FINGER_RANGE
+    pairs = "\n    ".join(_pairs(kept))
+    return f"""<mujoco model="vipra_bridge">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{physics.timestep}" integrator="implicitfast" solver="{physics.solver}" cone="{physics.cone}"
+          iterations="{physics.iterations}" ls_iterations="{physics.ls_iterations}"/>
+  <default>
+    <geom contype="0" conaffinity="0" friction="1 0.005 0.0001"/>
+    <default class="wx250s">
+      <joint axis="0 1 0" frictionloss="0.1" armature="0.1" damping="2"/>
+      <default class="arm"><geom rgba="0.12 0.12 0.13 1" density="0" group="2"/></default>
+      <default class="finger"><geom rgba="0.22 0.22 0.24 1" density="0" group="2"/></default>
+    </default>
+  </default>
+  <worldbody>
+    <geom name="table" type="plane" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.01" pos="0.25 0 0"
+          rgba="0.55 0.42 0.3 1"/>
+    <camera name="3rd_view" pos="{_vec(CAMERA_POS)}" xyaxes="{camera_axes}" fovy="{CAMERA_FOVY}"/>
+    <body name="target" mocap="true" pos="0.25 0 0.2"/>
+{arm}
+{bodies}
+  </worldbody>
+  <contact>
+    {pairs}
+  </contact>
+  <equality>
+    <joint joint1="left_finger" joint2="right_finger" polycoef="0 -1 0 0 0"/>
+    <weld name="ee_weld" body1="target" body2="gripper_link" relpose="{-TCP_OFFSET} 0 0 1 0 0 0" solref="0.02 1"/>
+  </equality>
+  <actuator>
+    <position name="gripper" joint="left_finger" kp="{physics.finger_kp}" dampratio="1"
+              ctrlrange="{GRIP_CLOSED} {f1 + 0.001}" forcerange="-60 60"/>
+  </actuator>
+</mujoco>"""

@@ -1,0 +1,196 @@
+"""The four SIMPLER Bridge tasks: instructions, objects, 24-episode grids, randomised and held-out variants.
+
+Positions are in the robot's frame (base at the origin, facing +x). SIMPLER's Bridge robot stands at (0.147, 0.028)
+facing -x in its world, so a SIMPLER world point (x, y) is (0.147 - x, 0.028 - y) here and yaws gain pi
+(reference/anchors.md §8.2). The eggplant task uses SIMPLER's sink setup (robot at (0.127, 0.06)).
+
+Variants (`variant` argument):
+  0 GRID       SIMPLER's 24 episodes per task, nominal colours, light and camera.
+  1 RANDOM     training distribution: positions and yaws anywhere in the workspace, colour tint within +-12 %,
+               light elevation 50-80 deg, camera jitter under 2 cm.
+  2 HELD_OUT   never used for training data: tint 15-25 %, light elevation 30-45 deg, camera jitter 3-5 cm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Float, Int
+
+from vipra_jax.envs.scene import CAMERA_POS, CAMERA_TARGET, OBJECT_INDEX, OBJECTS
+
+GRID, RANDOM, HELD_OUT = 0, 1, 2
+VARIANTS = {"grid": GRID, "random": RANDOM, "held_out": HELD_OUT}
+EPISODES_PER_GRID = 24
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    instruction: str
+    source: str
+    target: str
+    max_steps: int
+    z_tolerance: float  # SIMPLER's z_flag_required_offset
+    source_clear_of_table: bool  # SIMPLER's contact check: the source must rest on the target alone
+
+
+TASKS: tuple[TaskSpec, ...] = (
+    TaskSpec("spoon_on_towel", "put the spoon on the towel", "spoon", "towel", 60, 0.02, False),
+    TaskSpec("carrot_on_plate", "put carrot on plate", "carrot", "plate", 60, 0.02, True),
+    TaskSpec("stack_cube", "stack the green block on the yellow block", "green_cube", "yellow_cube", 60, 0.02, True),
+    TaskSpec("eggplant_in_basket", "put eggplant into yellow basket", "eggplant", "basket", 120, 0.06, False),
+)
+TASK_INDEX = {t.name: i for i, t in enumerate(TASKS)}
+MAX_STEPS = max(t.max_steps for t in TASKS)
+
+
+def to_robot_frame(x: float, y: float, robot_xy=(0.147, 0.028)) -> tuple[float, float]:
+    return robot_xy[0] - x, robot_xy[1] - y
+
+
+def _corner_pairs(center, half_edge):
+    cx, cy = center
+    corners = [
+        (cx - half_edge, cy - half_edge),
+        (cx - half_edge, cy + half_edge),
+        (cx + half_edge, cy + half_edge),
+        (cx + half_edge, cy - half_edge),
+    ]
+    return [(corners[i], corners[j]) for i in range(4) for j in range(4) if i != j]
+
+
+def _grid(task: TaskSpec) -> np.ndarray:
+    """[24, 6]: source (x, y, yaw), target (x, y, yaw) of SIMPLER's episode grid (episode id order preserved)."""
+    rows = []
+    if task.name in ("spoon_on_towel", "carrot_on_plate", "stack_cube"):
+        center = (-0.16, 0.00)
+        if task.name == "stack_cube":
+            pairs = _corner_pairs(center, 0.05) + _corner_pairs(center, 0.10)
+            yaws = [0.0]
+        else:
+            pairs = _corner_pairs(center, 0.075)
+            yaws = [0.0, np.pi / 2] if task.name == "spoon_on_towel" else [np.pi, -np.pi / 2]
+        # SIMPLER: xy = xy_configs[(id mod N) // n_quat], quat = quat_configs[id mod n_quat]
+        for episode in range(EPISODES_PER_GRID):
+            (sx, sy), (tx, ty) = pairs[(episode % (len(pairs) * len(yaws))) // len(yaws)]
+            yaw = yaws[episode % len(yaws)]
+            sx, sy = to_robot_frame(sx, sy)
+            tx, ty = to_robot_frame(tx, ty)
+            rows.append([sx, sy, yaw + np.pi, tx, ty, 0.0])
+    else:  # eggplant, sink setup: a 2x4 source grid around (-0.105, 0.206) x 3 yaws; basket fixed
+        robot = (0.127, 0.06)
+        sources = [(-0.105 + dx, 0.206 + dy) for dx in (-0.01, 0.01) for dy in (-0.015, -0.005, 0.005, 0.015)]
+        yaws = [0.0, np.pi / 4, -np.pi / 4]
+        bx, by = to_robot_frame(-0.125, 0.025, robot)
+        for episode in range(EPISODES_PER_GRID):
+            sx, sy = to_robot_frame(*sources[episode // len(yaws)], robot)
+            rows.append([sx, sy, yaws[episode % len(yaws)] + np.pi, bx, by, 0.0])
+    return np.asarray(rows, np.float32)
+
+
+GRIDS = np.stack([_grid(t) for t in TASKS])  # [task, episode, 6]
+SOURCE = np.array([OBJECT_INDEX[t.source] for t in TASKS], np.int32)
+TARGET = np.array([OBJECT_INDEX[t.target] for t in TASKS], np.int32)
+TASK_MAX_STEPS = np.array([t.max_steps for t in TASKS], np.int32)
+Z_TOLERANCE = np.array([t.z_tolerance for t in TASKS], np.float32)
+SOURCE_CLEAR = np.array([t.source_clear_of_table for t in TASKS], bool)
+EGGPLANT_CAMERA = ((0.62, -0.38, 0.40), (0.25, -0.05, 0.02))  # the sink setup has its own camera
+
+
+@struct.dataclass
+class Layout:
+    """Everything that differs between episodes, as arrays (so a batch of episodes is one pytree)."""
+
+    task: Int[Array, ""]
+    source_pose: Float[Array, "3"]  # x, y, yaw
+    target_pose: Float[Array, "3"]
+    camera_pos: Float[Array, "3"]
+    camera_target: Float[Array, "3"]
+    light_dir: Float[Array, "3"]
+    tint: Float[Array, "nobj 3"]  # multiplies each object's colour
+    embodiment: Int[Array, ""]  # 0: WidowX arm, 1: floating two-finger hand (see BridgeEnv.render)
+
+
+def nominal_camera(task: Int[Array, ""]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    is_sink = task == TASK_INDEX["eggplant_in_basket"]
+    pos = jnp.where(is_sink, jnp.asarray(EGGPLANT_CAMERA[0]), jnp.asarray(CAMERA_POS))
+    tgt = jnp.where(is_sink, jnp.asarray(EGGPLANT_CAMERA[1]), jnp.asarray(CAMERA_TARGET))
+    return pos, tgt
+
+
+def _light(elevation_deg: Float[Array, ""], azimuth: Float[Array, ""]) -> Float[Array, "3"]:
+    el = jnp.deg2rad(elevation_deg)
+    return -jnp.array([jnp.cos(el) * jnp.cos(azimuth), jnp.cos(el) * jnp.sin(azimuth), jnp.sin(el)])
+
+
+def _random_positions(key, task):
+    """Source and target anywhere in the workspace, 12-20 cm apart (eggplant: around its sink-side region)."""
+    k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+    is_egg = task == TASK_INDEX["eggplant_in_basket"]
+    tgt_xy = jax.random.uniform(k1, (2,), minval=jnp.array([0.24, -0.08]), maxval=jnp.array([0.36, 0.12]))
+    dist = jax.random.uniform(k2, (), minval=0.12, maxval=0.20)
+    ang = jax.random.uniform(k3, (), minval=-jnp.pi, maxval=jnp.pi)
+    src_xy = jnp.clip(
+        tgt_xy + dist * jnp.array([jnp.cos(ang), jnp.sin(ang)]), jnp.array([0.18, -0.20]), jnp.array([0.42, 0.22])
+    )
+    grid_src = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, :2])
+    grid_tgt = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, 3:5])
+    egg_src = grid_src + jax.random.uniform(k4, (2,), minval=-0.04, maxval=0.04)
+    egg_tgt = grid_tgt + jax.random.uniform(k5, (2,), minval=-0.02, maxval=0.02)
+    src_xy = jnp.where(is_egg, egg_src, src_xy)
+    tgt_xy = jnp.where(is_egg, egg_tgt, tgt_xy)
+    return src_xy, tgt_xy
+
+
+def sample_layout(
+    key: Array, task: Int[Array, ""], variant: int, episode: Int[Array, ""], embodiment: Int[Array, ""] = 0
+) -> Layout:
+    """The layout of one episode. GRID uses `episode` (0..23); RANDOM and HELD_OUT draw from `key`."""
+    task = jnp.asarray(task, jnp.int32)
+    embodiment = jnp.asarray(embodiment, jnp.int32)
+    cam_pos, cam_tgt = nominal_camera(task)
+    nobj = len(OBJECTS)
+    if variant == GRID:
+        row = jnp.asarray(GRIDS)[task, jnp.asarray(episode) % EPISODES_PER_GRID]
+        return Layout(
+            task,
+            row[:3],
+            row[3:],
+            cam_pos,
+            cam_tgt,
+            _light(jnp.float32(65.0), jnp.float32(0.6)),
+            jnp.ones((nobj, 3)),
+            embodiment,
+        )
+    if variant not in (RANDOM, HELD_OUT):
+        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    keys = jax.random.split(key, 8)
+    src_xy, tgt_xy = _random_positions(keys[0], task)
+    src_yaw = jax.random.uniform(keys[1], (), minval=-jnp.pi, maxval=jnp.pi)
+    tgt_yaw = jax.random.uniform(keys[2], (), minval=-0.3, maxval=0.3) * (task != TASK_INDEX["eggplant_in_basket"])
+    if variant == RANDOM:
+        tint_mag, el_range, jitter = (0.0, 0.12), (50.0, 80.0), (0.0, 0.02)
+    else:
+        tint_mag, el_range, jitter = (0.15, 0.25), (30.0, 45.0), (0.03, 0.05)
+    sign = jnp.where(jax.random.bernoulli(keys[3], 0.5, (nobj, 3)), 1.0, -1.0)
+    tint = 1 + sign * jax.random.uniform(keys[4], (nobj, 3), minval=tint_mag[0], maxval=tint_mag[1])
+    elevation = jax.random.uniform(keys[5], (), minval=el_range[0], maxval=el_range[1])
+    azimuth = jax.random.uniform(keys[6], (), minval=-jnp.pi, maxval=jnp.pi)
+    direction = jax.random.normal(keys[7], (3,))
+    direction = direction / jnp.linalg.norm(direction)
+    magnitude = jax.random.uniform(jax.random.fold_in(keys[7], 1), (), minval=jitter[0], maxval=jitter[1])
+    return Layout(
+        task,
+        jnp.concatenate([src_xy, src_yaw[None]]),
+        jnp.concatenate([tgt_xy, tgt_yaw[None]]),
+        cam_pos + magnitude * direction,
+        cam_tgt,
+        _light(elevation, azimuth),
+        tint,
+        embodiment,
+    )
