@@ -1,0 +1,1 @@
+"""Evaluation: batched closed-loop runs, report tables, videos."""
