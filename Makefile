@@ -5,7 +5,11 @@ PY     := $(VENV)/bin/python
 # MJX on CPU deadlocks for batches of >= 128 worlds without this (reference/sim_notes.md §3.2).
 export XLA_FLAGS ?= --xla_cpu_enable_concurrency_optimized_scheduler=false
 
-.PHONY: setup test lint clean
+PRESET ?= tiny
+SEED   ?= 0
+ARGS   ?=
+
+.PHONY: setup test lint clean data bench
 
 setup: ## create .venv and install the package with dev tools
 	$(PYTHON) -m venv $(VENV)
@@ -16,8 +20,14 @@ test: ## the test suite (tiny configs, CPU)
 	$(PY) -m pytest -q
 
 lint: ## ruff
-	$(VENV)/bin/ruff check vipra_jax stages tests
-	$(VENV)/bin/ruff format --check vipra_jax stages tests
+	$(VENV)/bin/ruff check vipra_jax stages tests evals benchmarks
+	$(VENV)/bin/ruff format --check vipra_jax stages tests evals benchmarks
+
+data: ## collect: the videos and demos artifacts (MJX Bridge suite, scripted expert) for PRESET
+	$(PY) -m stages.collect --preset $(PRESET) --seed $(SEED) $(ARGS)
+
+bench: ## simulation throughput on this machine (see benchmarks/RESULTS.md for GPU runs)
+	$(PY) benchmarks/sim_throughput.py --physics-worlds 1 8 --render-worlds 8 --env-worlds 8 --sizes 64 --repeats 2 $(ARGS)
 
 clean: ## remove the local artifact store's contents (keeps artifacts/README.md) and caches
 	find artifacts -mindepth 1 -not -name README.md -exec rm -rf {} + 2>/dev/null || true

@@ -52,7 +52,7 @@ class Stage:
         return {s: config_lib.to_dict(getattr(cfg, s)) for s in self.sections}
 
     def main(self, argv: Sequence[str] | None = None) -> int:
-        return main(self, argv)
+        return main([self], argv)
 
 
 def default_store() -> Store:
@@ -142,14 +142,21 @@ def _parse_inputs(pairs: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def main(stage: Stage, argv: Sequence[str] | None = None) -> int:
-    """Command line of one stage: `python -m stages.<name> --preset tiny --seed 0 [--section.key value ...]`."""
+def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    """Command line of a stage module: `python -m stages.<name> --preset tiny --seed 0 [--section.key value ...]`.
+
+    A module may build several artifacts (collect builds `videos` and `demos`): they are built in order, all from
+    the same config, seed and store.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
+    names = ", ".join(s.name for s in stages)
+    sections = sorted({sec for s in stages for sec in s.sections})
+    roles = sorted({r for s in stages for r in s.inputs})
     parser = argparse.ArgumentParser(
-        prog=f"python -m stages.{stage.name}",
-        description=stage.doc or f"Build the {stage.name} artifact.",
+        prog=prog or f"python -m stages.{stages[0].name}",
+        description=" ".join(s.doc for s in stages if s.doc) or f"Build the {names} artifact(s).",
         epilog="Config: --preset {tiny,small,paper} and --SECTION.KEY VALUE overrides, e.g. --latent.lr 3e-4. "
-        f"This stage reads sections: {', '.join(stage.sections)}.",
+        f"Sections read: {', '.join(sections)}.",
     )
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (part of the artifact id); default 0")
     parser.add_argument(
@@ -161,7 +168,7 @@ def main(stage: Stage, argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="ROLE=ID",
-        help=f"input artifact by id (default: latest); roles: {', '.join(stage.inputs) or 'none'}",
+        help=f"input artifact by id (default: latest); roles: {', '.join(roles) or 'none'}",
     )
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     try:
@@ -170,12 +177,25 @@ def main(stage: Stage, argv: Sequence[str] | None = None) -> int:
         if args.print_config:
             import json  # noqa: PLC0415
 
-            print(json.dumps(stage.config_of(cfg), indent=2))
+            print(
+                json.dumps(
+                    {s.name: s.config_of(cfg) for s in stages} if len(stages) > 1 else stages[0].config_of(cfg),
+                    indent=2,
+                )
+            )
             return 0
         store = Store(args.store) if args.store else default_store()
-        art = build(stage, cfg, args.seed, store, _parse_inputs(args.input), force=args.force)
+        chosen = _parse_inputs(args.input)
+        unknown = sorted(set(chosen) - set(roles))
+        if unknown:
+            raise ArtifactError(f"--input {unknown[0]}: no such input; inputs: {', '.join(roles) or 'none'}")
+        arts = [
+            build(s, cfg, args.seed, store, {r: chosen[r] for r in s.inputs if r in chosen}, force=args.force)
+            for s in stages
+        ]
     except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(art.path)
+    for art in arts:
+        print(art.path)
     return 0

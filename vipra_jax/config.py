@@ -37,14 +37,16 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Scripted-expert data collection in the MJX WidowX suite."""
+    """Data collection in the MJX WidowX suite (randomised variant; the held-out variant is never collected)."""
 
     tasks: tuple[str, ...] = SIMPLER_TASKS
-    video_episodes_per_task: int = 8  # actionless videos (robot + human-proxy embodiments)
-    demo_episodes_per_task: int = 4  # demonstrations with actions, for finetuning
-    max_steps: int = 60  # eggplant uses 120 in SIMPLER; the env config scales it
-    num_envs: int = 8
-    action_noise: float = 0.01
+    video_episodes_per_task: int = 1  # actionless: the robot solving the task (scripted expert)
+    hand_episodes_per_task: int = 1  # actionless: a second embodiment, a floating two-finger hand, solving it
+    play_episodes: int = 2  # actionless: the robot moving at random (smooth play)
+    demo_episodes: int = 4  # with actions, tasks in turn: the finetuning demonstrations
+    max_steps: int = 20  # control steps per recorded episode (SIMPLER evaluates 60, eggplant 120)
+    num_envs: int = 8  # worlds per batched rollout
+    noise: float = 1.0  # scale of the expert's speed/waypoint/pause variation
 
 
 @dataclass(frozen=True)
@@ -158,7 +160,14 @@ def _small() -> Config:
     return Config(
         preset="small",
         data=DataConfig(image_size=64),
-        collect=CollectConfig(video_episodes_per_task=256, demo_episodes_per_task=50, num_envs=256),
+        collect=CollectConfig(
+            video_episodes_per_task=96,
+            hand_episodes_per_task=64,
+            play_episodes=128,
+            demo_episodes=100,
+            max_steps=60,
+            num_envs=512,
+        ),
         latent=LatentConfig(
             patch_size=8,
             dim=256,
@@ -186,7 +195,14 @@ def _paper() -> Config:
     return Config(
         preset="paper",
         data=DataConfig(image_size=224),
-        collect=CollectConfig(video_episodes_per_task=25_460, demo_episodes_per_task=100, num_envs=1024),
+        collect=CollectConfig(
+            video_episodes_per_task=6_000,
+            hand_episodes_per_task=6_000,
+            play_episodes=6_000,
+            demo_episodes=200,
+            max_steps=60,
+            num_envs=4096,
+        ),
         latent=LatentConfig(
             frames=8,
             patch_size=14,
@@ -315,7 +331,7 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
 
 
 def _unknown(key: str, name: str, known: Sequence[str]) -> ConfigError:
-    close = difflib.get_close_matches(name, known, n=1)
+    close = [k for k in known if k.startswith(name)][:1] or difflib.get_close_matches(name, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return ConfigError(f"{key}: unknown key{hint}; expected one of {', '.join(known)}")
 

@@ -1,0 +1,180 @@
+"""collect: record episodes in the MJX Bridge suite, as two artifacts of MCAP episodes.
+
+- `videos` (actionless, for the latent action model and pretraining): the WidowX solving each task (scripted
+  expert), a second embodiment (a floating two-finger hand) solving it, and the robot playing (random smooth motion).
+- `demos` (with actions and proprio, for finetuning): scripted-expert demonstrations, tasks in turn.
+
+All episodes use the randomised variant (the held-out variant is kept for evaluation). Usage:
+    python -m stages.collect --preset tiny --seed 0
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from stages.runner import Payload, Stage
+from stages.runner import main as runner_main
+from vipra_jax.artifacts import Artifact
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data import Episode, EpisodeMeta, encode_episode
+from vipra_jax.envs import expert as expert_lib
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.rollout import policy_rollout
+
+SCHEMA_VERSION = 1
+EMBODIMENTS = ("widowx250s", "floating_hand")
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    task: int
+    embodiment: int
+    play: bool
+
+
+def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
+    c = cfg.collect
+    unknown = [t for t in c.tasks if t not in T.TASK_INDEX]
+    if unknown or not c.tasks:
+        raise ConfigError(f"collect.tasks: unknown task(s) {unknown}; expected some of {list(T.TASK_INDEX)}")
+    tasks = [T.TASK_INDEX[t] for t in c.tasks]
+    if kind == "demos":
+        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)]
+    return (
+        [EpisodePlan(t, 0, False) for t in tasks for _ in range(c.video_episodes_per_task)]
+        + [EpisodePlan(t, 1, False) for t in tasks for _ in range(c.hand_episodes_per_task)]
+        + [EpisodePlan(tasks[i % len(tasks)], 0, True) for i in range(c.play_episodes)]
+    )
+
+
+@functools.cache
+def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float):
+    """One compiled batched rollout per shape (shared by the videos and demos builds of one process)."""
+    env = BridgeEnv(EnvConfig(image_size=image_size))
+
+    @jax.jit
+    def rollout(key, task, embodiment, is_play):
+        k_reset, k_policy = jax.random.split(key)
+        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(
+            jax.random.split(k_reset, num_envs), task, embodiment
+        )
+        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(
+            jax.random.split(k_policy, num_envs), is_play
+        )
+        return policy_rollout(
+            env, states, lambda s, c: expert_lib.collector_act(s, c, env.object_body, env.tcp_site), carry, num_steps
+        )
+
+    return rollout
+
+
+def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str):
+    """Run the plan in batches of `collect.num_envs`; yields (plan, Episode) in plan order."""
+    c, d = cfg.collect, cfg.data
+    rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise)
+    key = jax.random.PRNGKey(seed)
+    for start in tqdm(range(0, len(episodes), c.num_envs), desc=desc, unit="batch", disable=None):
+        chunk = episodes[start : start + c.num_envs]
+        padded = chunk + [chunk[-1]] * (c.num_envs - len(chunk))  # fixed shapes: one compile
+        traj = rollout(
+            jax.random.fold_in(key, start),
+            jnp.array([p.task for p in padded], jnp.int32),
+            jnp.array([p.embodiment for p in padded], jnp.int32),
+            jnp.array([p.play for p in padded]),
+        )
+        images, actions = np.asarray(traj.image), np.asarray(traj.action)
+        proprio, success = np.asarray(traj.proprio), np.asarray(traj.final.reward)
+        for i, p in enumerate(chunk):
+            spec = T.TASKS[p.task]
+            meta = EpisodeMeta(
+                task="play" if p.play else spec.name,
+                instruction="" if p.play else spec.instruction,
+                embodiment=EMBODIMENTS[p.embodiment],
+                fps=d.fps,
+                seed=seed,
+                success=bool(success[i] > 0) and not p.play,
+                camera=d.camera,
+            )
+            yield (
+                p,
+                Episode(
+                    frames=images[i],
+                    actions=actions[i] if with_actions else None,
+                    proprio=proprio[i] if with_actions else None,
+                    meta=meta,
+                ),
+            )
+
+
+def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    del inputs
+    if cfg.data.fps != 5.0:
+        raise ConfigError(f"data.fps: the Bridge suite controls at 5 Hz, got {cfg.data.fps}")
+    episodes = plan(cfg, kind)
+    if not episodes:
+        raise ConfigError(f"collect: the plan for {kind} is empty; raise its episode counts")
+    files, index = {}, []
+    per_task: dict[str, list[bool]] = {}
+    # videos and demos draw different episodes from the same seed
+    stream_seed = seed * 2 + (kind == "demos")
+    for n, (p, ep) in enumerate(record(cfg, episodes, stream_seed, kind == "demos", f"collect {kind}")):
+        name = f"episodes/{kind}_{n:06d}.mcap"
+        files[name] = encode_episode(ep, jpeg_quality=cfg.data.jpeg_quality)
+        index.append(
+            {
+                "file": name,
+                "task": ep.meta.task,
+                "embodiment": ep.meta.embodiment,
+                "steps": ep.num_steps,
+                "success": ep.meta.success,
+            }
+        )
+        if not p.play:
+            per_task.setdefault(f"{ep.meta.embodiment}/{ep.meta.task}", []).append(ep.meta.success)
+    files["index.json"] = json.dumps(index, indent=1).encode()
+    metrics = {"episodes": len(episodes), "steps": sum(e["steps"] for e in index)}
+    metrics.update({f"success/{k}": float(np.mean(v)) for k, v in sorted(per_task.items())})
+    return Payload(files=files, metrics=metrics)
+
+
+def run_videos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    return _run("videos", cfg, inputs, seed)
+
+
+def run_demos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    return _run("demos", cfg, inputs, seed)
+
+
+VIDEOS = Stage(
+    "videos",
+    SCHEMA_VERSION,
+    ("data", "collect"),
+    {},
+    run_videos,
+    "Actionless videos: robot and floating-hand embodiments solving tasks, robot play.",
+)
+DEMOS = Stage(
+    "demos",
+    SCHEMA_VERSION,
+    ("data", "collect"),
+    {},
+    run_demos,
+    "Scripted-expert demonstrations with 7-D actions and proprio.",
+)
+
+
+def main(argv=None) -> int:
+    return runner_main([VIDEOS, DEMOS], argv, prog="python -m stages.collect")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,56 @@
+"""`make data` on the tiny preset: the collect stage builds both artifacts of valid, reproducible MCAP episodes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from stages import collect
+from stages.runner import build
+from vipra_jax import config as C
+from vipra_jax.artifacts import Store
+from vipra_jax.data import WindowedDataset, read_episode
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    store = tmp_path_factory.mktemp("store")
+    assert collect.main(["--preset", "tiny", "--seed", "0", "--store", str(store)]) == 0  # what `make data` runs
+    s = Store(store)
+    return s, s.latest("videos"), s.latest("demos")
+
+
+@pytest.mark.slow
+def test_tiny_collect_builds_videos_and_demos(built):
+    _, videos, demos = built
+    cfg = C.preset("tiny").collect
+    index = json.loads(videos.file("index.json").read_text())
+    n_videos = 4 * (cfg.video_episodes_per_task + cfg.hand_episodes_per_task) + cfg.play_episodes
+    assert len(index) == n_videos == videos.metrics["episodes"]
+    assert {e["embodiment"] for e in index} == {"widowx250s", "floating_hand"}
+    assert sum(e["task"] == "play" for e in index) == cfg.play_episodes
+    ep = read_episode(videos.file(index[0]["file"]))
+    assert ep.actions is None and ep.proprio is None and ep.num_steps == cfg.max_steps
+    assert ep.frames.shape[1:] == (64, 64, 3) and ep.frames.std() > 5  # real pictures, not a blank
+    assert ep.meta.instruction == "put the spoon on the towel"
+
+    demo_index = json.loads(demos.file("index.json").read_text())
+    assert len(demo_index) == cfg.demo_episodes
+    assert [e["task"] for e in demo_index] == ["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+    demo = read_episode(demos.file(demo_index[2]["file"]))
+    assert demo.actions.shape == (cfg.max_steps, 7) and demo.proprio.shape == (cfg.max_steps, 8)
+    assert np.abs(demo.actions[:, :3]).max() <= 0.05 and set(np.unique(demo.actions[:, 6])) <= {-1.0, 1.0}
+    # the expert approaches the cube: the TCP ends lower than it started
+    assert demo.proprio[-1, 2] < demo.proprio[0, 2] - 0.05
+    windows = WindowedDataset([demo], horizon=14)
+    assert next(windows.batches(4, seed=0))["actions"].shape == (4, 14, 7)
+
+
+@pytest.mark.slow
+def test_collect_is_a_cache_hit_and_reproducible(built, tmp_path):
+    store, videos, demos = built
+    assert collect.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
+    assert store.latest("videos").id == videos.id and len(store.list("videos")) == 1
+    # bitwise: a fresh store with the same config and seed gets the same payload hashes (only demos, for time)
+    art = build(collect.DEMOS, C.preset("tiny"), 0, Store(tmp_path))
+    assert art.id == demos.id and art.manifest["payload_digest"] == demos.manifest["payload_digest"]
