@@ -1,0 +1,258 @@
+"""Simulation throughput of the MJX Bridge suite (DESIGN §10): physics, rendering, and both together.
+
+    python benchmarks/sim_throughput.py --physics-worlds 1 8 --render-worlds 8 --env-worlds 8     # CPU (make bench)
+    python benchmarks/sim_throughput.py --physics-worlds 1 64 512 1024 4096 --per-task-worlds 4096 \
+        --render-worlds 1024 4096 --env-worlds 4096 --sizes 64 128                                 # GPU
+    python benchmarks/sim_throughput.py --physics-worlds --render-worlds --env-worlds --eval 240 --expert 64
+
+Rows (one JSON object per line, printed and appended to --out):
+  physics      jit(vmap(scan(mjx.step))) on the full four-task scene and on per-task scenes (one model vs per task)
+  render       the ray caster alone on N worlds
+  env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
+  eval         wall time of a four-task x 240-episode scripted-expert evaluation (60 steps; eggplant 120)
+  expert       scripted-expert success over each task's 24-episode grid and N randomised episodes
+Timings are medians over --repeats calls after one warm-up call (compile time reported separately).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from vipra_jax.envs import tasks as T  # noqa: E402
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
+from vipra_jax.envs.scene import PhysicsConfig, scene_xml  # noqa: E402
+
+
+def timed(fn, *args, repeats=3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return med, max(first - med, 0.0)
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    if d.platform != "cpu":
+        return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor()
+    return f"cpu:{model} x{os.cpu_count()}"
+
+
+def bench_physics(n, substeps, objects=None, repeats=3, physics=None):
+    physics = physics or PhysicsConfig()
+    m = mujoco.MjModel.from_xml_string(scene_xml(physics, objects))
+    mx = mjx.put_model(m, impl="jax")
+    env = BridgeEnv(EnvConfig(render=False, physics=physics)) if objects is None else None
+    qpos = jnp.asarray(env.home_qpos if env is not None else m.qpos0)
+
+    @jax.jit
+    def run(q):
+        def one(q1):
+            d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=q1))
+            d = jax.lax.scan(lambda dd, _: (mjx.step(mx, dd), None), d, None, length=substeps)[0]
+            return d.qpos
+
+        return jax.vmap(one)(q)
+
+    q = jnp.broadcast_to(qpos, (n, qpos.shape[0]))
+    med, compile_s = timed(run, q, repeats=repeats)
+    return {
+        "physics_steps_per_s": n * substeps / med,
+        "seconds": med,
+        "compile_s": compile_s,
+        "nv": int(m.nv),
+        "npair": int(m.npair),
+    }
+
+
+def bench_env(n, size, render, repeats=3, shadows=False):
+    env = BridgeEnv(EnvConfig(image_size=size, render=render, shadows=shadows))
+    tasks = jnp.arange(n) % 4
+    states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
+        jax.random.split(jax.random.PRNGKey(0), n), tasks
+    )
+    action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]), (n, 1))
+    step = jax.jit(jax.vmap(env.step))
+    med, compile_s = timed(step, states, action, repeats=repeats)
+    out = {
+        "control_steps_per_s": n / med,
+        "physics_steps_per_s": n * env.substeps / med,
+        "seconds": med,
+        "compile_s": compile_s,
+    }
+    if render:  # the share of the step spent drawing, from the same states
+        rend = jax.jit(jax.vmap(lambda s: env.render(s.data, s.info["layout"])[0]))
+        r_med, _ = timed(rend, states, repeats=repeats)
+        out.update(render_seconds=r_med, render_share=r_med / med)
+    return out
+
+
+def bench_eval(n_per_task, size):
+    env = BridgeEnv(EnvConfig(image_size=size))
+    out = {}
+    total_steps, total_s = 0, 0.0
+    for group, tasks in (("table", [0, 1, 2]), ("sink", [3])):
+        steps = max(T.TASKS[t].max_steps for t in tasks)
+        task = jnp.repeat(jnp.array(tasks), n_per_task)
+        episode = jnp.tile(jnp.arange(n_per_task), len(tasks))
+        fn = jax.jit(lambda k, t, e, steps=steps: expert_rollout(env, k, t, e, steps, T.RANDOM))
+        med, compile_s = timed(fn, jax.random.PRNGKey(0), task, episode, repeats=1)
+        out[f"{group}_seconds"], out[f"{group}_compile_s"] = med, compile_s
+        total_steps += len(tasks) * n_per_task * steps
+        total_s += med
+    out.update(control_steps=total_steps, seconds=total_s, control_steps_per_s=total_steps / total_s)
+    return out
+
+
+def bench_expert(n_random, size, montage=None):
+    """One batch per variant holding every task; each episode is judged at its own task's final step.
+
+    With `montage` (a path stem), the first two grid episodes of each task are written as `<stem>.mp4` and a
+    filmstrip `<stem>.png`.
+    """
+    env = BridgeEnv(EnvConfig(image_size=size))
+    steps = T.MAX_STEPS
+    rows = {}
+    for variant, n in (("grid", T.EPISODES_PER_GRID), ("random", n_random), ("held_out", n_random)):
+        task = jnp.repeat(jnp.arange(len(T.TASKS)), n)
+        episode = jnp.tile(jnp.arange(n), len(T.TASKS))
+        fn = jax.jit(lambda k, t, e, v=T.VARIANTS[variant]: expert_rollout(env, k, t, e, steps, v))
+        traj = jax.device_get(fn(jax.random.PRNGKey(0), task, episode))
+        last = np.asarray(T.TASK_MAX_STEPS)[np.asarray(task)] - 1
+        b = np.arange(len(task))
+        success = traj.success[b, last]
+        grasp = np.array([traj.metrics["grasp"][i, : last[i] + 1].max() for i in b])
+        if montage and variant == "grid":
+            from evals.video import filmstrip, write_montage  # noqa: PLC0415
+
+            pick = [t * n + i for t in range(len(T.TASKS)) for i in (0, 1)]
+            frames = traj.image[pick, :60]
+            labels = [f"{T.TASKS[int(task[i])].name} {'ok' if success[i] else 'fail'}" for i in pick]
+            write_montage(f"{montage}.mp4", frames, fps=5, cols=4, labels=labels, scale=2)
+            cv2.imwrite(f"{montage}.png", filmstrip(frames[::2], num_frames=10, scale=2)[..., ::-1])
+        for t, spec in enumerate(T.TASKS):
+            sel = np.asarray(task) == t
+            rows[f"{spec.name}/{variant}"] = {
+                "episodes": int(sel.sum()),
+                "success": float(success[sel].mean()),
+                "grasp": float(grasp[sel].mean()),
+            }
+    return rows
+
+
+def bench_render(n, size, repeats=3):
+    env = BridgeEnv(EnvConfig(image_size=size))
+    states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
+        jax.random.split(jax.random.PRNGKey(0), n), jnp.arange(n) % 4
+    )
+    rend = jax.jit(jax.vmap(lambda s: env.render(s.data, s.info["layout"])[0]))
+    med, compile_s = timed(rend, states, repeats=repeats)
+    return {"frames_per_s": n / med, "seconds": med, "compile_s": compile_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--physics-worlds", type=int, nargs="*", default=[1, 8], help="physics only, full scene")
+    ap.add_argument("--per-task-worlds", type=int, nargs="*", default=[], help="physics only, per-task scenes")
+    ap.add_argument("--render-worlds", type=int, nargs="*", default=[8], help="the ray caster alone")
+    ap.add_argument("--env-worlds", type=int, nargs="*", default=[8], help="BridgeEnv.step with pixels")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--eval", type=int, default=0, metavar="N", help="time an N-episodes-per-task expert evaluation")
+    ap.add_argument("--expert", type=int, default=0, metavar="N", help="expert success: grids + N random episodes")
+    ap.add_argument("--montage", default=None, metavar="STEM", help="with --expert: write STEM.mp4 and STEM.png")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    dev = device_name()
+    substeps = int(round(0.2 / PhysicsConfig().timestep))
+
+    def emit(row):
+        row = {"device": dev, "jax": jax.__version__, **row}
+        if callable(row.get("result")):  # run it, recording a failure (e.g. out of memory) instead of stopping
+            fn = row.pop("result")
+            try:
+                row.update(fn())
+            except Exception as e:  # noqa: BLE001
+                row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+        line = json.dumps(row)
+        print(line, flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(line + "\n")
+
+    for n in args.physics_worlds:
+        emit(
+            {"bench": "physics", "scene": "all_tasks", "worlds": n, **bench_physics(n, substeps, repeats=args.repeats)}
+        )
+    for n in args.per_task_worlds:
+        for spec in T.TASKS:
+            emit(
+                {
+                    "bench": "physics",
+                    "scene": spec.name,
+                    "worlds": n,
+                    "result": lambda n=n, spec=spec: bench_physics(
+                        n, substeps, (spec.source, spec.target), repeats=args.repeats
+                    ),
+                }
+            )
+    for n in args.render_worlds:
+        for size in args.sizes:
+            emit(
+                {
+                    "bench": "render",
+                    "size": size,
+                    "worlds": n,
+                    "result": lambda n=n, size=size: bench_render(n, size, args.repeats),
+                }
+            )
+    for n in args.env_worlds:
+        for size in args.sizes:
+            emit(
+                {
+                    "bench": "env",
+                    "size": size,
+                    "worlds": n,
+                    "result": lambda n=n, size=size: bench_env(n, size, True, args.repeats),
+                }
+            )
+    if args.eval:
+        emit(
+            {
+                "bench": "eval",
+                "episodes_per_task": args.eval,
+                "size": args.sizes[0],
+                **bench_eval(args.eval, args.sizes[0]),
+            }
+        )
+    if args.expert:
+        emit({"bench": "expert", "size": args.sizes[0], "rows": bench_expert(args.expert, args.sizes[0], args.montage)})
+
+
+if __name__ == "__main__":
+    main()
