@@ -1,6 +1,6 @@
 """Film the scripted expert on each Bridge task: an mp4 montage and a PNG filmstrip (used for docs/).
 
-    python -m evals.expert_montage --size 128 --episodes 2 --out docs/bridge_tasks
+python -m evals.expert_montage --size 128 --episodes 2 --out docs/bridge_tasks
 """
 
 from __future__ import annotations
