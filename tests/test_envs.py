@@ -178,7 +178,7 @@ def test_carrot_touching_the_table_is_not_on_the_plate(env, forward_metrics):
     base = _place(env, jnp.asarray(env.home_qpos), "plate", (tx, ty, 0.006))
     on_plate, _ = forward_metrics(_place(env, base, "carrot", (tx, ty, 0.0279)), layout)
     assert on_plate["success"] == 1
-    # Tilted so one end rests on the table beyond the plate's collision box: xy and dz pass, the contact check fails.
+    # Shifted so it lies half off the plate, resting on the table: xy and dz pass, the contact check fails.
     tilted = _place(env, base, "carrot", (tx + 0.07, ty, 0.0161))
     result, _ = forward_metrics(tilted, layout)
     assert result["success"] == 0
