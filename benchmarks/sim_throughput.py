@@ -8,6 +8,7 @@
 Rows (one JSON object per line, printed and appended to --out):
   physics      jit(vmap(scan(mjx.step))) on the full four-task scene and on per-task scenes (one model vs per task)
   render       the ray caster alone on N worlds
+  solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
   eval         wall time of a four-task x 240-episode scripted-expert evaluation (60 steps; eggplant 120)
   expert       scripted-expert success over each task's 24-episode grid and N randomised episodes
@@ -36,6 +37,9 @@ from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
 from vipra_jax.envs.scene import PhysicsConfig, scene_xml  # noqa: E402
+
+# (timestep, solver iterations) pairs for --solver-sweep; the default PhysicsConfig is among them.
+SOLVER_SWEEP = ((0.005, 4), (0.005, 2), (0.005, 8), (0.0025, 4), (0.002, 4), (0.01, 4))
 
 
 def timed(fn, *args, repeats=3):
@@ -179,6 +183,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--physics-worlds", type=int, nargs="*", default=[1, 8], help="physics only, full scene")
     ap.add_argument("--per-task-worlds", type=int, nargs="*", default=[], help="physics only, per-task scenes")
+    ap.add_argument(
+        "--solver-sweep", type=int, default=0, metavar="N", help="physics at N worlds over timestep x iterations"
+    )
     ap.add_argument("--render-worlds", type=int, nargs="*", default=[8], help="the ray caster alone")
     ap.add_argument("--env-worlds", type=int, nargs="*", default=[8], help="BridgeEnv.step with pixels")
     ap.add_argument("--sizes", type=int, nargs="+", default=[64])
@@ -219,6 +226,22 @@ def main() -> None:
                     "result": lambda n=n, spec=spec: bench_physics(
                         n, substeps, (spec.source, spec.target), repeats=args.repeats
                     ),
+                }
+            )
+    if args.solver_sweep:
+        for timestep, iterations in SOLVER_SWEEP:
+            physics = PhysicsConfig(timestep=timestep, iterations=iterations)
+            n, k = args.solver_sweep, int(round(0.2 / timestep))
+            emit(
+                {
+                    "bench": "solver",
+                    "worlds": n,
+                    "timestep": timestep,
+                    "iterations": iterations,
+                    "result": lambda n=n, k=k, physics=physics: {
+                        **(r := bench_physics(n, k, repeats=args.repeats, physics=physics)),
+                        "control_steps_per_s": r["physics_steps_per_s"] / k,
+                    },
                 }
             )
     for n in args.render_worlds:
