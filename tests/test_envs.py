@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from vipra_jax.envs import ik
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig, check_action
 from vipra_jax.envs.control import euler_to_mat, mat_to_quat, rotation_error, top_down
 from vipra_jax.envs.metrics import step_metrics
 from vipra_jax.envs.render import Camera, look_at
 from vipra_jax.envs.rollout import expert_rollout
-from vipra_jax.envs.scene import OBJECT_INDEX, OBJECTS
+from vipra_jax.envs.scene import ARM_JOINTS, OBJECT_INDEX, OBJECTS, PhysicsConfig
 
 SIZE = 32
 
@@ -198,7 +199,35 @@ def test_eggplant_in_basket(env, forward_metrics):
 # ------------------------------------------------------------------ dynamics
 
 
-def test_control_moves_the_tcp_by_the_commanded_delta(env, reset, step):
+@pytest.fixture(scope="module")
+def ik_env():
+    return BridgeEnv(EnvConfig(render=False, physics=PhysicsConfig(controller="ik")))
+
+
+def test_ik_solves_a_reachable_pose(ik_env):
+    """Forward kinematics of known joints gives a pose; IK from elsewhere must find a pose within 1 mm / 0.01 rad."""
+    m, arm = ik_env.mjx_model, ik_env.arm
+    q_true = jnp.array([0.3, -0.2, 0.4, 0.1, 0.9, -0.4])
+    data = mjx.make_data(m).replace(qpos=jnp.asarray(ik_env.home_qpos))
+    fk = jax.jit(lambda q: mjx.kinematics(m, data.replace(qpos=data.qpos.at[arm.qpos].set(q))))
+    d_true = fk(q_true)
+    pos, rot = d_true.site_xpos[arm.tcp_site], d_true.site_xmat[arm.tcp_site].reshape(3, 3)
+    q0 = jnp.asarray(ik_env.home_qpos)[arm.qpos]
+    q = jax.jit(lambda q0: ik.solve(m, data, arm, q0, pos, rot, iterations=20))(q0)
+    d = fk(q)
+    assert float(jnp.linalg.norm(d.site_xpos[arm.tcp_site] - pos)) < 1e-3
+    assert float(rotation_error(d.site_xmat[arm.tcp_site].reshape(3, 3), rot)) < 0.01
+    assert np.all(np.asarray(q) >= arm.low) and np.all(np.asarray(q) <= arm.high)
+    # one iteration from far away does not get there: the test would catch a solver that returns its input
+    q1 = ik.solve(m, data, arm, q0, pos, rot, iterations=1)
+    assert float(jnp.linalg.norm(fk(q1).site_xpos[arm.tcp_site] - pos)) > 1e-3
+
+
+@pytest.mark.parametrize("controller", ["weld", "ik"])
+def test_control_moves_the_tcp_by_the_commanded_delta(controller, env, reset, step, ik_env):
+    if controller == "ik":
+        env, reset, step = ik_env, jax.jit(ik_env.reset, static_argnums=2), jax.jit(ik_env.step)
+    assert env.mj_model.nu == (1 + len(ARM_JOINTS) if controller == "ik" else 1)
     state = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
     start = np.asarray(state.data.site_xpos[env.tcp_site])
     deltas = [(0.02, 0, 0), (0.02, 0, 0), (0, -0.02, 0), (0, 0, -0.02), (0, 0, -0.02)]
@@ -247,3 +276,27 @@ def test_scripted_expert_solves_each_task(env):
     assert ever["grasp"].all() and ever["consecutive_grasp"].all() and ever["moved_correct"].all()
     assert traj.image.shape == (4, 60, SIZE, SIZE, 3) and traj.action.shape == (4, 60, 7)
     assert np.abs(traj.action[..., :3]).max() <= 0.05 and set(np.unique(traj.action[..., 6])) <= {-1.0, 1.0}
+
+
+def test_per_task_scene_matches_the_full_scene(env, reset, step):
+    """A model holding only the cube task's objects places them and moves the arm as the full model does."""
+    cube = T.TASK_INDEX["stack_cube"]
+    small = BridgeEnv(EnvConfig(image_size=SIZE, tasks=("stack_cube",)))
+    assert small.mj_model.nv == 6 + 2 + 2 * 6 and env.mj_model.nv == 6 + 2 + len(OBJECTS) * 6
+    assert small.present.sum() == 2 and not small.present[OBJECT_INDEX["spoon"]]
+    action = jnp.array([0.02, 0.01, -0.02, 0.0, 0.0, 0.1, -1.0])
+    full_state = step(reset(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action)
+    small_state = jax.jit(small.step)(
+        jax.jit(small.reset, static_argnums=2)(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action
+    )
+    for name in ("green_cube", "yellow_cube"):
+        i = OBJECT_INDEX[name]
+        np.testing.assert_allclose(
+            small_state.data.xpos[small.object_body[i]], full_state.data.xpos[env.object_body[i]], atol=1e-4
+        )
+    np.testing.assert_allclose(
+        small_state.data.site_xpos[small.tcp_site], full_state.data.site_xpos[env.tcp_site], atol=1e-4
+    )
+    np.testing.assert_array_equal(small_state.metrics["grasp"], full_state.metrics["grasp"])
+    with pytest.raises(ValueError, match="env.tasks: unknown task"):
+        EnvConfig(tasks=("stack_cubes",))

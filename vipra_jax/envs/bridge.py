@@ -8,7 +8,7 @@ warns that it is unmaintained; nothing else of brax fits an env that owns its mo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import jax
@@ -19,6 +19,7 @@ from flax import struct
 from jaxtyping import Array, Float, Int
 from mujoco import mjx
 
+from vipra_jax.envs import ik
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.control import ControlLimits, apply_action, mat_to_quat, top_down
 from vipra_jax.envs.metrics import MetricTables, step_metrics
@@ -58,6 +59,14 @@ class EnvConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     limits: ControlLimits = field(default_factory=ControlLimits)
     home_tcp: tuple[float, float, float] = (0.22, 0.0, 0.16)
+    # None: one model holding every task's objects (one compile, mixed-task batches). A tuple of task names: a
+    # model with only those tasks' objects, which steps faster (benchmarks/RESULTS.md) but serves only those tasks.
+    tasks: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        unknown = [t for t in self.tasks or () if t not in T.TASK_INDEX]
+        if unknown:
+            raise ValueError(f"env.tasks: unknown task(s) {unknown}; expected names from {list(T.TASK_INDEX)}")
 
 
 @struct.dataclass
@@ -75,25 +84,39 @@ def _yaw_quat(yaw):
 
 
 class BridgeEnv:
-    """All four Bridge tasks in one model; `task` is an argument of `reset`, so one compiled step serves them all."""
+    """The Bridge tasks in one model; `task` is an argument of `reset`, so one compiled step serves them all.
+
+    With `EnvConfig.tasks` the model holds only those tasks' objects; `reset` must then be given one of them.
+    """
 
     def __init__(self, cfg: EnvConfig = EnvConfig()):
         self.cfg = cfg
-        self.mj_model = mujoco.MjModel.from_xml_string(scene_xml(cfg.physics))
+        self.objects = T.scene_objects(cfg.tasks)
+        self.mj_model = mujoco.MjModel.from_xml_string(scene_xml(cfg.physics, self.objects))
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         m = self.mj_model
         self.substeps = int(round(1.0 / cfg.control_hz / m.opt.timestep))
-        self.object_body = np.array([m.body(o.name).id for o in OBJECTS])
-        self.object_qpos = np.array([m.jnt_qposadr[m.joint(o.name).id] for o in OBJECTS])
-        self.object_dof = np.array([m.jnt_dofadr[m.joint(o.name).id] for o in OBJECTS])
+        # Indexed by OBJECTS order in every model; an object the model lacks maps to the world body (never moves)
+        # and to qpos address -1 (nothing to place).
+        self.present = np.array([o.name in self.objects for o in OBJECTS])
+        self.object_body = np.array([m.body(o.name).id if p else 0 for o, p in zip(OBJECTS, self.present, strict=True)])
+        self.object_qpos = np.array(
+            [m.jnt_qposadr[m.joint(o.name).id] if p else -1 for o, p in zip(OBJECTS, self.present, strict=True)]
+        )
         self.tcp_site = m.site("tcp").id
         self.finger_qpos = m.jnt_qposadr[m.joint("left_finger").id]
+        self.arm = ik.ArmIndex.build(m, ARM_JOINTS)
+        self.uses_ik = cfg.physics.controller == "ik"
         self.renderer = RayCaster(m, cfg.image_size, cfg.image_size, groups=RENDER_GROUPS, shadows=cfg.shadows)
         geom_object = -np.ones(m.ngeom, np.int32)
         for i, o in enumerate(OBJECTS):
-            geom_object[[m.geom(g).id for g in object_collision_geoms(o.name)]] = i
-        self.tables = MetricTables.build(m, geom_object)
-        self.object_geoms = [np.where(m.geom_bodyid == b)[0] for b in self.object_body]
+            if self.present[i]:
+                geom_object[[m.geom(g).id for g in object_collision_geoms(o.name)]] = i
+        self.tables = MetricTables.build(m, geom_object, self.object_body)
+        self.object_geoms = [
+            np.where(m.geom_bodyid == b)[0] if p else np.zeros(0, int)
+            for b, p in zip(self.object_body, self.present, strict=True)
+        ]
         self.home_qpos = self._settle_home()
         hand_bodies = [m.body(b).id for b in ("gripper_link", "left_finger_link", "right_finger_link")]
         robot = np.isin(m.geom_bodyid, [m.body(b).id for b in ROBOT_BODIES])
@@ -102,10 +125,13 @@ class BridgeEnv:
 
     # ------------------------------------------------------------------ set-up (host side, once)
     def _settle_home(self) -> np.ndarray:
-        """Arm joints that put the TCP at `home_tcp`, pointing down: let the weld pull the arm there (native MuJoCo)."""
-        m = self.mj_model
+        """Arm joints that put the TCP at `home_tcp`, pointing down: let the weld pull the arm there (native MuJoCo).
+
+        The `ik` model has no weld; its qpos layout is the same, so the weld model settles the pose for both.
+        """
+        m = mujoco.MjModel.from_xml_string(scene_xml(replace(self.cfg.physics, controller="weld"), self.objects))
         d = mujoco.MjData(m)
-        for i in range(len(OBJECTS)):
+        for i in np.flatnonzero(self.present):
             d.qpos[self.object_qpos[i] : self.object_qpos[i] + 3] = park_position(i)
         d.qpos[[m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS]] = [0.0, -0.6, 0.9, 0.0, 1.2, 0.0]
         d.mocap_pos[0] = self.cfg.home_tcp
@@ -133,6 +159,8 @@ class BridgeEnv:
         qpos = jnp.asarray(self.home_qpos)
         src, tgt = jnp.asarray(T.SOURCE)[layout.task], jnp.asarray(T.TARGET)[layout.task]
         for i, spec in enumerate(OBJECTS):
+            if not self.present[i]:
+                continue
             z = spec.half_extents[2] + 0.001
             pose = jnp.where(
                 i == src,
@@ -146,9 +174,11 @@ class BridgeEnv:
             qpos = qpos.at[self.object_qpos[i] : self.object_qpos[i] + 7].set(pose)
         target_pos = jnp.asarray(self.cfg.home_tcp, jnp.float32)
         target_rot = top_down(jnp.float32(0.0))
+        arm_target = qpos[self.arm.qpos]
+        ctrl = jnp.concatenate([jnp.array([0.037]), arm_target]) if self.uses_ik else jnp.array([0.037])
         data = mjx.make_data(self.mjx_model).replace(
             qpos=qpos,
-            ctrl=jnp.array([0.037]),
+            ctrl=ctrl,
             mocap_pos=target_pos[None],
             mocap_quat=mat_to_quat(target_rot)[None],
         )
@@ -160,6 +190,7 @@ class BridgeEnv:
             "step": jnp.int32(0),
             "target_pos": target_pos,
             "target_rot": target_rot,
+            **({"arm_target": arm_target} if self.uses_ik else {}),
             "settled_pos": settled,
             "grasp_run": jnp.int32(0),
             "first_success": jnp.int32(-1),
@@ -171,12 +202,17 @@ class BridgeEnv:
         return State(data, self._observe(data, layout), zero, zero, metrics, info)
 
     def step(self, state: State, action: Float[Array, "7"]) -> State:
-        """One 5 Hz control step: move the welded target by the action, run the physics substeps, observe."""
+        """One 5 Hz control step: move the TCP target by the action (weld or IK), run the physics substeps, observe."""
         info = dict(state.info)
         finite = jnp.all(jnp.isfinite(action))
         action = jnp.where(finite, action, jnp.zeros(ACTION_DIM).at[6].set(1.0))  # see `check_action`
         pos, rot, finger = apply_action(info["target_pos"], info["target_rot"], action, self.cfg.limits)
-        data = state.data.replace(mocap_pos=pos[None], mocap_quat=mat_to_quat(rot)[None], ctrl=finger[None])
+        if self.uses_ik:  # joint targets for the new pose, warm-started from the last ones
+            q = ik.solve(self.mjx_model, state.data, self.arm, info["arm_target"], pos, rot)
+            info["arm_target"] = q
+            data = state.data.replace(ctrl=jnp.concatenate([finger[None], q]))
+        else:
+            data = state.data.replace(mocap_pos=pos[None], mocap_quat=mat_to_quat(rot)[None], ctrl=finger[None])
         data = self._physics(data)
         step = info["step"] + 1
         layout = info["layout"]

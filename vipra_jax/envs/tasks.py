@@ -46,6 +46,18 @@ TASKS: tuple[TaskSpec, ...] = (
     TaskSpec("eggplant_in_basket", "put eggplant into yellow basket", "eggplant", "basket", 120, 0.06, False),
 )
 TASK_INDEX = {t.name: i for i, t in enumerate(TASKS)}
+
+
+def scene_objects(tasks: tuple[str, ...] | None) -> tuple[str, ...]:
+    """Names of the objects a scene for `tasks` holds (every object for None), in OBJECTS order."""
+    used = (
+        {o.name for o in OBJECTS}
+        if tasks is None
+        else {n for t in tasks for n in (TASKS[TASK_INDEX[t]].source, TASKS[TASK_INDEX[t]].target)}
+    )
+    return tuple(o.name for o in OBJECTS if o.name in used)
+
+
 MAX_STEPS = max(t.max_steps for t in TASKS)
 
 
