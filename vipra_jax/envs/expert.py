@@ -52,10 +52,14 @@ def _yaw_of(quat):
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def grasp_yaw(object_yaw: Float[Array, ""], elongated: Array) -> Float[Array, ""]:
-    """Fingers close across the long axis; pick the equivalent yaw nearest zero (least wrist travel)."""
+def grasp_yaw(object_yaw: Float[Array, ""], elongated: Array, current_yaw: Float[Array, ""] = 0.0) -> Float[Array, ""]:
+    """Fingers close across the long axis; pick the equivalent yaw nearest the gripper's (least wrist travel).
+
+    Relative to the current yaw, not to zero: an object lying at the wrap-around (a spoon at yaw +-pi/2) would
+    otherwise flip the goal by half a turn whenever it wobbles, and the gripper would never finish aligning.
+    """
     period = jnp.where(elongated, jnp.pi, jnp.pi / 2)
-    return (object_yaw + period / 2) % period - period / 2
+    return current_yaw + (object_yaw - current_yaw + period / 2) % period - period / 2
 
 
 def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[Array, "7"], ExpertState]:
@@ -75,7 +79,6 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     lift_z = jnp.where(is_basket, 0.16, 0.12)
     support_top = jnp.where(is_basket, tgt_pos[2] - half_tgt[2] + 0.012, tgt_pos[2] + half_tgt[2])
     place_z = jnp.maximum(support_top + half_src[2] + 0.012, PAD_HALF_LENGTH + 0.006) + jnp.where(is_basket, 0.03, 0.0)
-    yaw_g = grasp_yaw(src_yaw, _ELONGATED[src])
     grasp_xy = src_com[:2] + expert.offset
     place_xy = tgt_pos[:2] + expert.place_offset * jnp.where(is_basket, 1.5, 0.5)
 
@@ -96,6 +99,7 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     pos = info["target_pos"]
     rot = info["target_rot"]
     cur_yaw = jnp.arctan2(-rot[0, 1], rot[1, 1])
+    yaw_g = grasp_yaw(src_yaw, _ELONGATED[src], cur_yaw)
     err = goal - pos
     dist = jnp.linalg.norm(err)
     # Slow down near the object (a descent must not knock it over) and while the grip takes the load.

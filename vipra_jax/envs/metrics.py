@@ -20,7 +20,7 @@ from jaxtyping import Array, Float, Int
 from mujoco import mjx
 
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.scene import OBJECTS
+from vipra_jax.envs.scene import OBJECTS, pad_spheres
 
 MOVE_THRESHOLD = 0.03
 CONSECUTIVE_GRASP = 5
@@ -33,8 +33,7 @@ SUPPORT_OFFSET = {"basket": (-0.028, 0.0)}
 @dataclass(frozen=True)
 class MetricTables:
     geom_object: np.ndarray  # [ngeom] object index of each collision geom, -1 for none
-    left_pad: int
-    right_pad: int
+    finger_geoms: np.ndarray  # [2, k] collision geoms of the left and the right finger (pad box + contact spheres)
     table: int
     object_body: np.ndarray
     half_extents: np.ndarray  # [nobj, 3]
@@ -42,7 +41,7 @@ class MetricTables:
     support_half_z: np.ndarray  # [nobj]
 
     @staticmethod
-    def build(m: mujoco.MjModel, geom_object: np.ndarray) -> MetricTables:
+    def build(m: mujoco.MjModel, geom_object: np.ndarray, object_body: np.ndarray) -> MetricTables:
         half = np.array([o.half_extents for o in OBJECTS], np.float32)
         offset = np.array([SUPPORT_OFFSET.get(o.name, (0.0, 0.0))[0] for o in OBJECTS], np.float32)
         half_z = np.array(
@@ -50,23 +49,26 @@ class MetricTables:
         )
         return MetricTables(
             geom_object=geom_object,
-            left_pad=m.geom("left_pad").id,
-            right_pad=m.geom("right_pad").id,
+            finger_geoms=np.array(
+                [[m.geom(g).id for g in (f"{side}_pad", *pad_spheres(side))] for side in ("left", "right")]
+            ),
             table=m.geom("table").id,
-            object_body=np.array([m.body(o.name).id for o in OBJECTS]),
+            object_body=np.asarray(object_body),
             half_extents=half,
             support_offset=offset,
             support_half_z=half_z,
         )
 
 
-def touching(tables: MetricTables, data: mjx.Data, geom: int, obj: Int[Array, ""]) -> Array:
-    """Whether collision geom `geom` touches any collision geom of object `obj`."""
+def touching(tables: MetricTables, data: mjx.Data, geoms, obj: Int[Array, ""]) -> Array:
+    """Whether any of the collision geoms `geoms` (an id or ids) touches any collision geom of object `obj`."""
     c = data._impl.contact  # MJX 3.17 keeps contacts in the implementation data
     owner = jnp.asarray(tables.geom_object)
     g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    geoms = jnp.atleast_1d(jnp.asarray(geoms))
+    in1, in2 = jnp.isin(g1, geoms), jnp.isin(g2, geoms)
     close = c.dist <= CONTACT_DIST
-    hit = ((g1 == geom) & (owner[g2] == obj)) | ((g2 == geom) & (owner[g1] == obj))
+    hit = (in1 & (owner[g2] == obj)) | (in2 & (owner[g1] == obj))
     return jnp.any(close & hit)
 
 
@@ -82,7 +84,8 @@ def step_metrics(
     moved = jnp.linalg.norm(pos[:, :2] - settled[:, :2], axis=-1)
     moved_correct = (moved[src] > MOVE_THRESHOLD) & (moved[src] > moved[tgt])
     moved_wrong = (moved[tgt] > MOVE_THRESHOLD) & (moved[tgt] > moved[src])
-    grasp = touching(tables, data, tables.left_pad, src) & touching(tables, data, tables.right_pad, src)
+    left, right = tables.finger_geoms
+    grasp = touching(tables, data, left, src) & touching(tables, data, right, src)
     run = jnp.where(grasp, grasp_run + 1, 0)
     half = jnp.asarray(tables.half_extents)
     dxy = jnp.linalg.norm(pos[src, :2] - pos[tgt, :2])

@@ -174,14 +174,16 @@ _ARM = """
                   <body name="left_finger_link" pos="0.066 0 0" gravcomp="1">
                     <inertial pos="0.013816 0 0" quat="0.705384 0.705384 -0.0493271 -0.0493271" mass="0.016246"
                               diaginertia="4.79509e-06 3.7467e-06 1.48651e-06"/>
-                    <joint name="left_finger" type="slide" range="{f0} {f1}"/>
+                    <joint name="left_finger" type="slide" range="{f0} {f1}" armature="{fa}"/>
                     <geom class="finger" name="left_pad" type="box" size="0.022 0.005 0.014" pos="0.03 -0.004 0"/>
+{left_spheres}
                   </body>
                   <body name="right_finger_link" pos="0.066 0 0" gravcomp="1">
                     <inertial pos="0.013816 0 0" quat="0.705384 0.705384 0.0493271 0.0493271" mass="0.016246"
                               diaginertia="4.79509e-06 3.7467e-06 1.48651e-06"/>
-                    <joint name="right_finger" type="slide" range="-{f1} -{f0}"/>
+                    <joint name="right_finger" type="slide" range="-{f1} -{f0}" armature="{fa}"/>
                     <geom class="finger" name="right_pad" type="box" size="0.022 0.005 0.014" pos="0.03 0.004 0"/>
+{right_spheres}
                   </body>
                 </body>
               </body>
@@ -192,6 +194,9 @@ _ARM = """
     </body>"""
 
 
+CONTROLLERS = ("weld", "ik")
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     timestep: float = 0.005
@@ -200,6 +205,46 @@ class PhysicsConfig:
     solver: str = "Newton"
     cone: str = "pyramidal"
     finger_kp: float = 1000.0
+    finger_armature: float = 0.1
+    # "weld": a mocap target welded to the gripper, arm joints passive; "ik": differential IK onto position
+    # actuators on the arm joints (`vipra_jax/envs/ik.py`), kp `arm_kp`. Both keep gravcomp on the arm bodies.
+    controller: str = "weld"
+    arm_kp: float = 100.0
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"physics.controller: expected one of {CONTROLLERS}, got {self.controller!r}")
+
+
+# Thin boxes the pads grip through contact spheres instead of the pad box. MJX's box-box test keeps a single contact
+# when its separating axis is an edge pair, which a slightly tilted 1 cm handle between two pads can give; the handle
+# then pivots about that point. Two spheres per pad, 2 cm apart along the pad's width and flush with its inner face,
+# always give two contacts a side (sphere-box is exact in MJX) and are cheaper than box-box.
+SPHERE_GRIPPED = ("spoon",)
+# Finger contacts are stiffer and harder than MuJoCo's default (solref 0.02, solimp 0.9 0.95): soft friction lets a
+# light object creep in the grip under sustained load; with impedance near 1 the regulariser that allows it shrinks.
+# Spoon grid, 24 episodes (benchmarks/RESULTS.md): box pads + default contacts 79 %, spheres alone 17 %, box pads +
+# these contacts 71 %, spheres + these contacts 100 %.
+GRIP_CONTACT = 'solref="0.01 1" solimp="0.99 0.999 0.001"'
+PAD_SPHERE_RADIUS = 0.004
+PAD_SPHERE_DEPTH = 0.019  # below the TCP along the approach axis: the middle of a flat object lying on the table
+PAD_SPHERE_SPREAD = 0.010  # +- along the pad's width
+
+
+def pad_spheres(side: str) -> list[str]:
+    """Names of a finger's contact spheres (`side` is "left" or "right")."""
+    return [f"{side}_pad_sphere{k}" for k in range(2)]
+
+
+def _pad_sphere_xml(side: str) -> str:
+    sign = -1.0 if side == "left" else 1.0  # the left pad's inner face looks towards -y of its finger
+    y = sign * (0.009 - PAD_SPHERE_RADIUS)  # the sphere's surface touches the pad's inner face plane (|y| = 9 mm)
+    x = TCP_OFFSET - 0.066 + PAD_SPHERE_DEPTH
+    return "\n".join(
+        f'                    <geom name="{name}" type="sphere" size="{PAD_SPHERE_RADIUS}" pos="{x:.4f} {y:.4f} {z}"'
+        f' group="3" contype="0" conaffinity="0" density="0"/>'
+        for name, z in zip(pad_spheres(side), (-PAD_SPHERE_SPREAD, PAD_SPHERE_SPREAD), strict=True)
+    )
 
 
 def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
@@ -207,11 +252,12 @@ def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
     out = []
     names = {o.name for o in objects}
     graspable_geoms = [g for o in objects if o.graspable for g in object_collision_geoms(o.name)]
+    grip = f'condim="3" friction="1.5 1.5 0.01 0.001 0.001" {GRIP_CONTACT}'
     for pad in pads:
-        out += [
-            f'<pair geom1="{pad}" geom2="{g}" condim="3" friction="1.5 1.5 0.01 0.001 0.001"/>' for g in graspable_geoms
-        ]
+        out += [f'<pair geom1="{pad}" geom2="{g}" {grip}/>' for g in graspable_geoms if g not in SPHERE_GRIPPED]
         out.append(f'<pair geom1="{pad}" geom2="table"/>')
+    for g in [g for g in graspable_geoms if g in SPHERE_GRIPPED]:
+        out += [f'<pair geom1="{s}" geom2="{g}" {grip}/>' for side in ("left", "right") for s in pad_spheres(side)]
     out += [f'<pair geom1="palm" geom2="{g}"/>' for g in graspable_geoms]
     for o in objects:  # basket walls never touch the table; its floor does
         for g in object_collision_geoms(o.name):
@@ -230,7 +276,14 @@ def scene_xml(physics: PhysicsConfig = PhysicsConfig(), objects: tuple[str, ...]
     `objects` keeps only those objects (a per-task scene, for measuring the one-model design against it); the
     environment itself always uses the full scene.
     """
-    arm = _ARM.format(tcp=TCP_OFFSET, f0=FINGER_RANGE[0], f1=FINGER_RANGE[1])
+    arm = _ARM.format(
+        tcp=TCP_OFFSET,
+        f0=FINGER_RANGE[0],
+        f1=FINGER_RANGE[1],
+        fa=physics.finger_armature,
+        left_spheres=_pad_sphere_xml("left"),
+        right_spheres=_pad_sphere_xml("right"),
+    )
     kept = tuple(o for o in OBJECTS if objects is None or o.name in objects)
     bodies = "\n".join(
         f'    <body name="{o.name}" pos="{_vec(park_position(OBJECT_INDEX[o.name]))}">'
@@ -240,6 +293,19 @@ def scene_xml(physics: PhysicsConfig = PhysicsConfig(), objects: tuple[str, ...]
     camera_axes = _vec(lookat_xyaxes(CAMERA_POS, CAMERA_TARGET))
     f0, f1 = FINGER_RANGE
     pairs = "\n    ".join(_pairs(kept))
+    if physics.controller == "weld":
+        weld = (
+            f'<weld name="ee_weld" body1="target" body2="gripper_link" relpose="{-TCP_OFFSET} 0 0 1 0 0 0"'
+            ' solref="0.02 1"/>'
+        )
+        arm_actuators = ""
+    else:  # position actuators in the order of ARM_JOINTS, after the gripper (ctrl[0] stays the gripper)
+        weld = ""
+        arm_actuators = "\n    ".join(
+            f'<position name="{j}" joint="{j}" kp="{physics.arm_kp}" dampratio="1" inheritrange="1"'
+            ' forcerange="-35 35"/>'
+            for j in ARM_JOINTS
+        )
     return f"""<mujoco model="vipra_bridge">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{physics.timestep}" integrator="implicitfast" solver="{physics.solver}" cone="{physics.cone}"
@@ -265,10 +331,11 @@ def scene_xml(physics: PhysicsConfig = PhysicsConfig(), objects: tuple[str, ...]
   </contact>
   <equality>
     <joint joint1="left_finger" joint2="right_finger" polycoef="0 -1 0 0 0"/>
-    <weld name="ee_weld" body1="target" body2="gripper_link" relpose="{-TCP_OFFSET} 0 0 1 0 0 0" solref="0.02 1"/>
+    {weld}
   </equality>
   <actuator>
     <position name="gripper" joint="left_finger" kp="{physics.finger_kp}" dampratio="1"
               ctrlrange="{GRIP_CLOSED} {f1 + 0.001}" forcerange="-60 60"/>
+    {arm_actuators}
   </actuator>
 </mujoco>"""
