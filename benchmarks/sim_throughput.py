@@ -10,7 +10,8 @@ Rows (one JSON object per line, printed and appended to --out):
   render       the ray caster alone on N worlds
   solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
-  eval         wall time of a four-task x 240-episode scripted-expert evaluation (60 steps; eggplant 120)
+  eval         wall time of a four-task x N-episode scripted-expert evaluation (60 steps; eggplant 120), one model
+               for all tasks and, with --eval-per-task, one model per task (4 compiles)
   expert       scripted-expert success over each task's 24-episode grid and N randomised episodes
 Timings are medians over --repeats calls after one warm-up call (compile time reported separately).
 """
@@ -116,57 +117,71 @@ def bench_env(n, size, render, repeats=3, shadows=False):
     return out
 
 
-def bench_eval(n_per_task, size):
-    env = BridgeEnv(EnvConfig(image_size=size))
-    out = {}
-    total_steps, total_s = 0, 0.0
-    for group, tasks in (("table", [0, 1, 2]), ("sink", [3])):
+def bench_eval(n_per_task, size, per_task=False):
+    """Wall time of a full evaluation: one model (a table-task batch + a sink batch) or one model per task."""
+    if per_task:
+        groups = [(T.TASKS[t].name, [t], (T.TASKS[t].name,)) for t in range(len(T.TASKS))]
+    else:
+        groups = [("table", [0, 1, 2], None), ("sink", [3], None)]
+    out = {"scene": "per_task" if per_task else "all_tasks"}
+    total_steps, total_s, total_compile = 0, 0.0, 0.0
+    for group, tasks, scene in groups:
+        env = BridgeEnv(EnvConfig(image_size=size, tasks=scene))
         steps = max(T.TASKS[t].max_steps for t in tasks)
         task = jnp.repeat(jnp.array(tasks), n_per_task)
         episode = jnp.tile(jnp.arange(n_per_task), len(tasks))
-        fn = jax.jit(lambda k, t, e, steps=steps: expert_rollout(env, k, t, e, steps, T.RANDOM))
+        fn = jax.jit(lambda k, t, e, steps=steps, env=env: expert_rollout(env, k, t, e, steps, T.RANDOM))
         med, compile_s = timed(fn, jax.random.PRNGKey(0), task, episode, repeats=1)
         out[f"{group}_seconds"], out[f"{group}_compile_s"] = med, compile_s
         total_steps += len(tasks) * n_per_task * steps
         total_s += med
-    out.update(control_steps=total_steps, seconds=total_s, control_steps_per_s=total_steps / total_s)
+        total_compile += compile_s
+    out.update(
+        control_steps=total_steps,
+        seconds=total_s,
+        compile_s=total_compile,
+        seconds_with_compile=total_s + total_compile,
+        control_steps_per_s=total_steps / total_s,
+    )
     return out
 
 
-def bench_expert(n_random, size, montage=None):
-    """One batch per variant holding every task; each episode is judged at its own task's final step.
+def bench_expert(variant, n, size, montage=None):
+    """Expert success over `n` episodes per task of one variant, in one batch holding every task; each episode is
+    judged at its own task's final step.
 
-    With `montage` (a path stem), the first two grid episodes of each task are written as `<stem>.mp4` and a
-    filmstrip `<stem>.png`.
+    With `montage` (a path stem), the first two episodes of each task are written as `<stem>.mp4` and a filmstrip
+    `<stem>.png`.
     """
     env = BridgeEnv(EnvConfig(image_size=size))
     steps = T.MAX_STEPS
     rows = {}
-    for variant, n in (("grid", T.EPISODES_PER_GRID), ("random", n_random), ("held_out", n_random)):
-        task = jnp.repeat(jnp.arange(len(T.TASKS)), n)
-        episode = jnp.tile(jnp.arange(n), len(T.TASKS))
-        fn = jax.jit(lambda k, t, e, v=T.VARIANTS[variant]: expert_rollout(env, k, t, e, steps, v))
-        traj = jax.device_get(fn(jax.random.PRNGKey(0), task, episode))
-        last = np.asarray(T.TASK_MAX_STEPS)[np.asarray(task)] - 1
-        b = np.arange(len(task))
-        success = traj.success[b, last]
-        grasp = np.array([traj.metrics["grasp"][i, : last[i] + 1].max() for i in b])
-        if montage and variant == "grid":
-            from evals.video import filmstrip, write_montage  # noqa: PLC0415
+    task = jnp.repeat(jnp.arange(len(T.TASKS)), n)
+    episode = jnp.tile(jnp.arange(n), len(T.TASKS))
+    fn = jax.jit(lambda k, t, e, v=T.VARIANTS[variant]: expert_rollout(env, k, t, e, steps, v))
+    t0 = time.perf_counter()
+    traj = jax.device_get(fn(jax.random.PRNGKey(0), task, episode))
+    seconds = time.perf_counter() - t0
+    last = np.asarray(T.TASK_MAX_STEPS)[np.asarray(task)] - 1
+    b = np.arange(len(task))
+    success = traj.success[b, last]
+    grasp = np.array([traj.metrics["grasp"][i, : last[i] + 1].max() for i in b])
+    if montage:
+        from evals.video import filmstrip, write_montage  # noqa: PLC0415
 
-            pick = [t * n + i for t in range(len(T.TASKS)) for i in (0, 1)]
-            frames = traj.image[pick, :60]
-            labels = [f"{T.TASKS[int(task[i])].name} {'ok' if success[i] else 'fail'}" for i in pick]
-            write_montage(f"{montage}.mp4", frames, fps=5, cols=4, labels=labels, scale=2)
-            cv2.imwrite(f"{montage}.png", filmstrip(frames[::2], num_frames=10, scale=2)[..., ::-1])
-        for t, spec in enumerate(T.TASKS):
-            sel = np.asarray(task) == t
-            rows[f"{spec.name}/{variant}"] = {
-                "episodes": int(sel.sum()),
-                "success": float(success[sel].mean()),
-                "grasp": float(grasp[sel].mean()),
-            }
-    return rows
+        pick = [t * n + i for t in range(len(T.TASKS)) for i in range(min(2, n))]
+        frames = traj.image[pick, :60]
+        labels = [f"{T.TASKS[int(task[i])].name} {'ok' if success[i] else 'fail'}" for i in pick]
+        write_montage(f"{montage}.mp4", frames, fps=5, cols=4, labels=labels, scale=2)
+        cv2.imwrite(f"{montage}.png", filmstrip(frames[::2], num_frames=10, scale=2)[..., ::-1])
+    for t, spec in enumerate(T.TASKS):
+        sel = np.asarray(task) == t
+        rows[spec.name] = {
+            "episodes": int(sel.sum()),
+            "success": float(success[sel].mean()),
+            "grasp": float(grasp[sel].mean()),
+        }
+    return {"seconds_with_compile": seconds, "rows": rows}
 
 
 def bench_render(n, size, repeats=3):
@@ -191,6 +206,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[64])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--eval", type=int, default=0, metavar="N", help="time an N-episodes-per-task expert evaluation")
+    ap.add_argument("--eval-per-task", action="store_true", help="with --eval: also time it with per-task models")
     ap.add_argument("--expert", type=int, default=0, metavar="N", help="expert success: grids + N random episodes")
     ap.add_argument("--montage", default=None, metavar="STEM", help="with --expert: write STEM.mp4 and STEM.png")
     ap.add_argument("--out", default=None)
@@ -265,16 +281,26 @@ def main() -> None:
                 }
             )
     if args.eval:
-        emit(
-            {
-                "bench": "eval",
-                "episodes_per_task": args.eval,
-                "size": args.sizes[0],
-                **bench_eval(args.eval, args.sizes[0]),
-            }
-        )
+        for per_task in (False, True) if args.eval_per_task else (False,):
+            emit(
+                {
+                    "bench": "eval",
+                    "episodes_per_task": args.eval,
+                    "size": args.sizes[0],
+                    "result": lambda per_task=per_task: bench_eval(args.eval, args.sizes[0], per_task),
+                }
+            )
     if args.expert:
-        emit({"bench": "expert", "size": args.sizes[0], "rows": bench_expert(args.expert, args.sizes[0], args.montage)})
+        for variant, n in (("grid", T.EPISODES_PER_GRID), ("random", args.expert), ("held_out", args.expert)):
+            montage = args.montage if variant == "grid" else None
+            emit(
+                {
+                    "bench": "expert",
+                    "variant": variant,
+                    "size": args.sizes[0],
+                    "result": lambda v=variant, n=n, m=montage: bench_expert(v, n, args.sizes[0], m),
+                }
+            )
 
 
 if __name__ == "__main__":
