@@ -8,6 +8,8 @@ Robot: kinematic tree, joint axes and ranges, inertials and actuator gains copie
 a primitive (boxes, capsules) so MJX collides it and the ray caster draws it. Fingers open over SIMPLER's range
 [0.015, 0.037] m. A `tcp` site sits between the finger pads. The end effector is driven by a mocap body welded to
 the gripper (see `vipra_jax/envs/control.py`); the arm joints are passive with damping and gravity compensation.
+With `PhysicsConfig(controller="ik")` the weld is left out and position actuators on the arm joints follow joint
+targets from differential IK (`vipra_jax/envs/ik.py`); benchmarks/controller_choice.py compares the two.
 
 Contacts: `contype=conaffinity=0` everywhere and explicit `<pair>`s for the contacts that matter, because default
 filtering went NaN in MJX and MJX has no cylinder-box collider (reference/sim_notes.md §2, §6). Cylinders are
