@@ -223,8 +223,9 @@ class PhysicsConfig:
 # then pivots about that point. Two spheres per pad, 2 cm apart along the pad's width and flush with its inner face,
 # always give two contacts a side (sphere-box is exact in MJX) and are cheaper than box-box.
 SPHERE_GRIPPED = ("spoon",)
-# Finger contacts are stiffer and harder than MuJoCo's default (solref 0.02, solimp 0.9 0.95): soft friction lets a
-# light object creep in the grip under sustained load; with impedance near 1 the regulariser that allows it shrinks.
+# The sphere contacts are stiffer and harder than MuJoCo's default (solref 0.02, solimp 0.9 0.95): soft friction lets
+# a light object creep in the grip under sustained load; with impedance near 1 the regulariser that allows it
+# shrinks. Only these pairs: on the box pads (carrot, cubes) the same setting made MJX unstable (NaN, 0 % cube stack).
 # Spoon grid, 24 episodes (benchmarks/RESULTS.md): box pads + default contacts 79 %, spheres alone 17 %, box pads +
 # these contacts 71 %, spheres + these contacts 100 %.
 GRIP_CONTACT = 'solref="0.01 1" solimp="0.99 0.999 0.001"'
@@ -254,12 +255,16 @@ def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
     out = []
     names = {o.name for o in objects}
     graspable_geoms = [g for o in objects if o.graspable for g in object_collision_geoms(o.name)]
-    grip = f'condim="3" friction="1.5 1.5 0.01 0.001 0.001" {GRIP_CONTACT}'
+    grip = 'condim="3" friction="1.5 1.5 0.01 0.001 0.001"'
     for pad in pads:
         out += [f'<pair geom1="{pad}" geom2="{g}" {grip}/>' for g in graspable_geoms if g not in SPHERE_GRIPPED]
         out.append(f'<pair geom1="{pad}" geom2="table"/>')
     for g in [g for g in graspable_geoms if g in SPHERE_GRIPPED]:
-        out += [f'<pair geom1="{s}" geom2="{g}" {grip}/>' for side in ("left", "right") for s in pad_spheres(side)]
+        out += [
+            f'<pair geom1="{s}" geom2="{g}" {grip} {GRIP_CONTACT}/>'
+            for side in ("left", "right")
+            for s in pad_spheres(side)
+        ]
     out += [f'<pair geom1="palm" geom2="{g}"/>' for g in graspable_geoms]
     for o in objects:  # basket walls never touch the table; its floor does
         for g in object_collision_geoms(o.name):
