@@ -82,12 +82,13 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     grasp_xy = src_com[:2] + expert.offset
     place_xy = tgt_pos[:2] + expert.place_offset * jnp.where(is_basket, 1.5, 0.5)
 
+    pos = info["target_pos"]
     waypoints = jnp.array(
         [
             [*grasp_xy, grasp_z + hover],  # APPROACH
             [*grasp_xy, grasp_z],  # DESCEND
-            [*grasp_xy, grasp_z],  # CLOSE
-            [*grasp_xy, lift_z],  # LIFT
+            pos,  # CLOSE: hold still (chasing the held object's centre would drag it along with the gripper)
+            [*pos[:2], lift_z],  # LIFT: straight up from where the grasp closed
             [*place_xy, lift_z],  # CARRY
             [*place_xy, place_z],  # LOWER
             [*place_xy, place_z],  # RELEASE
@@ -96,7 +97,6 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     )
     phase = expert.phase
     goal = waypoints[phase]
-    pos = info["target_pos"]
     rot = info["target_rot"]
     cur_yaw = jnp.arctan2(-rot[0, 1], rot[1, 1])
     yaw_g = grasp_yaw(src_yaw, _ELONGATED[src], cur_yaw)
