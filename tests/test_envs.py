@@ -103,6 +103,36 @@ def test_random_and_held_out_variants_differ_in_appearance():
     np.testing.assert_array_equal(np.asarray(a.source_pose), np.asarray(b.source_pose))
 
 
+def test_footprint_overlap_is_the_separating_axis_test():
+    cube, spoon = OBJECT_INDEX["green_cube"], OBJECT_INDEX["spoon"]
+    at = lambda x, y, yaw=0.0: jnp.array([x, y, yaw])  # noqa: E731
+    # Two 3 cm cubes side by side: touching at 3 cm, apart beyond it; a margin grows both.
+    assert bool(T.footprints_overlap(cube, at(0, 0), cube, at(0.029, 0)))
+    assert not bool(T.footprints_overlap(cube, at(0, 0), cube, at(0.031, 0)))
+    assert bool(T.footprints_overlap(cube, at(0, 0), cube, at(0.031, 0), margin=0.002))
+    # A 15 cm spoon along x reaches 7.5 cm along x but 1.8 cm along y; turned by 90 degrees, the other way round.
+    assert bool(T.footprints_overlap(spoon, at(0, 0), cube, at(0.085, 0)))
+    assert not bool(T.footprints_overlap(spoon, at(0, 0), cube, at(0.0, 0.04)))
+    assert not bool(T.footprints_overlap(spoon, at(0, 0, np.pi / 2), cube, at(0.04, 0)))
+    # A cube turned by 45 degrees, diagonal to another: no axis of the upright cube separates them, its own do;
+    # closer in, an edge of the turned cube cuts the upright one's corner.
+    assert not bool(T.footprints_overlap(cube, at(0, 0), cube, at(0.03, 0.03, np.pi / 4)))
+    assert bool(T.footprints_overlap(cube, at(0, 0), cube, at(0.024, 0.024, np.pi / 4)))
+
+
+@pytest.mark.parametrize("variant", [T.RANDOM, T.HELD_OUT])
+def test_random_layouts_never_start_with_interpenetrating_objects(variant):
+    # An overlap at reset is pushed apart by the solver and a capsule then rolls away for the whole episode.
+    keys = jax.random.split(jax.random.PRNGKey(7), 400)
+    for spec in T.TASKS[:3]:  # the eggplant's region lies in the sink, away from the basket
+        task = T.TASK_INDEX[spec.name]
+        lays = jax.vmap(lambda k, task=task: T.sample_layout(k, task, variant, 0))(keys)
+        overlap = jax.vmap(
+            lambda a, b, task=task: T.footprints_overlap(T.SOURCE[task], a, T.TARGET[task], b, margin=0.005)
+        )(lays.source_pose, lays.target_pose)
+        assert not bool(overlap.any()), f"{spec.name}: {int(overlap.sum())} of 400 layouts overlap"
+
+
 def test_bad_actions_are_refused_on_the_host():
     assert check_action(np.zeros((3, 7)), batch=3).dtype == np.float32
     with pytest.raises(ValueError, match=r"action: expected shape \[4, 7\].*got \(4, 6\)"):

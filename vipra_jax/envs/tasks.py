@@ -140,16 +140,75 @@ def _light(elevation_deg: Float[Array, ""], azimuth: Float[Array, ""]) -> Float[
     return -jnp.array([jnp.cos(el) * jnp.cos(azimuth), jnp.cos(el) * jnp.sin(azimuth), jnp.sin(el)])
 
 
-def _random_positions(key, task):
-    """Source and target anywhere in the workspace, 12-20 cm apart (eggplant: around its sink-side region)."""
+_ROUND = np.array([o.name == "plate" for o in OBJECTS])  # a disc: its footprint is a circle of radius half_extents[0]
+
+
+def footprint_reach(obj: Int[Array, ""], yaw: Float[Array, ""], direction: Float[Array, "2"]) -> Float[Array, ""]:
+    """How far object `obj` (at `yaw`) reaches from its centre along the unit vector `direction` (its support)."""
+    hx, hy = jnp.asarray([o.half_extents[:2] for o in OBJECTS])[obj]
+    axis_x = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
+    axis_y = jnp.array([-jnp.sin(yaw), jnp.cos(yaw)])
+    box = jnp.abs(direction @ axis_x) * hx + jnp.abs(direction @ axis_y) * hy
+    return jnp.where(jnp.asarray(_ROUND)[obj], hx, box)
+
+
+def footprints_overlap(
+    obj_a: Int[Array, ""], pose_a: Float[Array, "3"], obj_b: Int[Array, ""], pose_b: Float[Array, "3"], margin=0.0
+) -> Array:
+    """Whether two objects' footprints (oriented rectangles, the plate a disc), grown by `margin`, may overlap.
+
+    Separating-axis test over both rectangles' axes and the centre line: exact for two rectangles, conservative
+    (may report an overlap that is not there) when a disc is involved.
+    """
+    delta = pose_b[:2] - pose_a[:2]
+    centre_line = delta / jnp.maximum(jnp.linalg.norm(delta), 1e-9)
+    axes = [centre_line] + [
+        jnp.array([jnp.cos(y + q), jnp.sin(y + q)]) for y in (pose_a[2], pose_b[2]) for q in (0, jnp.pi / 2)
+    ]
+    separated = [
+        jnp.abs(delta @ u) > footprint_reach(obj_a, pose_a[2], u) + footprint_reach(obj_b, pose_b[2], u) + margin
+        for u in axes
+    ]
+    return ~jnp.any(jnp.stack(separated))
+
+
+_CANDIDATES = 16  # source placements tried per episode; the first whose footprint clears the target's is used
+_CLEARANCE = 0.01  # m between source and target footprints at reset
+
+
+def _random_positions(key, task, src_yaw, tgt_yaw):
+    """Source and target anywhere in the workspace, 12-20 cm apart or, for large pairs, 1-6 cm between their
+    footprints (eggplant: around its sink-side region).
+
+    Footprints never overlap at reset: an interpenetrating pair is pushed apart by the solver, and a capsule (the
+    carrot) then rolls away across the table for the whole episode. Of `_CANDIDATES` draws of the direction and
+    distance, the first that clears the target by `_CLEARANCE` inside the workspace box is kept.
+    """
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
     is_egg = task == TASK_INDEX["eggplant_in_basket"]
+    src, tgt = jnp.asarray(SOURCE)[task], jnp.asarray(TARGET)[task]
     tgt_xy = jax.random.uniform(k1, (2,), minval=jnp.array([0.24, -0.08]), maxval=jnp.array([0.36, 0.12]))
-    dist = jax.random.uniform(k2, (), minval=0.12, maxval=0.20)
-    ang = jax.random.uniform(k3, (), minval=-jnp.pi, maxval=jnp.pi)
-    src_xy = jnp.clip(
-        tgt_xy + dist * jnp.array([jnp.cos(ang), jnp.sin(ang)]), jnp.array([0.18, -0.20]), jnp.array([0.42, 0.22])
+    k2a, k2b = jax.random.split(k2)
+    ang = jax.random.uniform(k3, (_CANDIDATES,), minval=-jnp.pi, maxval=jnp.pi)
+    direction = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+    reach = jax.vmap(lambda u: footprint_reach(src, src_yaw, u) + footprint_reach(tgt, tgt_yaw, u))(direction)
+    dist = jnp.maximum(  # large pairs (spoon and towel) sit further apart than 20 cm rather than overlap
+        jax.random.uniform(k2a, (_CANDIDATES,), minval=0.12, maxval=0.20),
+        reach + _CLEARANCE + jax.random.uniform(k2b, (_CANDIDATES,), minval=0.0, maxval=0.05),
     )
+    candidates = jnp.clip(
+        tgt_xy + dist[:, None] * direction,
+        jnp.array([0.18, -0.20]),
+        jnp.array([0.42, 0.22]),
+    )
+    tgt_pose = jnp.concatenate([tgt_xy, tgt_yaw[None]])
+    clear = jax.vmap(
+        lambda xy: ~footprints_overlap(src, jnp.concatenate([xy, src_yaw[None]]), tgt, tgt_pose, _CLEARANCE)
+    )(candidates)
+    # No candidate clears inside the workspace box (rare: a large pair near its edge): the first direction at the
+    # smallest clearing distance, unclipped; the centre line then separates the two footprints.
+    fallback = tgt_xy + (reach[0] + 2 * _CLEARANCE) * direction[0]
+    src_xy = jnp.where(clear.any(), candidates[jnp.argmax(clear)], fallback)
     grid_src = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, :2])
     grid_tgt = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, 3:5])
     egg_src = grid_src + jax.random.uniform(k4, (2,), minval=-0.04, maxval=0.04)
@@ -182,9 +241,9 @@ def sample_layout(
     if variant not in (RANDOM, HELD_OUT):
         raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
     keys = jax.random.split(key, 8)
-    src_xy, tgt_xy = _random_positions(keys[0], task)
     src_yaw = jax.random.uniform(keys[1], (), minval=-jnp.pi, maxval=jnp.pi)
     tgt_yaw = jax.random.uniform(keys[2], (), minval=-0.3, maxval=0.3) * (task != TASK_INDEX["eggplant_in_basket"])
+    src_xy, tgt_xy = _random_positions(keys[0], task, src_yaw, tgt_yaw)
     if variant == RANDOM:
         tint_mag, el_range, jitter = (0.0, 0.12), (50.0, 80.0), (0.0, 0.02)
     else:
