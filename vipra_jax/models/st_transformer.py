@@ -1,0 +1,98 @@
+"""Spatio-temporal transformer blocks over [B, T, N, D] token grids (the official LAQ's STTransformer).
+
+Each block, in the official order: optional FiLM conditioning -> optional position generator (PEG: a depthwise
+3x3x3 conv over (T, h, w), causal in time for the decoder) -> temporal attention with 1-D RoPE (bidirectional in the
+encoder, causal in the decoder) -> spatial attention -> GEGLU feed-forward, each pre-norm with a residual.
+Departure: the official spatial attention adds a SwinV2-style continuous position bias; here the patch embeddings
+carry learned absolute positions instead (the ViT's and the decoder's).
+"""
+
+from __future__ import annotations
+
+from flax import nnx
+from jaxtyping import Array, Float
+
+from vipra_jax.models.layers import GEGLU, Attention, FiLM
+
+
+class PEG(nnx.Module):
+    """Depthwise 3x3x3 conv position generator on the h x w grid tokens (extra tokens pass through)."""
+
+    def __init__(self, dim: int, grid: int, causal: bool, *, rngs: nnx.Rngs):
+        self.grid = grid
+        time_pad = (2, 0) if causal else (1, 1)
+        self.conv = nnx.Conv(
+            dim, dim, (3, 3, 3), padding=(time_pad, (1, 1), (1, 1)), feature_group_count=dim, rngs=rngs
+        )
+
+    def __call__(self, x: Float[Array, "B T N D"]) -> Array:
+        b, t, n, d = x.shape
+        g = self.grid * self.grid
+        grid = x[:, :, :g].reshape(b, t, self.grid, self.grid, d)
+        return x.at[:, :, :g].add(self.conv(grid).reshape(b, t, g, d))
+
+
+class STBlock(nnx.Module):
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        dim_head: int,
+        *,
+        grid: int,
+        causal: bool,
+        cond_dim: int | None = None,
+        peg: bool = True,
+        rngs: nnx.Rngs,
+    ):
+        self.causal = causal
+        self.film = FiLM(dim, cond_dim, rngs=rngs) if cond_dim else None
+        self.peg = PEG(dim, grid, causal, rngs=rngs) if peg else None
+        self.norm_t = nnx.LayerNorm(dim, rngs=rngs)
+        self.attn_t = Attention(dim, heads, dim_head, rngs=rngs)
+        self.norm_s = nnx.LayerNorm(dim, rngs=rngs)
+        self.attn_s = Attention(dim, heads, dim_head, rngs=rngs)
+        self.norm_ff = nnx.LayerNorm(dim, rngs=rngs)
+        self.ff = GEGLU(dim, 4, rngs=rngs)
+
+    def __call__(self, x: Float[Array, "B T N D"], cond: Float[Array, "B T C"] | None = None) -> Array:
+        b, t, n, d = x.shape
+        if self.film is not None:
+            x = self.film(x, cond)
+        if self.peg is not None:
+            x = self.peg(x)
+        xt = x.transpose(0, 2, 1, 3).reshape(b * n, t, d)  # time is the sequence axis
+        xt = xt + self.attn_t(self.norm_t(xt), causal=self.causal, use_rope=True)
+        x = xt.reshape(b, n, t, d).transpose(0, 2, 1, 3)
+        xs = x.reshape(b * t, n, d)
+        xs = xs + self.attn_s(self.norm_s(xs))
+        x = xs.reshape(b, t, n, d)
+        return x + self.ff(self.norm_ff(x))
+
+
+class STTransformer(nnx.Module):
+    def __init__(
+        self,
+        depth: int,
+        dim: int,
+        heads: int,
+        dim_head: int,
+        *,
+        grid: int,
+        causal: bool,
+        cond_dim: int | None = None,
+        peg: bool = True,
+        rngs: nnx.Rngs,
+    ):
+        self.blocks = nnx.List(
+            [
+                STBlock(dim, heads, dim_head, grid=grid, causal=causal, cond_dim=cond_dim, peg=peg, rngs=rngs)
+                for _ in range(depth)
+            ]
+        )
+        self.norm = nnx.LayerNorm(dim, rngs=rngs)
+
+    def __call__(self, x: Float[Array, "B T N D"], cond: Float[Array, "B T C"] | None = None) -> Array:
+        for block in self.blocks:
+            x = block(x, cond)
+        return self.norm(x)
