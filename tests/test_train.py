@@ -1,0 +1,136 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from lam_helpers import batch_fn, moving_squares, params_close, setup
+
+from vipra_jax.train.checkpoint import Checkpointer
+from vipra_jax.train.log import MetricLogger
+from vipra_jax.train.loop import fit
+from vipra_jax.train.optim import OptimConfig, build_optimizer, decays, lr_multiplier
+
+
+class _Two(nnx.Module):
+    def __init__(self):
+        self.enc = nnx.Linear(2, 2, rngs=nnx.Rngs(0))
+        self.norm = nnx.LayerNorm(2, rngs=nnx.Rngs(0))
+        self.head = nnx.Linear(2, 2, rngs=nnx.Rngs(1))
+        self.codebook = nnx.Param(jnp.ones((4, 2)))
+
+
+def test_optimizer_decays_only_weights_and_scales_prefixed_modules():
+    assert decays("enc/kernel") and not decays("enc/bias") and not decays("norm/scale")
+    assert not decays("codebook") and not decays("encoder_vit/blocks/0/norm1/scale")
+    assert lr_multiplier("encoder_vit/blocks/0/fc1/kernel", (("encoder_vit", 0.1),)) == 0.1
+    assert lr_multiplier("encoder/blocks/0", (("encoder_vit", 0.1),)) == 1.0  # a prefix of the path, not the name
+    m = _Two()
+    params = nnx.state(m, nnx.Param)
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    cfg = OptimConfig(lr=0.1, weight_decay=0.5, max_grad_norm=0.0, lr_multipliers=(("enc", 0.1),))
+    tx = build_optimizer(cfg, params)
+    updates, _ = tx.update(zeros, tx.init(params), params)  # zero gradients: only weight decay moves anything
+    flat = {"/".join(str(k) for k in path): v for path, v in nnx.to_flat_state(updates)}
+    np.testing.assert_allclose(flat["head/kernel"], -0.1 * 0.5 * params["head"]["kernel"][...], rtol=1e-6)
+    np.testing.assert_allclose(flat["enc/kernel"], -0.01 * 0.5 * params["enc"]["kernel"][...], rtol=1e-6)
+    for key in ("enc/bias", "head/bias", "norm/scale", "norm/bias", "codebook"):
+        np.testing.assert_array_equal(flat[key], 0.0)
+
+
+def test_checkpointer_keeps_the_last_and_restores_exactly(tmp_path):
+    ck = Checkpointer(tmp_path / "ck", every=2, max_to_keep=2)
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.int32(0)}
+    for step in range(1, 8):
+        ck.maybe_save(step, {"w": tree["w"] * step, "step": jnp.int32(step)})
+    ck.manager.wait_until_finished()
+    assert ck.manager.all_steps() == [4, 6]
+    restored = ck.restore_latest(tree)
+    np.testing.assert_array_equal(restored["w"], tree["w"] * 6)
+    assert int(restored["step"]) == 6
+    ck.close()
+    with pytest.raises(ValueError, match="expected >= 1"):
+        Checkpointer(tmp_path / "x", every=0)
+
+
+def test_logger_writes_jsonl_and_tensorboard_events(tmp_path):
+    log = MetricLogger(tmp_path / "m.jsonl", tmp_path / "tb")
+    for s in (5, 10, 15):
+        log.log(s, {"loss": jnp.float32(1.0 / s)}, {"steps_per_s": 3.0})
+    log.truncate_after(10)
+    log.close()
+    rows = [json.loads(line) for line in (tmp_path / "m.jsonl").read_text().splitlines()]
+    assert rows == [{"step": 5, "loss": pytest.approx(0.2)}, {"step": 10, "loss": pytest.approx(0.1)}]
+    assert "steps_per_s" not in rows[0]  # timings stay out of the (hashed) log
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+
+
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path):
+    data = moving_squares(32)
+    batches = batch_fn(data, 4)
+    _, state, step = setup()
+    step = jax.jit(step)
+    full, _ = fit(state, step, batches, 8)
+
+    _, state, _ = setup()
+    ck = Checkpointer(tmp_path / "ck", every=3)
+
+    def dies_at_7(k):
+        if k == 7:
+            raise KeyboardInterrupt  # the process is killed while step 7 is being prepared
+        return batches(k)
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(state, step, dies_at_7, 8, checkpointer=ck)
+    assert ck.latest_step() == 6
+    _, fresh, _ = setup()  # a new process: fresh init, then the checkpoint
+    resumed, _ = fit(fresh, step, batches, 8, checkpointer=ck)
+    assert int(resumed.step) == 8
+    assert params_close(resumed.params, full.params) and params_close(resumed.buffers, full.buffers)
+    ck.close()
+
+
+SHARDED_SCRIPT = r"""
+import json, sys, jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from lam_helpers import batch_fn, moving_squares, setup
+from vipra_jax.train import sharding
+assert len(jax.devices()) == 8, jax.devices()
+data = moving_squares(32)
+out = {}
+for name, mesh in (("one", sharding.make_mesh(devices=jax.devices()[:1])), ("eight", sharding.make_mesh(fsdp=2))):
+    _, state, step = setup()
+    sh = sharding.tree_shardings(state, mesh, min_size=64)
+    state = jax.device_put(state, sh)
+    step = jax.jit(step, out_shardings=(sh, None))
+    rows = []
+    for k in range(4):
+        state, m = step(state, sharding.shard_batch(batch_fn(data, 8)(k), mesh))
+        rows.append([float(m["loss"]), float(m["grad_norm"])])
+    out[name] = rows
+    if name == "eight":
+        kernel = state.params["encoder_vit"]["blocks"][0]["fc1"]["kernel"][...]
+        assert len(kernel.sharding.device_set) == 8 and kernel.addressable_shards[0].data.shape != kernel.shape
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_sharded_training_on_8_devices_matches_one_device(tmp_path):
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED_SCRIPT)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+    res = subprocess.run(
+        [sys.executable, str(script), str(Path(__file__).parent)], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    # Same losses and gradient norms step by step. (Parameters are not compared leaf by leaf: Adam divides by
+    # |g|, so a near-zero gradient whose sign differs in the last bit moves a weight by a whole learning rate.)
+    np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)
+    assert out["one"][-1][0] < out["one"][0][0]

@@ -1,0 +1,48 @@
+"""The latent action model's training objective and NSVQ bookkeeping, for `train.state.make_train_step`.
+
+`loss_fn` reconstructs frames 1..T-1 of each clip, adds the batch's code usage to the model's counts and reports
+perplexity and unique codes; `post_update` replaces dead codes on the (scaled) official schedule inside the jitted
+step and reports how many it replaced.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import nnx
+
+from vipra_jax.models import nsvq
+from vipra_jax.models.lam import LatentActionModel, LossWeights, reconstruction_loss
+from vipra_jax.models.optical_flow import FlowConfig
+
+
+def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx.GraphDef | None):
+    """Batches are {"frames": uint8 [B, T, H, W, 3], optional "mask": [B, T]}; `frozen` is the LPIPS state."""
+
+    def loss_fn(model: LatentActionModel, batch, step, key, frozen):
+        frames = batch["frames"].astype(jnp.float32) / 255.0
+        mask = batch.get("mask")
+        mask = jnp.ones(frames.shape[:2]) if mask is None else mask.astype(jnp.float32)
+        recon, idx, _ = model(frames, key)
+        lpips = nnx.merge(lpips_graphdef, frozen) if lpips_graphdef is not None else None
+        pair_mask = mask[:, 1:] * mask[:, :-1]
+        loss, metrics = reconstruction_loss(recon, frames[:, 1:], pair_mask, step, weights, lpips, flow_cfg)
+        counts = nsvq.usage(idx, model.shape.codebook_size)
+        model.usage[...] = model.usage[...] + counts
+        metrics["batch_perplexity"] = nsvq.perplexity(counts)
+        metrics["unique_codes"] = jnp.sum(counts > 0).astype(jnp.float32)
+        return loss, metrics
+
+    return loss_fn
+
+
+def make_post_update(threshold: float, max_update_step: int):
+    def post_update(model: LatentActionModel, step, key):
+        counts = model.usage[...]
+        due = nsvq.replacement_due(step, max_update_step)
+        codebook, reset = nsvq.replace_unused(model.codebook[...], counts, key, threshold)
+        model.codebook[...] = jnp.where(due, codebook, model.codebook[...])
+        model.usage[...] = jnp.where(due, reset, counts)
+        dead = jnp.sum(counts / jnp.maximum(counts.sum(), 1) < threshold)
+        return {"replaced_codes": jnp.where(due, dead, 0).astype(jnp.float32), "perplexity": nsvq.perplexity(counts)}
+
+    return post_update

@@ -1,0 +1,51 @@
+"""Model weights as `.npz` payloads (flat `a/b/c` keys): deterministic bytes, so artifact hashes repeat."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import nnx
+
+
+def _flatten(tree, prefix=""):
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            yield from _flatten(v, key + "/")
+        else:
+            yield key, np.asarray(jax.device_get(v))
+
+
+def state_to_npz(state: nnx.State) -> bytes:
+    """Bytes of an .npz holding every array of `state` (np.savez stamps no times: same arrays, same bytes)."""
+    buf = io.BytesIO()
+    np.savez(buf, **dict(sorted(_flatten(nnx.to_pure_dict(state)))))
+    return buf.getvalue()
+
+
+def load_npz_into(model: nnx.Module, path: str | Path, filter_=...) -> None:
+    """Overwrite `model`'s variables (those matching `filter_`) from an .npz written by `state_to_npz`."""
+    path = Path(path)
+    state = nnx.state(model, filter_)
+    pure = nnx.to_pure_dict(state)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    expected = dict(_flatten(pure))
+    missing = sorted(set(expected) - set(arrays))
+    if missing:
+        raise ValueError(f"{path}: lacks {len(missing)} arrays the model needs, e.g. {missing[0]!r}")
+    for key, ref in expected.items():
+        if arrays[key].shape != ref.shape:
+            raise ValueError(f"{path}: {key} has shape {arrays[key].shape}, the model needs {ref.shape}")
+
+    def fill(tree, prefix=""):
+        return {
+            k: fill(v, f"{prefix}{k}/") if isinstance(v, dict) else jax.numpy.asarray(arrays[f"{prefix}{k}"])
+            for k, v in tree.items()
+        }
+
+    nnx.replace_by_pure_dict(state, fill(pure))
+    nnx.update(model, state)
