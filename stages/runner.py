@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from vipra_jax import config as config_lib
-from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
+from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store, artifact_id
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
 
@@ -40,8 +41,11 @@ class Stage:
     schema_version: int
     sections: tuple[str, ...]  # the config sections this stage reads; only they enter the artifact id
     inputs: Mapping[str, str]  # role -> name of the producing stage
-    run: Callable[[Config, Mapping[str, Artifact], int], Payload]
+    run: Callable[..., Payload]  # run(cfg, inputs, seed) or, when resumable, run(cfg, inputs, seed, work_dir=...)
     doc: str = ""
+    # A resumable stage (training) gets a work directory that outlives a killed build, keyed by the artifact id,
+    # for its checkpoints; the runner removes it once the artifact is built.
+    resumable: bool = False
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.sections if s not in config_lib.SECTIONS]
@@ -113,12 +117,21 @@ def build(
     """Build (or reuse) `stage`'s artifact for this config, inputs and seed."""
     resolved = resolve_inputs(stage, store, inputs)
     called = []
+    input_ids = {r: a.id for r, a in resolved.items()}
+    id_ = artifact_id(stage.name, stage.schema_version, stage.config_of(cfg), input_ids, seed)
+    work_dir = store.root / ".work" / stage.name / id_
 
     def produce(build_dir: Path) -> Mapping[str, Any]:
         called.append(True)
         names = ", ".join(f"{r}={a.stage}/{a.id}" for r, a in resolved.items()) or "no inputs"
         log(f"[{stage.name}] building (preset {cfg.preset}, seed {seed}, {names})")
-        payload = stage.run(cfg, resolved, seed)
+        if stage.resumable:
+            if force and work_dir.exists():  # --force means from scratch, not from an old run's checkpoints
+                shutil.rmtree(work_dir)
+            work_dir.mkdir(parents=True, exist_ok=True)
+            payload = stage.run(cfg, resolved, seed, work_dir=work_dir)
+        else:
+            payload = stage.run(cfg, resolved, seed)
         _write_payload(payload, build_dir)
         return payload.metrics
 
@@ -126,6 +139,8 @@ def build(
         stage.name, stage.schema_version, stage.config_of(cfg), resolved, seed, produce, force=force
     )
     if built:
+        if stage.resumable:
+            shutil.rmtree(work_dir, ignore_errors=True)
         log(f"[{stage.name}] built {art.id} in {art.metrics['build_seconds']:.1f}s -> {art.path}")
     else:
         log(f"[{stage.name}] cache hit {art.id} -> {art.path} (use --force to rebuild)")

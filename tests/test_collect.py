@@ -13,11 +13,8 @@ from vipra_jax.data import WindowedDataset, read_episode
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    store = tmp_path_factory.mktemp("store")
-    assert collect.main(["--preset", "tiny", "--seed", "0", "--store", str(store)]) == 0  # what `make data` runs
-    s = Store(store)
-    return s, s.latest("videos"), s.latest("demos")
+def built(collected):
+    return collected
 
 
 @pytest.mark.slow

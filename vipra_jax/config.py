@@ -51,30 +51,47 @@ class CollectConfig:
 
 @dataclass(frozen=True)
 class LatentConfig:
-    """Latent action model (LAQ): ST-transformer IDM encoder, NSVQ, causal FiLM decoder."""
+    """Latent action model (LAQ): ViT + ST-transformer IDM encoder, NSVQ, causal FiLM decoder (anchors.md §1.2-1.5)."""
 
-    frames: int = 8
+    frames: int = 4  # frames per training clip (official 8)
+    frame_stride: int = 1  # steps between clip frames (official: SSv2 2, robot data 1)
     patch_size: int = 8
-    dim: int = 64
+    dim: int = 32
+    vit_depth: int = 1  # per-frame DINOv2-shaped encoder (official: ViT-B/14, 12 blocks)
+    vit_heads: int = 2
+    vit_registers: int = 0
     enc_depth: int = 1
     dec_depth: int = 1
-    heads: int = 4
+    heads: int = 2
     dim_head: int = 16
+    peg: bool = True
     quant_dim: int = 32
     codebook_size: int = 8
     code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
     discard_threshold: float = 0.015
-    max_codebook_update_step: int = 120_000
+    max_codebook_update_step: int = 120_000  # the official replacement schedule is scaled to end here
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
-    flow_weight: float = 0.1
+    flow_weight: float = 0.1  # 0 switches the flow-consistency term off (the ablation)
     flow_kickin_step: int = 60_000
     flow_warmup_steps: int = 10_000
+    flow_method: Literal["horn_schunck", "lucas_kanade"] = "horn_schunck"
+    flow_levels: int = 3
+    flow_warps: int = 3
+    flow_iters: int = 30
+    pretrained_encoder: str = ""  # a DINOv2 checkpoint (.safetensors/.npz, DINOv2 key layout) for the per-frame ViT
+    pretrained_lr_mult: float = 0.1  # learning-rate multiplier of a pretrained encoder (official)
     lr: float = 1e-3
+    warmup_steps: int = 0
     weight_decay: float = 0.0
     max_grad_norm: float = 6.0
     batch_size: int = 8
     steps: int = 30
+    fsdp: int = 1  # devices per parameter shard (mesh ('data', 'fsdp') over every local device)
+    log_every: int = 5
+    checkpoint_every: int = 10
+    max_to_keep: int = 2
+    label_batch: int = 16  # windows per labelling call
 
 
 @dataclass(frozen=True)
@@ -153,7 +170,11 @@ SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset
 
 
 def _tiny() -> Config:
-    return Config(preset="tiny")
+    # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss
+    return Config(
+        preset="tiny",
+        latent=LatentConfig(flow_kickin_step=15, flow_warmup_steps=10, flow_levels=2, flow_warps=1, flow_iters=10),
+    )
 
 
 def _small() -> Config:
@@ -169,19 +190,26 @@ def _small() -> Config:
             num_envs=512,
         ),
         latent=LatentConfig(
+            frames=8,
             patch_size=8,
             dim=256,
+            vit_depth=4,
+            vit_heads=8,
             enc_depth=4,
             dec_depth=4,
             heads=8,
             dim_head=32,
             code_grid=2,
             lr=3e-4,
+            warmup_steps=500,
             batch_size=64,
             steps=20_000,
             flow_kickin_step=8_000,
             flow_warmup_steps=2_000,
             max_codebook_update_step=16_000,
+            log_every=50,
+            checkpoint_every=1_000,
+            label_batch=256,
         ),
         tokenizer=TokenizerConfig(codebook_size=512, embed_dim=32, channels=128, lr=3e-4, batch_size=128, steps=10_000),
         pretrain=PretrainConfig(width=512, depth=8, heads=8, mlp_dim=1536, lr=3e-4, batch_size=64, steps=10_000),
@@ -207,6 +235,9 @@ def _paper() -> Config:
             frames=8,
             patch_size=14,
             dim=768,
+            vit_depth=12,
+            vit_heads=12,
+            vit_registers=4,
             enc_depth=6,
             dec_depth=8,
             heads=16,
@@ -226,6 +257,9 @@ def _paper() -> Config:
             max_grad_norm=6.0,
             batch_size=18,
             steps=300_000,
+            log_every=100,
+            checkpoint_every=1_000,
+            label_batch=256,
         ),
         tokenizer=TokenizerConfig(
             codebook_size=8192, embed_dim=64, channels=128, downsample=14, lr=1e-4, batch_size=64, steps=100_000

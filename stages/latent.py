@@ -1,0 +1,283 @@
+"""latent: train the latent action model on the `videos` artifact, then label episode datasets with latent chunks.
+
+Builds three artifacts, in order, from one config and seed:
+- `latent`: LAM weights (`params.npz`, every variable incl. the codebook and usage counts), its shape
+  (`lam.json`), the training log (`metrics.jsonl`) and code statistics on a fixed evaluation set (`codes.json`).
+- `labels` (videos) and `demo_labels` (demos): for every step t of every episode, the codes of transitions
+  t -> t+1 ... t+13 -> t+14, read from a 16-frame window [t-1 .. t+14] clamped to the episode, exactly like the
+  official labeller (reference/anchors.md §1.5): `labels.npz` maps each episode file to uint8 [T, 14, C].
+Usage:
+    python -m stages.latent --preset tiny --seed 0
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from stages.runner import Payload, Stage
+from stages.runner import main as runner_main
+from vipra_jax.artifacts import Artifact
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data import episode_paths, read_episodes
+from vipra_jax.data.clips import ClipDataset
+from vipra_jax.models import nsvq
+from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
+from vipra_jax.models.lpips import LPIPS
+from vipra_jax.models.optical_flow import FlowConfig
+from vipra_jax.models.vit import load_dinov2
+from vipra_jax.train import sharding
+from vipra_jax.train.checkpoint import Checkpointer
+from vipra_jax.train.lam_objective import make_loss_fn, make_post_update
+from vipra_jax.train.log import MetricLogger
+from vipra_jax.train.loop import fit
+from vipra_jax.train.optim import OptimConfig, build_optimizer
+from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.state import init_state, make_train_step
+
+SCHEMA_VERSION = 1
+LABEL_SCHEMA_VERSION = 1
+HISTORY = 1  # H_P: frames before t in a labelling window (official)
+EVAL_CLIPS = 64  # fixed clips whose hard codes give the artifact's code statistics
+
+
+def lam_shape(cfg: Config) -> LAMShape:
+    c = cfg.latent
+    return LAMShape(
+        image_size=cfg.data.image_size,
+        patch_size=c.patch_size,
+        dim=c.dim,
+        vit_depth=c.vit_depth,
+        vit_heads=c.vit_heads,
+        vit_registers=c.vit_registers,
+        enc_depth=c.enc_depth,
+        dec_depth=c.dec_depth,
+        heads=c.heads,
+        dim_head=c.dim_head,
+        quant_dim=c.quant_dim,
+        codebook_size=c.codebook_size,
+        code_grid=c.code_grid,
+        peg=c.peg,
+    )
+
+
+def loss_weights(cfg: Config) -> LossWeights:
+    c = cfg.latent
+    return LossWeights(c.lpips_weight, c.flow_weight, c.flow_kickin_step, c.flow_warmup_steps)
+
+
+def flow_config(cfg: Config) -> FlowConfig:
+    c = cfg.latent
+    return FlowConfig(method=c.flow_method, levels=c.flow_levels, warps=c.flow_warps, iters=c.flow_iters)
+
+
+def build_model(cfg: Config, seed: int) -> LatentActionModel:
+    try:
+        return LatentActionModel(lam_shape(cfg), rngs=nnx.Rngs(seed))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def optimizer_config(cfg: Config) -> OptimConfig:
+    c = cfg.latent
+    mults = (("encoder_vit", c.pretrained_lr_mult),) if c.pretrained_encoder else ()
+    return OptimConfig(
+        lr=c.lr,
+        weight_decay=c.weight_decay,
+        max_grad_norm=c.max_grad_norm,
+        warmup_steps=c.warmup_steps,
+        lr_multipliers=mults,
+    )
+
+
+def load_videos(art: Artifact) -> list:
+    return read_episodes(episode_paths(art.path / "episodes"))
+
+
+def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
+    """Hard-code usage over fixed clips: perplexity, unique codes, entropy (bits), counts per token position."""
+    idx = np.asarray(jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))(model, jnp.asarray(clips)))
+    k = model.shape.codebook_size
+    counts = np.bincount(idx.reshape(-1), minlength=k)
+    p = counts / counts.sum()
+    entropy = float(-(p[p > 0] * np.log2(p[p > 0])).sum())
+    per_position = np.stack([np.bincount(idx[..., c].reshape(-1), minlength=k) for c in range(idx.shape[-1])])
+    return {
+        "perplexity": float(2**entropy),
+        "unique_codes": int((counts > 0).sum()),
+        "entropy_bits": entropy,
+        "counts": counts.tolist(),
+        "counts_per_position": per_position.tolist(),
+        "clips": len(clips),
+    }
+
+
+def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
+    c = cfg.latent
+    data = ClipDataset(load_videos(inputs["videos"]), c.frames, c.frame_stride)
+    if data.episodes[0].image_hw != (cfg.data.image_size,) * 2:
+        raise ConfigError(
+            f"data.image_size: {cfg.data.image_size}, but the videos artifact has {data.episodes[0].image_hw} frames"
+        )
+    model = build_model(cfg, seed)
+    if c.pretrained_encoder:
+        load_dinov2(model.encoder_vit, c.pretrained_encoder)
+    mesh = sharding.make_mesh(fsdp=c.fsdp)
+    if c.batch_size % mesh.size:
+        raise ConfigError(f"latent.batch_size: {c.batch_size} is not divisible by the {mesh.size} devices")
+    tx = build_optimizer(optimizer_config(cfg), nnx.state(model, nnx.Param))
+    graphdef, state = init_state(model, tx, seed)
+    lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
+    lpips_graphdef, lpips_state = nnx.split(lpips) if lpips is not None else (None, None)
+    step_fn = make_train_step(
+        graphdef,
+        tx,
+        make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
+        make_post_update(c.discard_threshold, c.max_codebook_update_step),
+    )
+    state_sh = sharding.tree_shardings(state, mesh)
+    state = jax.device_put(state, state_sh)
+    jitted = jax.jit(step_fn, out_shardings=(state_sh, None))
+
+    def batch_fn(step: int):
+        return sharding.shard_batch({"frames": data.batch(step, c.batch_size, seed)}, mesh)
+
+    logger = MetricLogger(work_dir / "metrics.jsonl", work_dir / "tensorboard")
+    checkpointer = Checkpointer(work_dir / "checkpoints", c.checkpoint_every, c.max_to_keep)
+    state, last = fit(
+        state,
+        lambda s, b: jitted(s, b, lpips_state),
+        batch_fn,
+        c.steps,
+        checkpointer=checkpointer,
+        logger=logger,
+        log_every=c.log_every,
+        desc="latent",
+    )
+    checkpointer.close()
+    logger.close()
+    trained = nnx.merge(graphdef, jax.device_get(state.params), jax.device_get(state.buffers))
+    eval_ids = np.random.default_rng([seed, 7]).permutation(len(data))[: min(EVAL_CLIPS, len(data))]
+    stats = code_statistics(trained, np.stack([data.clip(int(i)) for i in eval_ids]))
+    shape = lam_shape(cfg)
+    files = {
+        "params.npz": state_to_npz(nnx.state(trained)),
+        "lam.json": json.dumps(shape.__dict__, indent=1, sort_keys=True).encode(),
+        "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
+        "codes.json": json.dumps(stats, indent=1).encode(),
+    }
+    metrics = {
+        "clips": len(data),
+        "skipped_episodes": data.skipped,
+        "steps": c.steps,
+        **{k: float(np.asarray(last[k])) for k in ("loss", "l1", "lpips", "flow") if k in last},
+        **{f"codes/{k}": stats[k] for k in ("perplexity", "unique_codes", "entropy_bits")},
+    }
+    return Payload(files=files, metrics=metrics)
+
+
+def load_lam(art: Artifact) -> LatentActionModel:
+    """The trained model of a `latent` artifact."""
+    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
+    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    return model
+
+
+def label_windows(num_steps: int, horizon: int) -> np.ndarray:
+    """[T, horizon + 2] frame indices: the window [t-1 .. t+horizon] for every t, clamped to the episode."""
+    t = np.arange(num_steps)[:, None] + np.arange(-HISTORY, horizon + 1)[None]
+    return np.clip(t, 0, num_steps - 1)
+
+
+def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int) -> list[np.ndarray]:
+    """Per episode uint8 [T, horizon, C]: codes of transitions t -> t+1 ... t+horizon-1 -> t+horizon."""
+    infer = jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))
+    out = []
+    for ep in episodes:
+        windows = label_windows(ep.num_steps, horizon)
+        codes = []
+        for start in range(0, len(windows), batch):
+            chunk = windows[start : start + batch]
+            padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])  # one compiled shape
+            ids = np.asarray(infer(model, jnp.asarray(ep.frames[padded])))[: len(chunk)]
+            codes.append(ids[:, HISTORY : HISTORY + horizon])  # drop transition t-1 -> t
+        out.append(np.concatenate(codes).astype(np.uint8))
+    return out
+
+
+def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    del seed  # labelling is deterministic given the model
+    model = load_lam(inputs["lam"])
+    if model.shape.codebook_size > 256:
+        raise ConfigError(f"latent.codebook_size: labels are stored as uint8, got {model.shape.codebook_size} codes")
+    paths = episode_paths(inputs[role].path / "episodes")
+    episodes = read_episodes(paths)
+    labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
+    root = inputs[role].path
+    names = [str(p.relative_to(root)) for p in paths]
+    import io  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    np.savez(buf, **dict(zip(names, labels, strict=True)))
+    all_codes = np.concatenate([x.reshape(-1) for x in labels])
+    counts = np.bincount(all_codes, minlength=model.shape.codebook_size)
+    return Payload(
+        files={"labels.npz": buf.getvalue()},
+        metrics={
+            "episodes": len(labels),
+            "steps": int(sum(len(x) for x in labels)),
+            "horizon": cfg.data.horizon,
+            "codes_per_transition": model.shape.codes_per_transition,
+            "perplexity": float(nsvq.perplexity(jnp.asarray(counts))),
+        },
+    )
+
+
+def run_labels(cfg, inputs, seed):
+    return _run_labels("videos", cfg, inputs, seed)
+
+
+def run_demo_labels(cfg, inputs, seed):
+    return _run_labels("demos", cfg, inputs, seed)
+
+
+LATENT = Stage(
+    "latent",
+    SCHEMA_VERSION,
+    ("data", "latent"),
+    {"videos": "videos"},
+    run_latent,
+    "Train the latent action model (ST-transformer IDM + NSVQ + causal FiLM decoder) on the videos.",
+    resumable=True,
+)
+LABELS = Stage(
+    "labels",
+    LABEL_SCHEMA_VERSION,
+    ("data", "latent"),
+    {"lam": "latent", "videos": "videos"},
+    run_labels,
+    "Latent action chunks (14 x codes per transition) for every step of the videos.",
+)
+DEMO_LABELS = Stage(
+    "demo_labels",
+    LABEL_SCHEMA_VERSION,
+    ("data", "latent"),
+    {"lam": "latent", "demos": "demos"},
+    run_demo_labels,
+    "Latent action chunks for every step of the demos.",
+)
+
+
+def main(argv=None) -> int:
+    return runner_main([LATENT, LABELS, DEMO_LABELS], argv, prog="python -m stages.latent")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""Fixed-length video clips over episodes, the latent action model's training unit, batched by step.
+
+A clip is `frames` consecutive frames taken every `stride` steps (SSv2 stride 2, robot data 1, as official); an
+episode shorter than one clip contributes none (counted in `skipped`). The batch of step k is a pure function of
+(seed, k): sample g = k * batch + j is clip `perm(seed, epoch)[g mod N]` with epoch = g div N, so a resumed run reads
+exactly the batches the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from jaxtyping import UInt8
+
+from vipra_jax.data.episode import Episode, EpisodeError
+
+
+class ClipDataset:
+    def __init__(self, episodes: Sequence[Episode], frames: int, stride: int = 1):
+        if frames < 2:
+            raise ValueError(f"clips: frames: expected >= 2, got {frames}")
+        if stride < 1:
+            raise ValueError(f"clips: stride: expected >= 1, got {stride}")
+        if not episodes:
+            raise EpisodeError("clips: no episodes given")
+        hw = episodes[0].image_hw
+        for i, ep in enumerate(episodes):
+            if ep.image_hw != hw:
+                raise EpisodeError(f"clips: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}")
+        self.episodes = list(episodes)
+        self.frames, self.stride = frames, stride
+        span = (frames - 1) * stride + 1
+        starts = [(e, t) for e, ep in enumerate(self.episodes) for t in range(ep.num_steps - span + 1)]
+        self.skipped = sum(ep.num_steps < span for ep in self.episodes)
+        if not starts:
+            raise EpisodeError(f"clips: no episode has the {span} steps one clip of {frames} frames needs")
+        self.index = np.asarray(starts, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def clip(self, i: int) -> UInt8[np.ndarray, "T H W 3"]:
+        e, t = self.index[i]
+        return self.episodes[e].frames[t : t + (self.frames - 1) * self.stride + 1 : self.stride]
+
+    def indices(self, step: int, batch_size: int, seed: int) -> np.ndarray:
+        g = step * batch_size + np.arange(batch_size)
+        epochs, pos = g // len(self), g % len(self)
+        out = np.empty(batch_size, np.int64)
+        for epoch in np.unique(epochs):
+            perm = np.random.default_rng([seed, int(epoch)]).permutation(len(self))
+            sel = epochs == epoch
+            out[sel] = perm[pos[sel]]
+        return out
+
+    def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
+        return np.stack([self.clip(int(i)) for i in self.indices(step, batch_size, seed)])
