@@ -269,12 +269,24 @@ def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
     for o in objects:  # basket walls never touch the table; its floor does
         for g in object_collision_geoms(o.name):
             if not g.startswith("basket_wall"):
-                out.append(f'<pair geom1="{g}" geom2="table"/>')
+                out.append(f'<pair geom1="{g}" geom2="table" {_rolling(o.name)}/>')
     for src, tgt in [p for p in TASK_PAIRS if set(p) <= names]:
         out += [
-            f'<pair geom1="{a}" geom2="{b}"/>' for a in object_collision_geoms(src) for b in object_collision_geoms(tgt)
+            f'<pair geom1="{a}" geom2="{b}" {_rolling(src)}/>'
+            for a in object_collision_geoms(src)
+            for b in object_collision_geoms(tgt)
         ]
     return out
+
+
+# Capsules (carrot, eggplant) roll without rolling friction: released onto the plate, a carrot rolled off it and on
+# across the (infinite) table plane. condim 6 adds rolling and torsional friction on their resting contacts.
+ROLLING = ("carrot", "eggplant")
+ROLLING_FRICTION = "1 1 0.005 0.003 0.003"  # slide, slide, torsion (m), roll, roll (m)
+
+
+def _rolling(name: str) -> str:
+    return f'condim="6" friction="{ROLLING_FRICTION}"' if name in ROLLING else ""
 
 
 def scene_xml(physics: PhysicsConfig = PhysicsConfig(), objects: tuple[str, ...] | None = None) -> str:
