@@ -9,6 +9,8 @@ Variants (`variant` argument):
   1 RANDOM     training distribution: positions and yaws anywhere in the workspace, colour tint within +-12 %,
                light elevation 50-80 deg, camera jitter under 2 cm.
   2 HELD_OUT   never used for training data: tint 15-25 %, light elevation 30-45 deg, camera jitter 3-5 cm.
+               Positions and yaws come from the same draws as RANDOM, so one key gives the same physical episode
+               in both variants and only its look changes: the gap between the two isolates the visual shift.
 """
 
 from __future__ import annotations
