@@ -34,6 +34,10 @@ _HASH_CHUNK = 1 << 20
 _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
 
+# The make target that builds each stage's artifacts, for error messages.
+MAKE_TARGET = {"videos": "data", "demos": "data", "labels": "latent", "demo_labels": "latent"}
+
+
 class ArtifactError(RuntimeError):
     """A store operation that cannot go ahead (missing artifact, bad id, failed build)."""
 
@@ -279,7 +283,8 @@ class Store:
     def latest(self, stage: str) -> Artifact:
         found = self.list(stage)
         if not found:
-            raise ArtifactError(f"{stage}: no artifact in {self.root}; build it first (make {stage})")
+            target = MAKE_TARGET.get(stage, stage)
+            raise ArtifactError(f"{stage}: no artifact in {self.root}; build it first (make {target})")
         return self.load(stage, found[-1].id)
 
     def find(self, prefix: str, *, verify: bool = True) -> Artifact:
