@@ -7,7 +7,8 @@ Writes into DIR (default `reports/latent/<latent id>/`):
                        the demos: the expert's commanded dz (up/down) and dy (left/right) at that step
   transfer.png         latent transfer: the codes of clip A decoded, autoregressively, from clip B's first frame
   probe.json / .png    a ridge-regression probe from frozen latents of transition t -> t+1 to the demo's action t,
-                       test MSE (z-scored actions) on held-out episodes, against the same probe on a random-init LAM
+                       test MSE (z-scored actions; 1.0 = predicting the mean) on held-out episodes, ridge weight
+                       chosen on validation episodes, against the same probe on a random-init LAM
                        (and, with --compare, on a second LAM, e.g. trained with --latent.flow_weight 0)
 """
 
@@ -104,10 +105,19 @@ def plot_transfer(clip_a, clip_b, rollout, path: Path) -> None:
     plt.close(fig)
 
 
+L2_GRID = (0.1, 1.0, 10.0, 100.0, 1_000.0, 10_000.0)
+
+
 def ridge_probe(x_train, y_train, x_test, y_test, l2: float = 1.0) -> float:
-    """Test MSE of a ridge regression from features to targets (both standardised on the training split)."""
+    """Test MSE of a ridge regression from features to targets (both standardised on the training split).
+
+    Target dimensions constant in training (the expert never rolls or pitches) are left out; 1.0 is what
+    predicting the training mean scores.
+    """
+    keep = y_train.std(0) > 1e-8
+    y_train, y_test = y_train[:, keep], y_test[:, keep]
     mx, sx = x_train.mean(0), x_train.std(0) + 1e-6
-    my, sy = y_train.mean(0), y_train.std(0) + 1e-6
+    my, sy = y_train.mean(0), y_train.std(0)
     xt, yt = (x_train - mx) / sx, (y_train - my) / sy
     xt = np.concatenate([xt, np.ones((len(xt), 1))], 1)
     w = np.linalg.solve(xt.T @ xt + l2 * np.eye(xt.shape[1]), xt.T @ yt)
@@ -115,15 +125,24 @@ def ridge_probe(x_train, y_train, x_test, y_test, l2: float = 1.0) -> float:
     return float((((xe @ w) - (y_test - my) / sy) ** 2).mean())
 
 
-def probe_mse(model: LatentActionModel, demos, test_fraction: float = 0.25) -> float:
+def probe_mse(model: LatentActionModel, demos, test_fraction: float = 0.25) -> dict:
+    """Ridge probe on whole held-out episodes; the ridge weight is chosen on the last training episodes."""
     feats, acts = [], []
     for ep in demos:
         z, _ = transition_latents(model, ep.frames)
         feats.append(z)
         acts.append(ep.actions[: len(z)])
     n_test = max(1, int(round(test_fraction * len(demos))))
+    n_val = max(1, int(round(test_fraction * (len(demos) - n_test))))
     cat = lambda xs: np.concatenate(xs).astype(np.float64)  # noqa: E731
-    return ridge_probe(cat(feats[:-n_test]), cat(acts[:-n_test]), cat(feats[-n_test:]), cat(acts[-n_test:]))
+    train_f, train_a = feats[:-n_test], acts[:-n_test]
+    val = {
+        l2: ridge_probe(cat(train_f[:-n_val]), cat(train_a[:-n_val]), cat(train_f[-n_val:]), cat(train_a[-n_val:]), l2)
+        for l2 in L2_GRID
+    }
+    best = min(val, key=val.get)
+    test = ridge_probe(cat(train_f), cat(train_a), cat(feats[-n_test:]), cat(acts[-n_test:]), best)
+    return {"test_mse": test, "l2": best}
 
 
 def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: str | None, out: Path | None):
@@ -133,8 +152,6 @@ def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: 
     out.mkdir(parents=True, exist_ok=True)
     model = load_lam(latent)
     demos = read_episodes(episode_paths(demos_art.path / "episodes"))
-    if len(demos) < 2:
-        raise ValueError(f"demos/{demos_art.id}: the probe needs at least 2 episodes, got {len(demos)}")
     codes = [transition_latents(model, ep.frames)[1] for ep in demos]
     usage = code_usage_by_direction(codes, [ep.actions for ep in demos], model.shape.codebook_size)
     plot_usage(usage, out / "code_usage.png")
@@ -142,15 +159,19 @@ def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: 
     t = min(8, videos[0].num_steps, videos[-1].num_steps)
     clip_a, clip_b = videos[0].frames[:t], videos[-1].frames[:t]
     plot_transfer(clip_a, clip_b, transfer_rollout(model, clip_a, clip_b), out / "transfer.png")
-    rows = {latent.id: probe_mse(model, demos)}
-    rows["random_init"] = probe_mse(LatentActionModel(model.shape, rngs=nnx.Rngs(12345)), demos)
+    if len(demos) < 3:
+        raise ValueError(f"demos/{demos_art.id}: the probe needs at least 3 episodes (train, val, test)")
+    probes = {latent.id: probe_mse(model, demos)}
+    probes["random_init"] = probe_mse(LatentActionModel(model.shape, rngs=nnx.Rngs(12345)), demos)
     if compare:
         other = store.find(f"latent/{compare}")
-        rows[other.id] = probe_mse(load_lam(other), demos)
+        probes[other.id] = probe_mse(load_lam(other), demos)
+    rows = {k: v["test_mse"] for k, v in probes.items()}
     result = {
         "latent": latent.id,
         "demos": demos_art.id,
         "probe_test_mse": rows,
+        "probe_l2": {k: v["l2"] for k, v in probes.items()},
         "usage_by_direction": {k: v.tolist() for k, v in usage.items()},
     }
     (out / "probe.json").write_text(json.dumps(result, indent=1))
