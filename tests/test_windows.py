@@ -99,3 +99,18 @@ def test_actionless_videos_and_mixed_inputs():
         WindowedDataset([vids[0], make_episode(num_steps=6, size=16)], horizon=H)
     with pytest.raises(EpisodeError, match="episode 1 .* frames are \\(32, 32\\)"):
         WindowedDataset([vids[0], make_episode(num_steps=6, size=32, actions=False)], horizon=H)
+
+
+def test_clips_take_strided_frames_skip_short_episodes_and_batch_by_step():
+    from vipra_jax.data.clips import ClipDataset
+
+    eps = [make_episode(num_steps=10, size=32, seed=i) for i in range(3)] + [make_episode(num_steps=3, size=32)]
+    clips = ClipDataset(eps, frames=4, stride=2)  # a clip spans 7 steps: 4 per 10-step episode, none from 3 steps
+    assert len(clips) == 12 and clips.skipped == 1
+    np.testing.assert_array_equal(clips.clip(1), eps[0].frames[[1, 3, 5, 7]])
+    np.testing.assert_array_equal(clips.indices(5, 4, seed=0), clips.indices(5, 4, seed=0))  # a pure function
+    epoch = np.concatenate([clips.indices(s, 4, seed=0) for s in range(3)])
+    assert sorted(epoch) == list(range(12))  # 3 steps of 4 cover the epoch once
+    assert clips.batch(3, 4, seed=0).shape == (4, 4, 32, 32, 3)
+    with pytest.raises(EpisodeError, match=r"clips: episode 4 .*frames are \(64, 64\), episode 0 has \(32, 32\)"):
+        ClipDataset([*eps, make_episode(num_steps=10, size=64)], frames=4)

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import UInt8
 
-from vipra_jax.data.episode import Episode, EpisodeError
+from vipra_jax.data.episode import Episode, EpisodeError, require_same_frame_size
 
 
 class ClipDataset:
@@ -22,12 +22,7 @@ class ClipDataset:
             raise ValueError(f"clips: frames: expected >= 2, got {frames}")
         if stride < 1:
             raise ValueError(f"clips: stride: expected >= 1, got {stride}")
-        if not episodes:
-            raise EpisodeError("clips: no episodes given")
-        hw = episodes[0].image_hw
-        for i, ep in enumerate(episodes):
-            if ep.image_hw != hw:
-                raise EpisodeError(f"clips: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}")
+        require_same_frame_size(episodes, "clips")
         self.episodes = list(episodes)
         self.frames, self.stride = frames, stride
         span = (frames - 1) * stride + 1

@@ -134,3 +134,14 @@ def check_episode(ep: Episode, where: str) -> None:
         raise EpisodeError(f"{where}: meta.fps: expected > 0, got {ep.meta.fps}")
     if not ep.meta.camera or "/" in ep.meta.camera:
         raise EpisodeError(f"{where}: meta.camera: expected a non-empty name without '/', got {ep.meta.camera!r}")
+
+
+def require_same_frame_size(episodes, what: str) -> tuple[int, int]:
+    """The common frame size of `episodes`; refuses an empty list or a mix of sizes, naming `what` and the episode."""
+    if not episodes:
+        raise EpisodeError(f"{what}: no episodes given")
+    hw = episodes[0].image_hw
+    for i, ep in enumerate(episodes):
+        if ep.image_hw != hw:
+            raise EpisodeError(f"{what}: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}")
+    return hw

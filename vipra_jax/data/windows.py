@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from jaxtyping import Bool, Float32, Int32, UInt8
 
-from vipra_jax.data.episode import Episode, EpisodeError
+from vipra_jax.data.episode import Episode, EpisodeError, require_same_frame_size
 
 GRIPPER = -1  # index of the gripper dimension in a 7-D action
 
@@ -48,14 +48,7 @@ class WindowedDataset:
     def __init__(self, episodes: Sequence[Episode], horizon: int, latents: Sequence[np.ndarray] | None = None):
         if horizon < 1:
             raise ValueError(f"horizon: expected >= 1, got {horizon}")
-        if not episodes:
-            raise EpisodeError("dataset: no episodes given")
-        hw = episodes[0].image_hw
-        for i, ep in enumerate(episodes):
-            if ep.image_hw != hw:
-                raise EpisodeError(
-                    f"dataset: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}"
-                )
+        require_same_frame_size(episodes, "dataset")
         has_actions = {ep.actions is not None for ep in episodes}
         if len(has_actions) > 1:
             raise EpisodeError("dataset: mixes episodes with and without actions; split them into two datasets")
