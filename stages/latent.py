@@ -12,6 +12,7 @@ Usage:
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -222,8 +223,6 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
     labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
     root = inputs[role].path
     names = [str(p.relative_to(root)) for p in paths]
-    import io  # noqa: PLC0415
-
     buf = io.BytesIO()
     np.savez(buf, **dict(zip(names, labels, strict=True)))
     all_codes = np.concatenate([x.reshape(-1) for x in labels])
