@@ -33,14 +33,10 @@ from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.optical_flow import FlowConfig
 from vipra_jax.models.vit import load_dinov2
-from vipra_jax.train import sharding
-from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.lam_objective import make_loss_fn, make_post_update
-from vipra_jax.train.log import MetricLogger
-from vipra_jax.train.loop import fit
-from vipra_jax.train.optim import OptimConfig, build_optimizer
+from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
-from vipra_jax.train.state import init_state, make_train_step
+from vipra_jax.train.run import RunConfig, train_model
 
 SCHEMA_VERSION = 1
 LABEL_SCHEMA_VERSION = 1
@@ -129,41 +125,19 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
     model = build_model(cfg, seed)
     if c.pretrained_encoder:
         load_dinov2(model.encoder_vit, c.pretrained_encoder)
-    mesh = sharding.make_mesh(fsdp=c.fsdp)
-    if c.batch_size % mesh.size:
-        raise ConfigError(f"latent.batch_size: {c.batch_size} is not divisible by the {mesh.size} devices")
-    tx = build_optimizer(optimizer_config(cfg), nnx.state(model, nnx.Param))
-    graphdef, state = init_state(model, tx, seed)
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lpips_graphdef, lpips_state = nnx.split(lpips) if lpips is not None else (None, None)
-    step_fn = make_train_step(
-        graphdef,
-        tx,
+    run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "latent")
+    trained, last = train_model(
+        model,
+        optimizer_config(cfg),
         make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
-        make_post_update(c.discard_threshold, c.max_codebook_update_step),
+        lambda step: {"frames": data.batch(step, c.batch_size, seed)},
+        run,
+        work_dir,
+        post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step),
+        frozen=lpips_state,
     )
-    state_sh = sharding.tree_shardings(state, mesh)
-    state = jax.device_put(state, state_sh)
-    jitted = jax.jit(step_fn, out_shardings=(state_sh, None))
-
-    def batch_fn(step: int):
-        return sharding.shard_batch({"frames": data.batch(step, c.batch_size, seed)}, mesh)
-
-    logger = MetricLogger(work_dir / "metrics.jsonl", work_dir / "tensorboard")
-    checkpointer = Checkpointer(work_dir / "checkpoints", c.checkpoint_every, c.max_to_keep)
-    state, last = fit(
-        state,
-        lambda s, b: jitted(s, b, lpips_state),
-        batch_fn,
-        c.steps,
-        checkpointer=checkpointer,
-        logger=logger,
-        log_every=c.log_every,
-        desc="latent",
-    )
-    checkpointer.close()
-    logger.close()
-    trained = nnx.merge(graphdef, jax.device_get(state.params), jax.device_get(state.buffers))
     eval_ids = np.random.default_rng([seed, 7]).permutation(len(data))[: min(EVAL_CLIPS, len(data))]
     stats = code_statistics(trained, np.stack([data.clip(int(i)) for i in eval_ids]))
     shape = lam_shape(cfg)

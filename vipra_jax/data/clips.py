@@ -16,10 +16,22 @@ from jaxtyping import UInt8
 from vipra_jax.data.episode import Episode, EpisodeError, require_same_frame_size
 
 
+def step_indices(n: int, step: int, batch_size: int, seed: int) -> np.ndarray:
+    """Sample ids of training step `step`: sample g = step * batch + j is `perm(seed, epoch)[g mod n]`."""
+    g = step * batch_size + np.arange(batch_size)
+    epochs, pos = g // n, g % n
+    out = np.empty(batch_size, np.int64)
+    for epoch in np.unique(epochs):
+        perm = np.random.default_rng([seed, int(epoch)]).permutation(n)
+        sel = epochs == epoch
+        out[sel] = perm[pos[sel]]
+    return out
+
+
 class ClipDataset:
     def __init__(self, episodes: Sequence[Episode], frames: int, stride: int = 1):
-        if frames < 2:
-            raise ValueError(f"clips: frames: expected >= 2, got {frames}")
+        if frames < 1:
+            raise ValueError(f"clips: frames: expected >= 1, got {frames}")
         if stride < 1:
             raise ValueError(f"clips: stride: expected >= 1, got {stride}")
         require_same_frame_size(episodes, "clips")
@@ -40,14 +52,7 @@ class ClipDataset:
         return self.episodes[e].frames[t : t + (self.frames - 1) * self.stride + 1 : self.stride]
 
     def indices(self, step: int, batch_size: int, seed: int) -> np.ndarray:
-        g = step * batch_size + np.arange(batch_size)
-        epochs, pos = g // len(self), g % len(self)
-        out = np.empty(batch_size, np.int64)
-        for epoch in np.unique(epochs):
-            perm = np.random.default_rng([seed, int(epoch)]).permutation(len(self))
-            sel = epochs == epoch
-            out[sel] = perm[pos[sel]]
-        return out
+        return step_indices(len(self), step, batch_size, seed)
 
     def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
         return np.stack([self.clip(int(i)) for i in self.indices(step, batch_size, seed)])

@@ -145,3 +145,9 @@ def require_same_frame_size(episodes, what: str) -> tuple[int, int]:
         if ep.image_hw != hw:
             raise EpisodeError(f"{what}: episode {i} ({ep.meta.task}): frames are {ep.image_hw}, episode 0 has {hw}")
     return hw
+
+
+def holdout_split(n: int, every: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) episode indices: every `every`-th episode is held out (none when `every` < 1 or n < 2)."""
+    held = [i for i in range(n) if every > 0 and n >= 2 and i % every == every - 1]
+    return [i for i in range(n) if i not in held], held

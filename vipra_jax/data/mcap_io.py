@@ -197,33 +197,51 @@ def _decode_frame(path: Path, topic: str, step: int, payload: dict[str, Any], hw
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
-def read_episode(path: str | os.PathLike[str]) -> Episode:
-    """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem."""
-    path = Path(path)
+def _open_episode(path: Path, f) -> tuple[Any, Any, EpisodeMeta, dict[str, int]]:
+    """Check the magic bytes, read the summary and the episode's metadata record: (reader, summary, meta, sizes)."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
         raise EpisodeError(f"{path}: no such file") from None
+    head = f.read(len(MCAP_MAGIC))
+    f.seek(max(0, size - len(MCAP_MAGIC)))
+    tail = f.read()
+    if head != MCAP_MAGIC:
+        raise EpisodeError(f"{path}: not an MCAP file (bad leading magic)")
+    if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
+        raise EpisodeError(f"{path}: truncated MCAP file (no trailing magic; was the write interrupted?)")
+    f.seek(0)
+    try:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+    except Exception as e:  # the mcap library raises many types for damaged records
+        raise EpisodeError(f"{path}: damaged MCAP summary ({type(e).__name__}: {e})") from None
+    if summary is None:
+        raise EpisodeError(f"{path}: MCAP file has no summary section")
+    if len(records) != 1:
+        raise EpisodeError(f"{path}: metadata {METADATA_NAME!r}: expected exactly one record, found {len(records)}")
+    meta, sizes = _parse_meta(path, dict(records[0].metadata))
+    return reader, summary, meta, sizes
+
+
+def read_episode_meta(path: str | os.PathLike[str]) -> tuple[EpisodeMeta, int]:
+    """An episode file's metadata and number of steps, without reading its messages."""
+    path = Path(path)
+    if not path.exists():
+        raise EpisodeError(f"{path}: no such file")
     with open(path, "rb") as f:
-        head = f.read(len(MCAP_MAGIC))
-        f.seek(max(0, size - len(MCAP_MAGIC)))
-        tail = f.read()
-        if head != MCAP_MAGIC:
-            raise EpisodeError(f"{path}: not an MCAP file (bad leading magic)")
-        if size < 2 * len(MCAP_MAGIC) or tail != MCAP_MAGIC:
-            raise EpisodeError(f"{path}: truncated MCAP file (no trailing magic; was the write interrupted?)")
-        f.seek(0)
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
-        except Exception as e:  # the mcap library raises many types for damaged records
-            raise EpisodeError(f"{path}: damaged MCAP summary ({type(e).__name__}: {e})") from None
-        if summary is None:
-            raise EpisodeError(f"{path}: MCAP file has no summary section")
-        if len(records) != 1:
-            raise EpisodeError(f"{path}: metadata {METADATA_NAME!r}: expected exactly one record, found {len(records)}")
-        meta, sizes = _parse_meta(path, dict(records[0].metadata))
+        _, _, meta, sizes = _open_episode(path, f)
+    return meta, sizes["num_steps"]
+
+
+def read_episode(path: str | os.PathLike[str]) -> Episode:
+    """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem."""
+    path = Path(path)
+    if not path.exists():
+        raise EpisodeError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        reader, summary, meta, sizes = _open_episode(path, f)
         channels = {
             ch.topic: (
                 summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",

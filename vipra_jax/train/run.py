@@ -1,0 +1,76 @@
+"""One training run of a stage: shard the state over every device, jit the step, fit with logs and checkpoints.
+
+Every training stage (latent, tokenizer, pretrain) goes through `train_model`; only its loss, batches and model
+differ. The work directory keeps `metrics.jsonl`, TensorBoard events and the checkpoints a killed run resumes from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+from flax import nnx
+
+from vipra_jax.config import ConfigError
+from vipra_jax.train import sharding
+from vipra_jax.train.checkpoint import Checkpointer
+from vipra_jax.train.log import MetricLogger
+from vipra_jax.train.loop import fit
+from vipra_jax.train.optim import OptimConfig, build_optimizer
+from vipra_jax.train.state import LossFn, PostUpdate, init_state, make_train_step
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    steps: int
+    batch_size: int
+    seed: int
+    fsdp: int = 1
+    log_every: int = 10
+    checkpoint_every: int = 100
+    max_to_keep: int = 2
+    section: str = "train"  # config section, for error messages and the progress bar
+
+
+def train_model(
+    model: nnx.Module,
+    optim: OptimConfig,
+    loss_fn: LossFn,
+    batch_fn: Callable[[int], Any],
+    run: RunConfig,
+    work_dir: Path,
+    *,
+    post_update: PostUpdate | None = None,
+    frozen: Any = None,
+) -> tuple[nnx.Module, dict]:
+    """Train `model` in place of a copy; returns (the trained model on the host, the last logged metrics)."""
+    mesh = sharding.make_mesh(fsdp=run.fsdp)
+    if run.batch_size % mesh.size:
+        raise ConfigError(f"{run.section}.batch_size: {run.batch_size} is not divisible by the {mesh.size} devices")
+    tx = build_optimizer(optim, nnx.state(model, nnx.Param))
+    graphdef, state = init_state(model, tx, run.seed)
+    step_fn = make_train_step(graphdef, tx, loss_fn, post_update)
+    state_sh = sharding.tree_shardings(state, mesh)
+    state = jax.device_put(state, state_sh)
+    jitted = jax.jit(step_fn, out_shardings=(state_sh, None))
+    logger = MetricLogger(work_dir / "metrics.jsonl", work_dir / "tensorboard")
+    checkpointer = Checkpointer(work_dir / "checkpoints", run.checkpoint_every, run.max_to_keep)
+    try:
+        state, last = fit(
+            state,
+            lambda s, b: jitted(s, b, frozen),
+            lambda step: sharding.shard_batch(batch_fn(step), mesh),
+            run.steps,
+            checkpointer=checkpointer,
+            logger=logger,
+            log_every=run.log_every,
+            desc=run.section,
+        )
+    finally:
+        checkpointer.close()
+        logger.close()
+    trained = nnx.merge(graphdef, jax.device_get(state.params), jax.device_get(state.buffers))
+    return trained, last
