@@ -1,0 +1,250 @@
+"""tokenizer: train the image tokenizer (conv autoencoder + FSQ) on the `videos`, then tokenise videos and demos.
+
+Builds three artifacts, in order, from one config and seed:
+- `tokenizer`: weights (`params.npz`), shape (`tokenizer.json`), the training log (`metrics.jsonl`) and a picture of
+  held-out frames over their reconstructions (`reconstructions.png`); the manifest has the held-out PSNR and the
+  code usage (perplexity, codes used of the codebook).
+- `image_tokens` (videos) and `demo_image_tokens` (demos): `tokens.npz` maps each episode file to int32 [T, N]
+  (N = tokens per frame, row-major over the token grid), plus a copy of `tokenizer.json`.
+Usage:
+    python -m stages.tokenizer --preset tiny --seed 0
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from stages.runner import Payload, Stage
+from stages.runner import main as runner_main
+from vipra_jax.artifacts import Artifact
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data import episode_paths, read_episodes
+from vipra_jax.data.clips import ClipDataset
+from vipra_jax.data.episode import holdout_split
+from vipra_jax.models import nsvq
+from vipra_jax.models.lpips import LPIPS
+from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer, psnr
+from vipra_jax.train.optim import OptimConfig
+from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.run import RunConfig, train_model
+
+SCHEMA_VERSION = 1
+TOKENS_SCHEMA_VERSION = 1
+EVAL_FRAMES = 256
+PICTURE_FRAMES = 8
+
+
+def tokenizer_shape(cfg: Config) -> TokenizerShape:
+    c = cfg.tokenizer
+    try:
+        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def make_loss_fn(lpips_weight: float, lpips_graphdef):
+    def loss_fn(model: VQTokenizer, batch, step, key, frozen):
+        del step, key
+        x = batch["frames"][:, 0].astype(jnp.float32) / 255.0
+        recon, idx = model(x)
+        l1 = jnp.mean(jnp.abs(recon - x))
+        metrics = {"l1": l1, "psnr": psnr(recon, x)}
+        loss = l1
+        if lpips_weight > 0:
+            lp = jnp.mean(nnx.merge(lpips_graphdef, frozen)(recon * 2 - 1, x * 2 - 1))
+            loss, metrics["lpips"] = loss + lpips_weight * lp, lp
+        counts = nsvq.usage(idx, model.shape.codebook_size)
+        metrics.update(loss=loss, batch_perplexity=nsvq.perplexity(counts))
+        return loss, metrics
+
+    return loss_fn
+
+
+def tokenize_frames(model: VQTokenizer, frames: np.ndarray, batch: int) -> np.ndarray:
+    """int32 [T, N] tokens of uint8 frames [T, H, W, 3], in fixed-size calls (one compiled shape)."""
+    fn = jax.jit(lambda m, x: m.tokenize(x.astype(jnp.float32) / 255))
+    out = []
+    for start in range(0, len(frames), batch):
+        chunk = frames[start : start + batch]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
+        out.append(np.asarray(fn(model, jnp.asarray(padded)))[: len(chunk)])
+    return np.concatenate(out).reshape(len(frames), -1).astype(np.int32)
+
+
+def evaluate(model: VQTokenizer, frames: np.ndarray, batch: int) -> tuple[dict, np.ndarray]:
+    """Held-out PSNR and code usage; returns (metrics, reconstructions uint8)."""
+    tokens = tokenize_frames(model, frames, batch)
+    g = model.shape.grid
+    decode = jax.jit(lambda m, t: m.detokenize(t))
+    recon = np.concatenate(
+        [
+            np.asarray(decode(model, jnp.asarray(tokens[i : i + batch].reshape(-1, g, g))))
+            for i in range(0, len(tokens), batch)
+        ]
+    )
+    x = frames.astype(np.float32) / 255
+    mse = float(np.mean((recon - x) ** 2))
+    counts = np.bincount(tokens.reshape(-1), minlength=model.shape.codebook_size)
+    metrics = {
+        "psnr": float(-10 * np.log10(max(mse, 1e-10))),
+        "l1": float(np.mean(np.abs(recon - x))),
+        "perplexity": float(nsvq.perplexity(jnp.asarray(counts))),
+        "codes_used": int((counts > 0).sum()),
+        "codebook_size": model.shape.codebook_size,
+        "frames": len(frames),
+    }
+    return metrics, (recon * 255 + 0.5).astype(np.uint8)
+
+
+def picture(frames: np.ndarray, recon: np.ndarray) -> bytes:
+    """PNG: originals on the top row, reconstructions below."""
+    top, bottom = np.concatenate(list(frames), axis=1), np.concatenate(list(recon), axis=1)
+    ok, png = cv2.imencode(".png", np.concatenate([top, bottom], axis=0)[..., ::-1])
+    if not ok:
+        raise RuntimeError("tokenizer: could not encode the reconstruction picture")
+    return png.tobytes()
+
+
+def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
+    c = cfg.tokenizer
+    shape = tokenizer_shape(cfg)
+    episodes = read_episodes(episode_paths(inputs["videos"].path / "episodes"))
+    if episodes[0].image_hw != (cfg.data.image_size,) * 2:
+        raise ConfigError(f"data.image_size: {cfg.data.image_size}, but the videos have {episodes[0].image_hw} frames")
+    train_ids, held_ids = holdout_split(len(episodes), c.holdout_every)
+    data = ClipDataset([episodes[i] for i in train_ids], frames=1)
+    model = VQTokenizer(shape, rngs=nnx.Rngs(seed))
+    lpips = LPIPS("alex") if c.lpips_weight > 0 else None
+    lp_graphdef, lp_state = nnx.split(lpips) if lpips is not None else (None, None)
+    optim = OptimConfig(
+        lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
+    )
+    run = RunConfig(c.steps, c.batch_size, seed, 1, c.log_every, c.checkpoint_every, c.max_to_keep, "tokenizer")
+    trained, last = train_model(
+        model,
+        optim,
+        make_loss_fn(c.lpips_weight, lp_graphdef),
+        lambda step: {"frames": data.batch(step, c.batch_size, seed)},
+        run,
+        work_dir,
+        frozen=lp_state,
+    )
+    pool = np.concatenate([episodes[i].frames for i in (held_ids or train_ids)])
+    pick = np.random.default_rng([seed, 11]).permutation(len(pool))[: min(EVAL_FRAMES, len(pool))]
+    stats, recon = evaluate(trained, pool[np.sort(pick)], c.token_batch)
+    stats["held_out_episodes"] = len(held_ids)
+    files = {
+        "params.npz": state_to_npz(nnx.state(trained)),
+        "tokenizer.json": json.dumps(shape_dict(shape), indent=1, sort_keys=True).encode(),
+        "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
+        "eval.json": json.dumps(stats, indent=1).encode(),
+        "reconstructions.png": picture(pool[np.sort(pick)][:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),
+    }
+    metrics = {
+        "steps": c.steps,
+        "train_frames": len(data),
+        **{f"train/{k}": float(np.asarray(last[k])) for k in ("loss", "l1", "psnr", "lpips") if k in last},
+        **{f"eval/{k}": v for k, v in stats.items()},
+    }
+    return Payload(files=files, metrics=metrics)
+
+
+def shape_dict(shape: TokenizerShape) -> dict:
+    return {**shape.__dict__, "levels": list(shape.levels)}
+
+
+def read_shape(path: Path) -> TokenizerShape:
+    d = json.loads(path.read_text())
+    return TokenizerShape(**{**d, "levels": tuple(d["levels"])})
+
+
+def load_tokenizer(art: Artifact) -> VQTokenizer:
+    """The trained tokenizer of a `tokenizer` artifact."""
+    model = VQTokenizer(read_shape(art.file("tokenizer.json")), rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    return model
+
+
+def load_tokens(art: Artifact) -> tuple[TokenizerShape, dict[str, np.ndarray]]:
+    """An `image_tokens` artifact: (tokenizer shape, {episode file relative to its dataset: int32 [T, N]})."""
+    with np.load(art.file("tokens.npz")) as z:
+        tokens = {k: z[k] for k in z.files}
+    return read_shape(art.file("tokenizer.json")), tokens
+
+
+def _run_tokens(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    del seed  # tokenising is deterministic given the model
+    model = load_tokenizer(inputs["tokenizer"])
+    root = inputs[role].path
+    paths = episode_paths(root / "episodes")
+    tokens = {}
+    for path in paths:  # one episode at a time: a dataset never has to fit in memory as pixels
+        (ep,) = read_episodes([path])
+        if ep.image_hw != (model.shape.image_size,) * 2:
+            raise ConfigError(f"{path}: frames are {ep.image_hw}, the tokenizer takes {model.shape.image_size} px")
+        tokens[str(path.relative_to(root))] = tokenize_frames(model, ep.frames, cfg.tokenizer.token_batch)
+    buf = io.BytesIO()
+    np.savez(buf, **tokens)
+    counts = np.bincount(np.concatenate([t.reshape(-1) for t in tokens.values()]), minlength=model.shape.codebook_size)
+    return Payload(
+        files={"tokens.npz": buf.getvalue(), "tokenizer.json": inputs["tokenizer"].file("tokenizer.json").read_bytes()},
+        metrics={
+            "episodes": len(tokens),
+            "frames": int(sum(len(t) for t in tokens.values())),
+            "tokens_per_frame": model.shape.tokens_per_frame,
+            "perplexity": float(nsvq.perplexity(jnp.asarray(counts))),
+            "codes_used": int((counts > 0).sum()),
+        },
+    )
+
+
+def run_image_tokens(cfg, inputs, seed):
+    return _run_tokens("videos", cfg, inputs, seed)
+
+
+def run_demo_image_tokens(cfg, inputs, seed):
+    return _run_tokens("demos", cfg, inputs, seed)
+
+
+TOKENIZER = Stage(
+    "tokenizer",
+    SCHEMA_VERSION,
+    ("data", "tokenizer"),
+    {"videos": "videos"},
+    run_tokenizer,
+    "Train the image tokenizer (conv autoencoder + FSQ) on the video frames.",
+    resumable=True,
+)
+IMAGE_TOKENS = Stage(
+    "image_tokens",
+    TOKENS_SCHEMA_VERSION,
+    ("data", "tokenizer"),
+    {"tokenizer": "tokenizer", "videos": "videos"},
+    run_image_tokens,
+    "Image tokens of every frame of the videos.",
+)
+DEMO_IMAGE_TOKENS = Stage(
+    "demo_image_tokens",
+    TOKENS_SCHEMA_VERSION,
+    ("data", "tokenizer"),
+    {"tokenizer": "tokenizer", "demos": "demos"},
+    run_demo_image_tokens,
+    "Image tokens of every frame of the demos.",
+)
+
+
+def main(argv=None) -> int:
+    return runner_main([TOKENIZER, IMAGE_TOKENS, DEMO_IMAGE_TOKENS], argv, prog="python -m stages.tokenizer")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
