@@ -96,34 +96,61 @@ class LatentConfig:
 
 @dataclass(frozen=True)
 class TokenizerConfig:
-    """Image VQ tokenizer trained in-project (frames -> grid of discrete tokens)."""
+    """Image tokenizer trained in-project: conv autoencoder + FSQ (frames -> grid of discrete tokens)."""
 
-    codebook_size: int = 64
-    embed_dim: int = 16
+    levels: tuple[int, ...] = (4, 4, 4)  # FSQ levels per latent channel; codebook size = their product
     channels: int = 32
-    downsample: int = 8  # image_size / downsample tokens per side
+    downsample: int = 8  # image_size / downsample tokens per side (a power of 2)
+    res_blocks: int = 1
+    lpips_weight: float = 0.0  # perceptual term (AlexNet-LPIPS) on top of L1
     lr: float = 1e-3
-    batch_size: int = 16
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
+    batch_size: int = 16  # frames per step
     steps: int = 30
+    holdout_every: int = 10  # every n-th episode is held out of training; PSNR and code usage are measured on them
+    log_every: int = 5
+    checkpoint_every: int = 10
+    max_to_keep: int = 2
+    token_batch: int = 64  # frames per tokenizing call
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """Multimodal LLaMA-style transformer: predicts future-frame tokens and latent action chunks."""
+    """LLaMA-style model over [text][frame t-1][frame t][frame t+H][latent chunk] (anchors.md §1.6-1.7)."""
 
     width: int = 64
     depth: int = 2
     heads: int = 4
+    kv_heads: int = 4  # < heads: grouped-query attention
     mlp_dim: int = 128
     rope_theta: float = 10_000.0
+    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
+    scan_layers: bool = True
+    remat: Literal["none", "full", "dots"] = "none"
     text_encoder: Literal["minilm", "bpe"] = "minilm"
+    text_len: int = 16  # text positions (padded/truncated)
+    bpe_vocab: int = 384  # BPE vocabulary trained on the instructions (text_encoder=bpe)
+    future_frame: bool = True  # False: the -SP2 ablation (no future frame tokens, no latent-state loss)
+    latent_actions: bool = True  # False: the -LA ablation (no latent action tokens, no latent-action loss)
+    latent_chunk: int = 14  # latent transitions in the chunk (1: the -AC ablation); <= data.horizon
     latent_action_weight: float = 0.48
     latent_state_weight: float = 0.48
-    text_weight: float = 0.02
+    text_weight: float = 0.02  # BPE text CE; MiniLM features are inputs only, so it has no text loss
+    init_from: str = ""  # a Hugging Face LLaMA checkpoint (safetensors, optionally sharded) for the decoder
     lr: float = 1e-3
+    warmup_steps: int = 0
     weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
     batch_size: int = 8
     steps: int = 30
+    fsdp: int = 1
+    holdout_every: int = 10  # every n-th episode is held out; validation losses are measured on them
+    eval_windows: int = 64
+    log_every: int = 5
+    checkpoint_every: int = 10
+    max_to_keep: int = 2
 
 
 @dataclass(frozen=True)
@@ -211,8 +238,36 @@ def _small() -> Config:
             checkpoint_every=1_000,
             label_batch=256,
         ),
-        tokenizer=TokenizerConfig(codebook_size=512, embed_dim=32, channels=128, lr=3e-4, batch_size=128, steps=10_000),
-        pretrain=PretrainConfig(width=512, depth=8, heads=8, mlp_dim=1536, lr=3e-4, batch_size=64, steps=10_000),
+        tokenizer=TokenizerConfig(
+            levels=(8, 8, 8),
+            channels=96,
+            res_blocks=1,
+            lpips_weight=0.1,
+            lr=1e-3,
+            warmup_steps=200,
+            batch_size=128,
+            steps=3_000,
+            log_every=100,
+            checkpoint_every=1_000,
+            token_batch=1024,
+        ),
+        pretrain=PretrainConfig(
+            width=512,
+            depth=8,
+            heads=8,
+            kv_heads=8,
+            mlp_dim=1536,
+            dtype="bfloat16",
+            text_len=24,
+            lr=3e-4,
+            warmup_steps=200,
+            weight_decay=0.01,
+            batch_size=64,
+            steps=4_000,
+            eval_windows=512,
+            log_every=100,
+            checkpoint_every=1_000,
+        ),
         finetune=FinetuneConfig(num_demos=200, lr=1e-4, batch_size=64, steps=5_000),
         eval=EvalConfig(num_envs=96),
     )
@@ -262,14 +317,28 @@ def _paper() -> Config:
             label_batch=256,
         ),
         tokenizer=TokenizerConfig(
-            codebook_size=8192, embed_dim=64, channels=128, downsample=14, lr=1e-4, batch_size=64, steps=100_000
+            levels=(8, 8, 8, 4, 4),  # 8192 codes, as LWM's VQGAN
+            channels=128,
+            downsample=16,  # 14 x 14 tokens at 224 px (LWM: 16 x 16 at 256 px)
+            res_blocks=2,
+            lpips_weight=0.1,
+            lr=1e-4,
+            batch_size=64,
+            steps=100_000,
+            log_every=100,
+            checkpoint_every=1_000,
+            token_batch=1024,
         ),
         pretrain=PretrainConfig(
             width=4096,
             depth=32,
             heads=32,
+            kv_heads=32,
             mlp_dim=11008,
             rope_theta=50_000_000.0,
+            dtype="bfloat16",
+            remat="full",
+            text_len=128,
             latent_action_weight=0.48,
             latent_state_weight=0.48,
             text_weight=0.02,
@@ -277,6 +346,9 @@ def _paper() -> Config:
             weight_decay=0.0,
             batch_size=320,
             steps=50_001,
+            fsdp=8,
+            log_every=100,
+            checkpoint_every=1_000,
         ),
         finetune=FinetuneConfig(num_demos=100, lr=4e-4, batch_size=512, steps=30_001),
         eval=EvalConfig(num_envs=96),

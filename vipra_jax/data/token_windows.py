@@ -1,0 +1,83 @@
+"""Pretraining windows over tokenised episodes: image tokens of frames t-1, t, t+H, the latent chunk, the text.
+
+Built from three artifacts' payloads: per-episode image tokens [T, N] (`image_tokens`), latent labels [T, H, C]
+(`labels`) and each episode's instruction (the `videos` metadata). Frame t-1 is clamped to 0 and t+H to the last
+frame, as `data.windows`. Text rows come from a table with one row per distinct instruction, so the frozen MiniLM
+runs once per instruction, not once per sample. The batch of step k is a pure function of (seed, k), so a resumed
+run reads the same batches.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from jaxtyping import Int32
+
+from vipra_jax.data.clips import step_indices
+from vipra_jax.data.episode import EpisodeError
+
+
+class TokenWindows:
+    def __init__(
+        self,
+        tokens: Sequence[np.ndarray],
+        labels: Sequence[np.ndarray] | None,
+        instruction_ids: Sequence[int],
+        horizon: int,
+        text: Mapping[str, np.ndarray],
+        names: Sequence[str] | None = None,
+    ):
+        """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`)."""
+        names = list(names or [f"episode {i}" for i in range(len(tokens))])
+        if labels is not None and len(labels) != len(tokens):
+            raise EpisodeError(f"token windows: {len(labels)} label arrays for {len(tokens)} token arrays")
+        if len(instruction_ids) != len(tokens):
+            raise EpisodeError(f"token windows: {len(instruction_ids)} instructions for {len(tokens)} episodes")
+        for i, tok in enumerate(tokens):
+            if tok.ndim != 2 or tok.shape[1] != tokens[0].shape[1]:
+                raise EpisodeError(
+                    f"token windows: {names[i]}: image tokens {tok.shape}, expected [T, {tokens[0].shape[1]}]"
+                )
+            if labels is not None and (labels[i].ndim != 3 or labels[i].shape[:2] != (len(tok), horizon)):
+                raise EpisodeError(
+                    f"token windows: {names[i]}: latent labels {labels[i].shape}, "
+                    f"expected [T={len(tok)}, H={horizon}, C]"
+                )
+        self.tokens = [np.asarray(t, np.int32) for t in tokens]
+        self.labels = None if labels is None else [np.asarray(x, np.int32) for x in labels]
+        self.instruction_ids = np.asarray(instruction_ids, np.int32)
+        self.horizon = horizon
+        self.text = {k: np.asarray(v) for k, v in text.items()}
+        lengths = np.array([len(t) for t in self.tokens])
+        self.index = np.stack(
+            [np.repeat(np.arange(len(lengths)), lengths), np.concatenate([np.arange(n) for n in lengths])], axis=1
+        )
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def gather(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        e, t = self.index[ids, 0], self.index[ids, 1]
+        frames = np.empty((len(ids), 2, self.tokens[0].shape[1]), np.int32)
+        future = np.empty((len(ids), self.tokens[0].shape[1]), np.int32)
+        for j, (ei, ti) in enumerate(zip(e, t, strict=True)):
+            tok = self.tokens[ei]
+            frames[j, 0], frames[j, 1] = tok[max(ti - 1, 0)], tok[ti]
+            future[j] = tok[min(ti + self.horizon, len(tok) - 1)]
+        out = {"frames": frames, "future": future}
+        if self.labels is not None:
+            out["latents"] = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
+        rows = self.instruction_ids[e]
+        out.update({k: v[rows] for k, v in self.text.items()})
+        return out
+
+    def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
+        return self.gather(step_indices(len(self), step, batch_size, seed))
+
+
+def instruction_table(instructions: Sequence[str]) -> tuple[list[str], Int32[np.ndarray, " E"]]:
+    """Distinct instructions (sorted) and each episode's row in that list."""
+    table = sorted(set(instructions))
+    row = {s: i for i, s in enumerate(table)}
+    return table, np.array([row[s] for s in instructions], np.int32)

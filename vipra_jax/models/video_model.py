@@ -1,0 +1,170 @@
+"""The multimodal video model: text, image-token and latent-action embeddings around the LLaMA-style decoder.
+
+Pretraining sequence (the official layout, reference/anchors.md §1.6-1.7), one causal stream:
+
+    [text x L] [frame t-1: N codes, <eof>] [frame t: N codes, <eov>] [frame t+H: N codes, <eov>]
+    [latent chunk: K x (C codes, <sep>)]
+
+The future frame (the "latent state") reuses the image vocabulary, embedding and head; the latent action vocabulary
+is the LAM codebook plus the separator. Segment positions are static, so each head runs only on the positions that
+predict its tokens (position p predicts token p + 1). Ablations drop segments: no future frame (-SP2), no latents
+(-LA), K = 1 (-AC). Text is either BPE ids (own embedding and head, next-token loss) or frozen MiniLM features
+projected to the width (inputs only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import jax.numpy as jnp
+from flax import nnx
+from jaxtyping import Array, Float, Int
+
+from vipra_jax.models.text import MINILM_WIDTH
+from vipra_jax.models.transformer import Transformer, TransformerShape
+
+TextEncoder = Literal["minilm", "bpe"]
+
+
+@dataclass(frozen=True)
+class VideoModelShape:
+    transformer: TransformerShape
+    text_encoder: TextEncoder
+    text_vocab: int  # BPE vocabulary (unused with MiniLM)
+    text_len: int
+    image_codes: int  # image tokenizer codebook size
+    image_tokens: int  # tokens per frame
+    latent_codes: int  # LAM codebook size
+    codes_per_transition: int
+    latent_chunk: int  # K transitions
+    future_frame: bool = True
+    latent_actions: bool = True
+
+    @property
+    def eof(self) -> int:
+        return self.image_codes
+
+    @property
+    def eov(self) -> int:
+        return self.image_codes + 1
+
+    @property
+    def image_vocab(self) -> int:
+        return self.image_codes + 2
+
+    @property
+    def separator(self) -> int:
+        return self.latent_codes
+
+    @property
+    def latent_vocab(self) -> int:
+        return self.latent_codes + 1
+
+    def spans(self) -> dict[str, tuple[int, int]]:
+        """Segment name -> (start, length) in the pretraining sequence, in order."""
+        lengths = {"text": self.text_len, "frame_prev": self.image_tokens + 1, "frame": self.image_tokens + 1}
+        if self.future_frame:
+            lengths["future"] = self.image_tokens + 1
+        if self.latent_actions:
+            lengths["latents"] = self.latent_chunk * (self.codes_per_transition + 1)
+        out, start = {}, 0
+        for name, n in lengths.items():
+            out[name] = (start, n)
+            start += n
+        return out
+
+    @property
+    def seq_len(self) -> int:
+        start, n = list(self.spans().values())[-1]
+        return start + n
+
+
+def _embed(num: int, dim: int, rngs: nnx.Rngs) -> nnx.Embed:
+    return nnx.Embed(num, dim, embedding_init=nnx.initializers.normal(0.02), rngs=rngs)
+
+
+class VideoModel(nnx.Module):
+    def __init__(self, shape: VideoModelShape, *, rngs: nnx.Rngs):
+        self.shape = shape
+        d, dt = shape.transformer.width, shape.transformer.compute_dtype
+
+        def head(vocab):
+            return nnx.Linear(d, vocab, use_bias=False, dtype=dt, rngs=rngs)
+
+        if shape.text_encoder == "bpe":
+            self.text_embed = _embed(shape.text_vocab, d, rngs)
+            self.text_head = head(shape.text_vocab)
+        else:
+            self.text_proj = nnx.Linear(MINILM_WIDTH, d, rngs=rngs)
+            self.text_pad = nnx.Param(jnp.zeros((d,), jnp.float32))
+        self.image_embed = _embed(shape.image_vocab, d, rngs)
+        self.image_head = head(shape.image_vocab)
+        self.latent_embed = _embed(shape.latent_vocab, d, rngs)
+        self.latent_head = head(shape.latent_vocab)
+        self.transformer = Transformer(shape.transformer, rngs=rngs)
+
+    # ------------------------------------------------------------ embeddings
+
+    def embed_text(self, batch: dict) -> Float[Array, "B L D"]:
+        if self.shape.text_encoder == "bpe":
+            return self.text_embed(batch["text_ids"])
+        valid = batch["text_valid"][..., None].astype(jnp.float32)
+        return self.text_proj(batch["text_features"]) * valid + self.text_pad[...] * (1 - valid)
+
+    def embed_frame(self, tokens: Int[Array, "B N"], end: int) -> Float[Array, "B N1 D"]:
+        end_col = jnp.full((tokens.shape[0], 1), end, tokens.dtype)
+        return self.image_embed(jnp.concatenate([tokens, end_col], axis=1))
+
+    def embed_latents(self, codes: Int[Array, "B K C"]) -> Float[Array, "B KC1 D"]:
+        b, k, _ = codes.shape
+        sep = jnp.full((b, k, 1), self.shape.separator, codes.dtype)
+        return self.latent_embed(jnp.concatenate([codes, sep], axis=2).reshape(b, -1))
+
+    def embed_prefix(self, batch: dict) -> Float[Array, "B Tp D"]:
+        """[text][frame t-1][frame t]: the conditioning every stage shares (the policy's prefix)."""
+        s = self.shape
+        return jnp.concatenate(
+            [
+                self.embed_text(batch),
+                self.embed_frame(batch["frames"][:, 0], s.eof),
+                self.embed_frame(batch["frames"][:, 1], s.eov),
+            ],
+            axis=1,
+        )
+
+    def embed(self, batch: dict) -> Float[Array, "B T D"]:
+        s = self.shape
+        parts = [self.embed_prefix(batch)]
+        if s.future_frame:
+            parts.append(self.embed_frame(batch["future"], s.eov))
+        if s.latent_actions:
+            parts.append(self.embed_latents(batch["latents"][:, : s.latent_chunk]))
+        return jnp.concatenate(parts, axis=1)
+
+    # ------------------------------------------------------------ forward
+
+    def __call__(self, batch: dict) -> dict[str, Float[Array, "..."]]:
+        """Teacher-forced logits (float32) for every predicted segment:
+        text [B, L-1, Vt] (BPE only), frame / future [B, N, Vi], latents [B, K, C, Vl]."""
+        s = self.shape
+        x = self.embed(batch)
+        b, t, _ = x.shape
+        h, _ = self.transformer(x, jnp.broadcast_to(jnp.arange(t), (b, t)))
+
+        def predicting(name: str, n: int):  # hidden states whose next token is token 0..n-1 of the segment
+            start = s.spans()[name][0]
+            return h[:, start - 1 : start - 1 + n] if start else h[:, : n - 1]
+
+        out = {}
+        if s.text_encoder == "bpe":
+            out["text"] = self.text_head(predicting("text", s.text_len)).astype(jnp.float32)
+        n = s.image_tokens
+        out["frame"] = self.image_head(predicting("frame", n)).astype(jnp.float32)
+        if s.future_frame:
+            out["future"] = self.image_head(predicting("future", n)).astype(jnp.float32)
+        if s.latent_actions:
+            k, c = s.latent_chunk, s.codes_per_transition
+            hl = predicting("latents", k * (c + 1)).reshape(b, k, c + 1, -1)[:, :, :c]  # separators are not targets
+            out["latents"] = self.latent_head(hl).astype(jnp.float32)
+        return out

@@ -1,0 +1,68 @@
+"""The pretraining objective: 0.48 CE(latent actions) + 0.48 CE(future-frame tokens) + 0.02 CE(text), as official.
+
+The current frame's token CE is reported, not trained on (the official code logs it the same way). A term whose
+segment an ablation removed is absent from the loss and from the metrics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from vipra_jax.models.video_model import VideoModel
+
+
+@dataclass(frozen=True)
+class PretrainWeights:
+    latent_action: float = 0.48
+    latent_state: float = 0.48
+    text: float = 0.02
+
+
+def cross_entropy(
+    logits: Float[Array, "... V"], targets: Int[Array, "..."], mask: Array | None = None
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """Mean token cross-entropy and accuracy over the (masked) positions."""
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    nll = -jnp.take_along_axis(logp, targets[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    hit = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
+    m = jnp.ones_like(nll) if mask is None else mask.astype(jnp.float32)
+    denom = jnp.maximum(m.sum(), 1.0)
+    return (nll * m).sum() / denom, (hit * m).sum() / denom
+
+
+def pretrain_losses(model: VideoModel, batch: dict) -> dict[str, Array]:
+    """Per-term CE and accuracy: ce/{latents,future,text,frame}, acc/{...} for the segments the model has."""
+    logits = model(batch)
+    targets = {"frame": batch["frames"][:, 1], "future": batch.get("future"), "latents": None, "text": None}
+    if "latents" in logits:
+        targets["latents"] = batch["latents"][:, : model.shape.latent_chunk]
+    out = {}
+    for name, lg in logits.items():
+        mask = None
+        if name == "text":
+            tgt, mask = batch["text_ids"][:, 1:], batch["text_valid"][:, 1:]
+        else:
+            tgt = targets[name]
+        out[f"ce/{name}"], out[f"acc/{name}"] = cross_entropy(lg, tgt, mask)
+    return out
+
+
+def total_loss(terms: dict[str, Array], w: PretrainWeights) -> Float[Array, ""]:
+    weights = {"ce/latents": w.latent_action, "ce/future": w.latent_state, "ce/text": w.text}
+    return sum(weights[k] * v for k, v in terms.items() if k in weights)
+
+
+def make_loss_fn(weights: PretrainWeights):
+    """For `train.state.make_train_step`: batches as `data.token_windows` builds them."""
+
+    def loss_fn(model: VideoModel, batch, step, key, frozen):
+        del step, key, frozen
+        terms = pretrain_losses(model, batch)
+        loss = total_loss(terms, weights)
+        return loss, {"loss": loss, **terms}
+
+    return loss_fn
