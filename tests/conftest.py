@@ -17,3 +17,23 @@ def collected(tmp_path_factory):
     assert collect.main(["--preset", "tiny", "--seed", "0", "--store", str(store)]) == 0
     s = Store(store)
     return s, s.latest("videos"), s.latest("demos")
+
+
+@pytest.fixture(scope="session")
+def trained(collected):
+    """`make latent` on the tiny store: (store, videos, demos, latent, labels, demo_labels)."""
+    from stages import latent
+
+    store, videos, demos = collected
+    assert latent.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
+    return store, videos, demos, store.latest("latent"), store.latest("labels"), store.latest("demo_labels")
+
+
+@pytest.fixture(scope="session")
+def tokenized(collected):
+    """`make tokenizer` on the tiny store: (store, tokenizer, image_tokens, demo_image_tokens)."""
+    from stages import tokenizer
+
+    store, _, _ = collected
+    assert tokenizer.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
+    return store, store.latest("tokenizer"), store.latest("image_tokens"), store.latest("demo_image_tokens")

@@ -13,13 +13,6 @@ from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
 
 
-@pytest.fixture(scope="module")
-def trained(collected):
-    store, videos, demos = collected
-    assert latent.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0  # what `make latent` runs
-    return store, videos, demos, store.latest("latent"), store.latest("labels"), store.latest("demo_labels")
-
-
 @pytest.mark.slow
 def test_tiny_latent_trains_and_reports_codes(trained):
     store, videos, _, lam, _, _ = trained

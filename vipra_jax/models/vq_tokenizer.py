@@ -63,7 +63,7 @@ class FSQ:
     def bound(self, z: Array, eps: float = 1e-3) -> Array:
         half_l = (self.levels - 1) * (1 - eps) / 2
         offset = np.where(self.levels % 2 == 0, 0.5, 0.0)
-        shift = np.arctanh(offset / half_l)
+        shift = np.tan(offset / half_l)  # the reference's tan (arctanh would be NaN for 2 levels)
         return jnp.tanh(z + shift) * half_l - offset
 
     def quantize(self, z: Float[Array, "... C"]) -> Float[Array, "... C"]:
