@@ -1,9 +1,10 @@
 """pretrain: train the multimodal video model on the videos' image tokens, latent labels and instructions.
 
 Inputs: `videos` (instructions, from the episodes' metadata), `labels` (latent action chunks of the videos, from
-`make latent`) and `image_tokens` (from `make tokenizer`). Output `pretrain`: weights (`params.npz`), the model's
-shape (`model.json`), the text tokenizer (`text_tokenizer.json`, BPE only), the training log (`metrics.jsonl`) and
-validation losses on held-out episodes (`eval.json`, also in the manifest).
+`make latent`), `image_tokens` and the `tokenizer` that made them (from `make tokenizer`). Output `pretrain`: weights
+(`params.npz`), the model's shape (`model.json`), the text tokenizer (`text_tokenizer.json`, BPE only), the training
+log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also in the manifest) and
+`predictions.png` (frame t, true and predicted frame t+H of held-out windows, decoded by the tokenizer).
 Usage:
     python -m stages.pretrain --preset tiny --seed 0 [--pretrain.text_encoder bpe] [--pretrain.future_frame false]
 """
@@ -15,13 +16,14 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
+import cv2
 import jax
 import numpy as np
 from flax import nnx
 
 from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
-from stages.tokenizer import load_tokens
+from stages.tokenizer import load_tokenizer, load_tokens
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episode_meta
@@ -31,12 +33,14 @@ from vipra_jax.models.hf_llama import load_hf_llama
 from vipra_jax.models.text import BPETokenizer, MiniLM
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.models.vq_tokenizer import VQTokenizer
 from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn, pretrain_losses
 from vipra_jax.train.run import RunConfig, train_model
 
 SCHEMA_VERSION = 1
+PICTURE_WINDOWS = 8
 
 
 def transformer_shape(cfg: Config) -> TransformerShape:
@@ -100,6 +104,18 @@ def text_rows(cfg: Config, table: list[str], bpe: BPETokenizer | None) -> dict[s
 def load_inputs(inputs: Mapping[str, Artifact]):
     """Per video episode: image tokens [T, N], latent labels [T, H, C], instruction; plus the shapes they imply."""
     videos, labels_art = inputs["videos"], inputs["labels"]
+    for role in ("image_tokens", "labels"):
+        made_from = inputs[role].manifest["inputs"].get("videos")
+        if made_from != videos.id:
+            raise ConfigError(
+                f"--input {role}: {inputs[role].stage}/{inputs[role].id} was made from videos/{made_from}, "
+                f"not from the videos/{videos.id} given"
+            )
+    if "tokenizer" in inputs and inputs["image_tokens"].manifest["inputs"]["tokenizer"] != inputs["tokenizer"].id:
+        raise ConfigError(
+            f"--input image_tokens: {inputs['image_tokens'].id} was made by another tokenizer than "
+            f"tokenizer/{inputs['tokenizer'].id}"
+        )
     tok_shape, tokens = load_tokens(inputs["image_tokens"])
     with np.load(labels_art.file("labels.npz")) as z:
         labels = {k: z[k] for k in z.files}
@@ -135,6 +151,22 @@ def evaluate(model: VideoModel, windows: TokenWindows, count: int, batch: int, s
             sums[k] = sums.get(k, 0.0) + float(v)
         n += 1
     return {k: v / n for k, v in sums.items()}
+
+
+def prediction_picture(model: VideoModel, tok: VQTokenizer, batch: dict) -> bytes:
+    """PNG, one column per window: frame t, the true frame t+H, the predicted one (teacher-forced argmax per token,
+    decoded by the tokenizer); without the future-frame segment only the first two rows."""
+    g = tok.shape.grid
+    rows = [batch["frames"][:, 1], batch["future"]]
+    if model.shape.future_frame:
+        logits = jax.jit(lambda m, b: m(b)["future"])(model, {k: jax.numpy.asarray(v) for k, v in batch.items()})
+        rows.append(np.minimum(np.asarray(logits).argmax(-1), model.shape.image_codes - 1))
+    pics = [np.asarray(tok.detokenize(jax.numpy.asarray(r.reshape(-1, g, g)))) for r in rows]
+    grid = np.concatenate([np.concatenate(list(p), axis=1) for p in pics], axis=0)
+    ok, png = cv2.imencode(".png", (grid[..., ::-1] * 255 + 0.5).astype(np.uint8))
+    if not ok:
+        raise RuntimeError("pretrain: could not encode the prediction picture")
+    return png.tobytes()
 
 
 def build_model(cfg: Config, shape: VideoModelShape, seed: int) -> VideoModel:
@@ -185,7 +217,9 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         model, optim, make_loss_fn(weights), lambda step: train.batch(step, c.batch_size, seed), run, work_dir
     )
     val = evaluate(trained, held, c.eval_windows, c.batch_size, seed)
+    picture_ids = np.random.default_rng([seed, 17]).permutation(len(held))[:PICTURE_WINDOWS]
     files = {
+        "predictions.png": prediction_picture(trained, load_tokenizer(inputs["tokenizer"]), held.gather(picture_ids)),
         "params.npz": state_to_npz(nnx.state(trained)),
         "model.json": shape_to_json(shape),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
@@ -218,7 +252,7 @@ PRETRAIN = Stage(
     "pretrain",
     SCHEMA_VERSION,
     ("data", "pretrain"),
-    {"videos": "videos", "labels": "labels", "image_tokens": "image_tokens"},
+    {"videos": "videos", "labels": "labels", "image_tokens": "image_tokens", "tokenizer": "tokenizer"},
     run_pretrain,
     "Pretrain the multimodal video model: future-frame tokens and latent action chunks from text and two frames.",
     resumable=True,

@@ -64,19 +64,22 @@ def test_pretrain_learns_and_reports_validation_losses(pretrained):
     assert {"val/ce/latents", "val/ce/future", "val/ce/frame"} <= set(m) and "val/ce/text" not in m  # MiniLM
     model, bpe = pretrain.load_pretrained(art)
     assert bpe is None and model.shape.text_encoder == "minilm"
+    png = cv2.imread(str(art.file("predictions.png")))  # frame t, true t+H, predicted t+H
+    assert png.shape[0] == 3 * 64 and png.shape[1] % 64 == 0 and png.shape[1] >= 64
     assert not (art.path.parent.parent / ".work" / "pretrain" / art.id).exists()
 
 
 @pytest.mark.slow
 def test_pretrain_bpe_without_future_frame(trained, tokenized, tmp_path):
     store, videos, _, _, labels, _ = trained
-    _, _, tokens, _ = tokenized
+    _, tok, tokens, _ = tokenized
     cfg = C.override(C.preset("tiny"), {"pretrain.text_encoder": "bpe", "pretrain.future_frame": False})
-    inputs = {"videos": videos, "labels": labels, "image_tokens": tokens}
+    inputs = {"videos": videos, "labels": labels, "image_tokens": tokens, "tokenizer": tok}
     art = build(pretrain.PRETRAIN, cfg, 0, Store(tmp_path), inputs)
     m = art.manifest["metrics"]
     assert m["sequence_length"] == 16 + 2 * 65 + 14 * 5  # -SP2: no future frame tokens
     assert "val/ce/text" in m and "val/ce/future" not in m and "val/ce/latents" in m
+    assert cv2.imread(str(art.file("predictions.png"))).shape[0] == 2 * 64  # no predicted row without the future frame
     model, bpe = pretrain.load_pretrained(art)
     assert bpe is not None and bpe.decode(bpe.encode(["put carrot on plate"], 16)[0][0]) == "put carrot on plate"
     # the loaded weights reproduce the artifact's validation numbers on its own windows
@@ -93,14 +96,9 @@ def test_pretrain_bpe_without_future_frame(trained, tokenized, tmp_path):
 def test_pretrain_is_bitwise_reproducible(pretrained, trained, tokenized, tmp_path):
     _, videos, art = pretrained
     _, _, _, _, labels, _ = trained
-    _, _, tokens, _ = tokenized
-    again = build(
-        pretrain.PRETRAIN,
-        C.preset("tiny"),
-        0,
-        Store(tmp_path),
-        {"videos": videos, "labels": labels, "image_tokens": tokens},
-    )
+    _, tok, tokens, _ = tokenized
+    inputs = {"videos": videos, "labels": labels, "image_tokens": tokens, "tokenizer": tok}
+    again = build(pretrain.PRETRAIN, C.preset("tiny"), 0, Store(tmp_path), inputs)
     assert again.id == art.id and again.manifest["payload_digest"] == art.manifest["payload_digest"]
 
 

@@ -112,3 +112,20 @@ def test_loss_falls_when_latents_follow_the_frames():
         state, m = step(state, {**b, "latents": lat, "future": b["frames"][:, 1]})
         losses.append(float(m["loss"]))
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
+
+
+def test_paper_preset_builds_a_llama_2_7b_shaped_decoder_abstractly():
+    from stages import pretrain
+    from vipra_jax import config as C
+
+    cfg = C.preset("paper")
+    t = pretrain.transformer_shape(cfg)
+    assert (t.width, t.depth, t.heads, t.mlp_dim, t.dim_head) == (4096, 32, 32, 11008, 128)
+    assert abs(t.num_params() - 6.476e9) / 6.476e9 < 0.002  # LLaMA-2-7B without its 32000 x 4096 embeddings/head
+    shape = pretrain.model_shape(cfg, 32000, 8192, 196, 8, 16)
+    abstract = nnx.eval_shape(lambda: VideoModel(shape, rngs=nnx.Rngs(0)))
+    params = nnx.state(abstract, nnx.Param)
+    assert params["transformer"]["layers"]["q_proj"]["kernel"].value.shape == (32, 4096, 4096)
+    n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+    assert 6.5e9 < n < 6.6e9  # + image (8194-token) embedding and head; MiniLM text is a 384 -> 4096 projection
+    assert shape.seq_len == 128 + 3 * 197 + 14 * 17
