@@ -9,7 +9,7 @@ PRESET ?= tiny
 SEED   ?= 0
 ARGS   ?=
 
-.PHONY: setup test lint clean data latent latent-analysis tokenizer pretrain bench
+.PHONY: setup test lint clean data latent latent-analysis tokenizer pretrain finetune bench
 
 setup: ## create .venv and install the package with dev tools
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,9 @@ tokenizer: ## tokenizer: train the image tokenizer (FSQ autoencoder) on the vide
 
 pretrain: ## pretrain: the multimodal video model on image tokens + latent labels (needs make latent tokenizer)
 	$(PY) -m stages.pretrain --preset $(PRESET) --seed $(SEED) $(ARGS)
+
+finetune: ## finetune: the policy on the demos (ARGS="--finetune.head ar" for ViPRA-AR, "--finetune.init scratch" for Scratch)
+	$(PY) -m stages.finetune --preset $(PRESET) --seed $(SEED) $(ARGS)
 
 latent-analysis: ## code usage by motion direction, latent transfer, action probe vs random init (needs make latent)
 	$(PY) -m evals.latent_analysis $(ARGS)

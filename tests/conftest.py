@@ -37,3 +37,13 @@ def tokenized(collected):
     store, _, _ = collected
     assert tokenizer.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
     return store, store.latest("tokenizer"), store.latest("image_tokens"), store.latest("demo_image_tokens")
+
+
+@pytest.fixture(scope="session")
+def pretrained(trained, tokenized):
+    """`make pretrain` on the tiny store: (store, videos, pretrain)."""
+    from stages import pretrain
+
+    store, videos, *_ = trained
+    assert pretrain.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
+    return store, videos, store.latest("pretrain")

@@ -16,13 +16,6 @@ from vipra_jax.data.token_windows import TokenWindows
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
 
-@pytest.fixture(scope="module")
-def pretrained(trained, tokenized):
-    store, videos, *_ = trained
-    assert pretrain.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0  # `make pretrain`
-    return store, videos, store.latest("pretrain")
-
-
 @pytest.mark.slow
 def test_tokenizer_artifact_reports_psnr_and_usage_and_tokenises_every_frame(collected, tokenized):
     _, videos, demos = collected

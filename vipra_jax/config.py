@@ -155,20 +155,33 @@ class PretrainConfig:
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Flow-matching action decoder over the pretrained transformer."""
+    """Action decoder over the pretrained model: flow matching (ViPRA-FM) or action bins (ViPRA-AR)."""
 
-    init: Literal["pretrained", "scratch"] = "pretrained"
-    num_demos: int = 16
+    init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
+    head: Literal["fm", "ar"] = "fm"
+    action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
+    bins: int = 256  # AR: quantile bins per action dimension
+    future_frame_loss: bool = False  # +SP3: the future-frame token CE also in finetuning
+    future_frame_weight: float = 1.0
+    num_demos: int = 16  # demos used (the first n of the artifact), 0 = all
     flow_steps: int = 10  # Euler steps at inference
-    time_beta_a: float = 1.5  # s ~ Beta(a, b); u_s = s*noise + (1-s)*action
+    time_beta_a: float = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
-    future_frame_loss: bool = True
+    dropout: float = 0.1  # in the noisy-action encoder
     execute_steps: int = 7  # actions executed per chunk before replanning
     lr: float = 1e-3
+    warmup_steps: int = 0
     weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
     batch_size: int = 8
     steps: int = 30
+    fsdp: int = 1
+    holdout_every: int = 5  # every n-th demo is held out; sampled chunks are scored against it
+    eval_windows: int = 32
+    log_every: int = 5
+    checkpoint_every: int = 10
+    max_to_keep: int = 2
 
 
 @dataclass(frozen=True)
@@ -268,7 +281,17 @@ def _small() -> Config:
             log_every=100,
             checkpoint_every=1_000,
         ),
-        finetune=FinetuneConfig(num_demos=200, lr=1e-4, batch_size=64, steps=5_000),
+        finetune=FinetuneConfig(
+            num_demos=100,
+            lr=1e-4,
+            warmup_steps=100,
+            batch_size=64,
+            steps=3_000,
+            holdout_every=10,
+            eval_windows=256,
+            log_every=100,
+            checkpoint_every=1_000,
+        ),
         eval=EvalConfig(num_envs=96),
     )
 
@@ -350,7 +373,9 @@ def _paper() -> Config:
             log_every=100,
             checkpoint_every=1_000,
         ),
-        finetune=FinetuneConfig(num_demos=100, lr=4e-4, batch_size=512, steps=30_001),
+        finetune=FinetuneConfig(
+            num_demos=100, lr=4e-4, batch_size=512, steps=30_001, log_every=100, checkpoint_every=1_000
+        ),
         eval=EvalConfig(num_envs=96),
     )
 

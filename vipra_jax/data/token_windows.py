@@ -1,4 +1,5 @@
-"""Pretraining windows over tokenised episodes: image tokens of frames t-1, t, t+H, the latent chunk, the text.
+"""Training windows over tokenised episodes: image tokens of frames t-1, t, t+H, the latent chunk (pretraining) or
+the action chunk (finetuning), the text.
 
 Built from three artifacts' payloads: per-episode image tokens [T, N] (`image_tokens`), latent labels [T, H, C]
 (`labels`) and each episode's instruction (the `videos` metadata). Frame t-1 is clamped to 0 and t+H to the last
@@ -16,6 +17,7 @@ from jaxtyping import Int32
 
 from vipra_jax.data.clips import step_indices
 from vipra_jax.data.episode import EpisodeError
+from vipra_jax.data.windows import pad_action_chunk
 
 
 class TokenWindows:
@@ -27,8 +29,10 @@ class TokenWindows:
         horizon: int,
         text: Mapping[str, np.ndarray],
         names: Sequence[str] | None = None,
+        actions: Sequence[np.ndarray] | None = None,
     ):
-        """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`)."""
+        """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`);
+        `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+H-1."""
         names = list(names or [f"episode {i}" for i in range(len(tokens))])
         if labels is not None and len(labels) != len(tokens):
             raise EpisodeError(f"token windows: {len(labels)} label arrays for {len(tokens)} token arrays")
@@ -44,6 +48,11 @@ class TokenWindows:
                     f"token windows: {names[i]}: latent labels {labels[i].shape}, "
                     f"expected [T={len(tok)}, H={horizon}, C]"
                 )
+        if actions is not None:
+            for i, (act, tok) in enumerate(zip(actions, tokens, strict=True)):
+                if act.ndim != 2 or len(act) != len(tok):
+                    raise EpisodeError(f"token windows: {names[i]}: actions {act.shape}, expected [T={len(tok)}, A]")
+        self.actions = None if actions is None else [np.asarray(a, np.float32) for a in actions]
         self.tokens = [np.asarray(t, np.int32) for t in tokens]
         self.labels = None if labels is None else [np.asarray(x, np.int32) for x in labels]
         self.instruction_ids = np.asarray(instruction_ids, np.int32)
@@ -68,6 +77,10 @@ class TokenWindows:
         out = {"frames": frames, "future": future}
         if self.labels is not None:
             out["latents"] = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
+        if self.actions is not None:
+            chunks = [pad_action_chunk(self.actions[ei], ti, self.horizon) for ei, ti in zip(e, t, strict=True)]
+            out["actions"] = np.stack([c for c, _ in chunks])
+            out["action_mask"] = np.stack([m for _, m in chunks])
         rows = self.instruction_ids[e]
         out.update({k: v[rows] for k, v in self.text.items()})
         return out

@@ -1,0 +1,272 @@
+"""finetune: train the action decoder on the demos, from the pretrained model (ViPRA) or from random init (Scratch).
+
+Two stages share one run function:
+- `finetune` (inputs: `pretrain`, `demos`, `demo_image_tokens`, `tokenizer`): the pretrained video model plus a
+  fresh action head, `--finetune.head fm|ar`.
+- `finetune_scratch` (inputs: `demos`, `demo_image_tokens`, `tokenizer`; `--finetune.init scratch`): the same
+  architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
+  cannot read pretrained weights.
+Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
+raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on held-out demos, the MSE
+of sampled chunks (normalised units) against the demonstrated ones, and the loss.
+Usage:
+    python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Mapping
+from dataclasses import asdict
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from stages import pretrain as P
+from stages.runner import Payload, Stage
+from stages.runner import main as runner_main
+from stages.tokenizer import load_tokenizer, load_tokens
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data import episode_paths, read_episodes
+from vipra_jax.data.clips import step_indices
+from vipra_jax.data.episode import holdout_split
+from vipra_jax.data.token_windows import TokenWindows, instruction_table
+from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models.text import BPETokenizer
+from vipra_jax.policy import sampling
+from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.policy.policy import Policy, TextRows
+from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn
+from vipra_jax.train.optim import OptimConfig
+from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.run import RunConfig, train_model
+
+SCHEMA_VERSION = 1
+
+
+def action_shape(cfg: Config) -> ActionShape:
+    c = cfg.finetune
+    return ActionShape(
+        kind=c.head,
+        horizon=cfg.data.horizon,
+        action_dim=cfg.data.action_dim,
+        bins=c.bins,
+        action_attention=c.action_attention,
+        future_frame_loss=c.future_frame_loss,
+        dropout=c.dropout,
+    )
+
+
+def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
+    """(names, image tokens [T, N], actions [T, A], instructions) of the first `num_demos` demos (0: all)."""
+    demos = inputs["demos"]
+    _, tokens = load_tokens(inputs["demo_image_tokens"])
+    if inputs["demo_image_tokens"].manifest["inputs"].get("demos") != demos.id:
+        raise ConfigError(
+            f"--input demo_image_tokens: {inputs['demo_image_tokens'].id} was not made from demos/{demos.id}"
+        )
+    tok_id = inputs["tokenizer"].id
+    if inputs["demo_image_tokens"].manifest["inputs"].get("tokenizer") != tok_id:
+        raise ConfigError(f"--input demo_image_tokens: made by another tokenizer than tokenizer/{tok_id}")
+    if "pretrain" in inputs and inputs["pretrain"].manifest["inputs"].get("tokenizer") != tok_id:
+        raise ConfigError(
+            f"--input pretrain: {inputs['pretrain'].id} was pretrained on another tokenizer's tokens "
+            f"than tokenizer/{tok_id}"
+        )
+    paths = episode_paths(demos.path / "episodes")
+    paths = paths[:num_demos] if num_demos else paths
+    names, tok, act, instr = [], [], [], []
+    for path, ep in zip(paths, read_episodes(paths), strict=True):
+        key = str(path.relative_to(demos.path))
+        if ep.actions is None:
+            raise ConfigError(f"{path}: a demo without actions; finetuning needs the demos artifact (make data)")
+        if key not in tokens:
+            raise ConfigError(f"{inputs['demo_image_tokens'].path}: no image tokens for {key}")
+        names.append(key)
+        tok.append(tokens[key])
+        act.append(ep.actions)
+        instr.append(ep.meta.instruction)
+    return names, tok, act, instr
+
+
+def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str]):
+    """(policy model, BPE or None): pretrained video weights, or the same architecture at random init."""
+    action = action_shape(cfg)
+    if "pretrain" in inputs:
+        video, bpe = P.load_pretrained(inputs["pretrain"])
+        model = PolicyModel(video.shape, action, rngs=nnx.Rngs(seed))
+        nnx.update(model.video, nnx.state(video))
+        return model, bpe
+    tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
+    bpe = BPETokenizer.train(instructions, cfg.pretrain.bpe_vocab) if cfg.pretrain.text_encoder == "bpe" else None
+    shape = P.model_shape(
+        cfg,
+        bpe.vocab_size if bpe else 0,
+        tok_shape.codebook_size,
+        tok_shape.tokens_per_frame,
+        cfg.latent.codebook_size,
+        cfg.latent.code_grid**2,
+    )
+    return PolicyModel(shape, action, rngs=nnx.Rngs(seed)), bpe
+
+
+def chunk_batch(windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins: ActionBins | None) -> dict:
+    b = windows.gather(ids)
+    b["actions"] = stats.normalize(b["actions"]).astype(np.float32)
+    if bins is not None:
+        b["action_tokens"] = bins.encode(b["actions"]).reshape(len(ids), -1).astype(np.int32)
+    b.pop("action_mask")
+    return b
+
+
+def evaluate(model: PolicyModel, windows, stats, bins, cfg: Config, seed: int) -> dict[str, float]:
+    """Held-out demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
+    c = cfg.finetune
+    ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, c.batch_size)]
+    ids = np.resize(ids, max(c.batch_size, len(ids) - len(ids) % c.batch_size))
+    if model.action.kind == "fm":
+        fn = jax.jit(lambda m, b, k: sampling.sample_fm(m, b, jax.random.normal(k, b["actions"].shape), c.flow_steps))
+    else:
+        fn = jax.jit(lambda m, b, k: bins_decode(bins, sampling.decode_ar(m, b), b["actions"].shape))
+    errs, first = [], []
+    key = jax.random.PRNGKey(seed)
+    for s in range(0, len(ids), c.batch_size):
+        batch = chunk_batch(windows, ids[s : s + c.batch_size], stats, bins)
+        key, sub = jax.random.split(key)
+        pred = np.asarray(fn(model, {k: jnp.asarray(v) for k, v in batch.items()}, sub))
+        errs.append(np.mean((pred - batch["actions"]) ** 2))
+        first.append(np.mean((pred[:, 0] - batch["actions"][:, 0]) ** 2))
+    return {"action_mse": float(np.mean(errs)), "first_action_mse": float(np.mean(first)), "windows": int(len(ids))}
+
+
+def bins_decode(bins: ActionBins, tokens, shape):
+    return bins.decode(tokens.reshape(shape))
+
+
+def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
+    c = cfg.finetune
+    names, tokens, actions, instructions = load_demos(inputs, c.num_demos)
+    train_ids, held_ids = holdout_split(len(names), c.holdout_every)
+    model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids])
+    shape = model.video.shape
+    table, rows = instruction_table(instructions)
+    text = TextRows(shape.text_encoder, shape.text_len, bpe).rows(table)
+    stats = ActionStats.fit(np.concatenate([actions[i] for i in train_ids]))
+    bins = (
+        ActionBins.fit(stats.normalize(np.concatenate([actions[i] for i in train_ids])), c.bins)
+        if c.head == "ar"
+        else None
+    )
+
+    def windows(ids):
+        return TokenWindows(
+            [tokens[i] for i in ids],
+            None,
+            rows[ids],
+            cfg.data.horizon,
+            text,
+            [names[i] for i in ids],
+            actions=[actions[i] for i in ids],
+        )
+
+    train, held = windows(train_ids), windows(held_ids or train_ids)
+    optim = OptimConfig(
+        lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
+    )
+    run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
+    fm = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min)
+    trained, last = train_model(
+        model,
+        optim,
+        make_loss_fn(fm, c.future_frame_weight),
+        lambda step: chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins),
+        run,
+        work_dir,
+    )
+    val = evaluate(trained, held, stats, bins, cfg, seed)
+    files = {
+        "params.npz": state_to_npz(nnx.state(trained)),
+        "model.json": P.shape_to_json(shape),
+        "action.json": json.dumps(asdict(trained.action), indent=1, sort_keys=True).encode(),
+        "action_stats.json": stats.to_json(),
+        "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
+        "eval.json": json.dumps({"validation": val, "held_out_demos": len(held_ids)}, indent=1).encode(),
+    }
+    if bins is not None:
+        files["bins.json"] = bins.to_json()
+    if bpe is not None:
+        files["text_tokenizer.json"] = bpe.spec.encode()
+    metrics = {
+        "steps": c.steps,
+        "demos": len(names),
+        "windows": len(train),
+        "init": "pretrained" if "pretrain" in inputs else "scratch",
+        **{
+            f"train/{k}": float(np.asarray(v))
+            for k, v in last.items()
+            if k in ("loss", "fm", "ce/actions", "ce/future")
+        },
+        **{f"val/{k}": v for k, v in val.items()},
+    }
+    return Payload(files=files, metrics=metrics)
+
+
+def load_policy(store: Store, art: Artifact) -> Policy:
+    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs)."""
+    shape = P.shape_from_json(art.file("model.json").read_text())
+    action = ActionShape(**json.loads(art.file("action.json").read_text()))
+    model = PolicyModel(shape, action, rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
+    bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
+    bins = ActionBins.from_json(art.file("bins.json").read_text()) if action.kind == "ar" else None
+    steps = int(art.manifest["config"]["finetune"]["flow_steps"])
+    stats = ActionStats.from_json(art.file("action_stats.json").read_text())
+    return Policy(
+        model, tokenizer, stats, TextRows(shape.text_encoder, shape.text_len, bpe), bins=bins, flow_steps=steps
+    )
+
+
+_INPUTS = {"demos": "demos", "demo_image_tokens": "demo_image_tokens", "tokenizer": "tokenizer"}
+FINETUNE = Stage(
+    "finetune",
+    SCHEMA_VERSION,
+    ("data", "finetune"),
+    {"pretrain": "pretrain", **_INPUTS},
+    run_finetune,
+    "Finetune the pretrained video model into a policy (flow matching or action bins) on the demos.",
+    resumable=True,
+)
+FINETUNE_SCRATCH = Stage(
+    "finetune_scratch",
+    SCHEMA_VERSION,
+    ("data", "latent", "pretrain", "finetune"),  # the architecture comes from the config, not from an artifact
+    _INPUTS,
+    run_finetune,
+    "The Scratch baseline: the same policy architecture from random init, trained on the demos.",
+    resumable=True,
+)
+
+
+def stage_for(cfg: Config) -> Stage:
+    return FINETUNE if cfg.finetune.init == "pretrained" else FINETUNE_SCRATCH
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg, _ = config_lib.parse_args(argv)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return runner_main([stage_for(cfg)], argv, prog="python -m stages.finetune")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

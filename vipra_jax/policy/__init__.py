@@ -1,0 +1,1 @@
+"""The policy: action normalisation, action heads over the video model, Euler/AR sampling, and `Policy.act`."""

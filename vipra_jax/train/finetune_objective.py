@@ -1,0 +1,63 @@
+"""The finetuning objectives: flow matching (ViPRA-FM) or action-bin cross-entropy (ViPRA-AR), + SP3.
+
+FM, exactly as the official code (reference/anchors.md §1.8): B ~ Beta(a, b), t = (1 - sigma) (1 - B) (t = 0 noise,
+t = 1 data, so most samples sit near the noise end), x_t = (1 - (1 - sigma) t) eps + t a, target velocity
+v = a - (1 - sigma) eps, loss = mean ||v_hat - v||^2 over the chunk. In the paper's s = 1 - t this is
+u_s = s eps + (1 - s) a. +SP3 adds the future-frame token CE (`future_frame_weight`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.train.pretrain_objective import cross_entropy
+
+
+@dataclass(frozen=True)
+class FlowMatching:
+    beta_a: float = 1.5
+    beta_b: float = 1.0
+    sigma_min: float = 0.001
+
+
+def sample_time(key, b: int, fm: FlowMatching):
+    return (1 - fm.sigma_min) * (1 - jax.random.beta(key, fm.beta_a, fm.beta_b, (b,)))
+
+
+def make_loss_fn(fm: FlowMatching, future_frame_weight: float = 1.0):
+    """Batches: prefix fields + `actions` [B, H, A] (normalised) for FM or `action_tokens` [B, H*A] for AR."""
+
+    def loss_fn(model: PolicyModel, batch, step, key, frozen):
+        del step, frozen
+        k_t, k_eps, k_drop = jax.random.split(key, 3)
+        sp3 = model.action.future_frame_loss
+        metrics = {}
+        if model.action.kind == "fm":
+            a = batch["actions"].astype(jnp.float32)
+            t = sample_time(k_t, a.shape[0], fm)
+            eps = jax.random.normal(k_eps, a.shape)
+            x_t = (1 - (1 - fm.sigma_min) * t)[:, None, None] * eps + t[:, None, None] * a
+            target = a - (1 - fm.sigma_min) * eps
+            h, aux = model.full_forward(batch, model.embed_noisy_actions(x_t, t, k_drop), with_future=sp3)
+            v = model.action_out(h).astype(jnp.float32)
+            loss = metrics["fm"] = jnp.mean((v - target) ** 2)
+        else:
+            tokens = batch["action_tokens"]
+            emb = model.embed_action_tokens(tokens)
+            h, aux = model.full_forward(batch, emb, with_future=sp3)
+            # position p - 1 + j predicts token j: shift by one, the first from the last prefix position
+            logits = model.bin_head(jnp.concatenate([aux.pop("last_prefix"), h[:, :-1]], axis=1)).astype(jnp.float32)
+            loss, metrics["acc/actions"] = cross_entropy(logits, tokens)
+            metrics["ce/actions"] = loss
+        if sp3:
+            ce, metrics["acc/future"] = cross_entropy(aux["future"], batch["future"])
+            metrics["ce/future"] = ce
+            loss = loss + future_frame_weight * ce
+        metrics["loss"] = loss
+        return loss, metrics
+
+    return loss_fn
