@@ -12,6 +12,9 @@ from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
 
+# the tests that share the session's artifact store run on one pytest-xdist worker
+pytestmark = pytest.mark.xdist_group("store")
+
 
 @pytest.mark.slow
 def test_tiny_latent_trains_and_reports_codes(trained):

@@ -15,6 +15,9 @@ from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.token_windows import TokenWindows
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
+# the tests that share the session's artifact store run on one pytest-xdist worker
+pytestmark = pytest.mark.xdist_group("store")
+
 
 @pytest.mark.slow
 def test_tokenizer_artifact_reports_psnr_and_usage_and_tokenises_every_frame(collected, tokenized):

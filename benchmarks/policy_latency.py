@@ -1,0 +1,140 @@
+"""Policy latency: ms per 14-action chunk (flow matching, 10 Euler steps) with and without the prefix KV cache.
+
+    python benchmarks/policy_latency.py --config small --batch 1 1024 [--out rows.jsonl]
+    python benchmarks/policy_latency.py --config 7b --batch 1 --repeats 100
+
+The timed function is the policy's sampler (`policy.sampling.sample_fm`: prefix once, then 10 suffix passes of 14
+action tokens against its cache) or the uncached reference (`euler_uncached`: the whole sequence every step), on
+random token inputs of the preset's layout (text + frames t-1, t) and random weights cast to `--param-dtype`.
+Jitted with the weights as an argument; `block_until_ready`; median of `--repeats` calls after warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from pretrain_mfu import CONFIGS  # benchmarks/ is on sys.path when run as a script
+
+from stages import finetune as F
+from stages import pretrain as P
+from vipra_jax import config as C
+from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.policy import sampling
+
+
+def build(config: str, dtype: str, image_tokens: int | None, text_len: int | None):
+    cfg = C.preset(config if config in C.PRESETS else "paper")
+    t = P.transformer_shape(cfg)
+    if config in CONFIGS:
+        t = dataclasses.replace(t, **CONFIGS[config])
+    t = dataclasses.replace(t, dtype=dtype, remat="none")
+    grid = cfg.data.image_size // cfg.tokenizer.downsample
+    shape = VideoModelShape(
+        transformer=t,
+        text_encoder="minilm",
+        text_vocab=0,
+        text_len=text_len or cfg.pretrain.text_len,
+        image_codes=int(np.prod(cfg.tokenizer.levels)),
+        image_tokens=image_tokens or grid * grid,
+        latent_codes=cfg.latent.codebook_size,
+        codes_per_transition=cfg.latent.code_grid**2,
+        latent_chunk=cfg.pretrain.latent_chunk,
+    )
+    return cfg, shape
+
+
+def inputs(shape: VideoModelShape, b: int) -> dict:
+    r = np.random.default_rng(0)
+    return {
+        "text_features": jnp.asarray(r.normal(size=(b, shape.text_len, 384)).astype(np.float32)),
+        "text_valid": jnp.ones((b, shape.text_len), bool),
+        "frames": jnp.asarray(r.integers(0, shape.image_codes, (b, 2, shape.image_tokens)), jnp.int32),
+    }
+
+
+def time_fn(fn, args, repeats: int, warmup: int = 3) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), compile_s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="small", help="a preset or one of " + ", ".join(CONFIGS))
+    ap.add_argument("--batch", type=int, nargs="+", default=[1])
+    ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16", help="compute dtype")
+    ap.add_argument("--param-dtype", choices=["float32", "bfloat16"], default="bfloat16")
+    ap.add_argument("--image-tokens", type=int, default=None)
+    ap.add_argument("--text-len", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=100)
+    ap.add_argument("--no-uncached", action="store_true", help="skip the uncached reference")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len)
+    action = F.action_shape(cfg)
+    model = PolicyModel(shape, action, rngs=nnx.Rngs(0))
+    graphdef, state = nnx.split(model)
+    del model
+    state = jax.tree.map(
+        lambda x: x.astype(jnp.dtype(args.param_dtype)) if jnp.issubdtype(x.dtype, jnp.floating) else x, state
+    )
+    n_params = int(sum(x.size for x in jax.tree.leaves(state)))
+    steps = cfg.finetune.flow_steps
+
+    @jax.jit
+    def cached(st, batch, noise):
+        return sampling.sample_fm(nnx.merge(graphdef, st), batch, noise, steps)
+
+    @jax.jit
+    def uncached(st, batch, noise):
+        return sampling.euler_uncached(nnx.merge(graphdef, st), batch, noise, steps)
+
+    prefix_len = shape.text_len + 2 * (shape.image_tokens + 1)
+    for b in args.batch:
+        batch = inputs(shape, b)
+        noise = jax.random.normal(jax.random.PRNGKey(0), (b, action.horizon, action.action_dim))
+        for name, fn in (("cached", cached), ("uncached", uncached)):
+            if name == "uncached" and args.no_uncached:
+                continue
+            dt, compile_s = time_fn(fn, (state, batch, noise), args.repeats)
+            row = {
+                "config": args.config,
+                "device": jax.devices()[0].device_kind,
+                "params": n_params,
+                "dtype": args.dtype,
+                "param_dtype": args.param_dtype,
+                "prefix_tokens": prefix_len,
+                "action_tokens": action.horizon,
+                "euler_steps": steps,
+                "batch": b,
+                "kv_cache": name == "cached",
+                "ms_per_chunk_call": dt * 1e3,
+                "chunks_per_s": b / dt,
+                "compile_s": compile_s,
+                "repeats": args.repeats,
+            }
+            print(json.dumps(row))
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
