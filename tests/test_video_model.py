@@ -125,7 +125,7 @@ def test_paper_preset_builds_a_llama_2_7b_shaped_decoder_abstractly():
     shape = pretrain.model_shape(cfg, 32000, 8192, 196, 8, 16)
     abstract = nnx.eval_shape(lambda: VideoModel(shape, rngs=nnx.Rngs(0)))
     params = nnx.state(abstract, nnx.Param)
-    assert params["transformer"]["layers"]["q_proj"]["kernel"].value.shape == (32, 4096, 4096)
+    assert params["transformer"]["layers"]["q_proj"]["kernel"].get_value().shape == (32, 4096, 4096)
     n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
     assert 6.5e9 < n < 6.6e9  # + image (8194-token) embedding and head; MiniLM text is a 384 -> 4096 projection
     assert shape.seq_len == 128 + 3 * 197 + 14 * 17
