@@ -74,11 +74,18 @@ def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
     tok_id = inputs["tokenizer"].id
     if inputs["demo_image_tokens"].manifest["inputs"].get("tokenizer") != tok_id:
         raise ConfigError(f"--input demo_image_tokens: made by another tokenizer than tokenizer/{tok_id}")
-    if "pretrain" in inputs and inputs["pretrain"].manifest["inputs"].get("tokenizer") != tok_id:
-        raise ConfigError(
-            f"--input pretrain: {inputs['pretrain'].id} was pretrained on another tokenizer's tokens "
-            f"than tokenizer/{tok_id}"
-        )
+    if "pretrain" in inputs:
+        made_by = inputs["pretrain"].manifest["inputs"].get("tokenizer")
+        if made_by is None:
+            raise ConfigError(
+                f"--input pretrain: {inputs['pretrain'].id} names no tokenizer input (built before "
+                "pretrain took one); rebuild it with make pretrain"
+            )
+        if made_by != tok_id:
+            raise ConfigError(
+                f"--input pretrain: {inputs['pretrain'].id} was pretrained on tokenizer/{made_by}'s "
+                f"tokens, not tokenizer/{tok_id}'s"
+            )
     paths = episode_paths(demos.path / "episodes")
     paths = paths[:num_demos] if num_demos else paths
     names, tok, act, instr = [], [], [], []
