@@ -134,3 +134,65 @@ def test_sharded_training_on_8_devices_matches_one_device(tmp_path):
     # |g|, so a near-zero gradient whose sign differs in the last bit moves a weight by a whole learning rate.)
     np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)
     assert out["one"][-1][0] < out["one"][0][0]
+
+
+VIDEO_SHARDED_SCRIPT = r"""
+import json, sys, jax, jax.numpy as jnp, numpy as np
+from flax import nnx
+from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.train import sharding
+from vipra_jax.train.checkpoint import Checkpointer
+from vipra_jax.train.optim import OptimConfig, build_optimizer
+from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
+from vipra_jax.train.state import init_state, make_train_step
+assert len(jax.devices()) == 8, jax.devices()
+shape = VideoModelShape(TransformerShape(width=64, depth=2, heads=4, kv_heads=2, mlp_dim=128), "bpe", 64, 8, 32, 16,
+                        8, 4, 14)
+def batch(k):
+    r = np.random.default_rng(k)
+    return {"text_ids": r.integers(3, 64, (8, 8)).astype(np.int32), "text_valid": np.ones((8, 8), bool),
+            "frames": r.integers(0, 32, (8, 2, 16)).astype(np.int32),
+            "future": r.integers(0, 32, (8, 16)).astype(np.int32),
+            "latents": r.integers(0, 8, (8, 14, 4)).astype(np.int32)}
+out, states = {}, {}
+for name, mesh in (("one", sharding.make_mesh(devices=jax.devices()[:1])), ("eight", sharding.make_mesh(fsdp=4))):
+    model = VideoModel(shape, rngs=nnx.Rngs(0))
+    tx = build_optimizer(OptimConfig(lr=1e-3), nnx.state(model, nnx.Param))
+    graphdef, state = init_state(model, tx, 0)
+    sh = sharding.tree_shardings(state, mesh, min_size=256)
+    state = jax.device_put(state, sh)
+    step = jax.jit(make_train_step(graphdef, tx, make_loss_fn(PretrainWeights())), out_shardings=(sh, None))
+    rows = []
+    for k in range(4):
+        state, m = step(state, sharding.shard_batch(batch(k), mesh))
+        rows.append([float(m["loss"]), float(m["grad_norm"])])
+    out[name], states[name] = rows, state
+q = states["eight"].params["transformer"]["layers"]["q_proj"]["kernel"][...]
+assert q.shape == (2, 64, 64) and len(q.sharding.device_set) == 8 and q.addressable_shards[0].data.shape == (2, 16, 64)
+# a checkpoint written from the 8-device state restores onto the 1-device layout with the same values
+ck = Checkpointer(sys.argv[1], every=1)
+ck.maybe_save(4, states["eight"], force=True)
+ck.close()
+back = Checkpointer(sys.argv[1], every=1).restore_latest(states["one"])
+a = jax.tree.leaves(jax.device_get(back.params))
+b = jax.tree.leaves(jax.device_get(states["eight"].params))
+out["restored_equal"] = all(np.array_equal(x, y) for x, y in zip(a, b))
+out["restored_devices"] = len(jax.tree.leaves(back.params)[0].sharding.device_set)
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_sharded_pretraining_matches_one_device_and_its_checkpoint_restores_on_one(tmp_path):
+    script = tmp_path / "video_sharded.py"
+    script.write_text(VIDEO_SHARDED_SCRIPT)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+    res = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "ckpt")], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)  # data x FSDP = one device
+    assert out["one"][-1][0] < out["one"][0][0]
+    assert out["restored_equal"] and out["restored_devices"] == 1
