@@ -79,3 +79,28 @@ def test_finetune_refuses_an_unknown_input(pretrained, tokenized, capsys):
     store, *_ = pretrained
     rc = finetune.main(["--preset", "tiny", "--store", str(store.root), "--input", "tokenizer=nope"])
     assert rc == 2 and "tokenizer/nope" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_vipra_starts_from_the_pretrained_weights_and_scratch_does_not(pretrained, tokenized, collected):
+    import jax
+    from flax import nnx
+
+    from stages import pretrain
+
+    store, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.preset("tiny")
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    model, _ = finetune._base_model(cfg, inputs, 0, ["put carrot on plate"])
+    video, _ = pretrain.load_pretrained(pre)
+    ours = jax.tree.leaves(nnx.state(model.video, nnx.Param))
+    theirs = jax.tree.leaves(nnx.state(video, nnx.Param))
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(ours, theirs, strict=True))
+    scratch, _ = finetune._base_model(
+        cfg, {k: v for k, v in inputs.items() if k != "pretrain"}, 0, ["put carrot on plate"]
+    )
+    emb = np.asarray(scratch.video.image_embed.embedding[...])
+    assert emb.shape == np.asarray(video.image_embed.embedding[...]).shape
+    assert not np.allclose(emb, np.asarray(video.image_embed.embedding[...]))
