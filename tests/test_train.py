@@ -120,16 +120,19 @@ print(json.dumps(out))
 """
 
 
+def run_on_8_devices(tmp_path, source: str, arg: str) -> dict:
+    """Run `source` in a fresh process that sees 8 fake CPU devices; its last stdout line is JSON."""
+    script = tmp_path / "script.py"
+    script.write_text(source)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+    res = subprocess.run([sys.executable, str(script), arg], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 @pytest.mark.slow
 def test_sharded_training_on_8_devices_matches_one_device(tmp_path):
-    script = tmp_path / "sharded.py"
-    script.write_text(SHARDED_SCRIPT)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
-    res = subprocess.run(
-        [sys.executable, str(script), str(Path(__file__).parent)], env=env, capture_output=True, text=True, timeout=600
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = run_on_8_devices(tmp_path, SHARDED_SCRIPT, str(Path(__file__).parent))
     # Same losses and gradient norms step by step. (Parameters are not compared leaf by leaf: Adam divides by
     # |g|, so a near-zero gradient whose sign differs in the last bit moves a weight by a whole learning rate.)
     np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)
@@ -185,14 +188,7 @@ print(json.dumps(out))
 
 @pytest.mark.slow
 def test_sharded_pretraining_matches_one_device_and_its_checkpoint_restores_on_one(tmp_path):
-    script = tmp_path / "video_sharded.py"
-    script.write_text(VIDEO_SHARDED_SCRIPT)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
-    res = subprocess.run(
-        [sys.executable, str(script), str(tmp_path / "ckpt")], env=env, capture_output=True, text=True, timeout=600
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = run_on_8_devices(tmp_path, VIDEO_SHARDED_SCRIPT, str(tmp_path / "ckpt"))
     np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)  # data x FSDP = one device
     assert out["one"][-1][0] < out["one"][0][0]
     assert out["restored_equal"] and out["restored_devices"] == 1
