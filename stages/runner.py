@@ -46,11 +46,17 @@ class Stage:
     # A resumable stage (training) gets a work directory that outlives a killed build, keyed by the artifact id,
     # for its checkpoints; the runner removes it once the artifact is built.
     resumable: bool = False
+    # Input roles that may be left out (a report over whichever evaluations exist); they are never resolved to
+    # the latest artifact, only taken when given, and only the given ones enter the artifact id.
+    optional: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.sections if s not in config_lib.SECTIONS]
         if unknown:
             raise ConfigError(f"stage {self.name}: sections {unknown} are not config sections {config_lib.SECTIONS}")
+        stray = [r for r in self.optional if r not in self.inputs]
+        if stray:
+            raise ConfigError(f"stage {self.name}: optional roles {stray} are not inputs {list(self.inputs)}")
 
     def config_of(self, cfg: Config) -> dict[str, Any]:
         return {s: config_lib.to_dict(getattr(cfg, s)) for s in self.sections}
@@ -76,6 +82,8 @@ def resolve_inputs(
         )
     out = {}
     for role, producer in stage.inputs.items():
+        if role in stage.optional and role not in chosen:
+            continue
         ref = chosen.get(role, "latest")
         if isinstance(ref, Artifact):
             art = ref

@@ -169,7 +169,6 @@ class FinetuneConfig:
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
     dropout: float = 0.1  # in the noisy-action encoder
-    execute_steps: int = 7  # actions executed per chunk before replanning
     lr: float = 1e-3
     warmup_steps: int = 0
     weight_decay: float = 0.0
@@ -186,12 +185,19 @@ class FinetuneConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Closed-loop evaluation on the four SIMPLER Bridge tasks."""
+    """Closed-loop evaluation on the four SIMPLER Bridge tasks (`evals/bridge.py`), on device, batched."""
 
     tasks: tuple[str, ...] = SIMPLER_TASKS
-    episodes_per_task: int = 24  # SIMPLER's grid
-    num_envs: int = 24
-    max_steps: int = 60
+    variants: tuple[str, ...] = ("grid",)  # grid (SIMPLER's 24 layouts), random (training look), held_out
+    episodes: int = 2  # per task and variant (grid ids cycle 0..23; SIMPLER: 24)
+    seeds: int = 1  # k: every episode is run k times with another policy seed (and another draw off the grid)
+    max_steps: int = 30  # episode length cap; 0: SIMPLER's (60, eggplant 120). Tiny demos last 20 steps
+    execute_steps: int = 7  # actions executed per 14-action chunk before replanning (14: open loop)
+    num_envs: int = 8  # episodes simulated at once
+    segment_steps: int = 30  # control steps per compiled call (SIMPLER's episodes last 60, eggplant 120)
+    record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
+    montage_episodes: int = 8  # successes and failures in `montage.mp4`
+    smoothness_episodes: int = 16  # executed action sequences kept in `actions.npz` for the smoothness figure
 
 
 @dataclass(frozen=True)
@@ -243,12 +249,12 @@ def _small() -> Config:
             lr=3e-4,
             warmup_steps=500,
             batch_size=64,
-            steps=20_000,
-            flow_kickin_step=8_000,
-            flow_warmup_steps=2_000,
-            max_codebook_update_step=16_000,
+            steps=3_000,
+            flow_kickin_step=1_500,
+            flow_warmup_steps=500,
+            max_codebook_update_step=2_400,
             log_every=50,
-            checkpoint_every=1_000,
+            checkpoint_every=500,
             label_batch=256,
         ),
         tokenizer=TokenizerConfig(
@@ -259,9 +265,9 @@ def _small() -> Config:
             lr=1e-3,
             warmup_steps=200,
             batch_size=128,
-            steps=3_000,
+            steps=2_000,
             log_every=100,
-            checkpoint_every=1_000,
+            checkpoint_every=500,
             token_batch=1024,
         ),
         pretrain=PretrainConfig(
@@ -276,23 +282,33 @@ def _small() -> Config:
             warmup_steps=200,
             weight_decay=0.01,
             batch_size=64,
-            steps=4_000,
+            steps=3_000,
             eval_windows=512,
             log_every=100,
-            checkpoint_every=1_000,
+            checkpoint_every=500,
         ),
         finetune=FinetuneConfig(
             num_demos=100,
             lr=1e-4,
             warmup_steps=100,
             batch_size=64,
-            steps=3_000,
+            steps=2_000,
             holdout_every=10,
             eval_windows=256,
             log_every=100,
-            checkpoint_every=1_000,
+            checkpoint_every=500,
         ),
-        eval=EvalConfig(num_envs=96),
+        eval=EvalConfig(
+            max_steps=0,
+            variants=("grid", "random", "held_out"),
+            episodes=24,
+            seeds=10,
+            num_envs=960,
+            segment_steps=60,
+            record_per_batch=4,
+            montage_episodes=16,
+            smoothness_episodes=64,
+        ),
     )
 
 
@@ -376,7 +392,17 @@ def _paper() -> Config:
         finetune=FinetuneConfig(
             num_demos=100, lr=4e-4, batch_size=512, steps=30_001, log_every=100, checkpoint_every=1_000
         ),
-        eval=EvalConfig(num_envs=96),
+        eval=EvalConfig(
+            max_steps=0,
+            variants=("grid", "random", "held_out"),
+            episodes=24,
+            seeds=10,
+            num_envs=240,
+            segment_steps=60,
+            record_per_batch=4,
+            montage_episodes=16,
+            smoothness_episodes=64,
+        ),
     )
 
 

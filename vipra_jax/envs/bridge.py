@@ -149,7 +149,7 @@ class BridgeEnv:
         self,
         rng: Array,
         task: Int[Array, ""],
-        variant: int = T.GRID,
+        variant: Int[Array, ""] | int = T.GRID,
         episode: Int[Array, ""] = 0,
         embodiment: Int[Array, ""] = 0,
     ) -> State:

@@ -221,35 +221,40 @@ def _random_positions(key, task, src_yaw, tgt_yaw):
 
 
 def sample_layout(
-    key: Array, task: Int[Array, ""], variant: int, episode: Int[Array, ""], embodiment: Int[Array, ""] = 0
+    key: Array, task: Int[Array, ""], variant: Int[Array, ""], episode: Int[Array, ""], embodiment: Int[Array, ""] = 0
 ) -> Layout:
-    """The layout of one episode. GRID uses `episode` (0..23); RANDOM and HELD_OUT draw from `key`."""
+    """The layout of one episode. GRID uses `episode` (0..23); RANDOM and HELD_OUT draw from `key`.
+
+    `variant` may be traced: every variant's layout is computed and one is selected, so a batch may mix variants
+    under one compiled reset.
+    """
+    if isinstance(variant, int | np.integer) and variant not in VARIANTS.values():
+        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
     task = jnp.asarray(task, jnp.int32)
+    variant = jnp.asarray(variant, jnp.int32)
     embodiment = jnp.asarray(embodiment, jnp.int32)
     cam_pos, cam_tgt = nominal_camera(task)
     nobj = len(OBJECTS)
-    if variant == GRID:
-        row = jnp.asarray(GRIDS)[task, jnp.asarray(episode) % EPISODES_PER_GRID]
-        return Layout(
-            task,
-            row[:3],
-            row[3:],
-            cam_pos,
-            cam_tgt,
-            _light(jnp.float32(65.0), jnp.float32(0.6)),
-            jnp.ones((nobj, 3)),
-            embodiment,
-        )
-    if variant not in (RANDOM, HELD_OUT):
-        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    row = jnp.asarray(GRIDS)[task, jnp.asarray(episode) % EPISODES_PER_GRID]
+    grid = Layout(
+        task,
+        row[:3],
+        row[3:],
+        cam_pos,
+        cam_tgt,
+        _light(jnp.float32(65.0), jnp.float32(0.6)),
+        jnp.ones((nobj, 3)),
+        embodiment,
+    )
     keys = jax.random.split(key, 8)
     src_yaw = jax.random.uniform(keys[1], (), minval=-jnp.pi, maxval=jnp.pi)
     tgt_yaw = jax.random.uniform(keys[2], (), minval=-0.3, maxval=0.3) * (task != TASK_INDEX["eggplant_in_basket"])
     src_xy, tgt_xy = _random_positions(keys[0], task, src_yaw, tgt_yaw)
-    if variant == RANDOM:
-        tint_mag, el_range, jitter = (0.0, 0.12), (50.0, 80.0), (0.0, 0.02)
-    else:
-        tint_mag, el_range, jitter = (0.15, 0.25), (30.0, 45.0), (0.03, 0.05)
+    held = variant == HELD_OUT  # look ranges: RANDOM (training) vs HELD_OUT (never trained on)
+    pick = lambda r, h: jnp.where(held, jnp.float32(h), jnp.float32(r))  # noqa: E731
+    tint_mag = (pick(0.0, 0.15), pick(0.12, 0.25))
+    el_range = (pick(50.0, 30.0), pick(80.0, 45.0))
+    jitter = (pick(0.0, 0.03), pick(0.02, 0.05))
     sign = jnp.where(jax.random.bernoulli(keys[3], 0.5, (nobj, 3)), 1.0, -1.0)
     tint = 1 + sign * jax.random.uniform(keys[4], (nobj, 3), minval=tint_mag[0], maxval=tint_mag[1])
     elevation = jax.random.uniform(keys[5], (), minval=el_range[0], maxval=el_range[1])
@@ -257,7 +262,7 @@ def sample_layout(
     direction = jax.random.normal(keys[7], (3,))
     direction = direction / jnp.linalg.norm(direction)
     magnitude = jax.random.uniform(jax.random.fold_in(keys[7], 1), (), minval=jitter[0], maxval=jitter[1])
-    return Layout(
+    drawn = Layout(
         task,
         jnp.concatenate([src_xy, src_yaw[None]]),
         jnp.concatenate([tgt_xy, tgt_yaw[None]]),
@@ -267,3 +272,4 @@ def sample_layout(
         tint,
         embodiment,
     )
+    return jax.tree.map(lambda g, d: jnp.where(variant == GRID, g, d), grid, drawn)

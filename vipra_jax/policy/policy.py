@@ -68,9 +68,26 @@ class Policy:
         self.image_size = tokenizer.shape.image_size
         self._model = nnx.split(model)
         self._tokenizer = nnx.split(tokenizer)
-        self._fn = jax.jit(self._act)
+        self._fn = jax.jit(self.chunk)
 
-    def _act(self, model_state, tok_state, frames, text, key):
+    @property
+    def weights(self):
+        """Everything `chunk` reads that is an array: pass it as a jit argument, never close over it."""
+        return self._model[1], self._tokenizer[1]
+
+    def text_rows(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
+        """Text inputs of the prefix for each instruction (host side, cached per distinct instruction)."""
+        return self.text.rows(list(instructions))
+
+    def chunk(
+        self,
+        weights,
+        frames: UInt8[jax.Array, "B 2 H W 3"],
+        text: dict[str, jax.Array],
+        noise: Float[jax.Array, "B H A"],
+    ) -> Float[jax.Array, "B H A"]:
+        """Pure and jittable: un-normalised action chunks for frames (t-1, t); `noise` is the FM starting point."""
+        model_state, tok_state = weights
         model = nnx.merge(self._model[0], model_state)
         tok = nnx.merge(self._tokenizer[0], tok_state)
         b = frames.shape[0]
@@ -78,7 +95,6 @@ class Policy:
         tokens = tok.tokenize(x).reshape(b, 2, -1)
         batch = {"frames": tokens, **text}
         if self.action.kind == "fm":
-            noise = jax.random.normal(key, (b, self.action.horizon, self.action.action_dim))
             a = sampling.sample_fm(model, batch, noise, self.flow_steps)
         else:
             ids = sampling.decode_ar(model, batch).reshape(b, self.action.horizon, self.action.action_dim)
@@ -97,6 +113,6 @@ class Policy:
         if len(instructions) != len(frames):
             raise ValueError(f"policy: {len(instructions)} instructions for {len(frames)} frame pairs")
         key = jax.random.PRNGKey(seed) if isinstance(seed, int) else seed
-        text = {k: jnp.asarray(v) for k, v in self.text.rows(list(instructions)).items()}
-        out = self._fn(self._model[1], self._tokenizer[1], jnp.asarray(frames), text, key)
-        return np.asarray(out)
+        noise = jax.random.normal(key, (len(frames), self.action.horizon, self.action.action_dim))
+        text = {k: jnp.asarray(v) for k, v in self.text_rows(instructions).items()}
+        return np.asarray(self._fn(self.weights, jnp.asarray(frames), text, noise))

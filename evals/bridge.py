@@ -1,0 +1,349 @@
+"""Closed-loop evaluation on the four SIMPLER Bridge tasks, entirely on device.
+
+Policy inference, chunk execution, physics, rendering and metrics run in one jitted `lax.scan` over control steps,
+over a batch of `num_envs` episodes at once (each episode one MJX world). A policy returns a chunk of actions; the
+first `execute` of them are executed, then it is asked again (SIMPLER/ViPRA: execute 7 of 14; 14: open loop). The
+call is a `lax.cond` on the step counter, so a chunk is computed only on replanning steps.
+
+Episodes are described on the host (`plan_episodes`: SIMPLER's 24-episode grid per task x k seeds, plus the
+randomised and held-out variants), sorted by horizon (60 steps, 120 for the eggplant), cut into batches and run in
+segments of `segment` control steps; every batch and segment has the same shapes, so the loop compiles once.
+Each episode has its own PRNG key (layout for the random variants, the policy's noise), so its trajectory does not
+depend on which batch it lands in. What comes back per episode are the per-step metrics (success, grasp,
+moved-correct/-wrong object), the executed actions and, for the first `record` episodes of each batch, the frames;
+`evals.scoring` turns them into SIMPLER's episode metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Float, Int, UInt8
+
+from vipra_jax.envs import expert as expert_lib
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import ACTION_DIM, BridgeEnv, State
+
+STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong")
+
+
+@struct.dataclass
+class Observation:
+    """What a policy sees at a replanning step (batched over episodes)."""
+
+    frames: UInt8[Array, "B 2 H W 3"] | None  # frames t-1 and t (t-1 = t at the first step); None without pixels
+    proprio: Float[Array, "B 8"]
+    text: dict[str, Array]  # the policy's own text inputs for each episode's instruction (`ChunkPolicy.text`)
+    step: Int[Array, ""]  # control step t
+    keys: Array  # [B] one key per episode for this call
+    state: State  # the privileged simulator state: only scripted policies may read it
+
+
+class ChunkPolicy(Protocol):
+    """A batched policy the loop can run: `__call__` is traced inside the jitted scan."""
+
+    horizon: int  # actions per chunk
+
+    def weights(self) -> Any:
+        """Arrays `__call__` reads, passed to the jit as an argument (never closed over)."""
+
+    def text(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
+        """Host-side per-episode text inputs (empty for policies that ignore the instruction)."""
+
+    def init(self, keys: Array, states: State) -> Any:
+        """The policy's own carry for a batch of freshly reset episodes."""
+
+    def __call__(self, weights: Any, obs: Observation, carry: Any) -> tuple[Float[Array, "B horizon 7"], Any]:
+        """An action chunk per episode and the new carry."""
+
+
+# ---------------------------------------------------------------------------------------------- episode plan
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: int  # index into tasks.TASKS
+    variant: int  # tasks.GRID / RANDOM / HELD_OUT
+    episode: int  # grid episode id (0..23) or the index of a random draw
+    repeat: int  # 0..k-1: the k-th evaluation of this episode (another policy seed; another draw off the grid)
+    horizon: int  # control steps; success is read at the last one
+
+    def key(self, seed: int) -> Array:
+        k = jax.random.PRNGKey(seed)
+        for v in (self.variant, self.task, self.episode, self.repeat):
+            k = jax.random.fold_in(k, v)
+        return k
+
+
+def plan_episodes(
+    tasks: Sequence[str], variants: Sequence[str], episodes: int, repeats: int, max_steps: int = 0
+) -> list[EpisodeSpec]:
+    """Every (task, variant, episode, repeat): `episodes` per task and variant (grid ids cycle through 0..23).
+
+    Horizons are SIMPLER's (60 steps, eggplant 120), or at most `max_steps` where that is > 0.
+    """
+    unknown = [t for t in tasks if t not in T.TASK_INDEX] + [v for v in variants if v not in T.VARIANTS]
+    if unknown:
+        raise ValueError(
+            f"eval: unknown task/variant {unknown}; tasks {list(T.TASK_INDEX)}, variants {list(T.VARIANTS)}"
+        )
+    if episodes < 1 or repeats < 1 or max_steps < 0:
+        raise ValueError(f"eval: episodes ({episodes}) and seeds ({repeats}) must be >= 1, max_steps >= 0")
+
+    def horizon(t: str) -> int:
+        h = int(T.TASK_MAX_STEPS[T.TASK_INDEX[t]])
+        return min(h, max_steps) if max_steps else h
+
+    return [
+        EpisodeSpec(T.TASK_INDEX[t], T.VARIANTS[v], e, r, horizon(t))
+        for v in variants
+        for t in tasks
+        for r in range(repeats)
+        for e in range(episodes)
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- the jitted loop
+@struct.dataclass
+class Loop:
+    env: State  # [B]
+    prev_image: Array | None  # [B, H, W, 3]
+    chunk: Float[Array, "B horizon 7"]
+    carry: Any
+    step: Int[Array, ""]
+    keys: Array  # [B]
+    text: dict[str, Array]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    execute: int = 7  # actions executed per chunk before replanning (a traced argument: no recompile)
+    segment: int = 60  # control steps per compiled call
+    record: int = 2  # episodes per batch whose frames are returned
+
+
+class ClosedLoop:
+    """`reset` and `segment` for one env and policy, each jitted once (for any `execute`)."""
+
+    def __init__(self, env: BridgeEnv, policy: ChunkPolicy, segment: int, record: int):
+        if segment < 1 or record < 0:
+            raise ValueError(f"eval: segment_steps ({segment}) must be >= 1 and record ({record}) >= 0")
+        self.env, self.policy, self.length, self.record = env, policy, segment, record
+        self.reset = jax.jit(self._reset)
+        self.segment = jax.jit(self._segment)
+
+    def _reset(self, keys, task, variant, episode, text) -> Loop:
+        k_env, k_pol, k_run = jax.vmap(lambda k: jax.random.split(k, 3))(keys).transpose(1, 0, 2)
+        states = jax.vmap(self.env.reset)(k_env, task, variant, episode)
+        b = task.shape[0]
+        return Loop(
+            env=states,
+            prev_image=states.obs.get("image"),
+            chunk=jnp.zeros((b, self.policy.horizon, ACTION_DIM), jnp.float32),
+            carry=self.policy.init(k_pol, states),
+            step=jnp.int32(0),
+            keys=k_run,
+            text=text,
+        )
+
+    def _segment(self, weights, loop: Loop, execute: Int[Array, ""]):
+        policy, record_n = self.policy, self.record
+
+        def one_step(ls: Loop, _):
+            image = ls.env.obs.get("image")
+            offset = ls.step % execute
+
+            def replan(ls):
+                frames = None if image is None else jnp.stack([ls.prev_image, image], axis=1)
+                keys = jax.vmap(lambda k: jax.random.fold_in(k, ls.step))(ls.keys)
+                obs = Observation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
+                chunk, carry = policy(weights, obs, ls.carry)
+                return chunk.astype(jnp.float32), carry
+
+            chunk, carry = jax.lax.cond(offset == 0, replan, lambda ls: (ls.chunk, ls.carry), ls)
+            action = chunk[:, offset]
+            env = jax.vmap(self.env.step)(ls.env, action)
+            record = {k: env.metrics[k] for k in STEP_METRICS}
+            record["action"] = action
+            record["replan"] = offset == 0
+            if image is not None and record_n:
+                record["image"] = image[:record_n]  # the observation the action was chosen from
+            nxt = ls.replace(
+                env=env,
+                prev_image=image,
+                chunk=chunk,
+                carry=carry,
+                step=ls.step + 1,
+            )
+            return nxt, record
+
+        return jax.lax.scan(one_step, loop, None, length=self.length)
+
+
+# ---------------------------------------------------------------------------------------------- the host driver
+@dataclass
+class Rollouts:
+    """Per-episode records of an evaluation (numpy). Steps past an episode's horizon are cut off (zeros)."""
+
+    specs: list[EpisodeSpec]
+    horizon: Int[np.ndarray, " E"]
+    steps: dict[str, Float[np.ndarray, "E T"]]  # STEP_METRICS
+    actions: Float[np.ndarray, "E T 7"]
+    policy_calls: Int[np.ndarray, " E"]  # chunks computed within the episode's horizon
+    frames: dict[int, UInt8[np.ndarray, "T H W 3"]]  # episode index -> its frames (recorded episodes only)
+    timing: dict[str, float]
+
+
+def evaluate(
+    env: BridgeEnv,
+    policy: ChunkPolicy,
+    specs: Sequence[EpisodeSpec],
+    *,
+    seed: int,
+    num_envs: int,
+    loop: LoopConfig = LoopConfig(),
+    closed_loop: ClosedLoop | None = None,
+    log=None,
+) -> Rollouts:
+    """Run every episode of `specs` closed-loop, `num_envs` at a time; results in the order of `specs`.
+
+    Pass `closed_loop` (built for this env and policy type, with `loop`'s segment and record) to reuse its compiled
+    functions across calls with other weights or another `execute`.
+    """
+    specs = list(specs)
+    if not specs:
+        raise ValueError("eval: no episodes to run")
+    if num_envs < 1:
+        raise ValueError(f"eval.num_envs: expected >= 1, got {num_envs}")
+    if not 1 <= loop.execute <= policy.horizon:
+        raise ValueError(f"eval.execute_steps: {loop.execute} is not in 1..{policy.horizon} (the policy's chunk)")
+    cl = closed_loop or ClosedLoop(env, policy, loop.segment, loop.record)
+    execute = jnp.int32(loop.execute)
+    weights = policy.weights()
+    order = sorted(range(len(specs)), key=lambda i: (specs[i].horizon, i))  # batches of one horizon where possible
+    t_max = max(s.horizon for s in specs)
+    n = len(specs)
+    horizon = np.array([s.horizon for s in specs], np.int32)
+    steps = {k: np.zeros((n, t_max), np.float32) for k in STEP_METRICS}
+    actions = np.zeros((n, t_max, ACTION_DIM), np.float32)
+    calls = np.zeros(n, np.int32)
+    frames: dict[int, np.ndarray] = {}
+    timing = {"compile_seconds": 0.0, "run_seconds": 0.0, "env_steps": 0, "batches": 0}
+    instructions = [t.instruction for t in T.TASKS]
+    for start in range(0, n, num_envs):
+        idx = order[start : start + num_envs]
+        real = len(idx)
+        idx = idx + [idx[-1]] * (num_envs - real)  # pad the last batch with copies (results discarded)
+        batch = [specs[i] for i in idx]
+        keys = jnp.stack([s.key(seed) for s in batch])
+        text = {k: jnp.asarray(v) for k, v in policy.text([instructions[s.task] for s in batch]).items()}
+        as_i32 = lambda xs: jnp.asarray(np.array(xs, np.int32))  # noqa: E731
+        tic = time.perf_counter()
+        tasks, variants = as_i32([s.task for s in batch]), as_i32([s.variant for s in batch])
+        state = cl.reset(keys, tasks, variants, as_i32([s.episode for s in batch]), text)
+        b_horizon = max(s.horizon for s in batch)
+        records = []
+        for _ in range(math.ceil(b_horizon / cl.length)):
+            state, rec = cl.segment(weights, state, execute)
+            records.append(jax.device_get(rec))
+        jax.block_until_ready(state.step)
+        elapsed = time.perf_counter() - tic
+        first = timing["batches"] == 0
+        timing["compile_seconds" if first else "run_seconds"] += elapsed
+        timing["batches"] += 1
+        if not first:
+            timing["env_steps"] += num_envs * len(records) * cl.length
+        rec = {k: np.concatenate([r[k] for r in records], axis=0) for k in records[0]}  # [T, B, ...]
+        for j, i in enumerate(idx[:real]):
+            h = specs[i].horizon
+            for k in STEP_METRICS:
+                steps[k][i, :h] = rec[k][:h, j]
+            actions[i, :h] = rec["action"][:h, j]
+            calls[i] = int(rec["replan"][:h].sum())
+            if "image" in rec and j < cl.record:
+                frames[i] = rec["image"][:h, j]
+        if log:
+            log(f"[eval] batch {timing['batches']}: {real} episodes x {b_horizon} steps in {elapsed:.1f}s")
+    if timing["run_seconds"] > 0:
+        timing["env_steps_per_second"] = timing["env_steps"] / timing["run_seconds"]
+    return Rollouts(specs, horizon, steps, actions, calls, frames, timing)
+
+
+# ---------------------------------------------------------------------------------------------- policies
+class VipraPolicy:
+    """A `vipra_jax.policy.Policy` (ViPRA-FM/AR, Scratch) as a chunk policy: pixels and instruction in."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.horizon = policy.action.horizon
+
+    def weights(self):
+        return self.policy.weights
+
+    def text(self, instructions):
+        return self.policy.text_rows(instructions)
+
+    def init(self, keys, states):
+        return ()
+
+    def __call__(self, weights, obs: Observation, carry):
+        if obs.frames is None:
+            raise ValueError("eval: this policy needs pixels; the env was built with render=False")
+        shape = (self.horizon, self.policy.action.action_dim)
+        noise = jax.vmap(lambda k: jax.random.normal(k, shape))(obs.keys)
+        return self.policy.chunk(weights, obs.frames, obs.text, noise), carry
+
+
+class ExpertPolicy:
+    """The scripted expert (privileged state) as a chunk policy of one action: run it with execute=1."""
+
+    horizon = 1
+
+    def __init__(self, env: BridgeEnv, noise: float = 1.0):
+        self.body, self.tcp, self.noise = env.object_body, env.tcp_site, noise
+
+    def weights(self):
+        return ()
+
+    def text(self, instructions):
+        return {}
+
+    def init(self, keys, states):
+        return jax.vmap(lambda k: expert_lib.init(k, self.noise))(keys)
+
+    def __call__(self, weights, obs: Observation, carry):
+        action, carry = jax.vmap(lambda s, e: expert_lib.act(s, e, self.body, self.tcp))(obs.state, carry)
+        return action[:, None], carry
+
+
+class ReplayPolicy:
+    """Open loop: the chunk at step t is `actions[t : t + horizon]` (the last row repeats past the end)."""
+
+    def __init__(self, actions: Float[np.ndarray, "T 7"], horizon: int):
+        self.table = np.asarray(actions, np.float32)
+        self.horizon = horizon
+
+    def weights(self):
+        return jnp.asarray(self.table)
+
+    def text(self, instructions):
+        return {}
+
+    def init(self, keys, states):
+        return ()
+
+    def __call__(self, table, obs: Observation, carry):
+        rows = jnp.minimum(obs.step + jnp.arange(self.horizon), table.shape[0] - 1)
+        b = obs.proprio.shape[0]
+        return jnp.broadcast_to(table[rows], (b, self.horizon, ACTION_DIM)), carry
+
+
+def hold_still(horizon: int = 14, length: int = 1) -> ReplayPolicy:
+    """The no-op policy: zero deltas, gripper open (`length` rows, to share a compiled loop with a replay)."""
+    return ReplayPolicy(np.tile(np.eye(ACTION_DIM, dtype=np.float32)[6], (length, 1)), horizon)

@@ -1,0 +1,252 @@
+"""eval: closed-loop evaluation of a policy on the four SIMPLER Bridge tasks, and the reports over evaluations.
+
+Stages:
+- `eval` (input `policy`: a `finetune` artifact) and `eval_scratch` (a `finetune_scratch` artifact): every episode
+  of the plan (`eval.tasks` x `eval.variants` x `eval.episodes` x `eval.seeds`) run on device by
+  `evals.bridge.evaluate` in the same renderer and physics the data came from. Writes `episodes.jsonl` (one row
+  per episode: its metrics and policy calls), `summary.json` (per variant and task: success, first-success,
+  grasp, consecutive grasp, moved-correct/-wrong object with Wilson 95 % intervals; mean jerk per action
+  dimension), `table.md`, `montage.mp4` (recorded successes and failures) and `actions.npz` (executed actions of
+  the first episodes, for the smoothness figure). Timings go to the manifest's metrics (`time/...`) only.
+- `report` (inputs `vipra_fm`, and where given `vipra_ar`, `scratch_fm`, `scratch_ar`): `report.md` and
+  `report.json` with the paper's Table 1 layout, and `smoothness.png` (FM vs AR executed actions, mean jerk).
+- `ablations` (inputs `vipra`, and where given `no_ac`, `no_sp2`, `no_la`, `plus_sp3`, `scratch`):
+  `ablations.md` / `ablations.json`.
+`python -m stages.pipeline eval|report|ablations` builds these with everything upstream (see stages/pipeline.py).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+from collections.abc import Mapping
+
+import numpy as np
+
+from evals import report as R
+from evals import scoring
+from evals.bridge import LoopConfig, VipraPolicy, evaluate, plan_episodes
+from evals.video import write_montage
+from stages.finetune import load_policy
+from stages.runner import Payload, Stage
+from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+
+SCHEMA_VERSION = 1
+REPORT_SCHEMA_VERSION = 1
+
+
+def _json(obj) -> bytes:
+    return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False).encode()
+
+
+def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    c = cfg.eval
+    art = inputs["policy"]
+    policy = load_policy(Store(art.path.parents[1]), art)
+    if policy.image_size != cfg.data.image_size:
+        raise ConfigError(
+            f"data.image_size: {cfg.data.image_size}, but policy {art.stage}/{art.id} sees {policy.image_size}² frames"
+        )
+    specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
+    env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
+    loop = LoopConfig(execute=c.execute_steps, segment=c.segment_steps, record=c.record_per_batch)
+    out = evaluate(
+        env,
+        VipraPolicy(policy),
+        specs,
+        seed=seed,
+        num_envs=c.num_envs,
+        loop=loop,
+        log=lambda s: print(s, file=sys.stderr),
+    )
+    m = scoring.episode_metrics(out.steps, out.horizon)
+    task = np.array([s.task for s in specs])
+    variant = np.array([s.variant for s in specs])
+    table = scoring.aggregate(task, variant, m)
+    summary = {
+        "policy": {
+            "artifact": f"{art.stage}/{art.id}",
+            "head": policy.action.kind,
+            "init": "scratch" if art.stage == "finetune_scratch" else "pretrained",
+            "action_attention": policy.action.action_attention,
+            "flow_steps": policy.flow_steps,
+        },
+        "execute_steps": c.execute_steps,
+        "episodes": len(specs),
+        "policy_calls": int(out.policy_calls.sum()),
+        "table": table,
+        "jerk": scoring.mean_jerk(out.actions, out.horizon).tolist(),
+    }
+    rows = [
+        {
+            "task": T.TASKS[s.task].name,
+            "variant": scoring.VARIANT_NAMES[s.variant],
+            "episode": s.episode,
+            "repeat": s.repeat,
+            "horizon": int(out.horizon[i]),
+            "policy_calls": int(out.policy_calls[i]),
+            **{k: (int(v[i]) if k == "first_success_step" else float(v[i])) for k, v in m.items()},
+        }
+        for i, s in enumerate(specs)
+    ]
+    keep = list(range(min(c.smoothness_episodes, len(specs))))
+    actions = io.BytesIO()
+    np.savez(
+        actions,
+        actions=out.actions[keep],
+        horizon=out.horizon[keep],
+        task=task[keep],
+        success=m["success"][keep],
+    )
+    files = {
+        "summary.json": _json(summary),
+        "episodes.jsonl": "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode(),
+        "table.md": (f"# {art.stage}/{art.id}: closed-loop evaluation\n\n" + R.policy_table(summary)).encode(),
+        "actions.npz": actions.getvalue(),
+    }
+    picks = R.pick_montage(m["success"], sorted(out.frames), c.montage_episodes)
+    if picks:
+        t_max = max(len(out.frames[i]) for i in picks)
+        clips = np.stack(
+            [np.pad(out.frames[i], ((0, t_max - len(out.frames[i])), (0, 0), (0, 0), (0, 0)), "edge") for i in picks]
+        )
+        labels = [f"{R.TASK_LABELS[T.TASKS[specs[i].task].name]} {'ok' if m['success'][i] else 'fail'}" for i in picks]
+        files["montage.mp4"] = lambda p: write_montage(p, clips, fps=5.0, cols=min(4, len(picks)), labels=labels)
+    grid = table.get("grid") or next(iter(table.values()))
+    metrics = {
+        "episodes": len(specs),
+        "success": grid["average"]["success"]["rate"],
+        "grasp": grid["average"]["grasp"]["rate"],
+        **{f"success/{k}": v["success"]["rate"] for k, v in grid.items() if k != "average"},
+        **{f"time/{k}": v for k, v in out.timing.items()},
+    }
+    return Payload(files=files, metrics=metrics)
+
+
+EVAL = Stage(
+    "eval",
+    SCHEMA_VERSION,
+    ("data", "eval"),
+    {"policy": "finetune"},
+    run_eval,
+    "Closed-loop evaluation of a ViPRA policy on the four SIMPLER Bridge tasks (batched MJX, on device).",
+)
+EVAL_SCRATCH = Stage(
+    "eval_scratch",
+    SCHEMA_VERSION,
+    ("data", "eval"),
+    {"policy": "finetune_scratch"},
+    run_eval,
+    "Closed-loop evaluation of a Scratch policy on the four SIMPLER Bridge tasks.",
+)
+
+# ---------------------------------------------------------------------------------------------- reports
+REPORT_COLUMNS = {
+    "scratch_ar": "Scratch-AR",
+    "vipra_ar": "ViPRA-AR",
+    "scratch_fm": "Scratch-FM",
+    "vipra_fm": "ViPRA-FM",
+}
+ABLATION_COLUMNS = {
+    "vipra": "ViPRA",
+    "no_ac": "ViPRA–AC",
+    "no_sp2": "ViPRA–SP2",
+    "no_la": "ViPRA–LA",
+    "plus_sp3": "ViPRA+SP3",
+    "scratch": "Scratch",
+}
+
+
+def _summaries(inputs: Mapping[str, Artifact], columns: Mapping[str, str]) -> dict[str, dict]:
+    return {
+        label: json.loads(inputs[r].file("summary.json").read_text()) for r, label in columns.items() if r in inputs
+    }
+
+
+def _gap(summaries: Mapping[str, dict], a: str, b: str, variant: str = "grid") -> str:
+    if a not in summaries or b not in summaries or variant not in summaries[a]["table"]:
+        return ""
+    ra, rb = (summaries[x]["table"][variant]["average"]["success"] for x in (a, b))
+    apart = ra["lo"] > rb["hi"] or rb["lo"] > ra["hi"]
+    return (
+        f"{a} − {b}, average success ({variant}): {100 * (ra['rate'] - rb['rate']):+.1f} points; pooled Wilson "
+        f"95 % intervals [{100 * ra['lo']:.0f}–{100 * ra['hi']:.0f}] vs [{100 * rb['lo']:.0f}–{100 * rb['hi']:.0f}]"
+        f" ({'do not overlap' if apart else 'overlap'}).\n"
+    )
+
+
+def _tables(summaries: Mapping[str, dict], title: str) -> str:
+    variants = sorted({v for s in summaries.values() for v in s["table"]}, key=lambda v: T.VARIANTS[v])
+    parts = [f"# {title}\n"]
+    for v in variants:
+        parts.append(f"## {v}\n\n" + R.comparison_table(summaries, v))
+    return "\n".join(parts)
+
+
+def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    summaries = _summaries(inputs, REPORT_COLUMNS)
+    md = _tables(summaries, "SIMPLER Bridge: success and grasp rates (%, Wilson 95 % intervals)")
+    md += "\n" + _gap(summaries, "ViPRA-FM", "Scratch-FM") + _gap(summaries, "ViPRA-AR", "Scratch-AR")
+    md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
+    files = {"report.md": md.encode(), "report.json": _json(summaries)}
+    samples, jerk, task = {}, {}, None
+    for role, label in REPORT_COLUMNS.items():
+        if role not in inputs:
+            continue
+        with np.load(inputs[role].file("actions.npz")) as z:
+            if len(z["task"]) == 0:
+                continue
+            task = int(z["task"][0]) if task is None else task
+            hits = np.flatnonzero(z["task"] == task)
+            if hits.size:
+                samples[label] = z["actions"][hits[0], : int(z["horizon"][hits[0]])]
+        jerk[label] = summaries[label]["jerk"]
+    if samples:
+        files["smoothness.png"] = lambda p: R.smoothness_figure(p, samples, jerk, task)
+    metrics = {
+        f"success/{label}": s["table"]["grid"]["average"]["success"]["rate"]
+        for label, s in summaries.items()
+        if "grid" in s["table"]
+    }
+    return Payload(files=files, metrics=metrics)
+
+
+def run_ablations(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
+    summaries = _summaries(inputs, ABLATION_COLUMNS)
+    md = _tables(summaries, "Ablations: success and grasp rates (%, Wilson 95 % intervals)")
+    md += "\n" + "".join(_gap(summaries, "ViPRA", label) for label in summaries if label != "ViPRA")
+    md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
+    metrics = {
+        f"success/{label}": s["table"]["grid"]["average"]["success"]["rate"]
+        for label, s in summaries.items()
+        if "grid" in s["table"]
+    }
+    return Payload(files={"ablations.md": md.encode(), "ablations.json": _json(summaries)}, metrics=metrics)
+
+
+def _eval_inputs(columns: Mapping[str, str], required: str) -> dict[str, str]:
+    return {r: ("eval_scratch" if r.startswith("scratch") else "eval") for r in columns} | {required: "eval"}
+
+
+REPORT = Stage(
+    "report",
+    REPORT_SCHEMA_VERSION,
+    (),
+    _eval_inputs(REPORT_COLUMNS, "vipra_fm"),
+    run_report,
+    "Table 1: ViPRA-FM/AR and Scratch-FM/AR success and grasp rates, and the action-smoothness figure.",
+    optional=("vipra_ar", "scratch_fm", "scratch_ar"),
+)
+ABLATIONS = Stage(
+    "ablations",
+    REPORT_SCHEMA_VERSION,
+    (),
+    _eval_inputs(ABLATION_COLUMNS, "vipra"),
+    run_ablations,
+    "The ablation table: –AC, –SP2, –LA, +SP3 and Scratch against ViPRA.",
+    optional=("no_ac", "no_sp2", "no_la", "plus_sp3", "scratch"),
+)

@@ -1,0 +1,197 @@
+"""The pipeline through the artifact store: every command builds what it needs, reusing what exists.
+
+    python -m stages.pipeline eval       [--preset P] [--seed S] [--store DIR] [--SECTION.KEY VALUE ...]
+    python -m stages.pipeline report     ViPRA-FM/AR and Scratch-FM/AR evaluations -> the `report` artifact
+    python -m stages.pipeline ablations  ViPRA, -AC, -SP2, -LA, +SP3, Scratch -> the `ablations` artifact
+    python -m stages.pipeline demo       collect -> ... -> eval for ViPRA-FM and Scratch-FM, and their report
+    python -m stages.pipeline repro      the tiny pipeline built twice into fresh stores; every payload compared
+
+Inputs are passed explicitly from stage to stage (never "the latest"), so a config variant (e.g. the -SP2
+ablation) gets its own pretrain, policy and evaluation and shares everything upstream that its config does not
+touch (`make ablations` retrains only what each variant changes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
+from stages.runner import build
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.data.episode import EpisodeError
+
+Log = Callable[[str], None]
+
+
+def _stderr(s: str) -> None:
+    print(s, file=sys.stderr)
+
+
+def build_chain(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> dict[str, Artifact]:
+    """collect -> latent -> tokenizer -> pretrain -> finetune (per `cfg.finetune`) -> eval, each input explicit."""
+    a: dict[str, Artifact] = {}
+
+    def b(name, stage, **inputs):
+        a[name] = build(stage, cfg, seed, store, inputs, log=log)
+        return a[name]
+
+    videos, demos = b("videos", collect.VIDEOS), b("demos", collect.DEMOS)
+    lam = b("latent", latent.LATENT, videos=videos)
+    labels = b("labels", latent.LABELS, lam=lam, videos=videos)
+    tok = b("tokenizer", tokenizer.TOKENIZER, videos=videos)
+    image_tokens = b("image_tokens", tokenizer.IMAGE_TOKENS, tokenizer=tok, videos=videos)
+    demo_tokens = b("demo_image_tokens", tokenizer.DEMO_IMAGE_TOKENS, tokenizer=tok, demos=demos)
+    common = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    if cfg.finetune.init == "pretrained":
+        pre = b("pretrain", pretrain.PRETRAIN, videos=videos, labels=labels, image_tokens=image_tokens, tokenizer=tok)
+        policy = b("policy", finetune.FINETUNE, pretrain=pre, **common)
+        b("eval", evaluate.EVAL, policy=policy)
+    else:
+        policy = b("policy", finetune.FINETUNE_SCRATCH, **common)
+        b("eval", evaluate.EVAL_SCRATCH, policy=policy)
+    return a
+
+
+def variant(cfg: Config, **sections: Mapping[str, object]) -> Config:
+    """`cfg` with some fields of some sections replaced: variant(cfg, finetune={"head": "ar"})."""
+    return dataclasses.replace(
+        cfg, **{s: dataclasses.replace(getattr(cfg, s), **fields) for s, fields in sections.items()}
+    )
+
+
+REPORT_VARIANTS = {
+    "vipra_fm": {"finetune": {"head": "fm", "init": "pretrained"}},
+    "vipra_ar": {"finetune": {"head": "ar", "init": "pretrained"}},
+    "scratch_fm": {"finetune": {"head": "fm", "init": "scratch"}},
+    "scratch_ar": {"finetune": {"head": "ar", "init": "scratch"}},
+}
+ABLATION_VARIANTS = {
+    "vipra": {},
+    "no_ac": {"pretrain": {"latent_chunk": 1}},
+    "no_sp2": {"pretrain": {"future_frame": False}},
+    "no_la": {"pretrain": {"latent_actions": False}},
+    "plus_sp3": {"finetune": {"future_frame_loss": True}},
+    "scratch": {"finetune": {"init": "scratch"}},
+}
+
+
+def _report(stage, variants: Mapping[str, dict], cfg: Config, seed: int, store: Store, log: Log) -> Artifact:
+    evals = {}
+    for role, sections in variants.items():
+        log(f"[pipeline] {stage.name}: {role}")
+        evals[role] = build_chain(variant(cfg, **sections), seed, store, log)["eval"]
+    return build(stage, cfg, seed, store, evals, log=log)
+
+
+def report(cfg: Config, seed: int, store: Store, roles: Sequence[str] = tuple(REPORT_VARIANTS), log: Log = _stderr):
+    return _report(evaluate.REPORT, {r: REPORT_VARIANTS[r] for r in roles}, cfg, seed, store, log)
+
+
+def ablations(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> Artifact:
+    return _report(evaluate.ABLATIONS, ABLATION_VARIANTS, cfg, seed, store, log)
+
+
+# ---------------------------------------------------------------------------------------------- reproducibility
+# Manifest fields that may differ between two builds of the same recipe: when, where, and how long.
+VOLATILE = ("created", "host")
+
+
+def _comparable(manifest: Mapping) -> dict:
+    m = {k: v for k, v in manifest.items() if k not in VOLATILE}
+    m["metrics"] = {k: v for k, v in manifest["metrics"].items() if k != "build_seconds" and not k.startswith("time/")}
+    return m
+
+
+def compare_stores(a: Store, b: Store) -> list[str]:
+    """Differences between two stores: artifacts present in one only, manifest fields, payload files (by hash)."""
+    ka = {(x.stage, x.id): x for x in a.list()}
+    kb = {(x.stage, x.id): x for x in b.list()}
+    diffs = [f"{s}/{i}: only in {a.root}" for s, i in sorted(ka.keys() - kb.keys())]
+    diffs += [f"{s}/{i}: only in {b.root}" for s, i in sorted(kb.keys() - ka.keys())]
+    for key in sorted(ka.keys() & kb.keys()):
+        ma, mb = ka[key].manifest, kb[key].manifest
+        name = f"{key[0]}/{key[1]}"
+        for f in sorted(set(ma["files"]) | set(mb["files"])):
+            ha, hb = (m["files"].get(f, {}).get("sha256") for m in (ma, mb))
+            if ha != hb:
+                diffs.append(f"{name}: file {f} differs (sha256 {str(ha)[:12]} vs {str(hb)[:12]})")
+        ca, cb = _comparable(ma), _comparable(mb)
+        for field in sorted(set(ca) | set(cb)):
+            if field != "files" and ca.get(field) != cb.get(field):
+                diffs.append(f"{name}: {MANIFEST} field {field!r} differs: {ca.get(field)!r} vs {cb.get(field)!r}")
+    return diffs
+
+
+def repro(cfg: Config, seed: int, roots: Sequence[Path], log: Log = _stderr) -> list[str]:
+    """Build the pipeline into each (fresh) store in turn, then compare the stores; returns the differences."""
+    stores = []
+    for root in roots:
+        if root.exists() and any(root.iterdir()):
+            raise ArtifactError(f"repro: {root} is not empty; it needs fresh stores")
+        stores.append(Store(root))
+        t0 = time.perf_counter()
+        build_chain(cfg, seed, stores[-1], log)
+        log(f"[repro] built the pipeline into {root} in {time.perf_counter() - t0:.0f}s")
+    return compare_stores(*stores)
+
+
+# ---------------------------------------------------------------------------------------------- command line
+def _print_file(art: Artifact, rel: str) -> None:
+    print(art.file(rel).read_text())
+    print(f"({art.stage}/{art.id}: {art.path})")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="python -m stages.pipeline",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("command", choices=("eval", "report", "ablations", "demo", "repro"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
+    parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
+    try:
+        cfg, rest = config_lib.parse_args(argv)
+        args = parser.parse_args(rest)
+        from stages.runner import default_store  # noqa: PLC0415
+
+        store = Store(args.store) if args.store else default_store()
+        if args.command == "eval":
+            _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
+        elif args.command == "report":
+            _print_file(report(cfg, args.seed, store), "report.md")
+        elif args.command == "demo":
+            t0 = time.perf_counter()
+            art = report(cfg, args.seed, store, roles=("vipra_fm", "scratch_fm"))
+            _print_file(art, "report.md")
+            print(f"demo: {time.perf_counter() - t0:.0f}s")
+        elif args.command == "ablations":
+            _print_file(ablations(cfg, args.seed, store), "ablations.md")
+        else:
+            with tempfile.TemporaryDirectory(dir=args.repro_dir) as tmp:
+                diffs = repro(cfg, args.seed, [Path(tmp) / "a", Path(tmp) / "b"])
+                n = len(Store(Path(tmp) / "a").list())
+            if diffs:
+                print(f"repro: FAILED, {len(diffs)} difference(s) between two builds:", file=sys.stderr)
+                for d in diffs:
+                    print(f"  {d}", file=sys.stderr)
+                return 1
+            print(f"repro: ok, {n} artifacts bitwise identical across two fresh builds (preset {cfg.preset})")
+    except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,142 @@
+"""The closed-loop evaluation (`evals/bridge.py`) and its scoring (`evals/scoring.py`), on CPU MJX without pixels."""
+
+import numpy as np
+import pytest
+
+from evals import scoring
+from evals.bridge import (
+    ClosedLoop,
+    EpisodeSpec,
+    ExpertPolicy,
+    LoopConfig,
+    ReplayPolicy,
+    evaluate,
+    hold_still,
+    plan_episodes,
+)
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+
+
+@pytest.fixture(scope="module")
+def env():
+    return BridgeEnv(EnvConfig(image_size=32, render=False))
+
+
+def test_plan_covers_every_task_variant_episode_and_seed():
+    specs = plan_episodes(["spoon_on_towel", "eggplant_in_basket"], ["grid", "held_out"], episodes=3, repeats=2)
+    assert len(specs) == 2 * 2 * 3 * 2 and len(set(specs)) == len(specs)
+    assert {s.horizon for s in specs if s.task == T.TASK_INDEX["eggplant_in_basket"]} == {120}
+    assert {s.horizon for s in specs if s.task == T.TASK_INDEX["spoon_on_towel"]} == {60}
+    keys = {tuple(np.asarray(s.key(0)).tolist()) for s in specs}
+    assert len(keys) == len(specs)  # every episode its own key
+    capped = plan_episodes(["spoon_on_towel", "eggplant_in_basket"], ["grid"], 1, 1, max_steps=90)
+    assert [s.horizon for s in capped] == [60, 90]
+    with pytest.raises(ValueError, match="unknown task/variant.*'sideways'"):
+        plan_episodes(["spoon_on_towel"], ["sideways"], 1, 1)
+
+
+def test_scripted_expert_through_the_eval_loop_solves_every_grid_task(env):
+    specs = [EpisodeSpec(t, T.GRID, 0, 0, int(T.TASK_MAX_STEPS[t])) for t in range(len(T.TASKS))]
+    out = evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=1, segment=60))
+    m = scoring.episode_metrics(out.steps, out.horizon)
+    # the expert's known rate on the grid is 24/24 per task (benchmarks/RESULTS.md "Scripted expert")
+    assert m["success"].tolist() == [1.0] * 4
+    assert m["grasp"].tolist() == [1.0] * 4 and m["moved_correct"].tolist() == [1.0] * 4
+    assert m["moved_wrong"].tolist() == [0.0] * 4
+    assert (m["first_success_step"] > 0).all() and (m["first_success_step"] <= out.horizon).all()
+    assert out.policy_calls.tolist() == out.horizon.tolist() == [60, 60, 60, 120]  # execute 1: a call per step
+    with pytest.raises(ValueError, match="execute_steps: 7 is not in 1..1"):
+        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=7))
+
+
+@pytest.fixture(scope="module")
+def replays(env):
+    """No-op and a fixed action sequence, with execute 7 and 14, through one compiled loop."""
+    specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 3, 0, 60), EpisodeSpec(3, T.GRID, 5, 0, 120)]
+    rng = np.random.default_rng(0)
+    table = np.zeros((120, 7), np.float32)
+    table[:, :3] = np.cumsum(rng.normal(0, 0.004, (120, 3)), 0).clip(-0.02, 0.02)  # a smooth wander
+    table[:, 6] = np.where(np.arange(120) % 40 < 20, 1.0, -1.0)  # open, close, open, ...
+    loop = ClosedLoop(env, ReplayPolicy(table, 14), segment=60, record=0)
+    run = lambda policy, execute: evaluate(  # noqa: E731
+        env, policy, specs, seed=0, num_envs=2, loop=LoopConfig(execute=execute, segment=60), closed_loop=loop
+    )
+    return table, run(hold_still(14, 120), 14), run(ReplayPolicy(table, 14), 7), run(ReplayPolicy(table, 14), 14)
+
+
+def test_a_no_op_policy_scores_zero(replays):
+    _, noop, _, _ = replays
+    m = scoring.episode_metrics(noop.steps, noop.horizon)
+    for k in ("success", "first_success", "grasp", "moved_correct", "moved_wrong"):
+        assert m[k].tolist() == [0.0, 0.0], k
+    assert np.all(noop.actions[:, :, :6] == 0)
+
+
+def test_replanning_every_7_or_14_steps_changes_only_how_often_the_policy_is_called(replays):
+    table, _, every7, every14 = replays
+    assert every7.horizon.tolist() == [60, 120]
+    # the executed action at step t is row t of the table: chunk slicing and replanning offsets are right
+    for i, h in enumerate(every7.horizon):
+        np.testing.assert_array_equal(every7.actions[i, :h], table[:h])
+    np.testing.assert_array_equal(every7.actions, every14.actions)
+    for k in every7.steps:
+        np.testing.assert_array_equal(every7.steps[k], every14.steps[k])
+    assert every7.policy_calls.tolist() == [9, 18]  # ceil(60 / 7), ceil(120 / 7)
+    assert every14.policy_calls.tolist() == [5, 9]
+
+
+def test_episode_metrics_from_known_step_records():
+    t = 8
+    steps = {
+        k: np.zeros((3, t), np.float32) for k in ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong")
+    }
+    steps["success"][0, [3, 4]] = 1  # on target mid-episode, then knocked off: first-success only
+    steps["success"][1, 5] = 1  # on target at its final step (horizon 6); later steps lie past it
+    steps["success"][2, 7] = 1  # on target only past its horizon (4): does not count
+    steps["grasp"][0, 1:6] = 1  # 5 in a row
+    steps["grasp"][1, [0, 1, 2, 3, 5, 6]] = 1  # 4 in a row, then a gap
+    steps["moved_correct"][1, 2] = 1
+    m = scoring.episode_metrics(steps, np.array([8, 6, 4]))
+    assert m["success"].tolist() == [0, 1, 0]
+    assert m["first_success"].tolist() == [1, 1, 0]
+    assert m["first_success_step"].tolist() == [4, 6, -1]
+    assert m["grasp"].tolist() == [1, 1, 0]
+    assert m["consecutive_grasp"].tolist() == [1, 0, 0]
+    assert m["moved_correct"].tolist() == [0, 1, 0]
+    with pytest.raises(ValueError, match="horizon"):
+        scoring.episode_metrics(steps, np.array([9, 1, 1]))
+
+
+def test_wilson_interval_matches_known_values():
+    assert scoring.wilson(24, 24) == pytest.approx((0.8620, 1.0), abs=1e-4)
+    assert scoring.wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert scoring.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    lo, hi = scoring.wilson(120, 240)
+    assert lo < 0.5 < hi and hi - lo == pytest.approx(0.1255, abs=1e-3)
+
+
+def test_aggregate_gives_the_known_table():
+    task = np.array([0, 0, 0, 0, 3, 3, 0, 0])
+    variant = np.array([0, 0, 0, 0, 0, 0, 2, 2])
+    metrics = {k: np.zeros(8) for k in scoring.EPISODE_METRICS}
+    metrics["success"][[0, 1, 4]] = 1  # spoon 2/4, eggplant 1/2 on the grid; held-out 0/2
+    metrics["grasp"][[0, 1, 2, 4, 5, 6]] = 1
+    table = scoring.aggregate(task, variant, metrics)
+    assert set(table) == {"grid", "held_out"}
+    grid = table["grid"]
+    assert grid["spoon_on_towel"]["success"]["rate"] == 0.5 and grid["spoon_on_towel"]["success"]["n"] == 4
+    assert grid["eggplant_in_basket"]["success"]["rate"] == 0.5
+    assert grid["spoon_on_towel"]["grasp"]["rate"] == 0.75 and grid["eggplant_in_basket"]["grasp"]["rate"] == 1.0
+    assert grid["average"]["grasp"]["rate"] == pytest.approx(0.875)  # mean of task rates, not pooled (5/6)
+    assert grid["average"]["grasp"]["n"] == 6
+    assert table["held_out"]["spoon_on_towel"]["success"]["k"] == 0
+    assert table["held_out"]["spoon_on_towel"]["grasp"]["rate"] == 0.5
+
+
+def test_mean_jerk_is_zero_for_quadratic_motion_and_positive_for_noise():
+    t = np.arange(20, dtype=np.float64)
+    smooth = np.stack([0.01 * t**2] * 7, -1)[None]
+    assert np.allclose(scoring.mean_jerk(smooth, np.array([20])), 0)
+    noisy = smooth + np.random.default_rng(0).normal(0, 0.1, smooth.shape)
+    assert (scoring.mean_jerk(noisy, np.array([20])) > 0.1).all()
