@@ -52,7 +52,8 @@ def comparison_table(
         lines = [f"| *{title} rates* |" + " |" * len(columns)]
         for task in [*tasks, "average"]:
             cells = [rows.get(task, {}).get(metric) for rows in columns.values()]
-            best = max((c["rate"] for c in cells if c), default=None)
+            rates = [c["rate"] for c in cells if c]
+            best = max(rates) if rates and min(rates) < max(rates) else None  # no bold when all tie
             txt = []
             for c in cells:
                 if c is None:

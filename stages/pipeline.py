@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import subprocess
 import sys
 import tempfile
 import time
@@ -130,23 +131,48 @@ def compare_stores(a: Store, b: Store) -> list[str]:
     return diffs
 
 
-def repro(cfg: Config, seed: int, roots: Sequence[Path], log: Log = _stderr) -> list[str]:
-    """Build the pipeline into each (fresh) store in turn, then compare the stores; returns the differences."""
-    stores = []
+def repro(argv: Sequence[str], roots: Sequence[Path], seed: int, log: Log = _stderr) -> list[str]:
+    """Build the pipeline (`eval` with these config args) into each fresh store, concurrently in separate
+    processes (nothing shared but the code), then compare the stores; returns the differences."""
     for root in roots:
         if root.exists() and any(root.iterdir()):
             raise ArtifactError(f"repro: {root} is not empty; it needs fresh stores")
-        stores.append(Store(root))
-        t0 = time.perf_counter()
-        build_chain(cfg, seed, stores[-1], log)
-        log(f"[repro] built the pipeline into {root} in {time.perf_counter() - t0:.0f}s")
-    return compare_stores(*stores)
+    t0 = time.perf_counter()
+    procs = []
+    for root in roots:
+        cmd = [sys.executable, "-m", "stages.pipeline", "eval", "--seed", str(seed), "--store", str(root), *argv]
+        logf = open(f"{root}.log", "w")  # noqa: SIM115 (closed below)
+        procs.append((root, subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT), logf))
+    failed = []
+    for root, proc, logf in procs:
+        if proc.wait() != 0:
+            failed.append(f"{root}: the pipeline failed (exit {proc.returncode}); its log is {root}.log")
+        logf.close()
+    log(f"[repro] built the pipeline into {len(roots)} stores in {time.perf_counter() - t0:.0f}s")
+    if failed:
+        for root, _, _ in procs:
+            log(Path(f"{root}.log").read_text()[-3000:])
+        return failed
+    return compare_stores(*(Store(r) for r in roots))
 
 
 # ---------------------------------------------------------------------------------------------- command line
 def _print_file(art: Artifact, rel: str) -> None:
     print(art.file(rel).read_text())
     print(f"({art.stage}/{art.id}: {art.path})")
+
+
+def _strip(argv: Sequence[str], flags: Sequence[str]) -> list[str]:
+    """argv without the given `--flag VALUE` / `--flag=VALUE` options."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in flags:
+            skip = True
+        elif not any(a.startswith(f + "=") for f in flags):
+            out.append(a)
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -178,15 +204,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "ablations":
             _print_file(ablations(cfg, args.seed, store), "ablations.md")
         else:
+            overrides = [a for a in argv if a not in ("repro",)]
+            overrides = _strip(overrides, ("--seed", "--store", "--repro-dir"))
             with tempfile.TemporaryDirectory(dir=args.repro_dir) as tmp:
-                diffs = repro(cfg, args.seed, [Path(tmp) / "a", Path(tmp) / "b"])
-                n = len(Store(Path(tmp) / "a").list())
+                roots = [Path(tmp) / "a", Path(tmp) / "b"]
+                diffs = repro(overrides, roots, args.seed)
+                n = len(Store(roots[0]).list()) if roots[0].exists() else 0
             if diffs:
                 print(f"repro: FAILED, {len(diffs)} difference(s) between two builds:", file=sys.stderr)
                 for d in diffs:
                     print(f"  {d}", file=sys.stderr)
                 return 1
-            print(f"repro: ok, {n} artifacts bitwise identical across two fresh builds (preset {cfg.preset})")
+            print(f"repro: ok, {n} artifacts identical across two fresh builds (preset {cfg.preset}): every payload")
+            print("file by sha256, every manifest field but created, host and timings")
     except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

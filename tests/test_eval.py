@@ -53,16 +53,16 @@ def test_scripted_expert_through_the_eval_loop_solves_every_grid_task(env):
 @pytest.fixture(scope="module")
 def replays(env):
     """No-op and a fixed action sequence, with execute 7 and 14, through one compiled loop."""
-    specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 3, 0, 60), EpisodeSpec(3, T.GRID, 5, 0, 120)]
+    specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 3, 0, 30), EpisodeSpec(3, T.GRID, 5, 0, 45)]
     rng = np.random.default_rng(0)
-    table = np.zeros((120, 7), np.float32)
-    table[:, :3] = np.cumsum(rng.normal(0, 0.004, (120, 3)), 0).clip(-0.02, 0.02)  # a smooth wander
-    table[:, 6] = np.where(np.arange(120) % 40 < 20, 1.0, -1.0)  # open, close, open, ...
-    loop = ClosedLoop(env, ReplayPolicy(table, 14), segment=60, record=0)
+    table = np.zeros((60, 7), np.float32)
+    table[:, :3] = np.cumsum(rng.normal(0, 0.004, (60, 3)), 0).clip(-0.02, 0.02)  # a smooth wander
+    table[:, 6] = np.where(np.arange(60) % 20 < 10, 1.0, -1.0)  # open, close, open, ...
+    loop = ClosedLoop(env, ReplayPolicy(table, 14), segment=30, record=0)  # the 45-step episode takes 2 segments
     run = lambda policy, execute: evaluate(  # noqa: E731
-        env, policy, specs, seed=0, num_envs=2, loop=LoopConfig(execute=execute, segment=60), closed_loop=loop
+        env, policy, specs, seed=0, num_envs=2, loop=LoopConfig(execute=execute, segment=30), closed_loop=loop
     )
-    return table, run(hold_still(14, 120), 14), run(ReplayPolicy(table, 14), 7), run(ReplayPolicy(table, 14), 14)
+    return table, run(hold_still(14, 60), 14), run(ReplayPolicy(table, 14), 7), run(ReplayPolicy(table, 14), 14)
 
 
 def test_a_no_op_policy_scores_zero(replays):
@@ -75,15 +75,16 @@ def test_a_no_op_policy_scores_zero(replays):
 
 def test_replanning_every_7_or_14_steps_changes_only_how_often_the_policy_is_called(replays):
     table, _, every7, every14 = replays
-    assert every7.horizon.tolist() == [60, 120]
+    assert every7.horizon.tolist() == [30, 45]
     # the executed action at step t is row t of the table: chunk slicing and replanning offsets are right
     for i, h in enumerate(every7.horizon):
         np.testing.assert_array_equal(every7.actions[i, :h], table[:h])
     np.testing.assert_array_equal(every7.actions, every14.actions)
     for k in every7.steps:
         np.testing.assert_array_equal(every7.steps[k], every14.steps[k])
-    assert every7.policy_calls.tolist() == [9, 18]  # ceil(60 / 7), ceil(120 / 7)
-    assert every14.policy_calls.tolist() == [5, 9]
+    assert every7.policy_calls.tolist() == [5, 7]  # ceil(30 / 7), ceil(45 / 7)
+    assert every14.policy_calls.tolist() == [3, 4]
+    assert np.any(every7.steps["grasp"]) or np.any(every7.actions[:, :, 2])  # the sequence does something
 
 
 def test_episode_metrics_from_known_step_records():
@@ -140,3 +141,29 @@ def test_mean_jerk_is_zero_for_quadratic_motion_and_positive_for_noise():
     assert np.allclose(scoring.mean_jerk(smooth, np.array([20])), 0)
     noisy = smooth + np.random.default_rng(0).normal(0, 0.1, smooth.shape)
     assert (scoring.mean_jerk(noisy, np.array([20])) > 0.1).all()
+
+
+def _summary(rates: dict[str, float], n: int = 24) -> dict:
+    """An eval summary with the given success (= grasp) rate per task, n episodes each."""
+    hits = {t: round(r * n) for t, r in rates.items()}
+    rows = {t: {m: scoring.rate([1] * k + [0] * (n - k)) for m in ("success", "grasp")} for t, k in hits.items()}
+    pooled = [int(i < k) for k in hits.values() for i in range(n)]
+    mean = float(np.mean(list(rates.values())))
+    rows["average"] = {m: {**scoring.rate(pooled), "rate": mean} for m in ("success", "grasp")}
+    return {"table": {"grid": rows}, "policy": {"artifact": "x/y"}}
+
+
+def test_comparison_table_has_the_paper_layout_and_bolds_the_best():
+    from evals import report
+
+    a = _summary({"stack_cube": 0.5, "eggplant_in_basket": 1.0})
+    b = _summary({"stack_cube": 0.25, "eggplant_in_basket": 1.0})
+    md = report.comparison_table({"Scratch-FM": b, "ViPRA-FM": a})
+    lines = md.splitlines()
+    assert lines[0] == "| task | Scratch-FM | ViPRA-FM |"
+    stack = next(line for line in lines if line.startswith("| StackG2Y"))
+    assert stack == "| StackG2Y | 25.0 [12–45] | **50.0 [31–69]** |"
+    egg = next(line for line in lines if line.startswith("| Eggplant2Bask"))
+    assert "**" not in egg  # a tie is not bolded
+    assert [line.split(" |")[0] for line in lines if line.startswith("| AVG")] == ["| AVG", "| AVG"]
+    assert "no evaluation of the held_out variant" in report.comparison_table({"a": a}, "held_out")

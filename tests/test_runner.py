@@ -99,3 +99,44 @@ def test_main_builds_prints_path_and_refuses_bad_keys(tmp_path, capsys):
     assert "expected ROLE=ID" in capsys.readouterr().err
     assert VIDEOS.main(["--print-config", "--data.image_size", "32"]) == 0
     assert json.loads(capsys.readouterr().out)["data"]["image_size"] == 32
+
+
+def test_optional_inputs_are_taken_only_when_given(tmp_path):
+    store = Store(tmp_path)
+    vids = build(VIDEOS, TINY, 0, store)
+    other = build(VIDEOS, C.override(TINY, {"collect.video_episodes_per_task": 2}), 0, store)
+    seen = []
+
+    def run(cfg, inputs, seed):
+        seen.append(sorted(inputs))
+        return Payload(files={"n.json": json.dumps(sorted(inputs)).encode()})
+
+    report = Stage("toy_report", 1, (), {"a": "toy_videos", "b": "toy_videos"}, run, optional=("b",))
+    only_a = build(report, TINY, 0, store, {"a": vids})
+    both = build(report, TINY, 0, store, {"a": vids, "b": other})
+    assert seen == [["a"], ["a", "b"]]  # b was not filled in with the latest toy_videos
+    assert only_a.inputs == {"a": vids.id} and both.inputs == {"a": vids.id, "b": other.id}
+    assert only_a.id != both.id
+    with pytest.raises(ConfigError, match="optional roles \\['c'\\]"):
+        Stage("toy_bad", 1, (), {"a": "toy_videos"}, run, optional=("c",))
+
+
+def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
+    from stages.pipeline import compare_stores
+
+    a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
+    for s in (a, b):
+        build(STATS, TINY, 0, s, {"videos": build(VIDEOS, TINY, 0, s)})
+    assert compare_stores(a, b) == []  # created, host and build_seconds differ and are ignored
+    stats_b = b.latest("toy_stats")
+    manifest = json.loads((stats_b.path / "manifest.json").read_text())
+    manifest["files"]["stats.json"]["sha256"] = "0" * 64
+    manifest["metrics"]["mean"] = -1.0
+    manifest["metrics"]["time/run_seconds"] = 99.0  # timings are not compared
+    (stats_b.path / "manifest.json").write_text(json.dumps(manifest))
+    diffs = compare_stores(a, b)
+    assert len(diffs) == 2, diffs
+    assert diffs[0].startswith(f"toy_stats/{stats_b.id}: file stats.json differs")
+    assert "field 'metrics' differs" in diffs[1]
+    build(VIDEOS, C.override(TINY, {"collect.video_episodes_per_task": 2}), 0, a)
+    assert any("only in" in d and d.startswith("toy_videos/") for d in compare_stores(a, b))

@@ -1,0 +1,80 @@
+"""`make eval` and `make report` on the tiny store: the eval artifact's table, rows, montage and the report."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from evals import scoring
+from stages import evaluate, pipeline
+from stages.runner import build
+from vipra_jax import config as C
+from vipra_jax.config import ConfigError
+from vipra_jax.envs import tasks as T
+
+# the tests that share the session's artifact store run on one pytest-xdist worker
+pytestmark = pytest.mark.xdist_group("store")
+
+
+@pytest.fixture(scope="module")
+def evaluated(pretrained):
+    store, *_ = pretrained
+    assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
+    return store, store.latest("eval")
+
+
+@pytest.mark.slow
+def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
+    store, art = evaluated
+    cfg = C.preset("tiny").eval
+    summary = json.loads(art.file("summary.json").read_text())
+    rows = [json.loads(line) for line in art.file("episodes.jsonl").read_text().splitlines()]
+    n = len(cfg.tasks) * cfg.episodes * cfg.seeds
+    assert len(rows) == summary["episodes"] == n == 8
+    assert {r["horizon"] for r in rows} == {cfg.max_steps}
+    assert {r["policy_calls"] for r in rows} == {-(-cfg.max_steps // cfg.execute_steps)}  # ceil(30 / 7) = 5
+    assert summary["policy"]["head"] == "fm" and summary["policy"]["artifact"] == f"finetune/{art.inputs['policy']}"
+    # the summary is exactly the aggregate of the episode rows
+    task = np.array([T.TASK_INDEX[r["task"]] for r in rows])
+    variant = np.array([T.VARIANTS[r["variant"]] for r in rows])
+    metrics = {k: np.array([r[k] for r in rows]) for k in scoring.EPISODE_METRICS}
+    assert scoring.aggregate(task, variant, metrics) == summary["table"]
+    assert art.manifest["metrics"]["success"] == summary["table"]["grid"]["average"]["success"]["rate"]
+    assert art.manifest["metrics"]["episodes"] == n and "time/compile_seconds" in art.manifest["metrics"]
+    table = art.file("table.md").read_text()
+    assert all(name in table for name in ("StackG2Y", "Carrot2Plate", "Spoon2Cloth", "Eggplant2Bask", "AVG"))
+    cap = cv2.VideoCapture(str(art.file("montage.mp4")))
+    frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    cap.release()
+    size = C.preset("tiny").data.image_size
+    assert ok and frames == cfg.max_steps and frame.shape == (2 * 2 * size, 4 * 2 * size, 3)  # 8 tiles, 4 a row, x2
+    assert frame.std() > 5  # a rendered scene, not a blank tile
+    with np.load(art.file("actions.npz")) as z:
+        assert z["actions"].shape == (8, cfg.max_steps, 7) and np.isfinite(z["actions"]).all()
+        assert set(np.unique(z["task"])) == set(range(4))
+        assert np.abs(z["actions"][:, :, :3]).max() < 0.5  # un-normalised deltas, metres per step
+    assert summary["jerk"] == pytest.approx(scoring.mean_jerk(z["actions"], z["horizon"]).tolist(), rel=0.5)
+
+
+@pytest.mark.slow
+def test_report_renders_table_and_smoothness_figure(evaluated):
+    store, art = evaluated
+    rep = build(evaluate.REPORT, C.preset("tiny"), 0, store, {"vipra_fm": art})
+    assert rep.inputs == {"vipra_fm": art.id}
+    md = rep.file("report.md").read_text()
+    assert "| task | ViPRA-FM |" in md and md.count("| AVG |") == 2  # success and grasp blocks
+    assert f"ViPRA-FM = finetune/{art.inputs['policy']}" in md
+    img = cv2.imread(str(rep.file("smoothness.png")))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 800
+    report = json.loads(rep.file("report.json").read_text())
+    assert report["ViPRA-FM"]["table"] == json.loads(art.file("summary.json").read_text())["table"]
+
+
+def test_eval_refuses_a_policy_of_another_frame_size(evaluated):
+    store, art = evaluated
+    policy = store.find(f"finetune/{art.inputs['policy']}")
+    cfg = C.override(C.preset("tiny"), {"data.image_size": 32})
+    with pytest.raises(ConfigError, match="data.image_size: 32, but policy finetune/.* sees 64"):
+        evaluate.run_eval(cfg, {"policy": policy}, 0)
