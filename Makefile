@@ -4,6 +4,10 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 # MJX on CPU deadlocks for batches of >= 128 worlds without this (reference/sim_notes.md §3.2).
 export XLA_FLAGS ?= --xla_cpu_enable_concurrency_optimized_scheduler=false
+# JAX's persistent compilation cache: the MJX step and the models compile once per shape across processes (tests,
+# stages, the two repro builds). Compiled code is the same either way (the tiny collect gives the same payload
+# digests with and without the cache); `make clean` empties it.
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.xla_cache
 
 PRESET ?= tiny
 SEED   ?= 0
@@ -66,4 +70,4 @@ bench: ## simulation throughput on this machine (see benchmarks/RESULTS.md for G
 
 clean: ## remove the local artifact store's contents (keeps artifacts/README.md) and caches
 	find artifacts -mindepth 1 -not -name README.md -exec rm -rf {} + 2>/dev/null || true
-	rm -rf .pytest_cache .ruff_cache .hypothesis
+	rm -rf .pytest_cache .ruff_cache .hypothesis .xla_cache

@@ -224,6 +224,8 @@ def _tiny() -> Config:
 
 
 def _small() -> Config:
+    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> eval fits
+    # about one 10-minute command on one H100 (the GPU lease here is 30 minutes a session).
     return Config(
         preset="small",
         data=DataConfig(image_size=64),
@@ -247,12 +249,12 @@ def _small() -> Config:
             dim_head=32,
             code_grid=2,
             lr=3e-4,
-            warmup_steps=500,
+            warmup_steps=300,
             batch_size=64,
-            steps=3_000,
-            flow_kickin_step=1_500,
-            flow_warmup_steps=500,
-            max_codebook_update_step=2_400,
+            steps=2_000,
+            flow_kickin_step=1_000,
+            flow_warmup_steps=300,
+            max_codebook_update_step=1_600,
             log_every=50,
             checkpoint_every=500,
             label_batch=256,
@@ -265,7 +267,7 @@ def _small() -> Config:
             lr=1e-3,
             warmup_steps=200,
             batch_size=128,
-            steps=2_000,
+            steps=1_500,
             log_every=100,
             checkpoint_every=500,
             token_batch=1024,
@@ -282,7 +284,7 @@ def _small() -> Config:
             warmup_steps=200,
             weight_decay=0.01,
             batch_size=64,
-            steps=3_000,
+            steps=2_000,
             eval_windows=512,
             log_every=100,
             checkpoint_every=500,
@@ -292,7 +294,7 @@ def _small() -> Config:
             lr=1e-4,
             warmup_steps=100,
             batch_size=64,
-            steps=2_000,
+            steps=1_500,
             holdout_every=10,
             eval_windows=256,
             log_every=100,
@@ -300,7 +302,7 @@ def _small() -> Config:
         ),
         eval=EvalConfig(
             max_steps=0,
-            variants=("grid", "random", "held_out"),
+            variants=("grid", "held_out"),
             episodes=24,
             seeds=10,
             num_envs=960,
