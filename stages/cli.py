@@ -5,6 +5,8 @@ vipra artifacts show ID                 the manifest (ID may be a prefix or stag
 vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
 vipra artifacts gc [--keep N] [--dry-run]
 vipra episodes validate PATH ...        read and check MCAP episode files (or directories of them)
+vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
+vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
 """
 
 from __future__ import annotations
@@ -113,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true")
     p.set_defaults(fn=_cmd_gc)
 
+    sub.add_parser("ingest", help="bring outside data in (see `vipra ingest --help`)")
     eps = sub.add_parser("episodes", help="check MCAP episode files")
     esub = eps.add_subparsers(dest="cmd", required=True)
     p = esub.add_parser("validate", help="read and check episode files or directories")
@@ -122,6 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["ingest"]:  # its own parser: it takes config overrides (--ingest.camera KEY, --preset P)
+        from stages import ingest  # noqa: PLC0415 (pyarrow and OpenCV load only for ingesting)
+
+        return ingest.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

@@ -36,18 +36,19 @@ def test_plan_covers_every_task_variant_episode_and_seed():
         plan_episodes(["spoon_on_towel"], ["sideways"], 1, 1)
 
 
-def test_scripted_expert_through_the_eval_loop_solves_every_grid_task(env):
-    specs = [EpisodeSpec(t, T.GRID, 0, 0, int(T.TASK_MAX_STEPS[t])) for t in range(len(T.TASKS))]
-    out = evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=1, segment=60))
+def test_scripted_expert_through_the_eval_loop_solves_the_grid_tasks(env):
+    # the three 60-step tasks (the eggplant's 120 steps double the cost; its horizon is covered by the replays)
+    specs = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in ((0, 0), (1, 7), (2, 13))]
+    out = evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=3, loop=LoopConfig(execute=1, segment=60))
     m = scoring.episode_metrics(out.steps, out.horizon)
     # the expert's known rate on the grid is 24/24 per task (benchmarks/RESULTS.md "Scripted expert")
-    assert m["success"].tolist() == [1.0] * 4
-    assert m["grasp"].tolist() == [1.0] * 4 and m["moved_correct"].tolist() == [1.0] * 4
-    assert m["moved_wrong"].tolist() == [0.0] * 4
+    assert m["success"].tolist() == [1.0] * 3
+    assert m["grasp"].tolist() == [1.0] * 3 and m["moved_correct"].tolist() == [1.0] * 3
+    assert m["moved_wrong"].tolist() == [0.0] * 3
     assert (m["first_success_step"] > 0).all() and (m["first_success_step"] <= out.horizon).all()
-    assert out.policy_calls.tolist() == out.horizon.tolist() == [60, 60, 60, 120]  # execute 1: a call per step
+    assert out.policy_calls.tolist() == out.horizon.tolist() == [60, 60, 60]  # execute 1: a call per step
     with pytest.raises(ValueError, match="execute_steps: 7 is not in 1..1"):
-        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=7))
+        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=3, loop=LoopConfig(execute=7))
 
 
 @pytest.fixture(scope="module")

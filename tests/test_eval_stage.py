@@ -55,7 +55,8 @@ def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
         assert z["actions"].shape == (8, cfg.max_steps, 7) and np.isfinite(z["actions"]).all()
         assert set(np.unique(z["task"])) == set(range(4))
         assert np.abs(z["actions"][:, :, :3]).max() < 0.5  # un-normalised deltas, metres per step
-    assert summary["jerk"] == pytest.approx(scoring.mean_jerk(z["actions"], z["horizon"]).tolist(), rel=0.5)
+        # every episode is kept here (8 <= smoothness_episodes), so the summary's jerk is theirs
+        assert summary["jerk"] == pytest.approx(scoring.mean_jerk(z["actions"], z["horizon"]).tolist(), rel=1e-6)
 
 
 @pytest.mark.slow

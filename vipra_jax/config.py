@@ -201,6 +201,23 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class IngestConfig:
+    """Bringing outside data in: LeRobot datasets and folders of video clips -> MCAP episodes (`vipra ingest`)."""
+
+    camera: str = ""  # LeRobot image/video feature; "" = the first one in info.json
+    action_key: str = "action"
+    state_key: str = "observation.state"  # "" = no proprio
+    actions: Literal["delta", "absolute"] = "delta"  # how actions are resampled: summed over a step, or picked
+    keep_actions: bool = True  # False: an actionless `videos` artifact even from a dataset with actions
+    video_stride: int = 2  # raw video folders: keep every n-th frame (official SSv2: 2)
+    use_template: bool = False  # SSv2: the instruction is the template ("Pushing [something]") not the label
+    embodiment: str = ""  # stored in each episode's metadata; "" = "lerobot" / "human"
+    min_steps: int = 15  # episodes shorter than this after resampling (a window: H + 1) are skipped
+    on_error: Literal["skip", "refuse"] = "skip"  # a bad episode: skip it (counted in the manifest) or stop
+    prefetch: int = 4  # episodes decoded ahead of the writer (bounded: memory holds at most this many)
+
+
+@dataclass(frozen=True)
 class Config:
     preset: str = "tiny"
     data: DataConfig = field(default_factory=DataConfig)
@@ -210,6 +227,7 @@ class Config:
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")

@@ -1,0 +1,93 @@
+"""`vipra ingest`: outside data into the artifact store as a `videos` or `demos` artifact.
+
+    vipra ingest lerobot PATH [--kind videos|demos] [--preset P] [--ingest.camera KEY] [--ingest.action_key K]
+                              [--ingest.state_key K] [--ingest.actions delta|absolute] [--ingest.keep_actions false]
+    vipra ingest videos DIR --labels FILE [--ingest.video_stride 2] [--ingest.use_template true]
+
+Frames are centre-cropped and resized to `data.image_size`; LeRobot episodes are resampled to `data.fps`; bad
+episodes are skipped (`ingest.on_error refuse` stops instead) and counted in the manifest. The artifact id covers
+the data and ingest config and the dataset's file listing, so re-running on the same dataset is a cache hit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from stages.runner import DEFAULT_STORE_ENV, default_store
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import ArtifactError, Store
+from vipra_jax.config import ConfigError
+from vipra_jax.data.episode import EpisodeError
+from vipra_jax.data.ingest import fingerprint, ingest
+from vipra_jax.data.lerobot import LeRobotDataset
+from vipra_jax.data.video_folder import clips, read_labels
+from vipra_jax.data.video_io import IngestError
+
+
+def _stderr(s: str) -> None:
+    print(s, file=sys.stderr)
+
+
+def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: Store, log=_stderr):
+    c = cfg.ingest
+    want_actions = kind == "demos" or c.keep_actions
+    ds = LeRobotDataset(path, c.camera, c.action_key if want_actions else "", c.state_key)
+    info = {
+        "format": "lerobot",
+        "version": ds.version,
+        "path": str(Path(path).resolve()),
+        "fingerprint": fingerprint(path),
+        "camera": ds.camera,
+        "fps": ds.fps,
+    }
+    log(f"[ingest] LeRobot {ds.version} at {path}: {len(ds)} episodes, camera {ds.camera}, {ds.fps:g} fps")
+    return ingest(ds.episodes(), kind=kind, cfg=cfg, store=store, source_info=info, log=log)
+
+
+def ingest_videos(directory: str | Path, labels: str | Path, cfg: config_lib.Config, store: Store, log=_stderr):
+    table = read_labels(labels, cfg.ingest.use_template)
+    info = {
+        "format": "videos",
+        "path": str(Path(directory).resolve()),
+        "labels": str(Path(labels).resolve()),
+        "fingerprint": fingerprint(directory),
+        "labelled_clips": len(table),
+    }
+    log(f"[ingest] {len(table)} labelled clips in {directory}")
+    return ingest(clips(directory, table), kind="videos", cfg=cfg, store=store, source_info=info, log=log)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="vipra ingest", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="source", required=True)
+    p = sub.add_parser("lerobot", help="a LeRobot v2.1 or v3.0 dataset directory")
+    p.add_argument("path")
+    p.add_argument("--kind", choices=("videos", "demos"), default="videos")
+    p = sub.add_parser("videos", help="a folder of video clips with an SSv2-style labels JSON")
+    p.add_argument("path")
+    p.add_argument("--labels", required=True, help="labels JSON: [{id, label, template}] or {id: label}")
+    for p in sub.choices.values():
+        p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    try:
+        cfg, rest = config_lib.parse_args(argv)
+        args = parser.parse_args(rest)
+        store = Store(args.store) if args.store else default_store()
+        if args.source == "lerobot":
+            art = ingest_lerobot(args.path, args.kind, cfg, store)
+        else:
+            art = ingest_videos(args.path, args.labels, cfg, store)
+    except (ConfigError, ArtifactError, EpisodeError, IngestError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(art.path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,184 @@
+"""Outside episodes -> MCAP episodes in a `videos` or `demos` artifact, streamed one episode at a time.
+
+A source (`lerobot.LeRobotDataset.episodes()`, `video_folder.clips()`) yields `SourceEpisode`s or the
+`IngestError` of an episode it could not read. Here each one is resampled to the target rate (LeRobot: to
+`data.fps`, actions summed or picked per `ingest.actions`; raw video: every `ingest.video_stride`-th frame),
+centre-cropped and resized to `data.image_size`, checked and written. A bounded prefetch queue decodes the next
+`ingest.prefetch` episodes on a thread while one is written, so memory holds a few episodes, never the dataset.
+Bad episodes are skipped and listed in the manifest (`skipped`, `skipped_reasons`), or stop the ingest
+(`ingest.on_error refuse`); nothing is written to the store unless the whole ingest succeeds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.config import Config, to_dict
+from vipra_jax.data.episode import Episode, EpisodeError, EpisodeMeta
+from vipra_jax.data.lerobot import SourceEpisode
+from vipra_jax.data.mcap_io import encode_episode
+from vipra_jax.data.video_io import IngestError, resample_actions, resample_indices, square_resize
+
+SCHEMA_VERSION = 1  # the layout of the artifact: episodes/*.mcap + index.json, as `collect` writes it
+_END = object()
+
+
+def prefetch(items: Iterable, depth: int) -> Iterator:
+    """`items`, produced on a background thread at most `depth` ahead of the consumer (exceptions re-raised)."""
+    if depth < 1:
+        yield from items
+        return
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work():
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((True, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+        except BaseException as e:  # noqa: BLE001 (handed to the consumer)
+            q.put((False, e))
+            return
+        q.put((True, _END))
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is _END:
+                return
+            yield item
+    finally:
+        stop.set()
+        t.join(timeout=5)
+
+
+def fingerprint(root: str | Path) -> str:
+    """sha256 over the dataset's file listing (relative path, size): a changed dataset gets a new artifact id."""
+    root = Path(root)
+    h = hashlib.sha256()
+    for p in sorted(x for x in root.rglob("*") if x.is_file()):
+        h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\n".encode())
+    return h.hexdigest()
+
+
+def to_episode(src: SourceEpisode, cfg: Config, kind: str, source_format: str) -> Episode:
+    """Resample, resize and check one source episode; an `IngestError` names it when it cannot be used."""
+    c = cfg.ingest
+    n = len(src.frames)
+    if source_format == "videos":
+        idx = np.arange(0, n, max(1, c.video_stride))
+        fps = src.fps / max(1, c.video_stride)
+    else:
+        idx = resample_indices(n, src.fps, cfg.data.fps)
+        fps = cfg.data.fps
+    if len(idx) < c.min_steps:
+        raise IngestError(
+            f"{src.name}: {len(idx)} steps after resampling ({n} at {src.fps:g} fps), fewer than "
+            f"ingest.min_steps={c.min_steps}"
+        )
+    for what, arr in (("actions", src.actions), ("state", src.state)):
+        if arr is not None and len(arr) != n:
+            raise IngestError(f"{src.name}: {len(arr)} {what} rows for {n} frames")
+    actions = None
+    if kind == "demos":
+        if src.actions is None:
+            raise IngestError(f"{src.name}: a demo needs actions; set ingest.action_key")
+        a = src.actions.astype(np.float32)
+        actions = (
+            resample_actions(a, idx, c.actions, gripper_last=a.shape[1] == cfg.data.action_dim == 7)
+            if source_format == "lerobot"
+            else a[idx]
+        )
+    proprio = src.state[idx].astype(np.float32) if src.state is not None else None
+    embodiment = c.embodiment or ("human" if source_format == "videos" else "lerobot")
+    meta = EpisodeMeta(
+        task=f"{source_format}:{src.name.split('/')[0]}",
+        instruction=src.instruction,
+        embodiment=embodiment,
+        fps=float(fps),
+        seed=0,
+        success=True,
+        camera="3rd_view",
+    )
+    try:
+        return Episode(square_resize(src.frames[idx], cfg.data.image_size), actions, proprio, meta)
+    except EpisodeError as e:
+        raise IngestError(f"{src.name}: {e}") from None
+
+
+def ingest(
+    source: Iterable[SourceEpisode | IngestError],
+    *,
+    kind: str,
+    cfg: Config,
+    store: Store,
+    source_info: Mapping[str, Any],
+    log: Callable[[str], None] = print,
+) -> Artifact:
+    """Write every usable episode of `source` into a `kind` ("videos" / "demos") artifact of `store`."""
+    if kind not in ("videos", "demos"):
+        raise IngestError(f"kind: expected 'videos' or 'demos', got {kind!r}")
+    if kind == "demos" and not cfg.ingest.keep_actions:
+        raise IngestError("ingest.keep_actions false: demos need their actions (ingest as videos instead)")
+    fmt = str(source_info["format"])
+    config = {"data": to_dict(cfg.data), "ingest": to_dict(cfg.ingest), "source": dict(source_info)}
+
+    def produce(build_dir: Path) -> dict:
+        (build_dir / "episodes").mkdir()
+        index, skipped = [], []
+        for item in prefetch(source, cfg.ingest.prefetch):
+            try:
+                if isinstance(item, IngestError):
+                    raise item
+                ep = to_episode(item, cfg, kind, fmt)
+            except IngestError as e:
+                if cfg.ingest.on_error == "refuse":
+                    raise
+                skipped.append(str(e))
+                log(f"[ingest] skipped: {e}")
+                continue
+            if kind == "videos":
+                ep = Episode(ep.frames, None, ep.proprio, ep.meta)
+            name = f"episodes/{kind}_{len(index):06d}.mcap"
+            (build_dir / name).write_bytes(encode_episode(ep, jpeg_quality=cfg.data.jpeg_quality))
+            index.append({"file": name, "source": item.name, "instruction": ep.meta.instruction, "steps": ep.num_steps})
+        if not index:
+            raise IngestError(
+                f"{source_info.get('path')}: no episode could be ingested ({len(skipped)} skipped"
+                + (f"; first: {skipped[0]}" if skipped else "")
+                + ")"
+            )
+        (build_dir / "index.json").write_text(json.dumps(index, indent=1))
+        return {
+            "episodes": len(index),
+            "steps": sum(r["steps"] for r in index),
+            "skipped": len(skipped),
+            "skipped_reasons": skipped[:100],
+            "instructions": len({r["instruction"] for r in index}),
+        }
+
+    art, built = store.build(kind, SCHEMA_VERSION, config, {}, 0, produce)
+    log(
+        f"[ingest] {'built' if built else 'cache hit'} {kind}/{art.id}: {art.metrics['episodes']} episodes, "
+        f"{art.metrics['skipped']} skipped -> {art.path}"
+    )
+    return art
