@@ -27,7 +27,7 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
-from vipra_jax.data.clips import ClipDataset
+from vipra_jax.data.clips import ClipDataset, MixtureClips
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
 from vipra_jax.models.lpips import LPIPS
@@ -115,13 +115,41 @@ def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
     }
 
 
+SOURCES = ("videos", "videos_2", "videos_3")  # the corpus: one videos artifact, or a weighted mixture
+
+
+def corpus(cfg: Config, inputs: Mapping[str, Artifact]) -> tuple[ClipDataset | MixtureClips, list[dict]]:
+    """The training clips of the `videos` inputs, and per source (role, artifact, episodes, clips, weight)."""
+    c = cfg.latent
+    roles = [r for r in SOURCES if r in inputs]
+    parts = {r: ClipDataset(load_videos(inputs[r]), c.frames, c.frame_stride) for r in roles}
+    for r, d in parts.items():
+        if d.episodes[0].image_hw != (cfg.data.image_size,) * 2:
+            raise ConfigError(
+                f"data.image_size: {cfg.data.image_size}, but --input {r}={inputs[r].id} has "
+                f"{d.episodes[0].image_hw} frames"
+            )
+    if c.mix_weights and len(c.mix_weights) != len(roles):
+        raise ConfigError(f"latent.mix_weights: {len(c.mix_weights)} weights for the inputs {roles}")
+    weights = list(c.mix_weights) or [len(parts[r]) for r in roles]
+    data = parts[roles[0]] if len(roles) == 1 else MixtureClips([parts[r] for r in roles], weights)
+    total = float(sum(weights))
+    info = [
+        {
+            "role": r,
+            "artifact": inputs[r].id,
+            "episodes": len(parts[r].episodes),
+            "clips": len(parts[r]),
+            "weight": w / total,
+        }
+        for r, w in zip(roles, weights, strict=True)
+    ]
+    return data, info
+
+
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
-    data = ClipDataset(load_videos(inputs["videos"]), c.frames, c.frame_stride)
-    if data.episodes[0].image_hw != (cfg.data.image_size,) * 2:
-        raise ConfigError(
-            f"data.image_size: {cfg.data.image_size}, but the videos artifact has {data.episodes[0].image_hw} frames"
-        )
+    data, sources = corpus(cfg, inputs)
     model = build_model(cfg, seed)
     if c.pretrained_encoder:
         load_dinov2(model.encoder_vit, c.pretrained_encoder)
@@ -147,9 +175,13 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "codes.json": json.dumps(stats, indent=1).encode(),
     }
+    if isinstance(data, MixtureClips):
+        for row, n in zip(sources, data.counts(c.steps, c.batch_size, seed), strict=True):
+            row["samples"] = int(n)
     metrics = {
         "clips": len(data),
-        "skipped_episodes": data.skipped,
+        "skipped_episodes": sum(getattr(d, "skipped", 0) for d in getattr(data, "sources", [data])),
+        "sources": sources,
         "steps": c.steps,
         **{k: float(np.asarray(last[k])) for k in ("loss", "l1", "lpips", "flow") if k in last},
         **{f"codes/{k}": stats[k] for k in ("perplexity", "unique_codes", "entropy_bits")},
@@ -225,10 +257,11 @@ LATENT = Stage(
     "latent",
     SCHEMA_VERSION,
     ("data", "latent"),
-    {"videos": "videos"},
+    {r: "videos" for r in SOURCES},
     run_latent,
     "Train the latent action model (ST-transformer IDM + NSVQ + causal FiLM decoder) on the videos.",
     resumable=True,
+    optional=SOURCES[1:],  # --input videos_2=ID [--input videos_3=ID] with --latent.mix_weights W1,W2[,W3]
 )
 LABELS = Stage(
     "labels",

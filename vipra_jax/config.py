@@ -55,6 +55,9 @@ class LatentConfig:
 
     frames: int = 4  # frames per training clip (official 8)
     frame_stride: int = 1  # steps between clip frames (official: SSv2 2, robot data 1)
+    # Sampling weights of the `videos`, `videos_2`, `videos_3` inputs (a weighted corpus, e.g. robot + human
+    # clips); empty: one source, or every clip of every source equally likely.
+    mix_weights: tuple[float, ...] = ()
     patch_size: int = 8
     dim: int = 32
     vit_depth: int = 1  # per-frame DINOv2-shaped encoder (official: ViT-B/14, 12 blocks)

@@ -56,3 +56,49 @@ class ClipDataset:
 
     def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
         return np.stack([self.clip(int(i)) for i in self.indices(step, batch_size, seed)])
+
+
+class MixtureClips:
+    """Clips from several sources, each sample's source drawn with the given weights (a weighted corpus).
+
+    Sample j of step k: source s ~ weights, then a clip uniform within s, both from rng(seed, k): a pure function
+    of (seed, step) like `ClipDataset.batch`, so resumed runs read the same batches.
+    """
+
+    def __init__(self, sources: Sequence[ClipDataset], weights: Sequence[float]):
+        if len(sources) != len(weights) or not sources:
+            raise ValueError(f"mixture: {len(sources)} sources for {len(weights)} weights")
+        w = np.asarray(weights, np.float64)
+        if (w < 0).any() or w.sum() <= 0:
+            raise ValueError(f"mixture: weights must be >= 0 with a positive sum, got {list(weights)}")
+        self.sources, self.weights = list(sources), w / w.sum()
+        sizes = {s.episodes[0].image_hw for s in self.sources}
+        if len(sizes) > 1:
+            raise EpisodeError(f"mixture: sources have different frame sizes {sorted(sizes)}")
+
+    def __len__(self) -> int:
+        return sum(len(s) for s in self.sources)
+
+    def draws(self, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng([seed, step, 11])
+        src = rng.choice(len(self.sources), size=batch_size, p=self.weights)
+        clip = np.array([rng.integers(len(self.sources[s])) for s in src], np.int64)
+        return src, clip
+
+    def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
+        src, clip = self.draws(step, batch_size, seed)
+        return np.stack([self.sources[s].clip(int(c)) for s, c in zip(src, clip, strict=True)])
+
+    def clip(self, i: int) -> UInt8[np.ndarray, "T H W 3"]:
+        """Clip i of the sources laid end to end (for fixed evaluation sets)."""
+        for s in self.sources:
+            if i < len(s):
+                return s.clip(i)
+            i -= len(s)
+        raise IndexError(i)
+
+    def counts(self, steps: int, batch_size: int, seed: int) -> np.ndarray:
+        """How many training samples each source gives over `steps` steps."""
+        return np.bincount(
+            np.concatenate([self.draws(k, batch_size, seed)[0] for k in range(steps)]), minlength=len(self.sources)
+        )

@@ -1,0 +1,62 @@
+"""Weighted corpora: the latent stage trains on a mixture of `videos` artifacts (robot sim + ingested clips)."""
+
+import json
+
+import numpy as np
+import pytest
+from episodes import make_episode
+from lerobot_fixtures import write_ssv2, write_v21
+
+from stages import latent
+from stages.ingest import ingest_lerobot, ingest_videos
+from stages.runner import build
+from vipra_jax import config as C
+from vipra_jax.artifacts import Store
+from vipra_jax.config import ConfigError
+from vipra_jax.data.clips import ClipDataset, MixtureClips
+from vipra_jax.data.episode import EpisodeError
+
+
+def _clips(n_eps, size=16, seed=0):
+    return ClipDataset([make_episode(num_steps=8, size=size, seed=seed + i, actions=False) for i in range(n_eps)], 4)
+
+
+def test_mixture_draws_sources_by_weight_deterministically():
+    a, b = _clips(4), _clips(1, seed=9)  # 20 clips vs 5
+    mix = MixtureClips([a, b], [0.2, 0.8])
+    counts = mix.counts(200, 16, seed=3)
+    assert counts.sum() == 3200 and abs(counts[1] / 3200 - 0.8) < 0.03  # the weight, not the 20:5 clip ratio
+    np.testing.assert_array_equal(mix.batch(7, 16, 3), mix.batch(7, 16, 3))
+    assert not np.array_equal(mix.batch(7, 16, 3), mix.batch(8, 16, 3))
+    src, clip = mix.draws(7, 16, 3)
+    assert all(c < len([a, b][s]) for s, c in zip(src, clip, strict=True))
+    with pytest.raises(EpisodeError, match="different frame sizes"):
+        MixtureClips([a, _clips(1, size=8)], [1, 1])
+    with pytest.raises(ValueError, match="weights must be >= 0"):
+        MixtureClips([a, b], [0, 0])
+
+
+@pytest.mark.slow
+def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
+    store = Store(tmp_path / "store")
+    cfg = C.override(C.preset("tiny"), {"latent.steps": 6, "latent.batch_size": 4, "latent.mix_weights": "0.75,0.25"})
+    robot = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
+    clips_dir, labels = write_ssv2(tmp_path / "ssv2")
+    human = ingest_videos(clips_dir, labels, cfg, store, log=lambda s: None)
+    art = build(latent.LATENT, cfg, 0, store, {"videos": robot, "videos_2": human}, log=lambda s: None)
+    assert art.inputs == {"videos": robot.id, "videos_2": human.id}
+    sources = art.metrics["sources"]
+    assert [s["artifact"] for s in sources] == [robot.id, human.id]
+    assert [s["weight"] for s in sources] == [0.75, 0.25] and [s["episodes"] for s in sources] == [2, 2]
+    assert sum(s["samples"] for s in sources) == 6 * 4 and sources[0]["samples"] > sources[1]["samples"]
+    rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
+    assert rows and all(np.isfinite(r["loss"]) for r in rows)
+    with pytest.raises(ConfigError, match="latent.mix_weights: 3 weights for the inputs \\['videos', 'videos_2'\\]"):
+        build(
+            latent.LATENT,
+            C.override(cfg, {"latent.mix_weights": "1,1,1"}),
+            0,
+            store,
+            {"videos": robot, "videos_2": human},
+            log=lambda s: None,
+        )
