@@ -28,7 +28,7 @@ from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episode_meta
 from vipra_jax.data.episode import holdout_split
-from vipra_jax.data.token_windows import TokenWindows, instruction_table
+from vipra_jax.data.token_windows import MixtureWindows, TokenWindows, instruction_table
 from vipra_jax.models.hf_llama import load_hf_llama
 from vipra_jax.models.text import BPETokenizer, MiniLM
 from vipra_jax.models.transformer import TransformerShape
@@ -101,36 +101,44 @@ def text_rows(cfg: Config, table: list[str], bpe: BPETokenizer | None) -> dict[s
     return {"text_features": features, "text_valid": valid}
 
 
-def load_inputs(inputs: Mapping[str, Artifact]):
-    """Per video episode: image tokens [T, N], latent labels [T, H, C], instruction; plus the shapes they imply."""
-    videos, labels_art = inputs["videos"], inputs["labels"]
-    for role in ("image_tokens", "labels"):
-        made_from = inputs[role].manifest["inputs"].get("videos")
+SOURCES = ("", "_2")  # role suffixes: the corpus is one (videos, labels, image_tokens) triple or two, mixed
+
+
+def load_inputs(inputs: Mapping[str, Artifact], suffix: str = ""):
+    """Per video episode of one source: image tokens [T, N], latent labels [T, H, C], instruction; plus the shapes
+    they imply. `suffix` "_2" reads the second source (`videos_2`, `labels_2`, `image_tokens_2`)."""
+    role = lambda r: r + suffix  # noqa: E731
+    videos, labels_art = inputs[role("videos")], inputs[role("labels")]
+    for r in (role("image_tokens"), role("labels")):
+        made_from = inputs[r].manifest["inputs"].get("videos")
         if made_from != videos.id:
             raise ConfigError(
-                f"--input {role}: {inputs[role].stage}/{inputs[role].id} was made from videos/{made_from}, "
+                f"--input {r}: {inputs[r].stage}/{inputs[r].id} was made from videos/{made_from}, "
                 f"not from the videos/{videos.id} given"
             )
-    if "tokenizer" in inputs and inputs["image_tokens"].manifest["inputs"]["tokenizer"] != inputs["tokenizer"].id:
+    tokens_art = inputs[role("image_tokens")]
+    if "tokenizer" in inputs and tokens_art.manifest["inputs"]["tokenizer"] != inputs["tokenizer"].id:
         raise ConfigError(
-            f"--input image_tokens: {inputs['image_tokens'].id} was made by another tokenizer than "
+            f"--input {role('image_tokens')}: {tokens_art.id} was made by another tokenizer than "
             f"tokenizer/{inputs['tokenizer'].id}"
         )
-    tok_shape, tokens = load_tokens(inputs["image_tokens"])
+    if suffix and labels_art.manifest["inputs"].get("lam") != inputs["labels"].manifest["inputs"].get("lam"):
+        raise ConfigError(f"--input {role('labels')}: {labels_art.id} was labelled by another latent model than labels")
+    tok_shape, tokens = load_tokens(tokens_art)
     with np.load(labels_art.file("labels.npz")) as z:
         labels = {k: z[k] for k in z.files}
     names, tok, lab, instructions = [], [], [], []
     for path in episode_paths(videos.path / "episodes"):
         key = str(path.relative_to(videos.path))
         meta, steps = read_episode_meta(path)
-        for what, table, art in (("image tokens", tokens, inputs["image_tokens"]), ("labels", labels, labels_art)):
+        for what, table, art in (("image tokens", tokens, tokens_art), ("labels", labels, labels_art)):
             if key not in table:
                 raise ConfigError(
                     f"{art.path}: has no {what} for {key} of videos/{videos.id}; rebuild it from these videos"
                 )
             if len(table[key]) != steps:
                 raise ConfigError(f"{art.path}: {what} for {key}: {len(table[key])} steps, the episode has {steps}")
-        names.append(key)
+        names.append(f"{videos.id}/{key}" if suffix else key)
         tok.append(tokens[key])
         lab.append(labels[key])
         instructions.append(meta.instruction)
@@ -182,8 +190,21 @@ def build_model(cfg: Config, shape: VideoModelShape, seed: int) -> VideoModel:
 
 def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.pretrain
-    names, tokens, labels, instructions, tok_shape, latent_codes = load_inputs(inputs)
-    train_ids, held_ids = holdout_split(len(names), c.holdout_every)
+    suffixes = [x for x in SOURCES if f"videos{x}" in inputs]
+    for x in suffixes[1:]:
+        missing = [r + x for r in ("labels", "image_tokens") if r + x not in inputs]
+        if missing:
+            raise ConfigError(f"--input videos{x} needs {' and '.join(f'--input {m}=ID' for m in missing)}")
+    parts = [load_inputs(inputs, x) for x in suffixes]
+    names, tokens, labels, instructions = ([y for p in parts for y in p[i]] for i in range(4))
+    tok_shape, latent_codes = parts[0][4], parts[0][5]
+    source_of = np.concatenate([np.full(len(p[0]), i) for i, p in enumerate(parts)])
+    train_ids, held_ids = [], []
+    for i in range(len(parts)):  # every source gives its own held-out episodes
+        members = np.flatnonzero(source_of == i)
+        tr, he = holdout_split(len(members), c.holdout_every)
+        train_ids += members[tr].tolist()
+        held_ids += members[he].tolist()
     table, rows = instruction_table(instructions)
     bpe = BPETokenizer.train([instructions[i] for i in train_ids], c.bpe_vocab) if c.text_encoder == "bpe" else None
     text = text_rows(cfg, table, bpe)
@@ -197,6 +218,7 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     )
 
     def windows(ids):
+        ids = np.asarray(ids, np.int64)
         return TokenWindows(
             [tokens[i] for i in ids],
             [labels[i] for i in ids],
@@ -206,7 +228,14 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             [names[i] for i in ids],
         )
 
-    train, held = windows(train_ids), windows(held_ids or train_ids)
+    if len(parts) == 1:
+        train = windows(train_ids)
+    else:
+        per_source = [windows([i for i in train_ids if source_of[i] == s]) for s in range(len(parts))]
+        if c.mix_weights and len(c.mix_weights) != len(parts):
+            raise ConfigError(f"pretrain.mix_weights: {len(c.mix_weights)} weights for {len(parts)} sources")
+        train = MixtureWindows(per_source, list(c.mix_weights) or [len(w) for w in per_source])
+    held = windows(held_ids or train_ids)
     model = build_model(cfg, shape, seed)
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
@@ -217,6 +246,14 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         model, optim, make_loss_fn(weights), lambda step: train.batch(step, c.batch_size, seed), run, work_dir
     )
     val = evaluate(trained, held, c.eval_windows, c.batch_size, seed)
+    mixed = isinstance(train, MixtureWindows)
+    drawn = train.counts(c.steps, c.batch_size, seed) if mixed else None
+    sources = []
+    for i, x in enumerate(suffixes):
+        row = {"videos": inputs[f"videos{x}"].id, "episodes": int((source_of == i).sum())}
+        if mixed:
+            row.update(windows=len(train.sources[i]), weight=float(train.weights[i]), samples=int(drawn[i]))
+        sources.append(row)
     picture_ids = np.random.default_rng([seed, 17]).permutation(len(held))[:PICTURE_WINDOWS]
     files = {
         "predictions.png": prediction_picture(trained, load_tokenizer(inputs["tokenizer"]), held.gather(picture_ids)),
@@ -233,6 +270,7 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         "sequence_length": shape.seq_len,
         "params": int(sum(x.size for x in jax.tree.leaves(nnx.state(trained, nnx.Param)))),
         "instructions": len(table),
+        "sources": sources,
         **{f"train/{k}": float(np.asarray(v)) for k, v in last.items() if k == "loss" or k.startswith("ce/")},
         **{f"val/{k}": v for k, v in val.items()},
     }
@@ -252,10 +290,19 @@ PRETRAIN = Stage(
     "pretrain",
     SCHEMA_VERSION,
     ("data", "pretrain"),
-    {"videos": "videos", "labels": "labels", "image_tokens": "image_tokens", "tokenizer": "tokenizer"},
+    {
+        "videos": "videos",
+        "labels": "labels",
+        "image_tokens": "image_tokens",
+        "tokenizer": "tokenizer",
+        "videos_2": "videos",
+        "labels_2": "labels",
+        "image_tokens_2": "image_tokens",
+    },
     run_pretrain,
     "Pretrain the multimodal video model: future-frame tokens and latent action chunks from text and two frames.",
     resumable=True,
+    optional=("videos_2", "labels_2", "image_tokens_2"),  # a second source, mixed by pretrain.mix_weights
 )
 
 

@@ -11,6 +11,7 @@ from stages import pretrain, tokenizer
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
+from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.token_windows import TokenWindows
 from vipra_jax.train.pretrain_objective import pretrain_losses
@@ -104,3 +105,38 @@ def test_pretrain_refuses_a_chunk_longer_than_the_horizon(trained, tokenized, ca
     rc = pretrain.main(["--preset", "tiny", "--store", str(store.root), "--pretrain.latent_chunk", "15"])
     assert rc == 2
     assert "pretrain.latent_chunk: expected 1..data.horizon=14, got 15" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_pretraining_on_a_weighted_mix_of_sim_video_and_an_ingested_dataset(pretrained, trained, tokenized, tmp_path):
+    from lerobot_fixtures import write_v21
+
+    from stages import latent
+    from stages.ingest import ingest_lerobot
+
+    _, videos, _ = pretrained
+    store = Store(tmp_path / "store")  # the new artifacts go here: the session store's "latest" stay as they are
+    lam = trained[3]
+    _, tok, image_tokens, _ = tokenized
+    cfg = C.override(C.preset("tiny"), {"pretrain.steps": 6, "pretrain.mix_weights": "0.5,0.5"})
+    other = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
+    labels_2 = build(latent.LABELS, cfg, 0, store, {"lam": lam, "videos": other}, log=lambda s: None)
+    tokens_2 = build(tokenizer.IMAGE_TOKENS, cfg, 0, store, {"tokenizer": tok, "videos": other}, log=lambda s: None)
+    inputs = {
+        "videos": videos,
+        "labels": trained[4],
+        "image_tokens": image_tokens,
+        "tokenizer": tok,
+        "videos_2": other,
+        "labels_2": labels_2,
+        "image_tokens_2": tokens_2,
+    }
+    art = build(pretrain.PRETRAIN, cfg, 0, store, inputs, log=lambda s: None)
+    sources = art.metrics["sources"]
+    assert [s["videos"] for s in sources] == [videos.id, other.id] and sources[1]["episodes"] == 2
+    assert [s["weight"] for s in sources] == [0.5, 0.5]
+    assert sum(s["samples"] for s in sources) == 6 * cfg.pretrain.batch_size and min(s["samples"] for s in sources) > 0
+    assert np.isfinite(art.metrics["train/loss"]) and art.metrics["instructions"] > 4  # the dataset's tasks too
+    del inputs["labels_2"]
+    with pytest.raises(ConfigError, match="--input videos_2 needs --input labels_2=ID"):
+        build(pretrain.PRETRAIN, cfg, 0, store, inputs, log=lambda s: None)

@@ -138,6 +138,9 @@ class PretrainConfig:
     future_frame: bool = True  # False: the -SP2 ablation (no future frame tokens, no latent-state loss)
     latent_actions: bool = True  # False: the -LA ablation (no latent action tokens, no latent-action loss)
     latent_chunk: int = 14  # latent transitions in the chunk (1: the -AC ablation); <= data.horizon
+    # Sampling weights of the (`videos`, `labels`, `image_tokens`) and (`videos_2`, `labels_2`, `image_tokens_2`)
+    # inputs; empty: one source, or every window of both equally likely.
+    mix_weights: tuple[float, ...] = ()
     latent_action_weight: float = 0.48
     latent_state_weight: float = 0.48
     text_weight: float = 0.02  # BPE text CE; MiniLM features are inputs only, so it has no text loss

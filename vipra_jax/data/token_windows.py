@@ -94,3 +94,42 @@ def instruction_table(instructions: Sequence[str]) -> tuple[list[str], Int32[np.
     table = sorted(set(instructions))
     row = {s: i for i, s in enumerate(table)}
     return table, np.array([row[s] for s in instructions], np.int32)
+
+
+class MixtureWindows:
+    """Windows from several sources, each sample's source drawn with the given weights (a weighted corpus).
+
+    Sample j of step k: source s ~ weights, then a window uniform within s, both from rng(seed, k).
+    """
+
+    def __init__(self, sources: Sequence[TokenWindows], weights: Sequence[float]):
+        w = np.asarray(weights, np.float64)
+        if len(sources) != len(w) or not sources or (w < 0).any() or w.sum() <= 0:
+            raise EpisodeError(
+                f"mixture: {len(sources)} sources with weights {list(weights)}: expected one >= 0 "
+                "weight per source, with a positive sum"
+            )
+        self.sources, self.weights = list(sources), w / w.sum()
+
+    def __len__(self) -> int:
+        return sum(len(s) for s in self.sources)
+
+    def draws(self, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng([seed, step, 23])
+        src = rng.choice(len(self.sources), size=batch_size, p=self.weights)
+        return src, np.array([rng.integers(len(self.sources[s])) for s in src], np.int64)
+
+    def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
+        src, ids = self.draws(step, batch_size, seed)
+        parts = {s: self.sources[s].gather(ids[src == s]) for s in np.unique(src)}
+        keys = next(iter(parts.values())).keys()
+        out = {k: np.empty((batch_size, *parts[src[0]][k].shape[1:]), parts[src[0]][k].dtype) for k in keys}
+        for s, part in parts.items():
+            for k in keys:
+                out[k][src == s] = part[k]
+        return out
+
+    def counts(self, steps: int, batch_size: int, seed: int) -> np.ndarray:
+        return np.bincount(
+            np.concatenate([self.draws(k, batch_size, seed)[0] for k in range(steps)]), minlength=len(self.sources)
+        )
