@@ -60,3 +60,21 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
             {"videos": robot, "videos_2": human},
             log=lambda s: None,
         )
+
+
+def test_mixture_windows_put_each_source_sample_in_its_slot():
+    from vipra_jax.data.token_windows import MixtureWindows, TokenWindows
+
+    text = {"text_ids": np.zeros((1, 4), np.int32), "text_valid": np.ones((1, 4), bool)}
+
+    def source(value, n_eps):
+        tokens = [np.full((10, 3), value, np.int32) for _ in range(n_eps)]
+        labels = [np.full((10, 2, 1), value, np.int32) for _ in range(n_eps)]
+        return TokenWindows(tokens, labels, [0] * n_eps, 2, text)
+
+    mix = MixtureWindows([source(5, 3), source(7, 1)], [1.0, 3.0])
+    src, _ = mix.draws(4, 32, seed=1)
+    b = mix.batch(4, 32, seed=1)
+    np.testing.assert_array_equal(b["frames"][:, 0, 0], np.where(src == 0, 5, 7))  # each sample from its source
+    np.testing.assert_array_equal(b["latents"][:, 0, 0], np.where(src == 0, 5, 7))
+    assert b["text_ids"].shape == (32, 4) and abs(mix.counts(50, 32, 1)[1] / 1600 - 0.75) < 0.04

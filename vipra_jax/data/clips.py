@@ -58,6 +58,21 @@ class ClipDataset:
         return np.stack([self.clip(int(i)) for i in self.indices(step, batch_size, seed)])
 
 
+def mixture_draws(
+    sizes: Sequence[int], weights: np.ndarray, step: int, batch_size: int, seed: int, salt: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(source, item) of each sample of step `step`: source ~ weights, item uniform within it; from rng(seed, step)."""
+    rng = np.random.default_rng([seed, step, salt])
+    src = rng.choice(len(sizes), size=batch_size, p=weights)
+    return src, np.array([rng.integers(sizes[s]) for s in src], np.int64)
+
+
+def mixture_counts(sizes, weights, steps: int, batch_size: int, seed: int, salt: int) -> np.ndarray:
+    """How many samples each source gives over `steps` training steps."""
+    drawn = [mixture_draws(sizes, weights, k, batch_size, seed, salt)[0] for k in range(steps)]
+    return np.bincount(np.concatenate(drawn), minlength=len(sizes))
+
+
 class MixtureClips:
     """Clips from several sources, each sample's source drawn with the given weights (a weighted corpus).
 
@@ -80,10 +95,7 @@ class MixtureClips:
         return sum(len(s) for s in self.sources)
 
     def draws(self, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        rng = np.random.default_rng([seed, step, 11])
-        src = rng.choice(len(self.sources), size=batch_size, p=self.weights)
-        clip = np.array([rng.integers(len(self.sources[s])) for s in src], np.int64)
-        return src, clip
+        return mixture_draws([len(s) for s in self.sources], self.weights, step, batch_size, seed, salt=11)
 
     def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
         src, clip = self.draws(step, batch_size, seed)
@@ -98,7 +110,4 @@ class MixtureClips:
         raise IndexError(i)
 
     def counts(self, steps: int, batch_size: int, seed: int) -> np.ndarray:
-        """How many training samples each source gives over `steps` steps."""
-        return np.bincount(
-            np.concatenate([self.draws(k, batch_size, seed)[0] for k in range(steps)]), minlength=len(self.sources)
-        )
+        return mixture_counts([len(s) for s in self.sources], self.weights, steps, batch_size, seed, salt=11)

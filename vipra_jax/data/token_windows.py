@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from jaxtyping import Int32
 
-from vipra_jax.data.clips import step_indices
+from vipra_jax.data.clips import mixture_counts, mixture_draws, step_indices
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.windows import pad_action_chunk
 
@@ -115,9 +115,7 @@ class MixtureWindows:
         return sum(len(s) for s in self.sources)
 
     def draws(self, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        rng = np.random.default_rng([seed, step, 23])
-        src = rng.choice(len(self.sources), size=batch_size, p=self.weights)
-        return src, np.array([rng.integers(len(self.sources[s])) for s in src], np.int64)
+        return mixture_draws([len(s) for s in self.sources], self.weights, step, batch_size, seed, salt=23)
 
     def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
         src, ids = self.draws(step, batch_size, seed)
@@ -130,6 +128,4 @@ class MixtureWindows:
         return out
 
     def counts(self, steps: int, batch_size: int, seed: int) -> np.ndarray:
-        return np.bincount(
-            np.concatenate([self.draws(k, batch_size, seed)[0] for k in range(steps)]), minlength=len(self.sources)
-        )
+        return mixture_counts([len(s) for s in self.sources], self.weights, steps, batch_size, seed, salt=23)
