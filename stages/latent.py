@@ -26,8 +26,8 @@ from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.data import episode_paths, read_episodes
-from vipra_jax.data.clips import ClipDataset, MixtureClips
+from vipra_jax.data import episode_paths, read_episode, read_episodes
+from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, StreamingClips
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
 from vipra_jax.models.lpips import LPIPS
@@ -122,12 +122,14 @@ def corpus(cfg: Config, inputs: Mapping[str, Artifact]) -> tuple[ClipDataset | M
     """The training clips of the `videos` inputs, and per source (role, artifact, episodes, clips, weight)."""
     c = cfg.latent
     roles = [r for r in SOURCES if r in inputs]
-    parts = {r: ClipDataset(load_videos(inputs[r]), c.frames, c.frame_stride) for r in roles}
+    if c.stream:  # clips decoded from the files on demand: memory holds the index and a few batches
+        parts = {r: StreamingClips(episode_paths(inputs[r].path / "episodes"), c.frames, c.frame_stride) for r in roles}
+    else:
+        parts = {r: ClipDataset(load_videos(inputs[r]), c.frames, c.frame_stride) for r in roles}
     for r, d in parts.items():
-        if d.episodes[0].image_hw != (cfg.data.image_size,) * 2:
+        if d.image_hw != (cfg.data.image_size,) * 2:
             raise ConfigError(
-                f"data.image_size: {cfg.data.image_size}, but --input {r}={inputs[r].id} has "
-                f"{d.episodes[0].image_hw} frames"
+                f"data.image_size: {cfg.data.image_size}, but --input {r}={inputs[r].id} has {d.image_hw} frames"
             )
     if c.mix_weights and len(c.mix_weights) != len(roles):
         raise ConfigError(f"latent.mix_weights: {len(c.mix_weights)} weights for the inputs {roles}")
@@ -138,7 +140,7 @@ def corpus(cfg: Config, inputs: Mapping[str, Artifact]) -> tuple[ClipDataset | M
         {
             "role": r,
             "artifact": inputs[r].id,
-            "episodes": len(parts[r].episodes),
+            "episodes": parts[r].num_episodes,
             "clips": len(parts[r]),
             "weight": w / total,
         }
@@ -160,7 +162,7 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         model,
         optimizer_config(cfg),
         make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
-        lambda step: {"frames": data.batch(step, c.batch_size, seed)},
+        Prefetcher(lambda step: {"frames": data.batch(step, c.batch_size, seed)}, depth=c.prefetch),
         run,
         work_dir,
         post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step),
@@ -225,7 +227,7 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
     if model.shape.codebook_size > 256:
         raise ConfigError(f"latent.codebook_size: labels are stored as uint8, got {model.shape.codebook_size} codes")
     paths = episode_paths(inputs[role].path / "episodes")
-    episodes = read_episodes(paths)
+    episodes = (read_episode(p) for p in paths)  # one episode in memory at a time
     labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
     root = inputs[role].path
     names = [str(p.relative_to(root)) for p in paths]

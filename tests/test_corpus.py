@@ -13,12 +13,48 @@ from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
+from vipra_jax.data import read_episode
 from vipra_jax.data.clips import ClipDataset, MixtureClips
 from vipra_jax.data.episode import EpisodeError
 
 
 def _clips(n_eps, size=16, seed=0):
     return ClipDataset([make_episode(num_steps=8, size=size, seed=seed + i, actions=False) for i in range(n_eps)], 4)
+
+
+def test_streaming_clips_read_the_same_batches_from_the_files(tmp_path):
+    from vipra_jax.data import write_episodes
+    from vipra_jax.data.clips import StreamingClips
+    from vipra_jax.data.mcap_io import read_frames
+
+    eps = [make_episode(num_steps=n, size=16, seed=i, actions=False) for i, n in enumerate((9, 3, 12))]
+    paths = write_episodes(tmp_path, eps)
+    mem = ClipDataset([read_episode(p) for p in paths], 4, stride=2)  # the JPEG round trip on both sides
+    disk = StreamingClips(paths, 4, stride=2)
+    assert len(disk) == len(mem) and disk.skipped == mem.skipped == 1 and disk.image_hw == (16, 16)
+    for step in range(3):
+        np.testing.assert_array_equal(disk.batch(step, 5, seed=2), mem.batch(step, 5, seed=2))
+    np.testing.assert_array_equal(read_frames(paths[2], [5, 0, 5]), read_episode(paths[2]).frames[[5, 0, 5]])
+    with pytest.raises(EpisodeError, match="frames 0..12 asked for, the episode has 12 steps"):
+        read_frames(paths[2], [0, 12])
+
+
+def test_prefetcher_returns_the_step_batches_and_works_ahead():
+    from vipra_jax.data.clips import Prefetcher
+
+    calls = []
+
+    def fn(step):
+        calls.append(step)
+        return step * 10
+
+    pre = Prefetcher(fn, depth=2)
+    assert [pre(k) for k in range(4)] == [0, 10, 20, 30]
+    assert pre(7) == 70 and pre(2) == 20  # out of order: computed on demand
+    import time
+
+    time.sleep(0.2)
+    assert {1, 2, 3, 4}.issubset(calls) and calls.count(1) == 1  # steps ahead were prepared, once
 
 
 def test_mixture_draws_sources_by_weight_deterministically():
@@ -39,7 +75,10 @@ def test_mixture_draws_sources_by_weight_deterministically():
 @pytest.mark.slow
 def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
     store = Store(tmp_path / "store")
-    cfg = C.override(C.preset("tiny"), {"latent.steps": 6, "latent.batch_size": 4, "latent.mix_weights": "0.75,0.25"})
+    cfg = C.override(
+        C.preset("tiny"),
+        {"latent.steps": 6, "latent.batch_size": 4, "latent.mix_weights": "0.75,0.25", "latent.stream": True},
+    )
     robot = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
     clips_dir, labels = write_ssv2(tmp_path / "ssv2")
     human = ingest_videos(clips_dir, labels, cfg, store, log=lambda s: None)

@@ -58,6 +58,8 @@ class LatentConfig:
     # Sampling weights of the `videos`, `videos_2`, `videos_3` inputs (a weighted corpus, e.g. robot + human
     # clips); empty: one source, or every clip of every source equally likely.
     mix_weights: tuple[float, ...] = ()
+    stream: bool = False  # read clips from the episode files on demand instead of loading the corpus into memory
+    prefetch: int = 2  # batches prepared on a thread ahead of the training step (0: none)
     patch_size: int = 8
     dim: int = 32
     vit_depth: int = 1  # per-frame DINOv2-shaped encoder (official: ViT-B/14, 12 blocks)

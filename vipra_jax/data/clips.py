@@ -8,7 +8,9 @@ exactly the batches the uninterrupted run would have.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from jaxtyping import UInt8
@@ -29,17 +31,23 @@ def step_indices(n: int, step: int, batch_size: int, seed: int) -> np.ndarray:
 
 
 class ClipDataset:
+    """Clips of episodes held in memory."""
+
     def __init__(self, episodes: Sequence[Episode], frames: int, stride: int = 1):
+        self.image_hw = require_same_frame_size(episodes, "clips")
+        self.episodes = list(episodes)
+        self._build_index([ep.num_steps for ep in self.episodes], frames, stride)
+
+    def _build_index(self, lengths: Sequence[int], frames: int, stride: int) -> None:
         if frames < 1:
             raise ValueError(f"clips: frames: expected >= 1, got {frames}")
         if stride < 1:
             raise ValueError(f"clips: stride: expected >= 1, got {stride}")
-        require_same_frame_size(episodes, "clips")
-        self.episodes = list(episodes)
         self.frames, self.stride = frames, stride
         span = (frames - 1) * stride + 1
-        starts = [(e, t) for e, ep in enumerate(self.episodes) for t in range(ep.num_steps - span + 1)]
-        self.skipped = sum(ep.num_steps < span for ep in self.episodes)
+        starts = [(e, t) for e, n in enumerate(lengths) for t in range(n - span + 1)]
+        self.num_episodes = len(lengths)
+        self.skipped = sum(n < span for n in lengths)
         if not starts:
             raise EpisodeError(f"clips: no episode has the {span} steps one clip of {frames} frames needs")
         self.index = np.asarray(starts, np.int64)
@@ -73,6 +81,58 @@ def mixture_counts(sizes, weights, steps: int, batch_size: int, seed: int, salt:
     return np.bincount(np.concatenate(drawn), minlength=len(sizes))
 
 
+class StreamingClips(ClipDataset):
+    """The same clips, read from the episode files on demand: only the index (episode, start) and one batch of
+    frames are in memory, whatever the corpus size. Batches equal `ClipDataset`'s for the same files."""
+
+    def __init__(self, paths: Sequence[str | os.PathLike[str]], frames: int, stride: int = 1):
+        from vipra_jax.data.mcap_io import read_episode_sizes  # noqa: PLC0415 (keeps mcap/cv2 out of plain imports)
+
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise EpisodeError("clips: no episode files given")
+        lengths, sizes = [], set()
+        for p in self.paths:
+            info = read_episode_sizes(p)
+            lengths.append(info["num_steps"])
+            sizes.add((info["image_height"], info["image_width"]))
+        if len(sizes) > 1:
+            raise EpisodeError(f"clips: episode files have different frame sizes {sorted(sizes)}")
+        self.image_hw = sizes.pop()
+        self._build_index(lengths, frames, stride)
+
+    def clip(self, i: int) -> UInt8[np.ndarray, "T H W 3"]:
+        from vipra_jax.data.mcap_io import read_frames  # noqa: PLC0415
+
+        e, t = self.index[i]
+        return read_frames(self.paths[e], np.arange(t, t + (self.frames - 1) * self.stride + 1, self.stride))
+
+
+class Prefetcher:
+    """`fn(step)` for the next `depth` steps computed on a background thread while step k is used.
+
+    `fn` must be a pure function of the step (all batch functions here are), so prefetching changes nothing but
+    the wait; asking for a step out of order just computes it.
+    """
+
+    def __init__(self, fn, depth: int = 2):
+        from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+        self.fn, self.depth = fn, depth
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        self.pending: dict[int, object] = {}
+
+    def __call__(self, step: int):
+        fut = self.pending.pop(step, None)
+        for k in list(self.pending):  # drop anything not ahead of this step
+            if k < step or k > step + self.depth:
+                self.pending.pop(k).cancel()
+        for k in range(step + 1, step + 1 + self.depth):
+            if k not in self.pending:
+                self.pending[k] = self.pool.submit(self.fn, k)
+        return fut.result() if fut is not None else self.fn(step)
+
+
 class MixtureClips:
     """Clips from several sources, each sample's source drawn with the given weights (a weighted corpus).
 
@@ -87,7 +147,7 @@ class MixtureClips:
         if (w < 0).any() or w.sum() <= 0:
             raise ValueError(f"mixture: weights must be >= 0 with a positive sum, got {list(weights)}")
         self.sources, self.weights = list(sources), w / w.sum()
-        sizes = {s.episodes[0].image_hw for s in self.sources}
+        sizes = {s.image_hw for s in self.sources}
         if len(sizes) > 1:
             raise EpisodeError(f"mixture: sources have different frame sizes {sorted(sizes)}")
 

@@ -235,6 +235,15 @@ def read_episode_meta(path: str | os.PathLike[str]) -> tuple[EpisodeMeta, int]:
     return meta, sizes["num_steps"]
 
 
+def read_episode_sizes(path: str | os.PathLike[str]) -> dict[str, int]:
+    """num_steps, image_height, image_width, action_dim, proprio_dim of an episode file, from its metadata."""
+    path = Path(path)
+    if not path.exists():
+        raise EpisodeError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        return dict(_open_episode(path, f)[3])
+
+
 def read_episode(path: str | os.PathLike[str]) -> Episode:
     """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem."""
     path = Path(path)
@@ -285,6 +294,33 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
         return Episode(frames=frames, actions=actions, proprio=proprio, meta=meta)
     except EpisodeError as e:
         raise EpisodeError(f"{path}: {e}") from None
+
+
+def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
+    """Frames `steps` (step indices, any order, repeats allowed) of an episode file, decoding only those JPEGs."""
+    path = Path(path)
+    want = np.asarray(steps, np.int64)
+    with open(path, "rb") as f:
+        reader, _, meta, sizes = _open_episode(path, f)
+        n, hw = sizes["num_steps"], (sizes["image_height"], sizes["image_width"])
+        if want.size and (want.min() < 0 or want.max() >= n):
+            raise EpisodeError(f"{path}: frames {want.min()}..{want.max()} asked for, the episode has {n} steps")
+        needed, got = set(want.tolist()), {}
+        topic = image_topic(meta.camera)
+        try:
+            for _schema, _channel, message in reader.iter_messages(topics=[topic]):
+                if message.sequence in needed:
+                    got[message.sequence] = _decode_frame(path, topic, message.sequence, json.loads(message.data), hw)
+                    if len(got) == len(needed):
+                        break
+        except EpisodeError:
+            raise
+        except Exception as e:
+            raise EpisodeError(f"{path}: {topic}: damaged MCAP data ({type(e).__name__}: {e})") from None
+    missing = needed - set(got)
+    if missing:
+        raise EpisodeError(f"{path}: {topic}: no message for step {min(missing)}")
+    return np.stack([got[int(s)] for s in want])
 
 
 def _vectors(path: Path, topic: str, field: str, msgs: list[tuple[int, dict]] | None, dim: int) -> np.ndarray | None:
