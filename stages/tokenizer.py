@@ -28,7 +28,7 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
-from vipra_jax.data.clips import ClipDataset
+from vipra_jax.data.clips import ClipDataset, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.models import nsvq
 from vipra_jax.models.lpips import LPIPS
@@ -117,11 +117,17 @@ def picture(frames: np.ndarray, recon: np.ndarray) -> bytes:
 def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.tokenizer
     shape = tokenizer_shape(cfg)
-    episodes = read_episodes(episode_paths(inputs["videos"].path / "episodes"))
-    if episodes[0].image_hw != (cfg.data.image_size,) * 2:
-        raise ConfigError(f"data.image_size: {cfg.data.image_size}, but the videos have {episodes[0].image_hw} frames")
-    train_ids, held_ids = holdout_split(len(episodes), c.holdout_every)
-    data = ClipDataset([episodes[i] for i in train_ids], frames=1)
+    paths = episode_paths(inputs["videos"].path / "episodes")
+    train_ids, held_ids = holdout_split(len(paths), c.holdout_every)
+    if c.stream:  # frames decoded from the files on demand: memory holds the index, never the corpus
+        data = StreamingClips([paths[i] for i in train_ids], frames=1)
+        held = StreamingClips([paths[i] for i in held_ids or train_ids], frames=1)
+    else:
+        episodes = read_episodes(paths)
+        data = ClipDataset([episodes[i] for i in train_ids], frames=1)
+        held = ClipDataset([episodes[i] for i in held_ids or train_ids], frames=1)
+    if data.image_hw != (cfg.data.image_size,) * 2:
+        raise ConfigError(f"data.image_size: {cfg.data.image_size}, but the videos have {data.image_hw} frames")
     model = VQTokenizer(shape, rngs=nnx.Rngs(seed))
     lpips = LPIPS("alex") if c.lpips_weight > 0 else None
     lp_graphdef, lp_state = nnx.split(lpips) if lpips is not None else (None, None)
@@ -133,21 +139,22 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
         model,
         optim,
         make_loss_fn(c.lpips_weight, lp_graphdef),
-        lambda step: {"frames": data.batch(step, c.batch_size, seed)},
+        Prefetcher(lambda step: {"frames": data.batch(step, c.batch_size, seed)}, depth=c.prefetch),
         run,
         work_dir,
         frozen=lp_state,
     )
-    pool = np.concatenate([episodes[i].frames for i in (held_ids or train_ids)])
-    pick = np.random.default_rng([seed, 11]).permutation(len(pool))[: min(EVAL_FRAMES, len(pool))]
-    stats, recon = evaluate(trained, pool[np.sort(pick)], c.token_batch)
+    # the evaluation frames: a fixed sample of the held-out episodes' frames (one clip of 1 frame = one frame)
+    pick = np.random.default_rng([seed, 11]).permutation(len(held))[: min(EVAL_FRAMES, len(held))]
+    pool = np.stack([held.clip(int(i))[0] for i in np.sort(pick)])
+    stats, recon = evaluate(trained, pool, c.token_batch)
     stats["held_out_episodes"] = len(held_ids)
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
         "tokenizer.json": json.dumps(shape_dict(shape), indent=1, sort_keys=True).encode(),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps(stats, indent=1).encode(),
-        "reconstructions.png": picture(pool[np.sort(pick)][:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),
+        "reconstructions.png": picture(pool[:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),
     }
     metrics = {
         "steps": c.steps,

@@ -117,3 +117,23 @@ def test_mixture_windows_put_each_source_sample_in_its_slot():
     np.testing.assert_array_equal(b["frames"][:, 0, 0], np.where(src == 0, 5, 7))  # each sample from its source
     np.testing.assert_array_equal(b["latents"][:, 0, 0], np.where(src == 0, 5, 7))
     assert b["text_ids"].shape == (32, 4) and abs(mix.counts(50, 32, 1)[1] / 1600 - 0.75) < 0.04
+
+
+@pytest.mark.slow
+def test_streamed_tokenizer_training_gives_the_in_memory_artifact(tmp_path):
+    from stages import tokenizer
+
+    store = Store(tmp_path / "store")
+    cfg = C.override(C.preset("tiny"), {"tokenizer.steps": 3, "tokenizer.holdout_every": 2})
+    videos = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
+    mem = build(tokenizer.TOKENIZER, cfg, 0, store, {"videos": videos}, log=lambda s: None)
+    disk = build(
+        tokenizer.TOKENIZER,
+        C.override(cfg, {"tokenizer.stream": True}),
+        0,
+        store,
+        {"videos": videos},
+        log=lambda s: None,
+    )
+    assert disk.id != mem.id  # another config ...
+    assert disk.manifest["payload_digest"] == mem.manifest["payload_digest"]  # ... the same weights, bit for bit

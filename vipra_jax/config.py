@@ -115,6 +115,8 @@ class TokenizerConfig:
     batch_size: int = 16  # frames per step
     steps: int = 30
     holdout_every: int = 10  # every n-th episode is held out of training; PSNR and code usage are measured on them
+    stream: bool = False  # read frames from the episode files on demand instead of loading the corpus into memory
+    prefetch: int = 2  # batches prepared on a thread ahead of the training step (0: none)
     log_every: int = 5
     checkpoint_every: int = 10
     max_to_keep: int = 2
