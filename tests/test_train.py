@@ -182,13 +182,25 @@ a = jax.tree.leaves(jax.device_get(back.params))
 b = jax.tree.leaves(jax.device_get(states["eight"].params))
 out["restored_equal"] = all(np.array_equal(x, y) for x, y in zip(a, b))
 out["restored_devices"] = len(jax.tree.leaves(back.params)[0].sharding.device_set)
+# and the other way: a checkpoint of the 1-device state restores onto the 8-device (data x FSDP) layout
+ck = Checkpointer(sys.argv[1] + "_one", every=1)
+ck.maybe_save(4, states["one"], force=True)
+ck.close()
+up = Checkpointer(sys.argv[1] + "_one", every=1).restore_latest(states["eight"])
+a = jax.tree.leaves(jax.device_get(up.params))
+b = jax.tree.leaves(jax.device_get(states["one"].params))
+out["up_equal"] = all(np.array_equal(x, y) for x, y in zip(a, b))
+qu = up.params["transformer"]["layers"]["q_proj"]["kernel"][...]
+out["up_shard_shape"] = list(qu.addressable_shards[0].data.shape)
+out["up_devices"] = len(qu.sharding.device_set)
 print(json.dumps(out))
 """
 
 
 @pytest.mark.slow
-def test_sharded_pretraining_matches_one_device_and_its_checkpoint_restores_on_one(tmp_path):
+def test_sharded_pretraining_matches_one_device_and_checkpoints_move_between_layouts(tmp_path):
     out = run_on_8_devices(tmp_path, VIDEO_SHARDED_SCRIPT, str(tmp_path / "ckpt"))
     np.testing.assert_allclose(np.array(out["eight"]), np.array(out["one"]), rtol=1e-4)  # data x FSDP = one device
     assert out["one"][-1][0] < out["one"][0][0]
     assert out["restored_equal"] and out["restored_devices"] == 1
+    assert out["up_equal"] and out["up_devices"] == 8 and out["up_shard_shape"] == [2, 16, 64]  # 1 -> 8 devices
