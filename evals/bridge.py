@@ -234,8 +234,10 @@ def evaluate(
     actions = np.zeros((n, t_max, ACTION_DIM), np.float32)
     calls = np.zeros(n, np.int32)
     frames: dict[int, np.ndarray] = {}
-    timing = {"compile_seconds": 0.0, "run_seconds": 0.0, "env_steps": 0, "batches": 0}
+    # the first batch's time includes compiling; throughput is measured over the later batches only
+    timing = {"first_batch_seconds": 0.0, "run_seconds": 0.0, "env_steps": 0, "batches": 0}
     instructions = [t.instruction for t in T.TASKS]
+    as_i32 = lambda xs: jnp.asarray(np.array(xs, np.int32))  # noqa: E731
     for start in range(0, n, num_envs):
         idx = order[start : start + num_envs]
         real = len(idx)
@@ -243,7 +245,6 @@ def evaluate(
         batch = [specs[i] for i in idx]
         keys = jnp.stack([s.key(seed) for s in batch])
         text = {k: jnp.asarray(v) for k, v in policy.text([instructions[s.task] for s in batch]).items()}
-        as_i32 = lambda xs: jnp.asarray(np.array(xs, np.int32))  # noqa: E731
         tic = time.perf_counter()
         tasks, variants = as_i32([s.task for s in batch]), as_i32([s.variant for s in batch])
         state = cl.reset(keys, tasks, variants, as_i32([s.episode for s in batch]), text)
@@ -255,7 +256,7 @@ def evaluate(
         jax.block_until_ready(state.step)
         elapsed = time.perf_counter() - tic
         first = timing["batches"] == 0
-        timing["compile_seconds" if first else "run_seconds"] += elapsed
+        timing["first_batch_seconds" if first else "run_seconds"] += elapsed
         timing["batches"] += 1
         if not first:
             timing["env_steps"] += num_envs * len(records) * cl.length

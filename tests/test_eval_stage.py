@@ -41,7 +41,7 @@ def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
     metrics = {k: np.array([r[k] for r in rows]) for k in scoring.EPISODE_METRICS}
     assert scoring.aggregate(task, variant, metrics) == summary["table"]
     assert art.manifest["metrics"]["success"] == summary["table"]["grid"]["average"]["success"]["rate"]
-    assert art.manifest["metrics"]["episodes"] == n and "time/compile_seconds" in art.manifest["metrics"]
+    assert art.manifest["metrics"]["episodes"] == n and "time/first_batch_seconds" in art.manifest["metrics"]
     table = art.file("table.md").read_text()
     assert all(name in table for name in ("StackG2Y", "Carrot2Plate", "Spoon2Cloth", "Eggplant2Bask", "AVG"))
     cap = cv2.VideoCapture(str(art.file("montage.mp4")))
