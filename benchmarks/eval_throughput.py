@@ -15,13 +15,13 @@ and the split, and the time 4 tasks x 240 episodes would take at that throughput
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from evals.bridge import ClosedLoop, VipraPolicy, hold_still, plan_episodes
 from stages import finetune as F
@@ -113,10 +113,7 @@ def main() -> None:
             # 4 tasks x 240 episodes = 240 x (3 x 60 + 120) control steps at this throughput
             "projected_4x240_s": 240 * int(np.sum(T.TASK_MAX_STEPS)) / (n * STEPS / t_full),
         }
-        print(json.dumps(row))
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(row) + "\n")
+        emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
 
@@ -22,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from pretrain_mfu import CONFIGS  # benchmarks/ is on sys.path when run as a script
+from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from stages import finetune as F
 from stages import pretrain as P
@@ -130,10 +130,7 @@ def main() -> None:
                 "compile_s": compile_s,
                 "repeats": args.repeats,
             }
-            print(json.dumps(row))
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+            emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
 
 import jax
 import numpy as np
 from flax import nnx
+from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from stages import pretrain as P
 from vipra_jax import config as C
@@ -161,10 +161,7 @@ def main() -> None:
         "compile_s": compile_s,
         "loss": float(m["loss"]),
     }
-    print(json.dumps(row))
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write(json.dumps(row) + "\n")
+    emit(row, args.out)
 
 
 if __name__ == "__main__":
