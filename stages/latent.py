@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import json
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episode, read_episodes
 from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, StreamingClips
+from vipra_jax.data.episode import holdout_split
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
 from vipra_jax.models.lpips import LPIPS
@@ -38,8 +40,8 @@ from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 1
-LABEL_SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
+LABEL_SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
 HISTORY = 1  # H_P: frames before t in a labelling window (official)
 EVAL_CLIPS = 64  # fixed clips whose hard codes give the artifact's code statistics
 
@@ -105,12 +107,15 @@ def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
     p = counts / counts.sum()
     entropy = float(-(p[p > 0] * np.log2(p[p > 0])).sum())
     per_position = np.stack([np.bincount(idx[..., c].reshape(-1), minlength=k) for c in range(idx.shape[-1])])
+    pp = per_position / np.maximum(per_position.sum(1, keepdims=True), 1)
+    per_position_ppl = np.exp(-np.sum(np.where(pp > 0, pp * np.log(np.where(pp > 0, pp, 1.0)), 0.0), axis=1))
     return {
         "perplexity": float(2**entropy),
         "unique_codes": int((counts > 0).sum()),
         "entropy_bits": entropy,
         "counts": counts.tolist(),
         "counts_per_position": per_position.tolist(),
+        "perplexity_per_position": [round(float(x), 4) for x in per_position_ppl],
         "clips": len(clips),
     }
 
@@ -118,14 +123,29 @@ def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
 SOURCES = ("videos", "videos_2", "videos_3")  # the corpus: one videos artifact, or a weighted mixture
 
 
-def corpus(cfg: Config, inputs: Mapping[str, Artifact]) -> tuple[ClipDataset | MixtureClips, list[dict]]:
-    """The training clips of the `videos` inputs, and per source (role, artifact, episodes, clips, weight)."""
+def corpus(
+    cfg: Config, inputs: Mapping[str, Artifact]
+) -> tuple[ClipDataset | MixtureClips, ClipDataset | MixtureClips | None, list[dict]]:
+    """(training clips, held-out clips or None, per source (role, artifact, episodes, clips, weight)).
+
+    Every `latent.holdout_every`-th episode of each source is held out of training; the code statistics and the
+    collapse gate are measured on those clips, so a model that memorised its training clips cannot pass them.
+    """
     c = cfg.latent
     roles = [r for r in SOURCES if r in inputs]
-    if c.stream:  # clips decoded from the files on demand: memory holds the index and a few batches
-        parts = {r: StreamingClips(episode_paths(inputs[r].path / "episodes"), c.frames, c.frame_stride) for r in roles}
-    else:
-        parts = {r: ClipDataset(load_videos(inputs[r]), c.frames, c.frame_stride) for r in roles}
+    parts, held = {}, {}
+    for r in roles:
+        paths = episode_paths(inputs[r].path / "episodes")
+        train_ids, held_ids = holdout_split(len(paths), c.holdout_every)
+        if c.stream:  # clips decoded from the files on demand: memory holds the index and a few batches
+            parts[r] = StreamingClips([paths[i] for i in train_ids], c.frames, c.frame_stride)
+            if held_ids:
+                held[r] = StreamingClips([paths[i] for i in held_ids], c.frames, c.frame_stride)
+        else:
+            episodes = read_episodes(paths)
+            parts[r] = ClipDataset([episodes[i] for i in train_ids], c.frames, c.frame_stride)
+            if held_ids:
+                held[r] = ClipDataset([episodes[i] for i in held_ids], c.frames, c.frame_stride)
     for r, d in parts.items():
         if d.image_hw != (cfg.data.image_size,) * 2:
             raise ConfigError(
@@ -135,23 +155,41 @@ def corpus(cfg: Config, inputs: Mapping[str, Artifact]) -> tuple[ClipDataset | M
         raise ConfigError(f"latent.mix_weights: {len(c.mix_weights)} weights for the inputs {roles}")
     weights = list(c.mix_weights) or [len(parts[r]) for r in roles]
     data = parts[roles[0]] if len(roles) == 1 else MixtureClips([parts[r] for r in roles], weights)
+    held_roles = [r for r in roles if r in held and len(held[r])]
+    heldout = None
+    if len(held_roles) == 1:
+        heldout = held[held_roles[0]]
+    elif held_roles:
+        heldout = MixtureClips([held[r] for r in held_roles], [len(held[r]) for r in held_roles])
     total = float(sum(weights))
     info = [
         {
             "role": r,
             "artifact": inputs[r].id,
             "episodes": parts[r].num_episodes,
+            "heldout_episodes": held[r].num_episodes if r in held else 0,
             "clips": len(parts[r]),
             "weight": w / total,
         }
         for r, w in zip(roles, weights, strict=True)
     ]
-    return data, info
+    return data, heldout, info
+
+
+def collapse_findings(stats: dict, min_perplexity: float) -> list[str]:
+    """Why a codebook counts as collapsed (empty: it does not): perplexity under the floor, or codes never used."""
+    k = len(stats["counts"])
+    out = []
+    if stats["perplexity"] < min_perplexity:
+        out.append(f"perplexity {stats['perplexity']:.2f} of {k} codes is below latent.min_perplexity {min_perplexity}")
+    if stats["unique_codes"] < k:
+        out.append(f"{k - stats['unique_codes']} of {k} codes are never used")
+    return out
 
 
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
-    data, sources = corpus(cfg, inputs)
+    data, heldout, sources = corpus(cfg, inputs)
     model = build_model(cfg, seed)
     if c.pretrained_encoder:
         load_dinov2(model.encoder_vit, c.pretrained_encoder)
@@ -165,11 +203,20 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         Prefetcher(lambda step: {"frames": data.batch(step, c.batch_size, seed)}, depth=c.prefetch),
         run,
         work_dir,
-        post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step),
+        post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step, c.code_restart),
         frozen=lpips_state,
     )
-    eval_ids = np.random.default_rng([seed, 7]).permutation(len(data))[: min(EVAL_CLIPS, len(data))]
-    stats = code_statistics(trained, np.stack([data.clip(int(i)) for i in eval_ids]))
+    stats_data = heldout if heldout is not None else data  # one episode cannot be split: its own clips
+    eval_ids = np.random.default_rng([seed, 7]).permutation(len(stats_data))[: min(EVAL_CLIPS, len(stats_data))]
+    stats = code_statistics(trained, np.stack([stats_data.clip(int(i)) for i in eval_ids]))
+    stats["heldout"] = heldout is not None
+    findings = collapse_findings(stats, c.min_perplexity)
+    if findings:
+        where = "held-out" if heldout is not None else "training"
+        msg = f"latent: the codebook has collapsed on {len(eval_ids)} {where} clips: " + "; ".join(findings)
+        if c.on_collapse == "refuse":
+            raise ConfigError(msg + " (latent.on_collapse refuse)")
+        print(f"warning: {msg}", file=sys.stderr)
     shape = lam_shape(cfg)
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
@@ -187,6 +234,10 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "steps": c.steps,
         **{k: float(np.asarray(last[k])) for k in ("loss", "l1", "lpips", "flow") if k in last},
         **{f"codes/{k}": stats[k] for k in ("perplexity", "unique_codes", "entropy_bits")},
+        "codes/perplexity_per_position": stats["perplexity_per_position"],
+        "codes/heldout": stats["heldout"],
+        "codes/collapsed": bool(findings),
+        "codes/findings": findings,
     }
     return Payload(files=files, metrics=metrics)
 

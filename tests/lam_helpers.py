@@ -28,7 +28,7 @@ def moving_squares(n: int, frames: int = 4, size: int = 32, seed: int = 0) -> np
     return out
 
 
-def setup(seed: int = 0, lr: float = 3e-3, shape: LAMShape = SHAPE, max_update_step: int = 1200):
+def setup(seed: int = 0, lr: float = 3e-3, shape: LAMShape = SHAPE, max_update_step: int = 1200, restart="copy"):
     """(graphdef, state, train_step) for a LAM with L1 only (LPIPS and flow off)."""
     model = LatentActionModel(shape, rngs=nnx.Rngs(seed))
     tx = build_optimizer(OptimConfig(lr=lr, max_grad_norm=1.0), nnx.state(model, nnx.Param))
@@ -37,7 +37,7 @@ def setup(seed: int = 0, lr: float = 3e-3, shape: LAMShape = SHAPE, max_update_s
         graphdef,
         tx,
         make_loss_fn(LossWeights(lpips=0.0, flow=0.0), FlowConfig(), None),
-        make_post_update(0.015, max_update_step),
+        make_post_update(0.015, max_update_step, restart),
     )
     return graphdef, state, step
 

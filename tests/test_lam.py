@@ -55,10 +55,32 @@ def test_lam_loss_falls_and_codes_are_replaced_inside_the_jitted_step():
     assert float(m1["replaced_codes"]) == 7  # step 1 is due: 7 of 8 codes were unused
     np.testing.assert_array_equal(s1.buffers["usage"][...], 0)  # counts reset after a replacement
     cb = np.asarray(s1.params["codebook"][...])
-    assert len({tuple(np.round(r, 6)) for r in cb}) <= 2  # copies of the used code (plus 1e-8 noise)
+    groups = []  # rows equal to within 1e-6: copies of the used code (plus 1e-8 noise)
+    for r in cb:
+        if not any(np.abs(r - g).max() < 1e-6 for g in groups):
+            groups.append(r)
+    assert len(groups) <= 2
     final, last = fit(s1, step, batch_fn(data, 8), 60, log_every=10)
     # off schedule (step 11..19), usage accumulates: 8 clips x 3 transitions x 4 codes per step
     s_off, _ = step(final.replace(step=jnp.int32(14)), batch_fn(data, 8)(99))
     assert int(s_off.buffers["usage"][...].sum()) == int(final.buffers["usage"][...].sum()) + 8 * 3 * 4
     assert float(last["loss"]) < 0.6 * float(m1["loss"])
     assert float(last["unique_codes"]) >= 2  # replacement revived the codebook
+
+
+def test_latent_restarts_revive_a_collapsed_codebook_where_copies_do_not():
+    data = moving_squares(64, frames=4, seed=2)
+    revived = {}
+    for restart in ("copy", "latent"):
+        _, state, step = setup(max_update_step=1200, restart=restart)
+        # a collapsed codebook: every code equal, so every latent goes to code 0
+        state.params["codebook"].set_value(jnp.ones_like(state.params["codebook"][...]))
+        step = jax.jit(step)
+        s1, m1 = step(state, batch_fn(data, 8)(0))  # step 1 is due: 7 of 8 codes are replaced
+        assert float(m1["replaced_codes"]) == 7
+        pool = np.asarray(s1.buffers["restart_pool"][...])
+        assert pool.shape == (4 * SHAPE.codebook_size, SHAPE.quant_dim) and np.abs(pool).sum() > 0
+        _, m2 = step(s1, batch_fn(data, 8)(1))
+        revived[restart] = float(m2["unique_codes"])
+    assert revived["copy"] <= 2  # float32 duplicates: argmin (near-)ties keep the latents on one code
+    assert revived["latent"] >= 4  # restarted where the latents are, they are chosen at once

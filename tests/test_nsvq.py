@@ -72,3 +72,35 @@ def test_replacement_follows_the_official_schedule_and_scales_with_the_run():
 def test_perplexity_of_uniform_and_single_code_usage():
     assert np.isclose(float(nsvq.perplexity(jnp.full(8, 5))), 8.0)
     assert np.isclose(float(nsvq.perplexity(jnp.array([9, 0, 0]))), 1.0)
+
+
+def test_the_official_copy_is_a_float32_duplicate_of_its_source_and_revives_nothing():
+    # why the project restarts dead codes at latents: 1e-8 noise vanishes in float32 for codes of norm ~1
+    cb = jax.random.normal(jax.random.PRNGKey(3), (8, 32))
+    counts = jnp.array([100, 0, 0, 0, 0, 0, 0, 0], jnp.int32)
+    new, _ = nsvq.replace_unused(cb, counts, jax.random.PRNGKey(0), 0.015)
+    for i in range(1, 8):
+        same = np.asarray(new[i] == cb[0])
+        assert same.mean() > 0.6 and float(jnp.abs(new[i] - cb[0]).max()) < 1e-7  # mostly bit-equal elements
+    x = cb[0] + 0.1 * jax.random.normal(jax.random.PRNGKey(4), (256, 32))
+    counts_after = np.bincount(np.asarray(nsvq.nearest_code(x, new)), minlength=8)
+    assert counts_after[0] >= 0.98 * 256  # near-ties go to the lowest index: the copies get (almost) nothing
+
+
+def test_a_dead_code_restarts_at_a_distinct_latent_of_the_batch():
+    cb = jnp.arange(8 * 4, dtype=jnp.float32).reshape(8, 4)
+    counts = jnp.array([50, 40, 0, 30, 1, 20, 10, 0], jnp.int32)  # codes 2, 4 and 7 starve
+    pool = jax.random.normal(jax.random.PRNGKey(1), (32, 4)) * 5
+    new, reset = nsvq.replace_unused(cb, counts, jax.random.PRNGKey(0), 0.015, candidates=pool)
+    np.testing.assert_array_equal(reset, 0)
+    for i in (0, 1, 3, 5, 6):
+        np.testing.assert_array_equal(new[i], cb[i])
+    rows = [tuple(np.asarray(new[i]).tolist()) for i in (2, 4, 7)]
+    pool_rows = {tuple(r) for r in np.asarray(pool).tolist()}
+    assert all(r in pool_rows for r in rows) and len(set(rows)) == 3  # three different latents of the pool
+    # each restarted code is now the nearest code of the latent it was put at
+    for i in (2, 4, 7):
+        assert int(nsvq.nearest_code(new[i][None], new)[0]) == i
+    # nothing used at all: every code restarts at a latent
+    fresh, _ = nsvq.replace_unused(cb, jnp.zeros(8, jnp.int32), jax.random.PRNGKey(0), 0.015, candidates=pool)
+    assert all(tuple(r) in pool_rows for r in np.asarray(fresh).tolist())

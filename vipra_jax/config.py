@@ -75,6 +75,14 @@ class LatentConfig:
     code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
     discard_threshold: float = 0.015
     max_codebook_update_step: int = 120_000  # the official replacement schedule is scaled to end here
+    # Where a dead code restarts: "copy" of a used code (official), or "latent": a continuous latent of the current
+    # batch (docs/latent_collapse.md: the official copies are exact float32 duplicates and revive nothing).
+    code_restart: Literal["copy", "latent"] = "latent"
+    holdout_every: int = 10  # every n-th video episode is held out of training; code statistics are measured on it
+    # Quality gate on the held-out code statistics: a codebook below this perplexity, or with a code unused, has
+    # collapsed; on_collapse says whether the stage warns (the artifact is still built) or refuses.
+    min_perplexity: float = 4.0
+    on_collapse: Literal["warn", "refuse"] = "warn"
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
     flow_weight: float = 0.1  # 0 switches the flow-consistency term off (the ablation)
@@ -252,8 +260,9 @@ def _tiny() -> Config:
 
 
 def _small() -> Config:
-    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> eval fits
-    # about one 10-minute command on one H100 (the GPU lease here is 30 minutes a session).
+    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> both evals
+    # fit about 20 minutes of one H100/H200 (the GPU lease here is 30 minutes a session). An H200 run with steps
+    # cut to 600/500/600/500 took: videos 94 s, latent 167 s, tokenizer 42 s, pretrain 58 s, finetune 31 s.
     return Config(
         preset="small",
         data=DataConfig(image_size=64),
@@ -277,12 +286,12 @@ def _small() -> Config:
             dim_head=32,
             code_grid=2,
             lr=3e-4,
-            warmup_steps=300,
+            warmup_steps=150,
             batch_size=64,
-            steps=2_000,
-            flow_kickin_step=1_000,
-            flow_warmup_steps=300,
-            max_codebook_update_step=1_600,
+            steps=1_500,
+            flow_kickin_step=900,
+            flow_warmup_steps=200,
+            max_codebook_update_step=1_350,  # replacements through 90 % of the run (official: 120k of 300k)
             log_every=50,
             checkpoint_every=500,
             label_batch=256,
@@ -295,7 +304,7 @@ def _small() -> Config:
             lr=1e-3,
             warmup_steps=200,
             batch_size=128,
-            steps=1_500,
+            steps=1_000,
             log_every=100,
             checkpoint_every=500,
             token_batch=1024,

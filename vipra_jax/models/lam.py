@@ -30,6 +30,13 @@ class Usage(nnx.Variable):
     """Code usage counts since the last replacement (state, not a parameter)."""
 
 
+class RestartPool(nnx.Variable):
+    """Continuous latents of the latest training batch, where dead codes restart (state, not a parameter)."""
+
+
+RESTART_POOL_PER_CODE = 4  # latents kept per code for data-dependent restarts
+
+
 @dataclass(frozen=True)
 class LAMShape:
     """The architecture fields of `config.LatentConfig` (plus the frame size), so models/ does not import config."""
@@ -93,6 +100,7 @@ class LatentActionModel(nnx.Module):
         )
         self.codebook = nnx.Param(jax.random.normal(rngs.params(), (s.codebook_size, s.quant_dim)))
         self.usage = Usage(jnp.zeros((s.codebook_size,), jnp.int32))
+        self.restart_pool = RestartPool(jnp.zeros((RESTART_POOL_PER_CODE * s.codebook_size, s.quant_dim)))
         self.dec_patch = nnx.Conv(
             3, s.dim, (s.patch_size, s.patch_size), strides=(s.patch_size, s.patch_size), padding="VALID", rngs=rngs
         )

@@ -64,23 +64,39 @@ def replacement_due(step: Int[Array, ""], max_update_step: int) -> Array:
 
 
 def replace_unused(
-    codebook: Float[Array, "K D"], counts: Int[Array, " K"], key: Array, threshold: float
+    codebook: Float[Array, "K D"],
+    counts: Int[Array, " K"],
+    key: Array,
+    threshold: float,
+    candidates: Float[Array, "M D"] | None = None,
 ) -> tuple[Float[Array, "K D"], Int[Array, " K"]]:
-    """Codes whose usage fraction is below `threshold` become copies of used codes (+1e-8 noise); counts reset.
+    """Codes whose usage fraction is below `threshold` are overwritten; counts reset.
 
-    Used codes are taken in a random order and tiled when fewer than the unused ones, as the official code does.
-    With no code used at all, every code gets the noise.
+    Without `candidates` (the official rule): copies of used codes (+1e-8 noise), used codes taken in a random
+    order and tiled when fewer than the unused ones. In float32 the 1e-8 noise vanishes for code elements of
+    magnitude above ~0.1, so a copy duplicates its source to within rounding and argmin's near-ties go to the lower
+    index: the pair only separates if the codebook gradient (which NSVQ makes weak) moves one of them. With
+    `candidates` (continuous encoder latents of the current batch), each unused code restarts at a distinct
+    random latent, where the encoder's outputs actually are, so it is the nearest code of at least that latent at the
+    next step. With no code used at all, every code gets the noise (copy) or a latent (candidates).
     """
-    k_perm, k_noise = jax.random.split(key)
+    k_perm, k_noise, k_pick = jax.random.split(key, 3)
     frac = counts / jnp.maximum(counts.sum(), 1)
     unused = frac < threshold
     used = ~unused
     n_used = used.sum()
-    # used codes first, in a random order; the j-th unused code copies used code number j mod n_used
-    order = jnp.argsort(jnp.where(used, jax.random.uniform(k_perm, counts.shape), 2.0))
     rank = jnp.cumsum(unused) - 1  # j for each unused code
-    source = order[jnp.where(n_used > 0, rank % jnp.maximum(n_used, 1), 0)]
     noise = EPS * jax.random.normal(k_noise, codebook.shape, codebook.dtype)
-    replaced = jnp.where(unused[:, None], codebook[source] + noise, codebook)
-    new = jnp.where(n_used > 0, replaced, codebook + noise)
-    return new, jnp.zeros_like(counts)
+    if candidates is None:
+        # used codes first, in a random order; the j-th unused code copies used code number j mod n_used
+        order = jnp.argsort(jnp.where(used, jax.random.uniform(k_perm, counts.shape), 2.0))
+        source = order[jnp.where(n_used > 0, rank % jnp.maximum(n_used, 1), 0)]
+        fresh = codebook[source] + noise
+    else:
+        # the j-th unused code takes the j-th latent of a random permutation of the candidates (distinct rows)
+        perm = jax.random.permutation(k_pick, candidates.shape[0])
+        fresh = candidates[perm[rank % candidates.shape[0]]].astype(codebook.dtype)
+    replaced = jnp.where(unused[:, None], fresh, codebook)
+    if candidates is not None:  # nothing used: every code restarts at a latent
+        return replaced, jnp.zeros_like(counts)
+    return jnp.where(n_used > 0, replaced, codebook + noise), jnp.zeros_like(counts)

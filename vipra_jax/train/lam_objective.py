@@ -1,12 +1,17 @@
 """The latent action model's training objective and NSVQ bookkeeping, for `train.state.make_train_step`.
 
-`loss_fn` reconstructs frames 1..T-1 of each clip, adds the batch's code usage to the model's counts and reports
-perplexity and unique codes; `post_update` replaces dead codes on the (scaled) official schedule inside the jitted
-step and reports how many it replaced.
+`loss_fn` reconstructs frames 1..T-1 of each clip, adds the batch's code usage to the model's counts, keeps a
+random sample of the batch's continuous latents (the restart pool) and reports perplexity and unique codes;
+`post_update` replaces dead codes on the (scaled) official schedule inside the jitted step and reports how many it
+replaced. `restart="copy"` is the official rule (a dead code becomes a copy of a used one); `restart="latent"` puts
+it at a latent of the current batch (docs/latent_collapse.md says why the project uses that).
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
+import jax
 import jax.numpy as jnp
 from flax import nnx
 
@@ -22,7 +27,12 @@ def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx
         frames = batch["frames"].astype(jnp.float32) / 255.0
         mask = batch.get("mask")
         mask = jnp.ones(frames.shape[:2]) if mask is None else mask.astype(jnp.float32)
-        recon, idx, _ = model(frames, key)
+        k_model, k_pool = jax.random.split(key)
+        recon, idx, z = model(frames, k_model)
+        flat = jax.lax.stop_gradient(z.reshape(-1, z.shape[-1]))
+        pool = model.restart_pool[...]
+        pick = jax.random.choice(k_pool, flat.shape[0], (pool.shape[0],), replace=flat.shape[0] < pool.shape[0])
+        model.restart_pool[...] = flat[pick].astype(pool.dtype)
         lpips = nnx.merge(lpips_graphdef, frozen) if lpips_graphdef is not None else None
         pair_mask = mask[:, 1:] * mask[:, :-1]
         loss, metrics = reconstruction_loss(recon, frames[:, 1:], pair_mask, step, weights, lpips, flow_cfg)
@@ -35,11 +45,12 @@ def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx
     return loss_fn
 
 
-def make_post_update(threshold: float, max_update_step: int):
+def make_post_update(threshold: float, max_update_step: int, restart: Literal["copy", "latent"] = "copy"):
     def post_update(model: LatentActionModel, step, key):
         counts = model.usage[...]
         due = nsvq.replacement_due(step, max_update_step)
-        codebook, reset = nsvq.replace_unused(model.codebook[...], counts, key, threshold)
+        candidates = model.restart_pool[...] if restart == "latent" else None
+        codebook, reset = nsvq.replace_unused(model.codebook[...], counts, key, threshold, candidates)
         model.codebook[...] = jnp.where(due, codebook, model.codebook[...])
         model.usage[...] = jnp.where(due, reset, counts)
         dead = jnp.sum(counts / jnp.maximum(counts.sum(), 1) < threshold)
