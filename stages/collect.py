@@ -30,7 +30,7 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 from vipra_jax.envs.rollout import policy_rollout
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
 EMBODIMENTS = ("widowx250s", "floating_hand")
 
 
@@ -128,7 +128,7 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
     stream_seed = seed * 2 + (kind == "demos")
     for n, (p, ep) in enumerate(record(cfg, episodes, stream_seed, kind == "demos", f"collect {kind}")):
         name = f"episodes/{kind}_{n:06d}.mcap"
-        files[name] = encode_episode(ep, jpeg_quality=cfg.data.jpeg_quality)
+        files[name] = encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
         index.append(
             {
                 "file": name,

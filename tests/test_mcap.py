@@ -11,6 +11,7 @@ from mcap.writer import Writer
 
 from vipra_jax.data import Episode, EpisodeError, EpisodeMeta, encode_episode, read_episode, write_episode
 from vipra_jax.data.episode import METADATA_NAME
+from vipra_jax.data.mcap_io import encode_png
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,18 @@ def good_bytes(episode):
 
 
 def test_round_trip_100_steps_64px(tmp_path, episode):
-    path = write_episode(tmp_path / "ep.mcap", episode)
+    path = write_episode(tmp_path / "ep.mcap", episode)  # png by default: lossless
+    back = read_episode(path)
+    assert back.frames.shape == (100, 64, 64, 3) and back.frames.dtype == np.uint8
+    np.testing.assert_array_equal(back.frames, episode.frames)
+    np.testing.assert_array_equal(back.actions, episode.actions)  # bit-exact
+    np.testing.assert_array_equal(back.proprio, episode.proprio)
+    assert back.actions.dtype == np.float32
+    assert back.meta == episode.meta
+
+
+def test_jpeg_round_trip_100_steps_64px(tmp_path, episode):
+    path = write_episode(tmp_path / "ep.mcap", episode, frame_format="jpeg")
     back = read_episode(path)
     assert back.frames.shape == (100, 64, 64, 3) and back.frames.dtype == np.uint8
     err = np.abs(back.frames.astype(np.int16) - episode.frames.astype(np.int16))
@@ -51,17 +63,37 @@ def test_plain_mcap_reader_sees_foxglove_images_and_metadata(tmp_path, episode, 
         (meta,) = [m.metadata for m in reader.iter_metadata()]
         assert meta["instruction"] == "stack the green block on the yellow block" and meta["num_steps"] == "100"
         images = [(ch.topic, json.loads(m.data)) for _, ch, m in reader.iter_messages(topics=["/camera/3rd_view"])]
-    assert len(images) == 100 and images[3][1]["format"] == "jpeg" and images[3][1]["frame_id"] == "3rd_view"
+    assert len(images) == 100 and images[3][1]["format"] == "png" and images[3][1]["frame_id"] == "3rd_view"
     assert images[5][1]["timestamp"] == {"sec": 1, "nsec": 0}  # 5 Hz
     frame = cv2.imdecode(np.frombuffer(base64.b64decode(images[3][1]["data"]), np.uint8), cv2.IMREAD_COLOR)
-    assert frame.shape == (64, 64, 3)
-    assert np.abs(frame[..., ::-1].astype(int) - episode.frames[3]).mean() < 1.5
+    np.testing.assert_array_equal(frame[..., ::-1], episode.frames[3])  # any PNG decoder gets the pixels back
 
 
-def test_encoding_is_deterministic_and_compressed(episode, good_bytes):
-    assert encode_episode(episode) == good_bytes
+def test_jpeg_is_still_selectable_and_says_so(episode):
+    with io.BytesIO(encode_episode(episode, frame_format="jpeg")) as f:
+        msg = json.loads(next(make_reader(f).iter_messages(topics=["/camera/3rd_view"]))[2].data)
+    assert msg["format"] == "jpeg" and base64.b64decode(msg["data"])[:3] == b"\xff\xd8\xff"
+
+
+@pytest.mark.parametrize("frame_format", ["png", "jpeg"])
+def test_encoding_is_deterministic_and_compressed(episode, good_bytes, frame_format):
+    first = encode_episode(episode, frame_format=frame_format)
+    assert encode_episode(episode, frame_format=frame_format) == first
+    assert (first == good_bytes) == (frame_format == "png")  # png is the default
     raw = episode.frames.nbytes + episode.actions.nbytes + episode.proprio.nbytes
-    assert len(good_bytes) < raw / 4
+    assert len(first) < raw / 4
+
+
+def test_png_frame_bytes_are_identical_across_encodes():
+    frame = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)  # noise: the hardest case
+    a, b = encode_png(frame), encode_png(frame.copy())
+    assert a == b and a[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_COLOR)[..., ::-1], frame)
+
+
+def test_unknown_frame_format_is_refused_on_write(episode):
+    with pytest.raises(EpisodeError, match=r"frame_format: expected one of \['png', 'jpeg'\], got 'webp'"):
+        encode_episode(episode, frame_format="webp")
 
 
 def test_actionless_video_round_trip(tmp_path):
@@ -158,8 +190,22 @@ def smaller_image(topic, seq, data):
         return data
     msg = json.loads(data)
     img = cv2.imdecode(np.frombuffer(base64.b64decode(msg["data"]), np.uint8), cv2.IMREAD_COLOR)
-    msg["data"] = base64.b64encode(cv2.imencode(".jpg", cv2.resize(img, (48, 64)))[1].tobytes()).decode()
+    msg["data"] = base64.b64encode(cv2.imencode(".png", cv2.resize(img, (48, 64)))[1].tobytes()).decode()
     return json.dumps(msg).encode()
+
+
+def image_field(field, value, at_step=7):
+    """An edit that sets the image message's `field` to `value` at one step."""
+
+    def edit(topic, seq, data):
+        if topic != "/camera/3rd_view" or seq != at_step:
+            return data
+        return json.dumps({**json.loads(data), field: value}).encode()
+
+    return edit
+
+
+JPEG_DATA = base64.b64encode(cv2.imencode(".jpg", np.zeros((64, 64, 3), np.uint8))[1].tobytes()).decode()
 
 
 @pytest.mark.parametrize(
@@ -180,6 +226,18 @@ def smaller_image(topic, seq, data):
         (lambda b: rewrite(b, edit=nan_action_at_10), "/action: step 10: non-finite value in 'action'"),
         (lambda b: rewrite(b, meta={"image_width": "48"}), "/camera/3rd_view: step 0: wrong image size 64x64"),
         (lambda b: rewrite(b, edit=smaller_image), "/camera/3rd_view: step 0: wrong image size 48x64"),
+        (
+            lambda b: rewrite(b, edit=image_field("format", "webp")),
+            "/camera/3rd_view: step 7: field 'format': expected one of ['png', 'jpeg'], got 'webp'",
+        ),
+        (
+            lambda b: rewrite(b, edit=image_field("data", JPEG_DATA)),
+            "/camera/3rd_view: step 7: field 'format' says 'png', but 'data' is not png data",
+        ),
+        (
+            lambda b: rewrite(b, edit=image_field("data", base64.b64encode(b"\x89PNG\r\n\x1a\nbroken").decode())),
+            "/camera/3rd_view: step 7: png data does not decode",
+        ),
         (
             lambda b: rewrite(b, meta={"num_steps": "101"}),
             "/camera/3rd_view: 100 messages, metadata says num_steps=101",

@@ -32,6 +32,9 @@ class DataConfig:
     fps: float = 5.0  # SIMPLER Bridge control rate
     horizon: int = 14  # H: future frame t+H and action chunk t..t+H-1
     action_dim: int = 7  # dx dy dz droll dpitch dyaw gripper
+    # How episodes store frames: png is lossless, so training sees the pixels the closed loop renders; jpeg
+    # (at jpeg_quality) is smaller but shifts 64 px renders by up to ~88/255 and flips image tokens.
+    frame_format: Literal["png", "jpeg"] = "png"
     jpeg_quality: int = 90
 
 

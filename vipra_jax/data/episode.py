@@ -1,6 +1,6 @@
 """An episode in memory, and the MCAP layout it is stored in (DESIGN §5).
 
-One MCAP file holds one episode: per control step a camera frame (Foxglove `CompressedImage`, JPEG, JSON
+One MCAP file holds one episode: per control step a camera frame (Foxglove `CompressedImage`, PNG or JPEG, JSON
 encoding), a 7-D action and a proprio state, plus one metadata record with the episode's facts. Actionless
 videos (human-proxy embodiments, ingested clips) simply have `actions=None`.
 """
@@ -20,6 +20,8 @@ PROPRIO_TOPIC = "/proprio"
 IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
 ACTION_SCHEMA_NAME = "vipra.Action"
 PROPRIO_SCHEMA_NAME = "vipra.Proprio"
+# `CompressedImage.format` values this code writes and reads: png (lossless, the default) and jpeg.
+FRAME_FORMATS = ("png", "jpeg")
 
 
 def image_topic(camera: str) -> str:

@@ -159,7 +159,9 @@ def ingest(
             if kind == "videos":
                 ep = Episode(ep.frames, None, ep.proprio, ep.meta)
             name = f"episodes/{kind}_{len(index):06d}.mcap"
-            (build_dir / name).write_bytes(encode_episode(ep, jpeg_quality=cfg.data.jpeg_quality))
+            (build_dir / name).write_bytes(
+                encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
+            )
             index.append({"file": name, "source": item.name, "instruction": ep.meta.instruction, "steps": ep.num_steps})
         if not index:
             raise IngestError(

@@ -25,6 +25,7 @@ from vipra_jax.data.episode import (
     ACTION_JSON_SCHEMA,
     ACTION_SCHEMA_NAME,
     ACTION_TOPIC,
+    FRAME_FORMATS,
     IMAGE_JSON_SCHEMA,
     IMAGE_SCHEMA_NAME,
     META_TYPES,
@@ -43,6 +44,7 @@ from vipra_jax.data.episode import (
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = "vipra-jax"
 DEFAULT_CHUNK_BYTES = 1 << 20
+_FRAME_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}  # leading bytes of each FRAME_FORMATS entry
 
 
 def _stamp(step: int, fps: float) -> int:
@@ -54,6 +56,23 @@ def encode_jpeg(frame: np.ndarray, quality: int) -> bytes:
     if not ok:
         raise EpisodeError(f"frame of shape {frame.shape}: OpenCV could not JPEG-encode it")
     return buf.tobytes()
+
+
+def encode_png(frame: np.ndarray) -> bytes:
+    """Lossless; zlib level and filter are fixed, so the bytes depend only on the pixels."""
+    ok, buf = cv2.imencode(".png", frame[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise EpisodeError(f"frame of shape {frame.shape}: OpenCV could not PNG-encode it")
+    return buf.tobytes()
+
+
+def encode_frame(frame: np.ndarray, frame_format: str, jpeg_quality: int = 90) -> bytes:
+    """One RGB uint8 frame as `frame_format` bytes (one of FRAME_FORMATS)."""
+    if frame_format == "png":
+        return encode_png(frame)
+    if frame_format == "jpeg":
+        return encode_jpeg(frame, jpeg_quality)
+    raise EpisodeError(f"frame_format: expected one of {list(FRAME_FORMATS)}, got {frame_format!r}")
 
 
 def _meta_record(ep: Episode) -> dict[str, str]:
@@ -78,10 +97,17 @@ def _meta_record(ep: Episode) -> dict[str, str]:
 
 
 def encode_episode(
-    ep: Episode, *, jpeg_quality: int = 90, chunk_bytes: int = DEFAULT_CHUNK_BYTES, compression: str = "zstd"
+    ep: Episode,
+    *,
+    frame_format: str = "png",
+    jpeg_quality: int = 90,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    compression: str = "zstd",
 ) -> bytes:
-    """The episode as MCAP bytes (deterministic for a given episode and settings)."""
+    """The episode as MCAP bytes (deterministic for a given episode and settings); frames as png or jpeg."""
     check_episode(ep, where="episode")
+    if frame_format not in FRAME_FORMATS:
+        raise EpisodeError(f"frame_format: expected one of {list(FRAME_FORMATS)}, got {frame_format!r}")
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
     buf = io.BytesIO()
     w = Writer(buf, chunk_size=chunk_bytes, compression=comp)
@@ -105,8 +131,8 @@ def encode_episode(
         img = {
             "timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9},
             "frame_id": ep.meta.camera,
-            "format": "jpeg",
-            "data": base64.b64encode(encode_jpeg(ep.frames[t], jpeg_quality)).decode(),
+            "format": frame_format,
+            "data": base64.b64encode(encode_frame(ep.frames[t], frame_format, jpeg_quality)).decode(),
         }
         w.add_message(img_ch, log_time=ns, publish_time=ns, data=json.dumps(img).encode(), sequence=t)
         for ch, field, arr in vec_channels:
@@ -181,15 +207,19 @@ def _check_channel(path: Path, channels: dict[str, tuple[str, str, str]], topic:
 
 def _decode_frame(path: Path, topic: str, step: int, payload: dict[str, Any], hw: tuple[int, int]) -> np.ndarray:
     where = f"{path}: {topic}: step {step}"
-    if payload.get("format") != "jpeg":
-        raise EpisodeError(f"{where}: expected format 'jpeg', got {payload.get('format')!r}")
+    fmt = payload.get("format")
+    if fmt not in FRAME_FORMATS:
+        raise EpisodeError(f"{where}: field 'format': expected one of {list(FRAME_FORMATS)}, got {fmt!r}")
     try:
-        jpg = base64.b64decode(payload["data"], validate=True)
+        data = base64.b64decode(payload["data"], validate=True)
     except (KeyError, ValueError, TypeError):
         raise EpisodeError(f"{where}: field 'data' is not base64 image data") from None
-    bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    if not data.startswith(_FRAME_MAGIC[fmt]):
+        raise EpisodeError(f"{where}: field 'format' says {fmt!r}, but 'data' is not {fmt} data")
+    # IMREAD_COLOR reads both formats; a png must hold 8-bit RGB, which IMREAD_COLOR gives back unchanged.
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise EpisodeError(f"{where}: JPEG data does not decode")
+        raise EpisodeError(f"{where}: {fmt} data does not decode")
     if bgr.shape[:2] != hw:
         raise EpisodeError(
             f"{where}: wrong image size {bgr.shape[1]}x{bgr.shape[0]} (WxH), metadata says {hw[1]}x{hw[0]}"
@@ -297,7 +327,7 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
 
 
 def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
-    """Frames `steps` (step indices, any order, repeats allowed) of an episode file, decoding only those JPEGs."""
+    """Frames `steps` (step indices, any order, repeats allowed) of an episode file, decoding only those images."""
     path = Path(path)
     want = np.asarray(steps, np.int64)
     with open(path, "rb") as f:
