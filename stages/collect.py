@@ -2,7 +2,9 @@
 
 - `videos` (actionless, for the latent action model and pretraining): the WidowX solving each task (scripted
   expert), a second embodiment (a floating two-finger hand) solving it, and the robot playing (random smooth motion).
-- `demos` (with actions and proprio, for finetuning): scripted-expert demonstrations, tasks in turn.
+- `demos` (with actions and proprio, for finetuning): scripted-expert demonstrations, tasks in turn:
+  `collect.demo_episodes` for training, then `collect.val_demo_episodes` more for validation only (finetuning
+  scores its held-out chunk MSE on them). `index.json` gives every demo's `split` ("train" or "val").
 
 All episodes use the randomised variant (the held-out variant is kept for evaluation). Usage:
     python -m stages.collect --preset tiny --seed 0
@@ -31,6 +33,7 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 from vipra_jax.envs.rollout import policy_rollout
 
 SCHEMA_VERSION = 1
+DEMOS_SCHEMA_VERSION = 2  # 2: validation demos after the training ones, each index row with its split
 EMBODIMENTS = ("widowx250s", "floating_hand")
 
 
@@ -39,6 +42,7 @@ class EpisodePlan:
     task: int
     embodiment: int
     play: bool
+    split: str = "train"  # demos: "train" or "val" (validation only, never trained on)
 
 
 def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
@@ -48,7 +52,10 @@ def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
         raise ConfigError(f"collect.tasks: unknown task(s) {unknown}; expected some of {list(T.TASK_INDEX)}")
     tasks = [T.TASK_INDEX[t] for t in c.tasks]
     if kind == "demos":
-        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)]
+        # validation demos come last, so the training demos are the same whatever their number
+        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)] + [
+            EpisodePlan(tasks[i % len(tasks)], 0, False, "val") for i in range(c.val_demo_episodes)
+        ]
     return (
         [EpisodePlan(t, 0, False) for t in tasks for _ in range(c.video_episodes_per_task)]
         + [EpisodePlan(t, 1, False) for t in tasks for _ in range(c.hand_episodes_per_task)]
@@ -136,12 +143,15 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
                 "embodiment": ep.meta.embodiment,
                 "steps": ep.num_steps,
                 "success": ep.meta.success,
+                **({"split": p.split} if kind == "demos" else {}),
             }
         )
         if not p.play:
             per_task.setdefault(f"{ep.meta.embodiment}/{ep.meta.task}", []).append(ep.meta.success)
     files["index.json"] = json.dumps(index, indent=1).encode()
     metrics = {"episodes": len(episodes), "steps": sum(e["steps"] for e in index)}
+    if kind == "demos":
+        metrics["val_episodes"] = sum(p.split == "val" for p in episodes)
     metrics.update({f"success/{k}": float(np.mean(v)) for k, v in sorted(per_task.items())})
     return Payload(files=files, metrics=metrics)
 
@@ -164,11 +174,11 @@ VIDEOS = Stage(
 )
 DEMOS = Stage(
     "demos",
-    SCHEMA_VERSION,
+    DEMOS_SCHEMA_VERSION,
     ("data", "collect"),
     {},
     run_demos,
-    "Scripted-expert demonstrations with 7-D actions and proprio.",
+    "Scripted-expert demonstrations with 7-D actions and proprio (training, then validation demos).",
 )
 
 

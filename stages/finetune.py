@@ -7,8 +7,9 @@ Two stages share one run function:
   architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
   cannot read pretrained weights.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
-raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on held-out demos, the MSE
-of sampled chunks (normalised units) against the demonstrated ones, and the loss.
+raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on the demos artifact's
+validation demos (never trained on), the MSE of sampled chunks (normalised units) against the demonstrated ones,
+and the demo files of either split. Training uses exactly the first `finetune.num_demos` training demos.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
 """
@@ -35,7 +36,6 @@ from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import step_indices
-from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
 from vipra_jax.models.policy_model import ActionShape, PolicyModel
 from vipra_jax.models.text import BPETokenizer
@@ -47,7 +47,7 @@ from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: trains on exactly `num_demos` training demos, scores the validation demos
 
 
 def action_shape(cfg: Config) -> ActionShape:
@@ -63,10 +63,29 @@ def action_shape(cfg: Config) -> ActionShape:
     )
 
 
-def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
-    """(names, image tokens [T, N], actions [T, A], instructions) of the first `num_demos` demos (0: all)."""
+def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:
+    """(training, validation) episode files of a `demos` artifact, relative to it: the first `num_demos` training
+    demos (0: all of them) and every validation demo. A demo's split is its `index.json` row's `split`; rows
+    without one (ingested demos) are training demos."""
+    paths = [str(p.relative_to(demos.path)) for p in episode_paths(demos.path / "episodes")]
+    index = demos.path / "index.json"
+    split = {r["file"]: r.get("split", "train") for r in json.loads(index.read_text())} if index.exists() else {}
+    unknown = sorted({s for s in split.values()} - {"train", "val"})
+    if unknown:
+        raise ConfigError(f"{index}: split {unknown[0]!r}; expected 'train' or 'val'")
+    train = [p for p in paths if split.get(p, "train") == "train"]
+    val = [p for p in paths if split.get(p) == "val"]
+    if num_demos > len(train):
+        raise ConfigError(
+            f"finetune.num_demos: {num_demos} training demos asked, but demos/{demos.id} has {len(train)} "
+            "(collect more with --collect.demo_episodes, or lower finetune.num_demos)"
+        )
+    return (train[:num_demos] if num_demos else train), val
+
+
+def check_inputs(inputs: Mapping[str, Artifact]) -> None:
+    """The demo tokens, the tokenizer and the pretrained model must belong together."""
     demos = inputs["demos"]
-    _, tokens = load_tokens(inputs["demo_image_tokens"])
     if inputs["demo_image_tokens"].manifest["inputs"].get("demos") != demos.id:
         raise ConfigError(
             f"--input demo_image_tokens: {inputs['demo_image_tokens'].id} was not made from demos/{demos.id}"
@@ -86,20 +105,24 @@ def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
                 f"--input pretrain: {inputs['pretrain'].id} was pretrained on tokenizer/{made_by}'s "
                 f"tokens, not tokenizer/{tok_id}'s"
             )
-    paths = episode_paths(demos.path / "episodes")
-    paths = paths[:num_demos] if num_demos else paths
-    names, tok, act, instr = [], [], [], []
-    for path, ep in zip(paths, read_episodes(paths), strict=True):
-        key = str(path.relative_to(demos.path))
+
+
+def load_demos(inputs: Mapping[str, Artifact], files: list[str]):
+    """(image tokens [T, N], actions [T, A], instructions) of these episode files of the `demos` input."""
+    demos = inputs["demos"]
+    _, tokens = load_tokens(inputs["demo_image_tokens"])
+    tok, act, instr = [], [], []
+    for key in files:
+        path = demos.path / key
+        (ep,) = read_episodes([path])
         if ep.actions is None:
             raise ConfigError(f"{path}: a demo without actions; finetuning needs the demos artifact (make data)")
         if key not in tokens:
             raise ConfigError(f"{inputs['demo_image_tokens'].path}: no image tokens for {key}")
-        names.append(key)
         tok.append(tokens[key])
         act.append(ep.actions)
         instr.append(ep.meta.instruction)
-    return names, tok, act, instr
+    return tok, act, instr
 
 
 def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str]):
@@ -133,7 +156,7 @@ def chunk_batch(windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins
 
 
 def evaluate(model: PolicyModel, windows, stats, bins, cfg: Config, seed: int) -> dict[str, float]:
-    """Held-out demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
+    """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
     c = cfg.finetune
     ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, c.batch_size)]
     ids = np.resize(ids, max(c.batch_size, len(ids) - len(ids) % c.batch_size))
@@ -158,8 +181,11 @@ def bins_decode(bins: ActionBins, tokens, shape):
 
 def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.finetune
-    names, tokens, actions, instructions = load_demos(inputs, c.num_demos)
-    train_ids, held_ids = holdout_split(len(names), c.holdout_every)
+    check_inputs(inputs)
+    train_files, val_files = demo_files(inputs["demos"], c.num_demos)
+    names = train_files + val_files
+    tokens, actions, instructions = load_demos(inputs, names)
+    train_ids, val_ids = list(range(len(train_files))), list(range(len(train_files), len(names)))
     model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids])
     shape = model.video.shape
     table, rows = instruction_table(instructions)
@@ -182,7 +208,8 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             actions=[actions[i] for i in ids],
         )
 
-    train, held = windows(train_ids), windows(held_ids or train_ids)
+    train = windows(train_ids)
+    val_windows = windows(val_ids) if val_ids else None
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
     )
@@ -196,14 +223,16 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         run,
         work_dir,
     )
-    val = evaluate(trained, held, stats, bins, cfg, seed)
+    # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
+    val = evaluate(trained, val_windows, stats, bins, cfg, seed) if val_windows is not None else None
+    report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
         "model.json": P.shape_to_json(shape),
         "action.json": json.dumps(asdict(trained.action), indent=1, sort_keys=True).encode(),
         "action_stats.json": stats.to_json(),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
-        "eval.json": json.dumps({"validation": val, "held_out_demos": len(held_ids)}, indent=1).encode(),
+        "eval.json": json.dumps(report, indent=1).encode(),
     }
     if bins is not None:
         files["bins.json"] = bins.to_json()
@@ -211,7 +240,8 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         files["text_tokenizer.json"] = bpe.spec.encode()
     metrics = {
         "steps": c.steps,
-        "demos": len(names),
+        "demos": len(train_files),
+        "val_demos": len(val_files),
         "windows": len(train),
         "init": "pretrained" if "pretrain" in inputs else "scratch",
         **{
@@ -219,7 +249,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             for k, v in last.items()
             if k in ("loss", "fm", "ce/actions", "ce/future")
         },
-        **{f"val/{k}": v for k, v in val.items()},
+        **{f"val/{k}": v for k, v in (val or {}).items()},
     }
     return Payload(files=files, metrics=metrics)
 

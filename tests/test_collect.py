@@ -35,8 +35,10 @@ def test_tiny_collect_builds_videos_and_demos(built):
     assert ep.meta.instruction == "put the spoon on the towel"
 
     demo_index = json.loads(demos.file("index.json").read_text())
-    assert len(demo_index) == cfg.demo_episodes
-    assert [e["task"] for e in demo_index] == ["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+    assert len(demo_index) == cfg.demo_episodes + cfg.val_demo_episodes == demos.metrics["episodes"]
+    assert [e["split"] for e in demo_index] == ["train"] * 4 + ["val"] * 2 and demos.metrics["val_episodes"] == 2
+    tasks = ["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+    assert [e["task"] for e in demo_index] == tasks + tasks[:2]  # the validation demos cycle the tasks too
     demo = read_episode(demos.file(demo_index[2]["file"]))
     assert demo.actions.shape == (cfg.max_steps, 7) and demo.proprio.shape == (cfg.max_steps, 8)
     assert np.abs(demo.actions[:, :3]).max() <= 0.05 and set(np.unique(demo.actions[:, 6])) <= {-1.0, 1.0}
@@ -54,3 +56,9 @@ def test_collect_is_a_cache_hit_and_reproducible(built, tmp_path):
     # bitwise: a fresh store with the same config and seed gets the same payload hashes (only demos, for time)
     art = build(collect.DEMOS, C.preset("tiny"), 0, Store(tmp_path))
     assert art.id == demos.id and art.manifest["payload_digest"] == demos.manifest["payload_digest"]
+    # the validation demos come after the training ones: without them the training demos are the same files
+    no_val = build(collect.DEMOS, C.override(C.preset("tiny"), {"collect.val_demo_episodes": 0}), 0, Store(tmp_path))
+    train = [e["file"] for e in json.loads(demos.file("index.json").read_text()) if e["split"] == "train"]
+    assert sorted(no_val.manifest["files"]) == sorted([*train, "index.json"])
+    for f in train:
+        assert no_val.manifest["files"][f]["sha256"] == demos.manifest["files"][f]["sha256"]

@@ -35,6 +35,7 @@ def test_paper_preset_carries_published_hyperparameters():
     )
     ft = C.preset("paper").finetune
     assert (ft.lr, ft.batch_size, ft.flow_steps, ft.time_beta_a, ft.time_beta_b) == (4e-4, 512, 10, 1.5, 1.0)
+    assert (ft.steps, ft.num_demos, C.preset("paper").collect.demo_episodes) == (12_000, 100, 100)  # SIMPLER
     assert C.preset("paper").data.horizon == 14
 
 

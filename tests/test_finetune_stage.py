@@ -104,3 +104,68 @@ def test_vipra_starts_from_the_pretrained_weights_and_scratch_does_not(pretraine
     emb = np.asarray(scratch.video.image_embed.embedding[...])
     assert emb.shape == np.asarray(video.image_embed.embedding[...]).shape
     assert not np.allclose(emb, np.asarray(video.image_embed.embedding[...]))
+
+
+@pytest.mark.slow
+def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_validation_demos(
+    pretrained, tokenized, collected, tmp_path, monkeypatch
+):
+    """Every training batch comes from the first `num_demos` training demos; the scored windows from the
+    validation demos only."""
+    store, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    index = json.loads(demos.file("index.json").read_text())
+    train_files = [r["file"] for r in index if r["split"] == "train"]
+    val_files = [r["file"] for r in index if r["split"] == "val"]
+    assert (len(train_files), len(val_files)) == (4, 2)  # tiny: 4 + 2
+    _, tokens = finetune.load_tokens(demo_tokens)
+    assert set(tokens) == set(train_files + val_files)  # demo_image_tokens covers the validation demos too
+    owner = {}  # image-token row -> the demos whose frames have it
+    for name, t in tokens.items():
+        for row in t:
+            owner.setdefault(row.tobytes(), set()).add(name)
+    batches, scored = [], []
+    real_train, real_eval = finetune.train_model, finetune.evaluate
+
+    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+        def recorded(step):
+            batches.append(batch_fn(step))
+            return batches[-1]
+
+        return real_train(model, optim, loss_fn, recorded, run, work_dir, **kw)
+
+    def spy_eval(model, windows, *args):
+        scored.append(windows)
+        return real_eval(model, windows, *args)
+
+    monkeypatch.setattr(finetune, "train_model", spy_train)
+    monkeypatch.setattr(finetune, "evaluate", spy_eval)
+    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 2, "finetune.steps": 6, "finetune.eval_windows": 8})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    report = json.loads(art.file("eval.json").read_text())
+    assert report["train_demos"] == train_files[:2] and report["val_demos"] == val_files
+    assert art.manifest["metrics"]["demos"] == 2 and art.manifest["metrics"]["val_demos"] == 2
+    assert art.manifest["metrics"]["windows"] == sum(len(tokens[f]) for f in train_files[:2])
+    assert len(batches) == 6
+    for b in batches:
+        for row in b["frames"].reshape(-1, b["frames"].shape[-1]):
+            assert owner[row.tobytes()] & set(train_files[:2]), "a training frame from outside the first 2 demos"
+    (windows,) = scored
+    assert windows.names == val_files and np.isfinite(report["validation"]["action_mse"])
+    got = windows.gather(np.arange(len(windows)))
+    assert len(windows) == sum(len(tokens[f]) for f in val_files)
+    for row in got["frames"].reshape(-1, got["frames"].shape[-1]):
+        assert owner[row.tobytes()] & set(val_files)
+
+
+@pytest.mark.slow
+def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized, collected, tmp_path):
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 5})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    with pytest.raises(C.ConfigError, match=rf"finetune.num_demos: 5 .*demos/{demos.id} has 4"):
+        build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)

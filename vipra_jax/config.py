@@ -44,6 +44,7 @@ class CollectConfig:
     hand_episodes_per_task: int = 1  # actionless: a second embodiment, a floating two-finger hand, solving it
     play_episodes: int = 2  # actionless: the robot moving at random (smooth play)
     demo_episodes: int = 4  # with actions, tasks in turn: the finetuning demonstrations
+    val_demo_episodes: int = 2  # more demos, for validation only: finetuning's held-out chunk MSE is scored on them
     max_steps: int = 20  # control steps per recorded episode (SIMPLER evaluates 60, eggplant 120)
     num_envs: int = 8  # worlds per batched rollout
     noise: float = 1.0  # scale of the expert's speed/waypoint/pause variation
@@ -173,7 +174,7 @@ class FinetuneConfig:
     bins: int = 256  # AR: quantile bins per action dimension
     future_frame_loss: bool = False  # +SP3: the future-frame token CE also in finetuning
     future_frame_weight: float = 1.0
-    num_demos: int = 16  # demos used (the first n of the artifact), 0 = all
+    num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
     time_beta_a: float = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: float = 1.0
@@ -186,8 +187,7 @@ class FinetuneConfig:
     batch_size: int = 8
     steps: int = 30
     fsdp: int = 1
-    holdout_every: int = 5  # every n-th demo is held out; sampled chunks are scored against it
-    eval_windows: int = 32
+    eval_windows: int = 32  # windows of the validation demos whose sampled chunks are scored
     log_every: int = 5
     checkpoint_every: int = 10
     max_to_keep: int = 2
@@ -262,6 +262,7 @@ def _small() -> Config:
             hand_episodes_per_task=64,
             play_episodes=128,
             demo_episodes=100,
+            val_demo_episodes=20,
             max_steps=60,
             num_envs=512,
         ),
@@ -323,7 +324,6 @@ def _small() -> Config:
             warmup_steps=100,
             batch_size=64,
             steps=1_500,
-            holdout_every=10,
             eval_windows=256,
             log_every=100,
             checkpoint_every=500,
@@ -351,7 +351,8 @@ def _paper() -> Config:
             video_episodes_per_task=6_000,
             hand_episodes_per_task=6_000,
             play_episodes=6_000,
-            demo_episodes=200,
+            demo_episodes=100,  # SIMPLER: 100 multi-task trajectories (paper)
+            val_demo_episodes=20,
             max_steps=60,
             num_envs=4096,
         ),
@@ -419,8 +420,8 @@ def _paper() -> Config:
             log_every=100,
             checkpoint_every=1_000,
         ),
-        finetune=FinetuneConfig(
-            num_demos=100, lr=4e-4, batch_size=512, steps=30_001, log_every=100, checkpoint_every=1_000
+        finetune=FinetuneConfig(  # steps: the paper's SIMPLER finetune (the LIBERO script runs 30k)
+            num_demos=100, lr=4e-4, batch_size=512, steps=12_000, log_every=100, checkpoint_every=1_000
         ),
         eval=EvalConfig(
             max_steps=0,

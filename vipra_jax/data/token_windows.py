@@ -52,6 +52,7 @@ class TokenWindows:
             for i, (act, tok) in enumerate(zip(actions, tokens, strict=True)):
                 if act.ndim != 2 or len(act) != len(tok):
                     raise EpisodeError(f"token windows: {names[i]}: actions {act.shape}, expected [T={len(tok)}, A]")
+        self.names = names
         self.actions = None if actions is None else [np.asarray(a, np.float32) for a in actions]
         self.tokens = [np.asarray(t, np.int32) for t in tokens]
         self.labels = None if labels is None else [np.asarray(x, np.int32) for x in labels]
