@@ -18,8 +18,8 @@ result files of the store (reports, summaries, episode rows, montages) and `stag
 
 Plans are JSON: {"env": {NAME: VALUE}, "steps": [{"name": ..., "cmd": ..., "timeout": seconds}]}; commands see
 RUN_DIR, RESULTS (RUN_DIR/results) and the plan's env (values may use $VARS of the environment). The built-in
-`gpu` plan is the project's GPU programme: quick benchmarks first, then the `small` chain (ViPRA-FM, Scratch-FM,
-the report), then the slower benchmarks.
+`gpu` plan is the project's GPU programme: the policy latency first (a minute), then the `small` chain (ViPRA-FM,
+Scratch-FM, the report), then the other benchmarks, so a lease cut short still holds the science result.
 """
 
 from __future__ import annotations
@@ -57,11 +57,6 @@ GPU_PLAN = {
             "--out $RESULTS/policy_latency.jsonl",
             "timeout": 240,
         },
-        {
-            "name": "mfu_small",
-            "cmd": "python benchmarks/pretrain_mfu.py --config small --batch 64 --out $RESULTS/pretrain_mfu.jsonl",
-            "timeout": 180,
-        },
         {"name": "vipra_fm", "cmd": f"python -m stages.pipeline eval {SMALL}", "timeout": 1500},
         {
             "name": "scratch_fm",
@@ -69,6 +64,11 @@ GPU_PLAN = {
             "timeout": 900,
         },
         {"name": "report", "cmd": f"python -m stages.pipeline demo {SMALL}", "timeout": 300},
+        {
+            "name": "mfu_small",
+            "cmd": "python benchmarks/pretrain_mfu.py --config small --batch 64 --out $RESULTS/pretrain_mfu.jsonl",
+            "timeout": 180,
+        },
         {
             "name": "latent_analysis",
             "cmd": "python -m evals.latent_analysis --store $STORE --out $RUN_DIR/latent_analysis "
