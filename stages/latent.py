@@ -12,8 +12,10 @@ Usage:
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -26,8 +28,9 @@ from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.data import episode_paths, read_episode, read_episodes
+from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, StreamingClips
+from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
 from vipra_jax.models.lpips import LPIPS
@@ -205,20 +208,81 @@ def label_windows(num_steps: int, horizon: int) -> np.ndarray:
     return np.clip(t, 0, num_steps - 1)
 
 
+def _window_batches(episodes, horizon: int, batch: int):
+    """Fixed-size labelling batches over the windows of all `episodes` (consumed one by one), in order.
+
+    Yields (frames uint8 [batch + horizon + 1, H, W, 3], idx int32 [batch, horizon + 2], valid): the windows of
+    `batch` consecutive steps of the concatenated episodes all lie in one span of frames, so a batch ships each
+    frame about once (not horizon + 2 times) and the device gathers the windows; rows past `valid` are padding.
+    """
+    span = batch + HISTORY + horizon
+    frames, base, step = None, 0, 0  # the decoded frames from global frame `base` on; the next step to label
+    windows = []  # global frame ids of the windows not yet labelled
+    it = iter(episodes)
+    done = False
+    while True:
+        while not done and (frames is None or base + len(frames) < step + span):
+            ep = next(it, None)
+            if ep is None:
+                done = True
+                break
+            windows.append(base + (0 if frames is None else len(frames)) + label_windows(ep.num_steps, horizon))
+            frames = ep.frames if frames is None else np.concatenate([frames, ep.frames])
+        if not windows:
+            return
+        pending = np.concatenate(windows)
+        chunk, rest = pending[:batch], pending[batch:]
+        # base == max(step - HISTORY, 0): the windows of steps step .. step+batch-1 read frames [base, base + span)
+        local = frames[:span]
+        local = np.concatenate([local, np.zeros((span - len(local), *local.shape[1:]), local.dtype)])
+        idx = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)]) - base  # one compiled shape
+        yield local, idx.astype(np.int32), len(chunk)
+        step += len(chunk)
+        windows = [rest] if len(rest) else []
+        keep = max(step - HISTORY, 0)
+        frames, base = frames[keep - base :], keep
+
+
 def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int) -> list[np.ndarray]:
-    """Per episode uint8 [T, horizon, C]: codes of transitions t -> t+1 ... t+horizon-1 -> t+horizon."""
-    infer = jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))
-    out = []
-    for ep in episodes:
-        windows = label_windows(ep.num_steps, horizon)
-        codes = []
-        for start in range(0, len(windows), batch):
-            chunk = windows[start : start + batch]
-            padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])  # one compiled shape
-            ids = np.asarray(infer(model, jnp.asarray(ep.frames[padded])))[: len(chunk)]
-            codes.append(ids[:, HISTORY : HISTORY + horizon])  # drop transition t-1 -> t
-        out.append(np.concatenate(codes).astype(np.uint8))
-    return out
+    """Per episode uint8 [T, horizon, C]: codes of transitions t -> t+1 ... t+horizon-1 -> t+horizon.
+
+    The windows of all episodes go through one compiled shape in fixed-size batches (no compile per episode
+    length, no padding per episode); the device gathers each batch's windows from its frame span, and batch k+1
+    is dispatched before batch k's codes are fetched, so transfer, compute and the host's decoding overlap.
+    A window's codes do not depend on the other windows in its batch: this equals labelling episode by episode.
+    """
+    lengths = []
+
+    def counted():
+        for ep in episodes:
+            lengths.append(ep.num_steps)
+            yield ep
+
+    graphdef, state = nnx.split(model)
+    infer = _infer_windows(graphdef)
+    codes, inflight = [], deque()
+    for frames, idx, valid in _window_batches(counted(), horizon, batch):
+        inflight.append((infer(state, jnp.asarray(frames), jnp.asarray(idx)), valid))
+        if len(inflight) > 1:
+            ids, n = inflight.popleft()
+            codes.append(np.asarray(ids)[:n])
+    codes += [np.asarray(ids)[:n] for ids, n in inflight]
+    if not lengths:
+        return []
+    flat = np.concatenate(codes)[:, HISTORY : HISTORY + horizon].astype(np.uint8)  # drop transition t-1 -> t
+    return np.split(flat, np.cumsum(lengths)[:-1])
+
+
+@functools.cache
+def _infer_windows(graphdef):
+    """The jitted labeller of one model structure: gather windows from a frame span, then hard codes."""
+
+    @jax.jit
+    def infer(state, frames, idx):
+        model = nnx.merge(graphdef, state)
+        return model.infer_codes(frames[idx].astype(jnp.float32) / 255)
+
+    return infer
 
 
 def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
@@ -227,7 +291,7 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
     if model.shape.codebook_size > 256:
         raise ConfigError(f"latent.codebook_size: labels are stored as uint8, got {model.shape.codebook_size} codes")
     paths = episode_paths(inputs[role].path / "episodes")
-    episodes = (read_episode(p) for p in paths)  # one episode in memory at a time
+    episodes = iter_episodes(paths)  # decoded ahead on threads; a few episodes in memory at a time
     labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
     root = inputs[role].path
     names = [str(p.relative_to(root)) for p in paths]

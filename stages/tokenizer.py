@@ -12,8 +12,10 @@ Usage:
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,6 +32,7 @@ from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import ClipDataset, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
+from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer, psnr
@@ -71,13 +74,56 @@ def make_loss_fn(lpips_weight: float, lpips_graphdef):
 
 def tokenize_frames(model: VQTokenizer, frames: np.ndarray, batch: int) -> np.ndarray:
     """int32 [T, N] tokens of uint8 frames [T, H, W, 3], in fixed-size calls (one compiled shape)."""
-    fn = jax.jit(lambda m, x: m.tokenize(x.astype(jnp.float32) / 255))
-    out = []
-    for start in range(0, len(frames), batch):
-        chunk = frames[start : start + batch]
+    return tokenize_episodes(model, [frames], batch)[0]
+
+
+def tokenize_episodes(model: VQTokenizer, frame_arrays, batch: int) -> list[np.ndarray]:
+    """int32 [T_i, N] tokens of each uint8 [T_i, H, W, 3] of `frame_arrays` (consumed one by one).
+
+    The frames of all arrays go through one compiled shape in `batch`-frame calls that span arrays (no padding
+    per episode, no compile per call), and call k+1 is dispatched before call k's tokens are fetched, so host,
+    transfer and compute overlap. A frame's tokens do not depend on the rest of its batch.
+    """
+    graphdef, state = nnx.split(model)
+    fn = _tokenize_batch(graphdef)
+    lengths, out, inflight = [], [], deque()
+    buf, held = [], 0  # frames not yet sent
+
+    def send(chunk: np.ndarray) -> None:
         padded = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
-        out.append(np.asarray(fn(model, jnp.asarray(padded)))[: len(chunk)])
-    return np.concatenate(out).reshape(len(frames), -1).astype(np.int32)
+        inflight.append((fn(state, jnp.asarray(padded)), len(chunk)))
+        if len(inflight) > 1:
+            ids, n = inflight.popleft()
+            out.append(np.asarray(ids)[:n])
+
+    for frames in frame_arrays:
+        lengths.append(len(frames))
+        buf.append(frames)
+        held += len(frames)
+        if held >= batch:
+            pool = np.concatenate(buf)
+            full = len(pool) // batch * batch
+            for start in range(0, full, batch):
+                send(pool[start : start + batch])
+            buf, held = ([pool[full:]] if full < len(pool) else []), len(pool) - full
+    if held:
+        send(np.concatenate(buf))
+    out += [np.asarray(ids)[:n] for ids, n in inflight]
+    if not lengths:
+        return []
+    flat = np.concatenate(out).reshape(sum(lengths), -1).astype(np.int32)
+    return np.split(flat, np.cumsum(lengths)[:-1])
+
+
+@functools.cache
+def _tokenize_batch(graphdef):
+    """The jitted tokenizer of one model structure (cached, so repeated calls reuse the compiled function)."""
+
+    @jax.jit
+    def fn(state, x):
+        return nnx.merge(graphdef, state).tokenize(x.astype(jnp.float32) / 255)
+
+    return fn
 
 
 def evaluate(model: VQTokenizer, frames: np.ndarray, batch: int) -> tuple[dict, np.ndarray]:
@@ -193,12 +239,15 @@ def _run_tokens(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
     model = load_tokenizer(inputs["tokenizer"])
     root = inputs[role].path
     paths = episode_paths(root / "episodes")
-    tokens = {}
-    for path in paths:  # one episode at a time: a dataset never has to fit in memory as pixels
-        (ep,) = read_episodes([path])
-        if ep.image_hw != (model.shape.image_size,) * 2:
-            raise ConfigError(f"{path}: frames are {ep.image_hw}, the tokenizer takes {model.shape.image_size} px")
-        tokens[str(path.relative_to(root))] = tokenize_frames(model, ep.frames, cfg.tokenizer.token_batch)
+
+    def frames_of(episodes):  # decoded ahead on threads; a few episodes in memory at a time
+        for path, ep in zip(paths, episodes, strict=True):
+            if ep.image_hw != (model.shape.image_size,) * 2:
+                raise ConfigError(f"{path}: frames are {ep.image_hw}, the tokenizer takes {model.shape.image_size} px")
+            yield ep.frames
+
+    per_episode = tokenize_episodes(model, frames_of(iter_episodes(paths)), cfg.tokenizer.token_batch)
+    tokens = {str(p.relative_to(root)): t for p, t in zip(paths, per_episode, strict=True)}
     buf = io.BytesIO()
     np.savez(buf, **tokens)
     counts = np.bincount(np.concatenate([t.reshape(-1) for t in tokens.values()]), minlength=model.shape.codebook_size)

@@ -11,7 +11,9 @@ import io
 import json
 import os
 import uuid
-from collections.abc import Iterable, Sequence
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -383,6 +385,28 @@ def episode_paths(root: str | os.PathLike[str]) -> list[Path]:
 
 def read_episodes(paths: Iterable[str | os.PathLike[str]]) -> list[Episode]:
     return [read_episode(p) for p in paths]
+
+
+def iter_episodes(paths: Iterable[str | os.PathLike[str]], *, workers: int = 4, ahead: int = 8) -> Iterator[Episode]:
+    """The episodes of `paths` in order, decoded on `workers` threads at most `ahead` files ahead of the consumer.
+
+    File reads, zstd and OpenCV's decoders release the GIL, so files decode in parallel; memory holds at most
+    `ahead` decoded episodes. An unreadable file raises its EpisodeError when the consumer reaches it.
+    """
+    paths = list(paths)
+    pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="read_episode")
+    pending: deque = deque()
+    try:
+        nxt = 0
+        for _ in range(len(paths)):
+            while nxt < len(paths) and len(pending) < max(1, ahead):
+                pending.append(pool.submit(read_episode, paths[nxt]))
+                nxt += 1
+            yield pending.popleft().result()
+    finally:
+        for fut in pending:
+            fut.cancel()
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def write_episodes(root: str | os.PathLike[str], episodes: Sequence[Episode], **encode_kw: Any) -> list[Path]:
