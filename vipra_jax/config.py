@@ -33,7 +33,7 @@ class DataConfig:
     horizon: int = 14  # H: future frame t+H and action chunk t..t+H-1
     action_dim: int = 7  # dx dy dz droll dpitch dyaw gripper
     # How episodes store frames: png is lossless, so training sees the pixels the closed loop renders; jpeg
-    # (at jpeg_quality) is smaller but shifts 64 px renders by up to ~88/255 and flips image tokens.
+    # (at jpeg_quality) is smaller but moves 64 px renders' pixels by up to 145/255 and flips ~8 % of image tokens.
     frame_format: Literal["png", "jpeg"] = "png"
     jpeg_quality: int = 90
 
