@@ -18,8 +18,8 @@ result files of the store (reports, summaries, episode rows, montages) and `stag
 
 Plans are JSON: {"env": {NAME: VALUE}, "steps": [{"name": ..., "cmd": ..., "timeout": seconds}]}; commands see
 RUN_DIR, RESULTS (RUN_DIR/results) and the plan's env (values may use $VARS of the environment). The built-in
-`gpu` plan is the project's GPU programme: the policy latency first (a minute), then the `small` chain (ViPRA-FM,
-Scratch-FM, the report), then the other benchmarks, so a lease cut short still holds the science result.
+`gpu` plan is the project's GPU programme: the `small` chain first (ViPRA-FM, Scratch-FM, the report), then the
+benchmarks, quick ones first, so a lease cut short still holds the science result.
 """
 
 from __future__ import annotations
@@ -51,12 +51,6 @@ SMALL = "--preset small --pretrain.text_encoder bpe --store $STORE"
 GPU_PLAN = {
     "env": {"STORE": "${STORE:-/tmp/vipra_store}"},
     "steps": [
-        {
-            "name": "latency_small",
-            "cmd": "python benchmarks/policy_latency.py --config small --batch 1 1024 "
-            "--out $RESULTS/policy_latency.jsonl",
-            "timeout": 240,
-        },
         {"name": "vipra_fm", "cmd": f"python -m stages.pipeline eval {SMALL}", "timeout": 1500},
         {
             "name": "scratch_fm",
@@ -64,6 +58,12 @@ GPU_PLAN = {
             "timeout": 900,
         },
         {"name": "report", "cmd": f"python -m stages.pipeline demo {SMALL}", "timeout": 300},
+        {
+            "name": "latency_small",
+            "cmd": "python benchmarks/policy_latency.py --config small --batch 1 1024 "
+            "--out $RESULTS/policy_latency.jsonl",
+            "timeout": 240,
+        },
         {
             "name": "mfu_small",
             "cmd": "python benchmarks/pretrain_mfu.py --config small --batch 64 --out $RESULTS/pretrain_mfu.jsonl",

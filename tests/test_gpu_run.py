@@ -220,8 +220,8 @@ def test_pack_fills_archives_within_the_limits_and_lists_what_it_left_out(tmp_pa
     assert "no archive left" in left
 
 
-def test_the_builtin_gpu_plan_is_valid_and_puts_the_latency_then_the_chain_first():
+def test_the_builtin_gpu_plan_is_valid_and_puts_the_chain_first():
     plan = gpu_run.load_plan("gpu")
     names = [s["name"] for s in plan["steps"]]
-    assert names.index("latency_small") < names.index("vipra_fm") < names.index("scratch_fm") < names.index("report")
+    assert names.index("vipra_fm") < names.index("scratch_fm") < names.index("report") < names.index("latency_small")
     assert all("--preset small" in s["cmd"] for s in plan["steps"] if s["name"] in ("vipra_fm", "scratch_fm"))
