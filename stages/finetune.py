@@ -7,8 +7,9 @@ Two stages share one run function:
   architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
   cannot read pretrained weights.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
-raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on held-out demos, the MSE
-of sampled chunks (normalised units) against the demonstrated ones, and the loss.
+raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log
+and `eval.json`: on held-out demos, the MSE of sampled chunks (normalised units) against the demonstrated ones,
+and the loss.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
 """
@@ -47,7 +48,7 @@ from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: AR bins.json holds per-bin decode values (the mean of each bin's training actions)
 
 
 def action_shape(cfg: Config) -> ActionShape:

@@ -44,8 +44,8 @@ def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames,
     a = policy.act(frames, instr)
     assert a.shape == (2, 14, 7) and np.isfinite(a).all()
     np.testing.assert_array_equal(policy.act(frames, instr), a)
-    if head == "ar":  # bin centres of the training demos: every action lies in their range
-        lo, hi = np.asarray(policy.bins.centres).min(1), np.asarray(policy.bins.centres).max(1)
+    if head == "ar":  # bin values of the training demos: every action lies in their range
+        lo, hi = np.asarray(policy.bins.values).min(1), np.asarray(policy.bins.values).max(1)
         z = (a - np.asarray(policy.stats.mean)) / np.asarray(policy.stats.std)
         assert (z >= lo - 1e-4).all() and (z <= hi + 1e-4).all()
 

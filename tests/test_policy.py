@@ -134,8 +134,8 @@ def test_quantile_bins_round_trip():
     assert tok.min() >= 0 and tok.max() == 63
     counts = np.bincount(tok[:, 0], minlength=64)
     assert counts.min() > 0.5 * counts.mean()  # quantile bins are evenly filled
-    centres = np.asarray(bins.centres).T  # [64, 7]
-    np.testing.assert_array_equal(bins.encode(centres), np.tile(np.arange(64)[:, None], (1, 7)))
+    values = np.asarray(bins.values).T  # [64, 7]
+    np.testing.assert_array_equal(bins.encode(values), np.tile(np.arange(64)[:, None], (1, 7)))
     inner = (np.abs(a) < 1.5).all(1)
     assert np.abs(bins.decode(tok) - a)[inner].max() < 0.15  # within a bin width where data are dense
     np.testing.assert_allclose(np.asarray(bins.decode(jnp.asarray(tok[:5]))), bins.decode(tok[:5]), atol=1e-6)
