@@ -1,10 +1,11 @@
 """SIMPLER's episode metrics from per-step records, and per-task aggregates with Wilson 95 % intervals.
 
-Per episode (reference/anchors.md §8.1-8.2), over its own horizon (60 steps; eggplant 120):
+Per episode (SIMPLER's evaluator and `evaluate()`), over its own horizon (60 steps; eggplant 120):
 - success: the source on the target at the **final** step (SIMPLER's evaluator; the primary metric);
 - first_success: on the target at any step (LAPA's loop breaks at the first success: more lenient);
 - grasp: the source ever held between both fingers; consecutive_grasp: held for >= 5 consecutive steps;
-- moved_correct / moved_wrong: the source (another object) ever moved > 3 cm and more than the other one.
+- moved_correct / moved_wrong: at the final step, the source (the other object) has moved > 3 cm since the start
+  and more than the other one (SIMPLER overwrites them every step, so its episode value is the last step's).
 A task's rate is the mean over its episodes; the average row is the mean of the task rates (the paper's AVG).
 Everything here is numpy and pure.
 """
@@ -45,15 +46,16 @@ def episode_metrics(
     live = np.arange(t)[None] < horizon[:, None]
     masked = {k: np.where(live, np.asarray(v), 0.0) for k, v in steps.items()}
     ever = lambda k: masked[k].max(axis=1)  # noqa: E731
+    final = lambda k: masked[k][np.arange(e), horizon - 1]  # noqa: E731
     success_any = ever("success")
     return {
-        "success": masked["success"][np.arange(e), horizon - 1],
+        "success": final("success"),
         "first_success": success_any,
         "first_success_step": np.where(success_any > 0, masked["success"].argmax(axis=1) + 1, -1),
         "grasp": ever("grasp"),
         "consecutive_grasp": (longest_run(masked["grasp"]) >= CONSECUTIVE_GRASP).astype(np.float32),
-        "moved_correct": ever("moved_correct"),
-        "moved_wrong": ever("moved_wrong"),
+        "moved_correct": final("moved_correct"),
+        "moved_wrong": final("moved_wrong"),
     }
 
 

@@ -35,7 +35,7 @@ from vipra_jax.config import Config, ConfigError
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: grasp is SIMPLER's check_grasp (contact forces); moved_correct/-wrong are final-step values
 REPORT_SCHEMA_VERSION = 1
 
 

@@ -10,7 +10,7 @@ from vipra_jax.envs import ik
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig, check_action
 from vipra_jax.envs.control import euler_to_mat, mat_to_quat, rotation_error, top_down
-from vipra_jax.envs.metrics import step_metrics
+from vipra_jax.envs.metrics import finger_forces, step_metrics
 from vipra_jax.envs.render import Camera, look_at
 from vipra_jax.envs.rollout import expert_rollout
 from vipra_jax.envs.scene import ARM_JOINTS, OBJECT_INDEX, OBJECTS, PhysicsConfig
@@ -196,10 +196,24 @@ def test_metrics_on_constructed_states(env, forward_metrics):
     tcp_pos = np.asarray(data.site_xpos[env.tcp_site])
     held = _place(env, base, "green_cube", tuple(tcp_pos))
     held = held.at[env.finger_qpos].set(0.0235).at[env.finger_qpos + 1].set(-0.0235)
-    grasped, _ = forward_metrics(held, layout)
+    grasped, data = forward_metrics(held, layout)
     assert grasped["grasp"] == 1
+    force = np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"]))
+    assert force[0, 1] > 1.0 and force[1, 1] < -1.0  # the cube pushes the left finger to +y, the right to -y
     open_ = held.at[env.finger_qpos].set(0.037).at[env.finger_qpos + 1].set(-0.037)
     assert forward_metrics(open_, layout)[0]["grasp"] == 0
+    # Shifted 0.8 mm towards the left finger: it presses into the left pad and clears the right one.
+    one_side = _place(env, held, "green_cube", tuple(tcp_pos + np.array([0.0, 0.0008, 0.0])))
+    one, data = forward_metrics(one_side, layout)
+    force = np.linalg.norm(np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"])), axis=-1)
+    assert force[0] > 1.0 and force[1] == 0.0 and one["grasp"] == 0
+    # Both pad tips pressed down onto the cube's top face: both fingers in contact with force, but the force is
+    # along the approach axis, ~90 degrees from the opening direction, so not a grasp (it was, by contact alone).
+    tips = _place(env, base, "green_cube", tuple(tcp_pos - np.array([0.0, 0.0, 0.022 + 0.015 - 0.0005])))
+    tips = tips.at[env.finger_qpos].set(0.015).at[env.finger_qpos + 1].set(-0.015)
+    pressed, data = forward_metrics(tips, layout)
+    force = np.linalg.norm(np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"])), axis=-1)
+    assert (force > 1.0).all() and pressed["grasp"] == 0
 
 
 def test_carrot_touching_the_table_is_not_on_the_plate(env, forward_metrics):
@@ -303,7 +317,15 @@ def test_scripted_expert_solves_each_task(env):
     success = np.asarray(traj.final.reward)
     assert success.tolist() == [1.0, 1.0, 1.0, 1.0], success
     ever = {k: np.asarray(v) for k, v in traj.final.info["ever"].items()}
-    assert ever["grasp"].all() and ever["consecutive_grasp"].all() and ever["moved_correct"].all()
+    assert ever["grasp"].all() and ever["consecutive_grasp"].all()
+    assert np.asarray(traj.final.metrics["moved_correct"]).all()  # SIMPLER's episode value: the final step's
+    # Grasp follows the expert's gripper: false before it first closes (approach, no contact), true for the whole
+    # hold (close .. the last closed step, lift and carry), false again once it has opened over the target.
+    grasp, closed = np.asarray(traj.metrics["grasp"]), np.asarray(traj.action[..., 6]) < 0
+    for i in range(4):
+        first, last = np.flatnonzero(closed[i])[[0, -1]]
+        assert not grasp[i, :first].any() and grasp[i, first + 1 : last + 1].all(), (i, grasp[i])
+        assert not grasp[i, last + 2 :].any(), (i, grasp[i])
     assert traj.image.shape == (4, 60, SIZE, SIZE, 3) and traj.action.shape == (4, 60, 7)
     assert np.abs(traj.action[..., :3]).max() <= 0.05 and set(np.unique(traj.action[..., 6])) <= {-1.0, 1.0}
 

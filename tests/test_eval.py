@@ -98,7 +98,9 @@ def test_episode_metrics_from_known_step_records():
     steps["success"][2, 7] = 1  # on target only past its horizon (4): does not count
     steps["grasp"][0, 1:6] = 1  # 5 in a row
     steps["grasp"][1, [0, 1, 2, 3, 5, 6]] = 1  # 4 in a row, then a gap
-    steps["moved_correct"][1, 2] = 1
+    steps["moved_correct"][0, 2:5] = 1  # moved, then back near its start: SIMPLER reads the final step
+    steps["moved_correct"][1, 2:] = 1  # moved and stays moved
+    steps["moved_wrong"][2, 1:] = 1  # past its horizon too; its final step (3) counts
     m = scoring.episode_metrics(steps, np.array([8, 6, 4]))
     assert m["success"].tolist() == [0, 1, 0]
     assert m["first_success"].tolist() == [1, 1, 0]
@@ -106,6 +108,7 @@ def test_episode_metrics_from_known_step_records():
     assert m["grasp"].tolist() == [1, 1, 0]
     assert m["consecutive_grasp"].tolist() == [1, 0, 0]
     assert m["moved_correct"].tolist() == [0, 1, 0]
+    assert m["moved_wrong"].tolist() == [0, 0, 1]
     with pytest.raises(ValueError, match="horizon"):
         scoring.episode_metrics(steps, np.array([9, 1, 1]))
 

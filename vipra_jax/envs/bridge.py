@@ -197,7 +197,8 @@ class BridgeEnv:
             "rng": key_next,
         }
         metrics = step_metrics(self.tables, data, layout, settled, jnp.int32(0))
-        info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp", "moved_correct", "moved_wrong")}
+        # SIMPLER keeps only the grasp stats ever-true; moved_correct/-wrong are read at the final step
+        info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp")}
         zero = jnp.float32(0.0)
         return State(data, self._observe(data, layout), zero, zero, metrics, info)
 

@@ -1,8 +1,11 @@
-"""SIMPLER's Bridge metrics, per step, from an `mjx.Data` (reference/anchors.md §8.2).
+"""SIMPLER's Bridge metrics, per step, from an `mjx.Data` (docs/differences.md says where they differ).
 
 - moved_correct: the source moved > 3 cm (xy, since settling) and more than the target; moved_wrong: the reverse.
-- grasp: both finger pads touch the source (SIMPLER also checks the contact impulse's angle to the opening
-  direction; here touching, i.e. a contact of penetration distance <= 0.5 mm, counts).
+  Both are per step; an episode's value is its last step's (SIMPLER overwrites them every step).
+- grasp: SIMPLER's WidowX `check_grasp`: for each finger, the total force the source exerts on it through their
+  contacts is at least GRASP_MIN_FORCE and within GRASP_MAX_ANGLE of that finger's opening direction (the object
+  pushes a closing finger back open); grasp iff both fingers pass. A finger merely touching, or pressing on the
+  object with its tip, is no grasp.
 - consecutive_grasp: grasp held for >= 5 consecutive steps.
 - src_on_target: |dxy| <= |target half extents xy| + 3 mm and 0 < dz, dz - h_target - h_source <= 2 cm (6 cm for
   the eggplant, whose target is the basket's floor); for carrot and cube the source must also not touch the table.
@@ -25,6 +28,10 @@ from vipra_jax.envs.scene import OBJECTS, pad_spheres
 MOVE_THRESHOLD = 0.03
 CONSECUTIVE_GRASP = 5
 CONTACT_DIST = 5e-4
+# SIMPLER's check_grasp thresholds: impulse >= 1e-6 N s per physics step of 2 ms (500 Hz), i.e. a force of 5e-4 N,
+# and at most 60 degrees between a finger's contact impulse and its opening direction.
+GRASP_MIN_FORCE = 1e-6 * 500.0
+GRASP_MAX_ANGLE = 60.0
 # The basket's support is its floor: reference height 4 cm - 1.2 cm below its centre, zero thickness (SIMPLER uses an
 # invisible plane inside the sink basket the same way).
 SUPPORT_OFFSET = {"basket": (-0.028, 0.0)}
@@ -34,6 +41,8 @@ SUPPORT_OFFSET = {"basket": (-0.028, 0.0)}
 class MetricTables:
     geom_object: np.ndarray  # [ngeom] object index of each collision geom, -1 for none
     finger_geoms: np.ndarray  # [2, k] collision geoms of the left and the right finger (pad box + contact spheres)
+    finger_bodies: np.ndarray  # [2] left and right finger bodies; each opens along its +y (left) / -y (right) axis
+    pyramidal: bool  # the model's friction cone, which sets how constraint forces map back to contact forces
     table: int
     object_body: np.ndarray
     half_extents: np.ndarray  # [nobj, 3]
@@ -52,6 +61,8 @@ class MetricTables:
             finger_geoms=np.array(
                 [[m.geom(g).id for g in (f"{side}_pad", *pad_spheres(side))] for side in ("left", "right")]
             ),
+            finger_bodies=np.array([m.body(f"{side}_finger_link").id for side in ("left", "right")]),
+            pyramidal=int(m.opt.cone) == int(mujoco.mjtCone.mjCONE_PYRAMIDAL),
             table=m.geom("table").id,
             object_body=np.asarray(object_body),
             half_extents=half,
@@ -72,6 +83,59 @@ def touching(tables: MetricTables, data: mjx.Data, geoms, obj: Int[Array, ""]) -
     return jnp.any(close & hit)
 
 
+def contact_forces(data: mjx.Data, pyramidal: bool) -> Float[Array, "ncon 3"]:
+    """World-frame force of every contact on its second geom (the first gets its negative), as mj_contactForce.
+
+    MJX keeps each contact's constraint rows at a fixed address (`contact.efc_address`, `contact.dim` are static
+    numpy arrays), so this is a gather per contact dimension. A contact out of reach has zero force.
+    """
+    c = data._impl.contact  # MJX 3.17 keeps contacts and constraint forces in the implementation data
+    efc = data._impl.efc_force
+    local = jnp.zeros((c.dist.shape[0], 3), efc.dtype)  # normal, tangent 1, tangent 2 in the contact frame
+    for dim in np.unique(c.dim):
+        idx = np.flatnonzero((c.dim == dim) & (c.efc_address >= 0))
+        if idx.size == 0:
+            continue
+        adr = c.efc_address[idx]
+        if dim == 1:
+            f = jnp.zeros((idx.size, 3), efc.dtype).at[:, 0].set(efc[adr])
+        elif pyramidal:  # 2 (dim - 1) edge forces: normal = their sum, tangent i = (edge 2i - edge 2i+1) * mu_i
+            edges = efc[adr[:, None] + np.arange(2 * (dim - 1))[None]]
+            tangent = (edges[:, 0:4:2] - edges[:, 1:4:2]) * c.friction[idx, :2]
+            f = jnp.concatenate([edges.sum(1, keepdims=True), tangent], axis=1)
+        else:  # elliptic: the rows are the force in the contact frame
+            f = efc[adr[:, None] + np.arange(3)[None]]
+        local = local.at[idx].set(f)
+    return jnp.einsum("ci,cij->cj", local, c.frame)  # frame rows: normal (geom1 -> geom2), tangents
+
+
+def finger_forces(tables: MetricTables, data: mjx.Data, obj: Int[Array, ""]) -> Float[Array, "2 3"]:
+    """Total force that object `obj` exerts on the left and on the right finger through their contacts."""
+    c = data._impl.contact
+    force = contact_forces(data, tables.pyramidal)
+    owner = jnp.asarray(tables.geom_object)
+    g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    out = []
+    for side in range(2):
+        geoms = jnp.asarray(tables.finger_geoms[side])
+        finger_first = jnp.isin(g1, geoms) & (owner[g2] == obj)  # the finger is geom1: it gets -force
+        finger_second = jnp.isin(g2, geoms) & (owner[g1] == obj)
+        sign = finger_second.astype(force.dtype) - finger_first.astype(force.dtype)
+        out.append(jnp.sum(sign[:, None] * force, axis=0))
+    return jnp.stack(out)
+
+
+def grasping(tables: MetricTables, data: mjx.Data, obj: Int[Array, ""]) -> Array:
+    """SIMPLER's check_grasp: both fingers pushed open by `obj` with enough force, within the angle."""
+    force = finger_forces(tables, data, obj)
+    axis_y = data.xmat[jnp.asarray(tables.finger_bodies)][:, :, 1]  # each finger body's y axis in the world
+    opening = axis_y * jnp.array([1.0, -1.0])[:, None]
+    norm = jnp.linalg.norm(force, axis=-1)
+    cos = jnp.sum(force * opening, axis=-1) / jnp.maximum(norm, 1e-12)
+    ok = (norm >= GRASP_MIN_FORCE) & (cos >= np.cos(np.deg2rad(GRASP_MAX_ANGLE)))
+    return jnp.all(ok)
+
+
 def step_metrics(
     tables: MetricTables,
     data: mjx.Data,
@@ -84,8 +148,7 @@ def step_metrics(
     moved = jnp.linalg.norm(pos[:, :2] - settled[:, :2], axis=-1)
     moved_correct = (moved[src] > MOVE_THRESHOLD) & (moved[src] > moved[tgt])
     moved_wrong = (moved[tgt] > MOVE_THRESHOLD) & (moved[tgt] > moved[src])
-    left, right = tables.finger_geoms
-    grasp = touching(tables, data, left, src) & touching(tables, data, right, src)
+    grasp = grasping(tables, data, src)
     run = jnp.where(grasp, grasp_run + 1, 0)
     half = jnp.asarray(tables.half_extents)
     dxy = jnp.linalg.norm(pos[src, :2] - pos[tgt, :2])
