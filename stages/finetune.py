@@ -7,9 +7,10 @@ Two stages share one run function:
   architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
   cannot read pretrained weights.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
-raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on the demos artifact's
-validation demos (never trained on), the MSE of sampled chunks (normalised units) against the demonstrated ones,
-and the demo files of either split. Training uses exactly the first `finetune.num_demos` training demos.
+raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log
+and `eval.json`: on the demos artifact's validation demos (never trained on), the MSE of sampled chunks
+(normalised units) against the demonstrated ones, and the demo files of either split. Training uses exactly the
+first `finetune.num_demos` training demos.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
 """
@@ -47,7 +48,9 @@ from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 2  # 2: trains on exactly `num_demos` training demos, scores the validation demos
+# 2: trains on exactly `num_demos` training demos, scores the validation demos; AR bins.json holds per-bin decode
+# values (the mean of each bin's training actions)
+SCHEMA_VERSION = 2
 
 
 def action_shape(cfg: Config) -> ActionShape:
