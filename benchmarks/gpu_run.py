@@ -101,7 +101,26 @@ GPU_PLAN = {
         },
     ],
 }
-PLANS = {"gpu": GPU_PLAN}
+
+
+def _steps(*names: str) -> list[dict]:
+    by_name = {s["name"]: s for s in GPU_PLAN["steps"]}
+    return [by_name[n] for n in names]
+
+
+GPU_PLAN["steps"] += [
+    {"name": "collect", "cmd": "python -m stages.collect --preset small --store $STORE", "timeout": 400},
+    {"name": "latent", "cmd": "python -m stages.latent --preset small --store $STORE", "timeout": 600},
+]
+# A lease too short for the chain (< ~20 minutes): every benchmark, then the small LAM on the small videos (its
+# speed, held-out code statistics and the action probe against a random-init LAM).
+GPU_SHORT_PLAN = {
+    "env": GPU_PLAN["env"],
+    "steps": _steps(
+        "latency_small", "mfu_small", "collect", "latent", "latent_analysis", "latency_7b", "mfu_1b", "eval_throughput"
+    ),
+}
+PLANS = {"gpu": GPU_PLAN, "gpu-short": GPU_SHORT_PLAN}
 
 
 class PlanError(ValueError):
