@@ -35,7 +35,7 @@ from vipra_jax.config import Config, ConfigError
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: summary.json names the action chunk and +SP3
 REPORT_SCHEMA_VERSION = 1
 
 
@@ -50,6 +50,11 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     if policy.image_size != cfg.data.image_size:
         raise ConfigError(
             f"data.image_size: {cfg.data.image_size}, but policy {art.stage}/{art.id} sees {policy.image_size}² frames"
+        )
+    if not 1 <= c.execute_steps <= policy.action.horizon:
+        raise ConfigError(
+            f"eval.execute_steps: {c.execute_steps}, but {art.stage}/{art.id} returns chunks of "
+            f"{policy.action.horizon} actions (finetune.action_chunk); expected 1..{policy.action.horizon}"
         )
     specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
     env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
@@ -73,6 +78,8 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             "head": policy.action.kind,
             "init": "scratch" if art.stage == "finetune_scratch" else "pretrained",
             "action_attention": policy.action.action_attention,
+            "action_chunk": policy.action.horizon,
+            "future_frame": policy.action.future_frame_loss,
             "flow_steps": policy.flow_steps,
         },
         "execute_steps": c.execute_steps,

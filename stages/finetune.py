@@ -47,14 +47,17 @@ from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 2  # 2: trains on exactly `num_demos` training demos, scores the validation demos
+# 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling
+SCHEMA_VERSION = 3
 
 
 def action_shape(cfg: Config) -> ActionShape:
     c = cfg.finetune
+    if not 1 <= c.action_chunk <= cfg.data.horizon:
+        raise ConfigError(f"finetune.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.action_chunk}")
     return ActionShape(
         kind=c.head,
-        horizon=cfg.data.horizon,
+        horizon=c.action_chunk,
         action_dim=cfg.data.action_dim,
         bins=c.bins,
         action_attention=c.action_attention,
@@ -206,23 +209,21 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             text,
             [names[i] for i in ids],
             actions=[actions[i] for i in ids],
+            action_chunk=c.action_chunk,
         )
 
     train = windows(train_ids)
     val_windows = windows(val_ids) if val_ids else None
+    loss_fn = make_loss_fn(FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min), c.future_frame_weight)
+
+    def train_batch(step: int) -> dict:
+        return chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins)
+
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
     )
     run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
-    fm = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min)
-    trained, last = train_model(
-        model,
-        optim,
-        make_loss_fn(fm, c.future_frame_weight),
-        lambda step: chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins),
-        run,
-        work_dir,
-    )
+    trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir)
     # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
     val = evaluate(trained, val_windows, stats, bins, cfg, seed) if val_windows is not None else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}

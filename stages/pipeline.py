@@ -74,12 +74,15 @@ REPORT_VARIANTS = {
     "scratch_fm": {"finetune": {"head": "fm", "init": "scratch"}},
     "scratch_ar": {"finetune": {"head": "ar", "init": "scratch"}},
 }
+# As the paper's ablation table: -AC drops chunking in both stages (1 latent transition, 1-step actions, so the
+# policy replans every step); +SP3 moves future-frame prediction from pretraining into finetuning (pretrain "H-step
+# L", finetune "FS + H-step A"), where the actions attend to the generated frame.
 ABLATION_VARIANTS = {
     "vipra": {},
-    "no_ac": {"pretrain": {"latent_chunk": 1}},
+    "no_ac": {"pretrain": {"latent_chunk": 1}, "finetune": {"action_chunk": 1}, "eval": {"execute_steps": 1}},
     "no_sp2": {"pretrain": {"future_frame": False}},
     "no_la": {"pretrain": {"latent_actions": False}},
-    "plus_sp3": {"finetune": {"future_frame_loss": True}},
+    "plus_sp3": {"pretrain": {"future_frame": False}, "finetune": {"future_frame_loss": True}},
     "scratch": {"finetune": {"init": "scratch"}},
 }
 

@@ -168,3 +168,44 @@ def test_comparison_table_has_the_paper_layout_and_bolds_the_best():
     assert "**" not in egg  # a tie is not bolded
     assert [line.split(" |")[0] for line in lines if line.startswith("| AVG")] == ["| AVG", "| AVG"]
     assert "no evaluation of the held_out variant" in report.comparison_table({"a": a}, "held_out")
+
+
+@pytest.mark.slow
+def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
+    """-AC: `finetune.action_chunk 1` gives [B, 1, 7] chunks; the loop (execute 1) asks for a new one every step."""
+    from flax import nnx
+
+    from evals.bridge import VipraPolicy
+    from vipra_jax.models.policy_model import ActionShape, PolicyModel
+    from vipra_jax.models.text import BPETokenizer
+    from vipra_jax.models.transformer import TransformerShape
+    from vipra_jax.models.video_model import VideoModelShape
+    from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
+    from vipra_jax.policy.normalize import ActionStats
+    from vipra_jax.policy.policy import Policy, TextRows
+
+    bpe = BPETokenizer.train([t.instruction for t in T.TASKS], 300)
+    video = VideoModelShape(
+        TransformerShape(width=32, depth=1, heads=2, kv_heads=2, mlp_dim=64),
+        "bpe",
+        bpe.vocab_size,
+        text_len=6,
+        image_codes=16,
+        image_tokens=4,
+        latent_codes=8,
+        codes_per_transition=4,
+        latent_chunk=1,
+    )
+    model = PolicyModel(video, ActionShape(horizon=1), rngs=nnx.Rngs(0))
+    tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
+    stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
+    policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe), flow_steps=2)
+    frames = np.random.default_rng(0).integers(0, 256, (2, 2, 16, 16, 3), dtype=np.uint8)
+    assert policy.act(frames, [T.TASKS[0].instruction] * 2).shape == (2, 1, 7)
+    env = BridgeEnv(EnvConfig(image_size=16))
+    specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 0, 0, 6)]
+    out = evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=1, segment=6))
+    assert out.policy_calls.tolist() == [6]  # a new 1-action chunk at every control step
+    assert np.abs(np.diff(out.actions[0, :, :6], axis=0)).max() > 0  # each step's action is a fresh sample
+    with pytest.raises(ValueError, match="execute_steps: 2 is not in 1..1"):
+        evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=2, segment=6))

@@ -79,3 +79,11 @@ def test_eval_refuses_a_policy_of_another_frame_size(evaluated):
     cfg = C.override(C.preset("tiny"), {"data.image_size": 32})
     with pytest.raises(ConfigError, match="data.image_size: 32, but policy finetune/.* sees 64"):
         evaluate.run_eval(cfg, {"policy": policy}, 0)
+
+
+def test_eval_refuses_to_execute_more_actions_than_the_policy_returns(evaluated):
+    store, art = evaluated
+    policy = store.find(f"finetune/{art.inputs['policy']}")
+    cfg = C.override(C.preset("tiny"), {"eval.execute_steps": 15})
+    with pytest.raises(ConfigError, match=r"eval.execute_steps: 15, but finetune/.* chunks of 14 actions"):
+        evaluate.run_eval(cfg, {"policy": policy}, 0)

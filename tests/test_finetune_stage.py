@@ -169,3 +169,25 @@ def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     with pytest.raises(C.ConfigError, match=rf"finetune.num_demos: 5 .*demos/{demos.id} has 4"):
         build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides, chunk", [({"finetune.action_chunk": 1}, 1), ({"finetune.future_frame_loss": True}, 14)]
+)
+def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, tmp_path, demo_frames, overrides, chunk):
+    """-AC finetunes and acts in 1-action chunks; +SP3 generates the future frame before its actions."""
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, **overrides})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    assert json.loads(art.file("action.json").read_text())["horizon"] == chunk
+    assert np.isfinite(art.manifest["metrics"]["val/action_mse"])
+    policy = finetune.load_policy(Store(tok.path.parent.parent), art)
+    frames, instr = demo_frames
+    a = policy.act(frames, instr)
+    assert a.shape == (2, chunk, 7) and np.isfinite(a).all()
+    if "finetune.future_frame_loss" in overrides:
+        assert "train/ce/future" in art.manifest["metrics"]

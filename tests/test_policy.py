@@ -66,8 +66,9 @@ def test_action_block_masks():
     causal = PolicyModel(VIDEO, ActionShape(future_frame_loss=True), rngs=nnx.Rngs(0))
     m = np.asarray(causal.training_mask(1, 5, 3)[0])  # prefix 5, future 3, actions 14
     assert m[:5, 5:].sum() == 0  # the prefix never sees future or actions
-    assert m[8:, 5:8].sum() == 0  # actions never see the future frame (inference has none)
-    assert m[8:, :5].all() and np.array_equal(m[8:, 8:], np.tril(np.ones((14, 14), bool)))
+    assert np.array_equal(m[5:8, 5:8], np.tril(np.ones((3, 3), bool))) and m[5:8, 8:].sum() == 0
+    assert m[8:, :8].all()  # +SP3: actions see the prefix and the future frame before them
+    assert np.array_equal(m[8:, 8:], np.tril(np.ones((14, 14), bool)))
     bidir = PolicyModel(VIDEO, ActionShape(action_attention="bidirectional"), rngs=nnx.Rngs(0))
     assert np.asarray(bidir.training_mask(1, 5, 0)[0])[5:, 5:].all()
 
@@ -78,7 +79,55 @@ def test_ar_decoding_equals_teacher_forced_argmax():
     tokens = jax.jit(sampling.decode_ar)(model, batch)
     assert tokens.shape == (2, 98)
     h, aux = model.full_forward(batch, model.embed_action_tokens(tokens))
-    logits = model.bin_head(jnp.concatenate([aux["last_prefix"], h[:, :-1]], axis=1))
+    logits = model.bin_head(jnp.concatenate([aux["last_context"], h[:, :-1]], axis=1))
+    np.testing.assert_array_equal(np.asarray(jnp.argmax(logits, -1)), np.asarray(tokens))
+
+
+def _sp3(kind="fm"):
+    return PolicyModel(VIDEO, ActionShape(kind=kind, future_frame_loss=True), rngs=nnx.Rngs(0))
+
+
+def test_sp3_generates_the_future_frame_greedily_before_the_actions():
+    model, batch = _sp3(), _batch()
+    cache, h_last, future = jax.jit(sampling.context)(model, batch)
+    assert future.shape == (2, 9) and int(future.min()) >= 0 and int(future.max()) < VIDEO.image_codes
+    assert cache.k.shape[2] == model.prefix(batch)[0].k.shape[2] + 9 + 1  # prefix + 9 codes + <eov>
+    # greedy: each generated code is the argmax of the teacher-forced logits over prefix + the codes before it
+    _, aux = model.full_forward({**batch, "future": future}, jnp.zeros((2, 14, 32)), with_future=True)
+    np.testing.assert_array_equal(np.asarray(jnp.argmax(aux["future"][..., :16], -1)), np.asarray(future))
+    # the cached generation's context equals the teacher-forced one (one pass over the generated frame)
+    forced, h_forced = model.append_future(model.prefix(batch)[0], future)
+    np.testing.assert_allclose(np.asarray(cache.k), np.asarray(forced.k), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(h_last), np.asarray(h_forced), atol=2e-5)
+
+
+def test_sp3_actions_attend_to_the_generated_future_frame():
+    model, batch = _sp3(), _batch()
+    noise = jax.random.normal(jax.random.key(1), (2, 14, 7))
+    actions = jax.jit(lambda m, b, n: sampling.sample_fm(m, b, n, 10))(model, batch, noise)
+    _, _, future = sampling.context(model, batch)
+    # the sampler is the uncached reference on [prefix | generated frame | actions]
+    reference = sampling.euler_uncached(model, {**batch, "future": future}, noise, 10)
+    np.testing.assert_allclose(np.asarray(actions), np.asarray(reference), atol=2e-5)
+    # another future frame in the context gives other actions: the action tokens attend to it
+    prefix, _ = model.prefix(batch)
+    other = (future + 1) % VIDEO.image_codes
+    moved = sampling.euler(model, model.append_future(prefix, other)[0], noise, 10)
+    same = sampling.euler(model, model.append_future(prefix, future)[0], noise, 10)
+    np.testing.assert_allclose(np.asarray(same), np.asarray(actions), atol=2e-5)
+    assert float(jnp.abs(moved - actions).max()) > 1e-3
+    # without +SP3 the context is the prefix alone: no frame is generated
+    plain = PolicyModel(VIDEO, ActionShape(), rngs=nnx.Rngs(0))
+    cache, _, none = sampling.context(plain, batch)
+    assert none is None and cache.k.shape[2] == prefix.k.shape[2]
+
+
+def test_sp3_ar_decoding_follows_the_generated_frame():
+    model, batch = _sp3("ar"), _batch()
+    tokens = jax.jit(sampling.decode_ar)(model, batch)
+    _, _, future = sampling.context(model, batch)
+    h, aux = model.full_forward({**batch, "future": future}, model.embed_action_tokens(tokens), with_future=True)
+    logits = model.bin_head(jnp.concatenate([aux["last_context"], h[:, :-1]], axis=1))
     np.testing.assert_array_equal(np.asarray(jnp.argmax(logits, -1)), np.asarray(tokens))
 
 

@@ -170,9 +170,10 @@ class FinetuneConfig:
 
     init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
     head: Literal["fm", "ar"] = "fm"
+    action_chunk: int = 14  # actions per chunk, at finetuning and inference (1: the -AC ablation); <= data.horizon
     action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
     bins: int = 256  # AR: quantile bins per action dimension
-    future_frame_loss: bool = False  # +SP3: the future-frame token CE also in finetuning
+    future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
     future_frame_weight: float = 1.0
     num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
@@ -202,7 +203,7 @@ class EvalConfig:
     episodes: int = 2  # per task and variant (grid ids cycle 0..23; SIMPLER: 24)
     seeds: int = 1  # k: every episode is run k times with another policy seed (and another draw off the grid)
     max_steps: int = 30  # episode length cap; 0: SIMPLER's (60, eggplant 120). Tiny demos last 20 steps
-    execute_steps: int = 7  # actions executed per 14-action chunk before replanning (14: open loop)
+    execute_steps: int = 7  # actions executed per chunk before replanning (14: open loop); <= finetune.action_chunk
     num_envs: int = 8  # episodes simulated at once
     segment_steps: int = 30  # control steps per compiled call (SIMPLER's episodes last 60, eggplant 120)
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)

@@ -30,9 +30,11 @@ class TokenWindows:
         text: Mapping[str, np.ndarray],
         names: Sequence[str] | None = None,
         actions: Sequence[np.ndarray] | None = None,
+        action_chunk: int | None = None,
     ):
         """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`);
-        `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+H-1."""
+        `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+K-1, K = `action_chunk`
+        (default: the horizon H)."""
         names = list(names or [f"episode {i}" for i in range(len(tokens))])
         if labels is not None and len(labels) != len(tokens):
             raise EpisodeError(f"token windows: {len(labels)} label arrays for {len(tokens)} token arrays")
@@ -58,6 +60,7 @@ class TokenWindows:
         self.labels = None if labels is None else [np.asarray(x, np.int32) for x in labels]
         self.instruction_ids = np.asarray(instruction_ids, np.int32)
         self.horizon = horizon
+        self.action_chunk = horizon if action_chunk is None else action_chunk
         self.text = {k: np.asarray(v) for k, v in text.items()}
         lengths = np.array([len(t) for t in self.tokens])
         self.index = np.stack(
@@ -79,7 +82,7 @@ class TokenWindows:
         if self.labels is not None:
             out["latents"] = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
         if self.actions is not None:
-            chunks = [pad_action_chunk(self.actions[ei], ti, self.horizon) for ei, ti in zip(e, t, strict=True)]
+            chunks = [pad_action_chunk(self.actions[ei], ti, self.action_chunk) for ei, ti in zip(e, t, strict=True)]
             out["actions"] = np.stack([c for c, _ in chunks])
             out["action_mask"] = np.stack([m for _, m in chunks])
         rows = self.instruction_ids[e]

@@ -1,9 +1,11 @@
 """The policy network: the pretrained video model plus an action head, flow matching (FM) or autoregressive bins (AR).
 
-Training sequence: [prefix: text, frame t-1, frame t] [frame t+H: only with the +SP3 future-frame loss]
-[actions]. The prefix is causal, as in pretraining, so its KV cache is the pretrained model's. Actions attend to the
-prefix and to their own block, never to the future frame, so inference needs no future frame. Positions of the
-action tokens follow the prefix in training and inference alike.
+Training sequence: [prefix: text, frame t-1, frame t] [frame t+H: +SP3 only] [actions]. The prefix is causal, as
+in pretraining, so its KV cache is the pretrained model's. The context the actions attend to is the prefix, and with
++SP3 also the future frame: as the official `generate_latent_state_action_pred`, +SP3 inference first generates the
+future frame's tokens greedily over the prefix cache, then the actions attend to prefix + generated frame (so the
+actions are coupled to the predicted frame, and inference pays for generating it). Action positions follow the
+context in training and inference alike.
 
 - FM (ViPRA's `ActionEncoder` / `action_head`, reference/anchors.md §1.6, §1.8): H action tokens, each
   `MLP([Linear(a_i), sinusoid(t)])`, GELU, dropout; a linear velocity head. The action block is causal (ViPRA) or
@@ -23,18 +25,20 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from vipra_jax.models.transformer import KVCache
+from vipra_jax.models.transformer import KVCache, extend_cache
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 
 
 @dataclass(frozen=True)
 class ActionShape:
     kind: Literal["fm", "ar"] = "fm"
-    horizon: int = 14
+    horizon: int = 14  # actions per chunk (`finetune.action_chunk`; 1 is the -AC ablation)
     action_dim: int = 7
     bins: int = 256  # AR only
     action_attention: Literal["causal", "bidirectional"] = "causal"  # FM only; AR decodes left to right
-    future_frame_loss: bool = False  # +SP3
+    future_frame_loss: bool = (
+        False  # +SP3: the future frame before the actions (CE in training, generated at inference)
+    )
     dropout: float = 0.1
 
     @property
@@ -85,23 +89,22 @@ class PolicyModel(nnx.Module):
 
     # ------------------------------------------------------------ masks and positions
 
-    def _suffix_mask(self, b: int, prefix_len: int) -> Bool[Array, "B K S"]:
-        """Action queries against [prefix | actions] keys."""
+    def _suffix_mask(self, b: int, context_len: int) -> Bool[Array, "B K S"]:
+        """Action queries against [context | actions] keys: the whole context, and their own block."""
         k = self.action.action_tokens
         own = jnp.ones((k, k), bool)
         if self.action.kind == "ar" or self.action.action_attention == "causal":
             own = jnp.tril(own)
-        full = jnp.concatenate([jnp.ones((k, prefix_len), bool), own], axis=1)
-        return jnp.broadcast_to(full, (b, k, prefix_len + k))
+        full = jnp.concatenate([jnp.ones((k, context_len), bool), own], axis=1)
+        return jnp.broadcast_to(full, (b, k, context_len + k))
 
     def training_mask(self, b: int, prefix_len: int, future_len: int) -> Bool[Array, "B T T"]:
-        """[prefix | future | actions]: prefix and future causal; actions see the prefix and their own block."""
+        """[prefix | future | actions]: prefix and future causal; actions see prefix and future, and their block."""
         k = self.action.action_tokens
-        t = prefix_len + future_len + k
+        context = prefix_len + future_len
+        t = context + k
         causal = jnp.tril(jnp.ones((t, t), bool))
-        act = self._suffix_mask(1, prefix_len)[0]  # [k, prefix + k]
-        act_rows = jnp.concatenate([act[:, :prefix_len], jnp.zeros((k, future_len), bool), act[:, prefix_len:]], axis=1)
-        mask = causal.at[prefix_len + future_len :].set(act_rows)
+        mask = causal.at[context:].set(self._suffix_mask(1, context)[0])
         return jnp.broadcast_to(mask, (b, t, t))
 
     # ------------------------------------------------------------ passes
@@ -113,8 +116,20 @@ class PolicyModel(nnx.Module):
         h, cache = self.video.transformer(x, jnp.broadcast_to(jnp.arange(t), (b, t)))
         return cache, h[:, -1]
 
+    def append_future(self, cache: KVCache, future: Int[Array, "B N"]) -> tuple[KVCache, Float[Array, "B D"]]:
+        """+SP3: the context cache of prefix + the future frame `future` (N codes and <eov>), teacher-forced in one
+        pass over the prefix cache: (prefix + future cache, the <eov> hidden state, which predicts action 0)."""
+        x = self.video.embed_frame(future, self.video.shape.eov)
+        b, n, _ = x.shape
+        p = cache.k.shape[2]
+        mask = jnp.concatenate([jnp.ones((n, p), bool), jnp.tril(jnp.ones((n, n), bool))], axis=1)
+        h, own = self.video.transformer(
+            x, jnp.broadcast_to(p + jnp.arange(n), (b, n)), jnp.broadcast_to(mask, (b, n, p + n)), prefix=cache
+        )
+        return extend_cache(cache, own), h[:, -1]
+
     def suffix(self, cache: KVCache, x: Float[Array, "B K D"]) -> Float[Array, "B K D"]:
-        """The whole action block against the prefix cache; the cache is not changed (openpi's functional form)."""
+        """The whole action block against the context cache; the cache is not changed (openpi's functional form)."""
         b, k, _ = x.shape
         p = cache.k.shape[2]
         h, _ = self.video.transformer(
@@ -129,8 +144,8 @@ class PolicyModel(nnx.Module):
     def full_forward(
         self, batch: dict, suffix: Float[Array, "B K D"], with_future: bool = False
     ) -> tuple[Float[Array, "B K D"], dict]:
-        """One pass over [prefix | future (+SP3 training) | suffix embeddings], no cache:
-        (suffix hidden states, {"last_prefix": [B, 1, D], "future": logits when `with_future`})."""
+        """One pass over [prefix | future (+SP3) | suffix embeddings], no cache: (suffix hidden states,
+        {"last_context": [B, 1, D] (predicts the first AR token), "future": logits when `with_future`})."""
         v = self.video
         prefix = v.embed_prefix(batch)
         b, p, _ = prefix.shape
@@ -143,11 +158,11 @@ class PolicyModel(nnx.Module):
             pos.append(p + jnp.arange(n))
         k = suffix.shape[1]
         parts.append(suffix)
-        pos.append(p + jnp.arange(k))
+        pos.append(p + n + jnp.arange(k))
         x = jnp.concatenate(parts, axis=1)
         positions = jnp.broadcast_to(jnp.concatenate(pos), (b, x.shape[1]))
         h, _ = v.transformer(x, positions, self.training_mask(b, p, n))
-        aux = {"last_prefix": h[:, p - 1 : p]}  # predicts the first AR action token
+        aux = {"last_context": h[:, p + n - 1 : p + n]}
         if n:
             tokens = v.shape.image_tokens  # position p - 1 + j predicts future token j
             aux["future"] = v.image_head(h[:, p - 1 : p - 1 + tokens]).astype(jnp.float32)

@@ -3,7 +3,8 @@
 FM, exactly as the official code (reference/anchors.md §1.8): B ~ Beta(a, b), t = (1 - sigma) (1 - B) (t = 0 noise,
 t = 1 data, so most samples sit near the noise end), x_t = (1 - (1 - sigma) t) eps + t a, target velocity
 v = a - (1 - sigma) eps, loss = mean ||v_hat - v||^2 over the chunk. In the paper's s = 1 - t this is
-u_s = s eps + (1 - s) a. +SP3 adds the future-frame token CE (`future_frame_weight`).
+u_s = s eps + (1 - s) a. +SP3 puts the future frame between the prefix and the actions (the actions attend to it)
+and adds its token CE (`future_frame_weight`).
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ def make_loss_fn(fm: FlowMatching, future_frame_weight: float = 1.0):
             tokens = batch["action_tokens"]
             emb = model.embed_action_tokens(tokens)
             h, aux = model.full_forward(batch, emb, with_future=sp3)
-            # position p - 1 + j predicts token j: shift by one, the first from the last prefix position
-            logits = model.bin_head(jnp.concatenate([aux.pop("last_prefix"), h[:, :-1]], axis=1)).astype(jnp.float32)
+            # position p - 1 + j predicts token j: shift by one, the first from the last context position
+            logits = model.bin_head(jnp.concatenate([aux.pop("last_context"), h[:, :-1]], axis=1)).astype(jnp.float32)
             loss, metrics["acc/actions"] = cross_entropy(logits, tokens)
             metrics["ce/actions"] = loss
         if sp3:
