@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import asdict
 from pathlib import Path
 
@@ -42,13 +42,13 @@ from vipra_jax.models.text import BPETokenizer
 from vipra_jax.policy import sampling
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
-from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn
+from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn, with_augmented_frames
 from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-# 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling
-SCHEMA_VERSION = 3
+# 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment
+SCHEMA_VERSION = 4
 
 
 def action_shape(cfg: Config) -> ActionShape:
@@ -110,11 +110,12 @@ def check_inputs(inputs: Mapping[str, Artifact]) -> None:
             )
 
 
-def load_demos(inputs: Mapping[str, Artifact], files: list[str]):
-    """(image tokens [T, N], actions [T, A], instructions) of these episode files of the `demos` input."""
+def load_demos(inputs: Mapping[str, Artifact], files: list[str], with_frames: Collection[str] = ()):
+    """(image tokens [T, N], actions [T, A], instructions, frames uint8 [T, H, W, 3] or None) of these episode files
+    of the `demos` input; frames are kept only for the files in `with_frames`."""
     demos = inputs["demos"]
     _, tokens = load_tokens(inputs["demo_image_tokens"])
-    tok, act, instr = [], [], []
+    tok, act, instr, frames = [], [], [], []
     for key in files:
         path = demos.path / key
         (ep,) = read_episodes([path])
@@ -125,7 +126,8 @@ def load_demos(inputs: Mapping[str, Artifact], files: list[str]):
         tok.append(tokens[key])
         act.append(ep.actions)
         instr.append(ep.meta.instruction)
-    return tok, act, instr
+        frames.append(ep.frames if key in with_frames else None)
+    return tok, act, instr, frames
 
 
 def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str]):
@@ -187,7 +189,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     check_inputs(inputs)
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
-    tokens, actions, instructions = load_demos(inputs, names)
+    tokens, actions, instructions, frames = load_demos(inputs, names, train_files if c.augment else ())
     train_ids, val_ids = list(range(len(train_files))), list(range(len(train_files), len(names)))
     model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids])
     shape = model.video.shape
@@ -200,7 +202,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         else None
     )
 
-    def windows(ids):
+    def windows(ids, pixels: bool):
         return TokenWindows(
             [tokens[i] for i in ids],
             None,
@@ -210,20 +212,36 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             [names[i] for i in ids],
             actions=[actions[i] for i in ids],
             action_chunk=c.action_chunk,
+            images=[frames[i] for i in ids] if pixels else None,
         )
 
-    train = windows(train_ids)
-    val_windows = windows(val_ids) if val_ids else None
+    # augmentation works on pixels, so the training windows carry frames; validation scores un-augmented tokens
+    train = windows(train_ids, c.augment)
+    val_windows = windows(val_ids, False) if val_ids else None
     loss_fn = make_loss_fn(FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min), c.future_frame_weight)
+    frozen = None
+    if c.augment:
+        tokenizer = load_tokenizer(inputs["tokenizer"])
+        if tokenizer.shape.image_size != train.images[0].shape[1]:
+            raise ConfigError(
+                f"finetune.augment: the demos' frames are {train.images[0].shape[1]} px, "
+                f"tokenizer/{inputs['tokenizer'].id} takes {tokenizer.shape.image_size} px"
+            )
+        tok_graphdef, frozen = nnx.split(tokenizer)
+        loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
+    sp3 = c.future_frame_loss
 
     def train_batch(step: int) -> dict:
-        return chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins)
+        b = chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins)
+        if c.augment and not sp3:
+            b.pop("future_images")  # only +SP3 tokenises the future frame
+        return b
 
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
     )
     run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
-    trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir)
+    trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir, frozen=frozen)
     # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
     val = evaluate(trained, val_windows, stats, bins, cfg, seed) if val_windows is not None else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}

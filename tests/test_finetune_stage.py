@@ -7,6 +7,7 @@ import pytest
 
 from stages import finetune
 from stages.runner import build
+from stages.tokenizer import tokenize_frames
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
@@ -191,3 +192,31 @@ def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, t
     assert a.shape == (2, chunk, 7) and np.isfinite(a).all()
     if "finetune.future_frame_loss" in overrides:
         assert "train/ce/future" in art.manifest["metrics"]
+
+
+@pytest.mark.slow
+def test_augmented_finetuning_tokenises_pixels_in_the_step(pretrained, tokenized, collected, tmp_path, monkeypatch):
+    """`finetune.augment`: training batches carry the frames, the tokenizer rides along frozen; eval is unchanged."""
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    seen = {}
+    real_train = finetune.train_model
+
+    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+        seen["batch"], seen["frozen"] = batch_fn(0), kw.get("frozen")
+        return real_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw)
+
+    monkeypatch.setattr(finetune, "train_model", spy_train)
+    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, "finetune.augment": True})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    b = seen["batch"]
+    assert b["images"].shape == (8, 2, 64, 64, 3) and b["images"].dtype == np.uint8
+    assert "future_images" not in b  # only +SP3 tokenises the future frame
+    # the pixels are the windows' frames t-1, t: tokenised, they give the precomputed tokens of the same windows
+    pixels = b["images"].reshape(16, 64, 64, 3)
+    again = tokenize_frames(finetune.load_tokenizer(tok), pixels, C.preset("tiny").tokenizer.token_batch)
+    assert (again == b["frames"].reshape(16, -1)).mean() > 0.98
+    assert seen["frozen"] is not None  # the tokenizer's weights, passed to the step, never optimised
+    assert np.isfinite(art.manifest["metrics"]["val/action_mse"])

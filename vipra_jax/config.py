@@ -181,6 +181,8 @@ class FinetuneConfig:
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
     dropout: float = 0.1  # in the noisy-action encoder
+    # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
+    augment: bool = False
     lr: float = 1e-3
     warmup_steps: int = 0
     weight_decay: float = 0.0
@@ -321,6 +323,7 @@ def _small() -> Config:
         ),
         finetune=FinetuneConfig(
             num_demos=100,
+            augment=True,
             lr=1e-4,
             warmup_steps=100,
             batch_size=64,
@@ -422,7 +425,13 @@ def _paper() -> Config:
             checkpoint_every=1_000,
         ),
         finetune=FinetuneConfig(  # steps: the paper's SIMPLER finetune (the LIBERO script runs 30k)
-            num_demos=100, lr=4e-4, batch_size=512, steps=12_000, log_every=100, checkpoint_every=1_000
+            num_demos=100,
+            augment=True,
+            lr=4e-4,
+            batch_size=512,
+            steps=12_000,
+            log_every=100,
+            checkpoint_every=1_000,
         ),
         eval=EvalConfig(
             max_steps=0,

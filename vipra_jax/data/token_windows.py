@@ -31,10 +31,12 @@ class TokenWindows:
         names: Sequence[str] | None = None,
         actions: Sequence[np.ndarray] | None = None,
         action_chunk: int | None = None,
+        images: Sequence[np.ndarray] | None = None,
     ):
         """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`);
         `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+K-1, K = `action_chunk`
-        (default: the horizon H)."""
+        (default: the horizon H); `images`: per episode uint8 [T, H, W, 3] frames, giving each window the pixels of
+        frames t-1, t (`images`) and t+H (`future_images`) as well, for augmentation before tokenising."""
         names = list(names or [f"episode {i}" for i in range(len(tokens))])
         if labels is not None and len(labels) != len(tokens):
             raise EpisodeError(f"token windows: {len(labels)} label arrays for {len(tokens)} token arrays")
@@ -54,6 +56,14 @@ class TokenWindows:
             for i, (act, tok) in enumerate(zip(actions, tokens, strict=True)):
                 if act.ndim != 2 or len(act) != len(tok):
                     raise EpisodeError(f"token windows: {names[i]}: actions {act.shape}, expected [T={len(tok)}, A]")
+        if images is not None:
+            for i, (img, tok) in enumerate(zip(images, tokens, strict=True)):
+                if img.ndim != 4 or len(img) != len(tok) or img.dtype != np.uint8:
+                    got = f"{img.dtype} {img.shape}"
+                    raise EpisodeError(
+                        f"token windows: {names[i]}: frames {got}, expected uint8 [T={len(tok)}, H, W, 3]"
+                    )
+        self.images = None if images is None else list(images)
         self.names = names
         self.actions = None if actions is None else [np.asarray(a, np.float32) for a in actions]
         self.tokens = [np.asarray(t, np.int32) for t in tokens]
@@ -79,6 +89,13 @@ class TokenWindows:
             frames[j, 0], frames[j, 1] = tok[max(ti - 1, 0)], tok[ti]
             future[j] = tok[min(ti + self.horizon, len(tok) - 1)]
         out = {"frames": frames, "future": future}
+        if self.images is not None:
+            prev = [self.images[ei][max(ti - 1, 0)] for ei, ti in zip(e, t, strict=True)]
+            cur = [self.images[ei][ti] for ei, ti in zip(e, t, strict=True)]
+            out["images"] = np.stack([np.stack(prev), np.stack(cur)], axis=1)
+            out["future_images"] = np.stack(
+                [self.images[ei][min(ti + self.horizon, len(self.images[ei]) - 1)] for ei, ti in zip(e, t, strict=True)]
+            )
         if self.labels is not None:
             out["latents"] = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
         if self.actions is not None:

@@ -4,7 +4,8 @@ FM, exactly as the official code (reference/anchors.md §1.8): B ~ Beta(a, b), t
 t = 1 data, so most samples sit near the noise end), x_t = (1 - (1 - sigma) t) eps + t a, target velocity
 v = a - (1 - sigma) eps, loss = mean ||v_hat - v||^2 over the chunk. In the paper's s = 1 - t this is
 u_s = s eps + (1 - s) a. +SP3 puts the future frame between the prefix and the actions (the actions attend to it)
-and adds its token CE (`future_frame_weight`).
+and adds its token CE (`future_frame_weight`). `with_augmented_frames` wraps either loss for `finetune.augment`:
+the batch then carries pixels, augmented and tokenised by the frozen image tokenizer inside the step.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+from flax import nnx
 
+from vipra_jax.data.augment import AugmentConfig, augment_images
 from vipra_jax.models.policy_model import PolicyModel
 from vipra_jax.train.pretrain_objective import cross_entropy
 
@@ -62,3 +65,27 @@ def make_loss_fn(fm: FlowMatching, future_frame_weight: float = 1.0):
         return loss, metrics
 
     return loss_fn
+
+
+def with_augmented_frames(loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: AugmentConfig | None = None):
+    """`loss_fn` on batches of pixels: `images` uint8 [B, 2, H, W, 3] (frames t-1, t) and, for +SP3, `future_images`
+    [B, H, W, 3]; each image is augmented on its own (`data.augment`), then tokenised by the frozen tokenizer, whose
+    weights come as the step's `frozen` argument (never optimised), into the `frames` / `future` tokens."""
+    cfg = cfg or AugmentConfig()
+
+    def wrapped(model: PolicyModel, batch, step, key, frozen):
+        k_aug, k_loss = jax.random.split(key)
+        tokenizer = nnx.merge(tokenizer_graphdef, frozen)
+        images = batch["images"]
+        b = images.shape[0]
+        sp3 = model.action.future_frame_loss
+        pixels = [images.reshape(b * 2, *images.shape[2:])] + ([batch["future_images"]] if sp3 else [])
+        x = augment_images(k_aug, jnp.concatenate(pixels).astype(jnp.float32) / 255.0, cfg)
+        tokens = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
+        out = {k: v for k, v in batch.items() if k not in ("images", "future_images")}
+        out["frames"] = tokens[: 2 * b].reshape(b, 2, -1)
+        if sp3:
+            out["future"] = tokens[2 * b :]
+        return loss_fn(model, out, step, k_loss, None)
+
+    return wrapped

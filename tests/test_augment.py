@@ -1,0 +1,109 @@
+"""Finetuning's image augmentation (`vipra_jax/data/augment.py`) and its place in the training step."""
+
+import colorsys
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from vipra_jax.data import augment as A
+from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
+from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn, with_augmented_frames
+
+NO_COLOUR = dataclasses.replace(A.AugmentConfig(), colour_p=0.0)
+
+
+def test_hsv_round_trip_matches_colorsys():
+    x = jax.random.uniform(jax.random.key(0), (50, 3))
+    hsv = np.asarray(A.rgb_to_hsv(x))
+    np.testing.assert_allclose(hsv, [colorsys.rgb_to_hsv(*p) for p in np.asarray(x).tolist()], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(A.hsv_to_rgb(jnp.asarray(hsv))), np.asarray(x), atol=1e-5)
+
+
+def test_the_crop_keeps_09_of_the_area_at_a_random_place_and_stretches_it_back():
+    h = 20  # side round(sqrt(0.9) * 20) = 19
+    ramp = jnp.tile(jnp.arange(h, dtype=jnp.float32)[None, :, None], (h, 1, 3)) / h  # value = column / 20
+    outs = A.augment_images(jax.random.key(0), jnp.stack([ramp] * 16), NO_COLOUR)
+    row = np.asarray(outs[:, 5, :, 0]) * h  # input column sampled by each output column
+    # output column j samples input column x0 + (j + 0.5) * 19 / 20 - 0.5: slope 19/20, a whole-pixel offset
+    slope = np.diff(row[:, 2:-2], axis=1)
+    np.testing.assert_allclose(slope, 19 / 20, atol=1e-4)
+    x0 = row[:, 2] - (2.5 * 19 / 20 - 0.5)
+    np.testing.assert_allclose(x0, np.round(x0), atol=1e-4)
+    assert set(np.round(x0).astype(int)) == {0, 1}  # both offsets drawn, image by image
+    np.testing.assert_allclose(np.asarray(outs[:, 3]), np.asarray(outs[:, 4]), atol=1e-6)  # constant along y stays
+    same = A.augment_images(jax.random.key(0), jnp.stack([ramp] * 16), NO_COLOUR)
+    np.testing.assert_array_equal(np.asarray(same), np.asarray(outs))  # a pure function of the key
+
+
+def test_colour_jitter_fires_half_the_time_within_its_limits():
+    x = jax.random.uniform(jax.random.key(1), (400, 8, 8, 3), minval=0.3, maxval=0.7)
+    base = dataclasses.replace(A.AugmentConfig(), crop_area=1.0)  # the full frame: no crop
+    np.testing.assert_allclose(A.augment_images(jax.random.key(2), x, dataclasses.replace(base, colour_p=0.0)), x)
+    # brightness only: one additive shift per image, |b| <= 0.2 (no clipping on values in [0.3, 0.7])
+    bright = dataclasses.replace(base, contrast=0.0, hue=0.0, saturation=0.0, value=0.0)
+    d = np.asarray(A.augment_images(jax.random.key(2), x, bright) - x).reshape(400, -1)
+    np.testing.assert_allclose(d, d[:, :1].repeat(d.shape[1], 1), atol=1e-5)
+    assert np.abs(d).max() <= 0.2 + 1e-6 and 0.4 < (np.abs(d[:, 0]) > 1e-6).mean() < 0.6  # p = 0.5
+    # hue only: every pixel's hue turns by one angle per image, within +-5/180 of the circle
+    hue = dataclasses.replace(base, brightness=0.0, contrast=0.0, saturation=0.0, value=0.0)
+    y = A.augment_images(jax.random.key(3), x, hue)
+    dh = (np.asarray(A.rgb_to_hsv(y)[..., 0] - A.rgb_to_hsv(x)[..., 0]) + 0.5) % 1.0 - 0.5
+    dh = dh.reshape(400, -1)
+    coloured = np.asarray(A.rgb_to_hsv(x)[..., 1]).reshape(400, -1) > 0.05  # hue is defined
+    angle = np.array([np.median(r[m]) for r, m in zip(dh, coloured, strict=True)])
+    assert np.abs(dh - angle[:, None])[coloured].max() < 1e-4
+    assert np.abs(angle).max() <= 5 / 180 + 1e-4 and 0.4 < (np.abs(angle) > 1e-6).mean() < 0.6
+    full = np.asarray(A.augment_images(jax.random.key(4), x, base))
+    assert full.min() >= 0 and full.max() <= 1
+
+
+def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_tokenizer():
+    tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
+    video = VideoModelShape(
+        TransformerShape(width=32, depth=1, heads=2, kv_heads=2, mlp_dim=64),
+        "minilm",
+        0,
+        text_len=4,
+        image_codes=16,
+        image_tokens=4,
+        latent_codes=8,
+        codes_per_transition=4,
+        latent_chunk=14,
+    )
+    model = PolicyModel(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
+    r = np.random.default_rng(0)
+    images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    future = r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
+    batch = {
+        "text_features": jnp.asarray(r.normal(size=(3, 4, 384)), jnp.float32),
+        "text_valid": jnp.ones((3, 4), bool),
+        "actions": jnp.asarray(r.normal(size=(3, 14, 7)), jnp.float32),
+    }
+    graphdef, state = nnx.split(tok)
+    seen = {}
+
+    def inner(model, b, step, key, frozen):
+        seen.update(b)
+        return jnp.float32(0), {}
+
+    key = jax.random.key(3)
+    with_augmented_frames(inner, graphdef)(model, {**batch, "images": images, "future_images": future}, 0, key, state)
+    assert "images" not in seen and seen["frames"].shape == (3, 2, 4) and seen["future"].shape == (3, 4)
+    # the tokens are those of the augmented pixels, with the key the wrapper splits off
+    x = jnp.concatenate([images.reshape(6, 16, 16, 3), future]).astype(jnp.float32) / 255
+    want = tok.tokenize(A.augment_images(jax.random.split(key)[0], x)).reshape(9, -1)
+    np.testing.assert_array_equal(np.asarray(seen["frames"]).reshape(6, -1), np.asarray(want[:6]))
+    np.testing.assert_array_equal(np.asarray(seen["future"]), np.asarray(want[6:]))
+    plain = tok.tokenize(x).reshape(9, -1)
+    assert not np.array_equal(np.asarray(plain), np.asarray(want))  # augmentation changed some tokens
+    # and the real loss runs on them: finite, with the +SP3 future-frame term
+    loss, m = with_augmented_frames(make_loss_fn(FlowMatching()), graphdef)(
+        model, {**batch, "images": images, "future_images": future}, 0, key, state
+    )
+    assert np.isfinite(float(loss)) and {"fm", "ce/future"} <= set(m)
