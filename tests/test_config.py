@@ -11,6 +11,12 @@ def test_presets_build_and_differ():
     assert (tiny.preset, small.preset, paper.preset) == ("tiny", "small", "paper")
     assert tiny.latent.dim < small.latent.dim < paper.latent.dim
     assert tiny.pretrain.width < small.pretrain.width < paper.pretrain.width
+    # demos: training + validation-only, and exactly the training ones are finetuned on
+    for cfg, split in ((tiny, (4, 2)), (small, (100, 20)), (paper, (100, 20))):
+        assert (cfg.collect.demo_episodes, cfg.collect.val_demo_episodes) == split
+        assert cfg.finetune.num_demos == split[0] and cfg.finetune.action_chunk == cfg.data.horizon == 14
+    # the official finetune loader augments (img_aug); tiny stays fast without it
+    assert (tiny.finetune.augment, small.finetune.augment, paper.finetune.augment) == (False, True, True)
 
 
 def test_paper_preset_carries_published_hyperparameters():
