@@ -181,9 +181,10 @@ class FinetuneConfig:
 
     init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
     head: Literal["fm", "ar"] = "fm"
+    action_chunk: int = 14  # actions per chunk, at finetuning and inference (1: the -AC ablation); <= data.horizon
     action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
     bins: int = 256  # AR: quantile bins per action dimension
-    future_frame_loss: bool = False  # +SP3: the future-frame token CE also in finetuning
+    future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
     future_frame_weight: float = 1.0
     num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
@@ -191,6 +192,8 @@ class FinetuneConfig:
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
     dropout: float = 0.1  # in the noisy-action encoder
+    # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
+    augment: bool = False
     lr: float = 1e-3
     warmup_steps: int = 0
     weight_decay: float = 0.0
@@ -213,7 +216,7 @@ class EvalConfig:
     episodes: int = 2  # per task and variant (grid ids cycle 0..23; SIMPLER: 24)
     seeds: int = 1  # k: every episode is run k times with another policy seed (and another draw off the grid)
     max_steps: int = 30  # episode length cap; 0: SIMPLER's (60, eggplant 120). Tiny demos last 20 steps
-    execute_steps: int = 7  # actions executed per 14-action chunk before replanning (14: open loop)
+    execute_steps: int = 7  # actions executed per chunk before replanning (14: open loop); <= finetune.action_chunk
     num_envs: int = 8  # episodes simulated at once
     segment_steps: int = 30  # control steps per compiled call (SIMPLER's episodes last 60, eggplant 120)
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
@@ -332,6 +335,7 @@ def _small() -> Config:
         ),
         finetune=FinetuneConfig(
             num_demos=100,
+            augment=True,
             lr=1e-4,
             warmup_steps=100,
             batch_size=64,
@@ -433,7 +437,13 @@ def _paper() -> Config:
             checkpoint_every=1_000,
         ),
         finetune=FinetuneConfig(  # steps: the paper's SIMPLER finetune (the LIBERO script runs 30k)
-            num_demos=100, lr=4e-4, batch_size=512, steps=12_000, log_every=100, checkpoint_every=1_000
+            num_demos=100,
+            augment=True,
+            lr=4e-4,
+            batch_size=512,
+            steps=12_000,
+            log_every=100,
+            checkpoint_every=1_000,
         ),
         eval=EvalConfig(
             max_steps=0,
