@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
 from tqdm import tqdm
 
 from stages.runner import Payload, Stage
@@ -64,6 +65,25 @@ def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
     )
 
 
+def stream_seed(seed: int, kind: str) -> int:
+    """The seed of a kind's episode stream: videos and demos draw different episodes from the same stage seed."""
+    return seed * 2 + (kind == "demos")
+
+
+def batch_key(stream: int, start: int) -> Array:
+    """The key of the batch whose first episode is plan index `start` (`record` runs `collect.num_envs` at a time)."""
+    return jax.random.fold_in(jax.random.PRNGKey(stream), start)
+
+
+def world_keys(key: Array, num_envs: int) -> tuple[Array, Array]:
+    """A batch key's per-world (reset, expert) keys; world i of the batch is plan index `start + i`.
+
+    `evals.replay_demos` rebuilds a demo's reset from these, so the episode can be replayed as it was recorded.
+    """
+    k_reset, k_policy = jax.random.split(key)
+    return jax.random.split(k_reset, num_envs), jax.random.split(k_policy, num_envs)
+
+
 @functools.cache
 def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float):
     """One compiled batched rollout per shape (shared by the videos and demos builds of one process)."""
@@ -71,13 +91,9 @@ def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float):
 
     @jax.jit
     def rollout(key, task, embodiment, is_play):
-        k_reset, k_policy = jax.random.split(key)
-        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(
-            jax.random.split(k_reset, num_envs), task, embodiment
-        )
-        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(
-            jax.random.split(k_policy, num_envs), is_play
-        )
+        reset_keys, policy_keys = world_keys(key, num_envs)
+        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(reset_keys, task, embodiment)
+        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(policy_keys, is_play)
         return policy_rollout(
             env, states, lambda s, c: expert_lib.collector_act(s, c, env.object_body, env.tcp_site), carry, num_steps
         )
@@ -89,12 +105,11 @@ def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bo
     """Run the plan in batches of `collect.num_envs`; yields (plan, Episode) in plan order."""
     c, d = cfg.collect, cfg.data
     rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise)
-    key = jax.random.PRNGKey(seed)
     for start in tqdm(range(0, len(episodes), c.num_envs), desc=desc, unit="batch", disable=None):
         chunk = episodes[start : start + c.num_envs]
         padded = chunk + [chunk[-1]] * (c.num_envs - len(chunk))  # fixed shapes: one compile
         traj = rollout(
-            jax.random.fold_in(key, start),
+            batch_key(seed, start),
             jnp.array([p.task for p in padded], jnp.int32),
             jnp.array([p.embodiment for p in padded], jnp.int32),
             jnp.array([p.play for p in padded]),
@@ -132,9 +147,8 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
         raise ConfigError(f"collect: the plan for {kind} is empty; raise its episode counts")
     files, index = {}, []
     per_task: dict[str, list[bool]] = {}
-    # videos and demos draw different episodes from the same seed
-    stream_seed = seed * 2 + (kind == "demos")
-    for n, (p, ep) in enumerate(record(cfg, episodes, stream_seed, kind == "demos", f"collect {kind}")):
+    stream = stream_seed(seed, kind)
+    for n, (p, ep) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
         name = f"episodes/{kind}_{n:06d}.mcap"
         files[name] = encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
         index.append(
