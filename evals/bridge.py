@@ -10,8 +10,8 @@ randomised and held-out variants), sorted by horizon (60 steps, 120 for the eggp
 segments of `segment` control steps; every batch and segment has the same shapes, so the loop compiles once.
 Each episode has its own PRNG key (layout for the random variants, the policy's noise), so its trajectory does not
 depend on which batch it lands in. What comes back per episode are the per-step metrics (success, grasp,
-moved-correct/-wrong object), the executed actions and, for the first `record` episodes of each batch, the frames;
-`evals.scoring` turns them into SIMPLER's episode metrics.
+moved-correct/-wrong object), the executed actions, the proprio each was chosen in and, for the first `record`
+episodes of each batch, the frames; `evals.scoring` turns them into SIMPLER's episode metrics.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from jaxtyping import Array, Float, Int, UInt8
 
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import ACTION_DIM, BridgeEnv, State
+from vipra_jax.envs.bridge import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
 
 STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong")
 
@@ -171,6 +171,7 @@ class ClosedLoop:
             env = jax.vmap(self.env.step)(ls.env, action)
             record = {k: env.metrics[k] for k in STEP_METRICS}
             record["action"] = action
+            record["proprio"] = ls.env.obs["proprio"]  # the state the action was chosen in (replay checks)
             record["replan"] = offset == 0
             if image is not None and record_n:
                 record["image"] = image[:record_n]  # the observation the action was chosen from
@@ -195,6 +196,7 @@ class Rollouts:
     horizon: Int[np.ndarray, " E"]
     steps: dict[str, Float[np.ndarray, "E T"]]  # STEP_METRICS
     actions: Float[np.ndarray, "E T 7"]
+    proprio: Float[np.ndarray, "E T 8"]  # before each action: TCP position, quaternion, gripper opening
     policy_calls: Int[np.ndarray, " E"]  # chunks computed within the episode's horizon
     frames: dict[int, UInt8[np.ndarray, "T H W 3"]]  # episode index -> its frames (recorded episodes only)
     timing: dict[str, float]
@@ -232,6 +234,7 @@ def evaluate(
     horizon = np.array([s.horizon for s in specs], np.int32)
     steps = {k: np.zeros((n, t_max), np.float32) for k in STEP_METRICS}
     actions = np.zeros((n, t_max, ACTION_DIM), np.float32)
+    proprio = np.zeros((n, t_max, PROPRIO_DIM), np.float32)
     calls = np.zeros(n, np.int32)
     frames: dict[int, np.ndarray] = {}
     # the first batch's time includes compiling; throughput is measured over the later batches only
@@ -266,6 +269,7 @@ def evaluate(
             for k in STEP_METRICS:
                 steps[k][i, :h] = rec[k][:h, j]
             actions[i, :h] = rec["action"][:h, j]
+            proprio[i, :h] = rec["proprio"][:h, j]
             calls[i] = int(rec["replan"][:h].sum())
             if "image" in rec and j < cl.record:
                 frames[i] = rec["image"][:h, j]
@@ -273,7 +277,7 @@ def evaluate(
             log(f"[eval] batch {timing['batches']}: {real} episodes x {b_horizon} steps in {elapsed:.1f}s")
     if timing["run_seconds"] > 0:
         timing["env_steps_per_second"] = timing["env_steps"] / timing["run_seconds"]
-    return Rollouts(specs, horizon, steps, actions, calls, frames, timing)
+    return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing)
 
 
 # ---------------------------------------------------------------------------------------------- policies

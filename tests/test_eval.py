@@ -81,6 +81,12 @@ def test_replanning_every_7_or_14_steps_changes_only_how_often_the_policy_is_cal
     for i, h in enumerate(every7.horizon):
         np.testing.assert_array_equal(every7.actions[i, :h], table[:h])
     np.testing.assert_array_equal(every7.actions, every14.actions)
+    # proprio before each action: the episode starts at the home TCP; steps past the horizon are cut off (zeros)
+    np.testing.assert_array_equal(every7.proprio, every14.proprio)
+    np.testing.assert_allclose(every7.proprio[:, 0, :3], [[0.22, 0.0, 0.16]] * 2, atol=0.01)
+    assert not every7.proprio[0, 30:].any()
+    assert np.ptp(every7.proprio[1, :45, :3], axis=0).max() > 0.005  # the TCP follows the wander
+    assert np.ptp(every7.proprio[1, :45, 7]) > 0.5  # and the fingers the open/close table (opening 0..1)
     for k in every7.steps:
         np.testing.assert_array_equal(every7.steps[k], every14.steps[k])
     assert every7.policy_calls.tolist() == [5, 7]  # ceil(30 / 7), ceil(45 / 7)
