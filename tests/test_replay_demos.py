@@ -1,0 +1,125 @@
+"""`evals.replay_demos`: the demos' recorded actions, replayed through the closed loop, reproduce their episodes."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evals import replay_demos as R
+from stages import collect
+from stages.runner import build
+from vipra_jax import config as C
+from vipra_jax.artifacts import Artifact, Store
+
+# 4 demos, 2 worlds a batch (demos 2 and 3 come from the second batch's key); 45 steps let the expert stack the
+# cube (its first success comes at about step 40), the carrot needs longer: recorded failures must replay too
+DEMOS = {
+    "collect.tasks": "stack_cube,carrot_on_plate",
+    "collect.demo_episodes": 3,
+    "collect.val_demo_episodes": 1,
+    "collect.num_envs": 2,
+    "collect.max_steps": 45,
+}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return build(collect.DEMOS, C.override(C.preset("tiny"), DEMOS), 0, Store(tmp_path_factory.mktemp("store")))
+
+
+@pytest.fixture(scope="module")
+def replays(demos):
+    """The recorded actions, and the same with the gripper sign flipped, through one compiled loop of 4 worlds."""
+
+    def flip(a):
+        a[:, 6] = -a[:, 6]
+        return a
+
+    return R.replay(demos, num_envs=4), R.replay(demos, num_envs=4, execute=14, convert=flip)
+
+
+@pytest.mark.slow
+def test_replayed_demos_reproduce_their_recorded_episodes(demos, replays):
+    result, _ = replays
+    rows = result["demos"]
+    index = json.loads(demos.file("index.json").read_text())
+    assert [r["file"] for r in rows] == [e["file"] for e in index]
+    assert [r["task"] for r in rows] == ["stack_cube", "carrot_on_plate", "stack_cube", "stack_cube"]
+    assert [r["split"] for r in rows] == ["train", "train", "train", "val"]
+    recorded = [r["recorded_success"] for r in rows]
+    assert recorded == [e["success"] for e in index]
+    assert any(recorded) and not recorded[1]  # successes to reproduce, and the 45-step carrot's failure
+    for r in rows:
+        # the reset was rebuilt from collect's key stream: the first frame is the recorded one, bit for bit
+        assert r["reset_frame_equal"] and r["reset_frame_max_diff"] == 0, r["file"]
+        assert r["executed_equals_table"], r["file"]  # chunks of 14 executed 7 at a time: row t at step t
+        assert r["success"] == r["recorded_success"] and r["agree"], r["file"]
+        # the same actions from the same state, in another compiled program: the same motion
+        assert r["tcp_max_deviation_mm"] < 1.0, r
+    assert all(r["grasp"] and 0 < r["first_success_step"] <= 45 for r in rows if r["recorded_success"])
+    tasks = result["tasks"]
+    stack = [r["recorded_success"] for r in rows if r["task"] == "stack_cube"]
+    assert tasks["stack_cube"]["demos"] == 3 and tasks["stack_cube"]["success"] == pytest.approx(np.mean(stack))
+    assert tasks["carrot_on_plate"]["success"] == tasks["carrot_on_plate"]["recorded_success"] == 0.0
+    assert tasks["all"]["agreement"] == 1.0 and tasks["all"]["reset_frames_equal"] == 4
+    ok, line = R.verdict(result)
+    assert ok and line.startswith("ok: 4/4")
+    assert "| carrot_on_plate | 1 | 0 % | 0 % |" in R.table(result)
+
+
+@pytest.mark.slow
+def test_a_flipped_gripper_sign_is_detected(replays):
+    _, flipped = replays
+    rows = flipped["demos"]
+    assert all(r["reset_frame_equal"] and r["executed_equals_table"] for r in rows)  # still the same resets
+    assert [r["success"] for r in rows] == [False] * 4 and flipped["tasks"]["all"]["success"] == 0.0
+    assert not any(r["first_success"] for r in rows), rows  # never on the target, not even for a step
+    failed = sum(not r["recorded_success"] for r in rows)  # these agree anyway
+    ok, line = R.verdict(flipped)
+    assert not ok and line.startswith("OUTCOME MISMATCH") and f"({failed}/4 demos agree)" in line
+
+
+def test_reset_keys_follow_collects_batches():
+    cfg = C.override(C.preset("tiny"), DEMOS)
+    keys = R.reset_keys(cfg, 0, 3)
+    stream = collect.stream_seed(0, "demos")
+    first, _ = collect.world_keys(collect.batch_key(stream, 0), 2)
+    second, _ = collect.world_keys(collect.batch_key(stream, 2), 2)
+    np.testing.assert_array_equal(keys, np.concatenate([np.asarray(first), np.asarray(second)[:1]]))
+    assert keys.shape == (3, 2) and len({tuple(k) for k in keys.tolist()}) == 3
+    # videos and demos of one stage seed draw different streams
+    assert collect.stream_seed(0, "videos") != stream == collect.stream_seed(0, "demos")
+
+
+@pytest.mark.slow
+def test_replay_table_holds_still_after_the_demo(demos):
+    _, loaded = R.load_demos(demos, max_demos=3)
+    assert [d.index for d in loaded] == [0, 1, 2]
+    # two demos of one task start from different pictures: a reset frame equal to the recorded one is that demo's
+    assert not np.array_equal(loaded[0].episode.frames[0], loaded[2].episode.frames[0])
+    assert loaded[0].reset_key != loaded[2].reset_key
+    table = R.replay_table(loaded[:2], [45, 60])
+    assert table.shape == (2, 60, 7)
+    np.testing.assert_array_equal(table[1, :45], loaded[1].episode.actions)
+    np.testing.assert_array_equal(table[1, 45:, :6], 0.0)  # zero deltas past the end ...
+    assert set(table[1, 45:, 6].tolist()) == {float(loaded[1].episode.actions[-1, 6])}  # ... the last gripper command
+    np.testing.assert_array_equal(table[0, :45], loaded[0].episode.actions)
+
+
+def test_only_collected_demos_can_be_replayed(tmp_path):
+    ingested = Artifact(Path(tmp_path), {"id": "abc", "stage": "demos", "config": {"data": {}, "ingest": {}}})
+    with pytest.raises(R.ReplayError, match="demos/abc: config has no 'collect' section"):
+        R.collect_config(ingested)
+    videos = Artifact(Path(tmp_path), {"id": "abd", "stage": "videos", "config": {"data": {}, "collect": {}}})
+    with pytest.raises(R.ReplayError, match="expected a demos artifact"):
+        R.collect_config(videos)
+    assert R.main(["--store", str(tmp_path)]) == 2  # an empty store: one error line, no traceback
+
+
+def test_jpeg_frames_are_compared_as_stored():
+    frame = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    assert R.as_stored(frame, "png", 90) is frame
+    stored = R.as_stored(frame, "jpeg", 90)
+    assert stored.shape == frame.shape and stored.dtype == np.uint8 and not np.array_equal(stored, frame)
+    np.testing.assert_array_equal(R.as_stored(frame, "jpeg", 90), stored)  # deterministic: compared exactly
