@@ -342,7 +342,7 @@ def main(argv=None) -> int:
         prog="python -m evals.replay_demos", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--store", default=os.environ.get("VIPRA_ARTIFACTS", "artifacts"))
-    ap.add_argument("--demos", default="", help="demos artifact id (prefix); default: the store's latest")
+    ap.add_argument("--demos", default="", help="demos artifact id (prefix, or demos/ID); default: the latest")
     ap.add_argument("--max", type=int, default=0, help="replay only the first N demos (0: all)")
     ap.add_argument("--num-envs", type=int, default=8, help="demos simulated at once")
     ap.add_argument("--execute", type=int, default=7, help="actions executed per 14-action chunk (1..14)")
@@ -351,7 +351,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     store = Store(args.store)
     try:
-        art = store.find(f"demos/{args.demos}") if args.demos else store.latest("demos")
+        ref = args.demos if "/" in args.demos else f"demos/{args.demos}"
+        art = store.find(ref) if args.demos else store.latest("demos")
         result = replay(
             art,
             max_demos=args.max,

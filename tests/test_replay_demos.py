@@ -115,6 +115,7 @@ def test_only_collected_demos_can_be_replayed(tmp_path):
     with pytest.raises(R.ReplayError, match="expected a demos artifact"):
         R.collect_config(videos)
     assert R.main(["--store", str(tmp_path)]) == 2  # an empty store: one error line, no traceback
+    assert R.main(["--store", str(tmp_path), "--demos", "demos/0123"]) == 2
 
 
 def test_jpeg_frames_are_compared_as_stored():
