@@ -69,14 +69,32 @@ class EnvConfig:
             raise ValueError(f"env.tasks: unknown task(s) {unknown}; expected names from {list(T.TASK_INDEX)}")
 
 
+# What `begin`, `advance` and every reader of `State.data` use of the physics state: an `mjx.Data`, or the same
+# fields filled from MuJoCo C (`native.NativeData`).
+PhysicsData = Any
+
+
 @struct.dataclass
 class State:
-    data: mjx.Data
+    data: PhysicsData
     obs: dict[str, Array]
     reward: Float[Array, ""]
     done: Float[Array, ""]
     metrics: dict[str, Array]
     info: dict[str, Any]
+
+
+@struct.dataclass
+class Start:
+    """An episode before any physics: its layout and the inputs of its first physics state."""
+
+    layout: T.Layout
+    rng: Array  # the episode's key after the layout draw
+    target_pos: Float[Array, "3"]
+    target_rot: Float[Array, "3 3"]
+    arm_target: Float[Array, "6"]  # the arm joints of the home pose (the `ik` controller's first targets)
+    qpos: Float[Array, " nq"]
+    ctrl: Float[Array, " nu"]
 
 
 def _yaw_quat(yaw):
@@ -154,6 +172,29 @@ class BridgeEnv:
         embodiment: Int[Array, ""] = 0,
     ) -> State:
         """A new episode of `task` (index into `tasks.TASKS`); see `tasks.sample_layout` for the variants."""
+        start = self.initial(rng, task, variant, episode, embodiment)
+        data = mjx.make_data(self.mjx_model).replace(**self.initial_inputs(start))
+        # Objects are placed resting on their supports (1 mm above), so no settling period is simulated.
+        data = mjx.forward(self.mjx_model, data)
+        return self.begin(start, data)
+
+    def step(self, state: State, action: Float[Array, "7"]) -> State:
+        """One 5 Hz control step: move the TCP target by the action (weld or IK), run the physics substeps, observe."""
+        info, command = self.command(state, action)
+        data = self._physics(state.data.replace(**command))
+        return self.advance(state, info, data)
+
+    # The pieces of `reset` and `step` around the physics, so that another engine (`native.py`: MuJoCo C) can run
+    # the physics between them and every bit of task logic stays here.
+    def initial(
+        self,
+        rng: Array,
+        task: Int[Array, ""],
+        variant: Int[Array, ""] | int = T.GRID,
+        episode: Int[Array, ""] = 0,
+        embodiment: Int[Array, ""] = 0,
+    ) -> Start:
+        """The episode's layout and its first physics inputs (qpos, ctrl, mocap pose), before any physics."""
         key_layout, key_next = jax.random.split(rng)
         layout = T.sample_layout(key_layout, task, variant, episode, embodiment)
         qpos = jnp.asarray(self.home_qpos)
@@ -176,52 +217,60 @@ class BridgeEnv:
         target_rot = top_down(jnp.float32(0.0))
         arm_target = qpos[self.arm.qpos]
         ctrl = jnp.concatenate([jnp.array([0.037]), arm_target]) if self.uses_ik else jnp.array([0.037])
-        data = mjx.make_data(self.mjx_model).replace(
-            qpos=qpos,
-            ctrl=ctrl,
-            mocap_pos=target_pos[None],
-            mocap_quat=mat_to_quat(target_rot)[None],
-        )
-        # Objects are placed resting on their supports (1 mm above), so no settling period is simulated.
-        data = mjx.forward(self.mjx_model, data)
+        return Start(layout, key_next, target_pos, target_rot, arm_target, qpos, ctrl)
+
+    @staticmethod
+    def initial_inputs(start: Start) -> dict[str, Array]:
+        """The physics inputs of an episode's first state (`qpos`, `ctrl`, the mocap target pose)."""
+        return {
+            "qpos": start.qpos,
+            "ctrl": start.ctrl,
+            "mocap_pos": start.target_pos[None],
+            "mocap_quat": mat_to_quat(start.target_rot)[None],
+        }
+
+    def begin(self, start: Start, data: PhysicsData) -> State:
+        """The first `State` of an episode from the physics state of `start`'s inputs after a forward pass."""
         settled = data.xpos[self.object_body]
+        layout = start.layout
         info = {
             "layout": layout,
             "step": jnp.int32(0),
-            "target_pos": target_pos,
-            "target_rot": target_rot,
-            **({"arm_target": arm_target} if self.uses_ik else {}),
+            "target_pos": start.target_pos,
+            "target_rot": start.target_rot,
+            **({"arm_target": start.arm_target} if self.uses_ik else {}),
             "settled_pos": settled,
             "grasp_run": jnp.int32(0),
             "first_success": jnp.int32(-1),
-            "rng": key_next,
+            "rng": start.rng,
         }
         metrics = step_metrics(self.tables, data, layout, settled, jnp.int32(0))
         info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp", "moved_correct", "moved_wrong")}
         zero = jnp.float32(0.0)
         return State(data, self._observe(data, layout), zero, zero, metrics, info)
 
-    def step(self, state: State, action: Float[Array, "7"]) -> State:
-        """One 5 Hz control step: move the TCP target by the action (weld or IK), run the physics substeps, observe."""
+    def command(self, state: State, action: Float[Array, "7"]) -> tuple[dict[str, Any], dict[str, Array]]:
+        """(the new info, the physics inputs to hold over the control period) for `action`: the step before physics."""
         info = dict(state.info)
         finite = jnp.all(jnp.isfinite(action))
         action = jnp.where(finite, action, jnp.zeros(ACTION_DIM).at[6].set(1.0))  # see `check_action`
         pos, rot, finger = apply_action(info["target_pos"], info["target_rot"], action, self.cfg.limits)
+        info.update(target_pos=pos, target_rot=rot)
         if self.uses_ik:  # joint targets for the new pose, warm-started from the last ones
             q = ik.solve(self.mjx_model, state.data, self.arm, info["arm_target"], pos, rot)
             info["arm_target"] = q
-            data = state.data.replace(ctrl=jnp.concatenate([finger[None], q]))
-        else:
-            data = state.data.replace(mocap_pos=pos[None], mocap_quat=mat_to_quat(rot)[None], ctrl=finger[None])
-        data = self._physics(data)
+            return info, {"ctrl": jnp.concatenate([finger[None], q])}
+        return info, {"mocap_pos": pos[None], "mocap_quat": mat_to_quat(rot)[None], "ctrl": finger[None]}
+
+    def advance(self, state: State, info: dict[str, Any], data: PhysicsData) -> State:
+        """The state after the control period's physics (`data`): metrics, episode bookkeeping, observation."""
+        info = dict(info)
         step = info["step"] + 1
         layout = info["layout"]
         metrics = step_metrics(self.tables, data, layout, info["settled_pos"], info["grasp_run"])
         success = metrics["success"]
         info.update(
             step=step,
-            target_pos=pos,
-            target_rot=rot,
             grasp_run=metrics["grasp_run"],
             first_success=jnp.where((info["first_success"] < 0) & (success > 0), step, info["first_success"]),
             ever={k: jnp.maximum(v, metrics[k]) for k, v in info["ever"].items()},

@@ -60,14 +60,22 @@ class MetricTables:
         )
 
 
+def contacts(data) -> tuple[Int[Array, "ncon 2"], Float[Array, " ncon"]]:
+    """(geom pairs, signed distances) of the contacts of an `mjx.Data` or of a `native.NativeData`."""
+    if isinstance(data, mjx.Data):
+        c = data._impl.contact  # MJX 3.17 keeps contacts in the implementation data
+        return c.geom, c.dist
+    return data.contact_geom, data.contact_dist
+
+
 def touching(tables: MetricTables, data: mjx.Data, geoms, obj: Int[Array, ""]) -> Array:
     """Whether any of the collision geoms `geoms` (an id or ids) touches any collision geom of object `obj`."""
-    c = data._impl.contact  # MJX 3.17 keeps contacts in the implementation data
+    geom, dist = contacts(data)
     owner = jnp.asarray(tables.geom_object)
-    g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    g1, g2 = geom[:, 0], geom[:, 1]
     geoms = jnp.atleast_1d(jnp.asarray(geoms))
     in1, in2 = jnp.isin(g1, geoms), jnp.isin(g2, geoms)
-    close = c.dist <= CONTACT_DIST
+    close = dist <= CONTACT_DIST
     hit = (in1 & (owner[g2] == obj)) | (in2 & (owner[g1] == obj))
     return jnp.any(close & hit)
 
