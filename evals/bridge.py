@@ -3,7 +3,9 @@
 Policy inference, chunk execution, physics, rendering and metrics run in one jitted `lax.scan` over control steps,
 over a batch of `num_envs` episodes at once (each episode one MJX world). A policy returns a chunk of actions; the
 first `execute` of them are executed, then it is asked again (SIMPLER/ViPRA: execute 7 of 14; 14: open loop). The
-call is a `lax.cond` on the step counter, so a chunk is computed only on replanning steps.
+call is a `lax.cond` on the step counter, so a chunk is computed only on replanning steps. With native physics
+(`LoopConfig.backend="native"`, MuJoCo C on CPU threads) the scan becomes a host loop around the C substeps, with
+the policy, metrics and rendering in two jitted calls per control step (the same code as the scan's body).
 
 Episodes are described on the host (`plan_episodes`: SIMPLER's 24-episode grid per task x k seeds, plus the
 randomised and held-out variants), sorted by horizon (60 steps, 120 for the eggplant), cut into batches and run in
@@ -31,6 +33,7 @@ from jaxtyping import Array, Float, Int, UInt8
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import ACTION_DIM, BridgeEnv, State
+from vipra_jax.envs.native import NativeEnv, check_backend, host_scan
 
 STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong")
 
@@ -126,22 +129,48 @@ class LoopConfig:
     execute: int = 7  # actions executed per chunk before replanning (a traced argument: no recompile)
     segment: int = 60  # control steps per compiled call
     record: int = 2  # episodes per batch whose frames are returned
+    backend: str = "mjx"  # physics: "mjx" (inside the jitted scan) or "native" (MuJoCo C between jitted halves)
+    threads: int = 0  # native: worker threads (0: every CPU core)
 
 
 class ClosedLoop:
-    """`reset` and `segment` for one env and policy, each jitted once (for any `execute`)."""
+    """`reset` and `segment` for one env and policy, each jitted once (for any `execute`).
 
-    def __init__(self, env: BridgeEnv, policy: ChunkPolicy, segment: int, record: int):
+    With `backend="native"` they keep their signatures and results' shapes, but run on the host: `segment` is a
+    loop over control steps of a jitted pre-step (policy, action -> physics inputs), the substeps in MuJoCo C and
+    a jitted post-step (metrics, rendering, records), all sharing the MJX path's code.
+    """
+
+    def __init__(
+        self, env: BridgeEnv, policy: ChunkPolicy, segment: int, record: int, backend: str = "mjx", threads: int = 0
+    ):
         if segment < 1 or record < 0:
             raise ValueError(f"eval: segment_steps ({segment}) must be >= 1 and record ({record}) >= 0")
+        check_backend(backend, env.cfg.physics.controller)
         self.env, self.policy, self.length, self.record = env, policy, segment, record
-        self.reset = jax.jit(self._reset)
-        self.segment = jax.jit(self._segment)
+        self.backend, self.threads = backend, threads
+        if backend == "mjx":
+            self.reset = jax.jit(self._reset)
+            self.segment = jax.jit(self._segment)
+        else:
+            self.natives: dict[int, NativeEnv] = {}  # one batch of C worlds per batch size
+            self._native_start = jax.jit(self._native_initial)
+            self._native_loop = jax.jit(self._loop)
+            self._native_decide = jax.jit(self._native_pre)
+            self._native_settle = jax.jit(self._native_post)
+            self.reset = self._native_reset
+            self.segment = self._native_segment
+
+    def _keys(self, keys):
+        return jax.vmap(lambda k: jax.random.split(k, 3))(keys).transpose(1, 0, 2)
 
     def _reset(self, keys, task, variant, episode, text) -> Loop:
-        k_env, k_pol, k_run = jax.vmap(lambda k: jax.random.split(k, 3))(keys).transpose(1, 0, 2)
+        k_env, k_pol, k_run = self._keys(keys)
         states = jax.vmap(self.env.reset)(k_env, task, variant, episode)
-        b = task.shape[0]
+        return self._loop(states, k_pol, k_run, text)
+
+    def _loop(self, states, k_pol, k_run, text) -> Loop:
+        b = states.reward.shape[0]
         return Loop(
             env=states,
             prev_image=states.obs.get("image"),
@@ -152,38 +181,80 @@ class ClosedLoop:
             text=text,
         )
 
+    def _choose(self, weights, ls: Loop, execute):
+        """The step's action: a new chunk from the policy on replanning steps, else the next one of the chunk."""
+        policy = self.policy
+        image = ls.env.obs.get("image")
+        offset = ls.step % execute
+
+        def replan(ls):
+            frames = None if image is None else jnp.stack([ls.prev_image, image], axis=1)
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, ls.step))(ls.keys)
+            obs = Observation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
+            chunk, carry = policy(weights, obs, ls.carry)
+            return chunk.astype(jnp.float32), carry
+
+        chunk, carry = jax.lax.cond(offset == 0, replan, lambda ls: (ls.chunk, ls.carry), ls)
+        action = chunk[:, offset]
+        return image, offset, chunk, carry, action
+
+    def _finish(self, ls: Loop, env: State, image, offset, chunk, carry, action):
+        """The next loop state and the step's record, once the env has stepped."""
+        record = {k: env.metrics[k] for k in STEP_METRICS}
+        record["action"] = action
+        record["replan"] = offset == 0
+        if image is not None and self.record:
+            record["image"] = image[: self.record]  # the observation the action was chosen from
+        nxt = ls.replace(
+            env=env,
+            prev_image=image,
+            chunk=chunk,
+            carry=carry,
+            step=ls.step + 1,
+        )
+        return nxt, record
+
     def _segment(self, weights, loop: Loop, execute: Int[Array, ""]):
-        policy, record_n = self.policy, self.record
-
         def one_step(ls: Loop, _):
-            image = ls.env.obs.get("image")
-            offset = ls.step % execute
-
-            def replan(ls):
-                frames = None if image is None else jnp.stack([ls.prev_image, image], axis=1)
-                keys = jax.vmap(lambda k: jax.random.fold_in(k, ls.step))(ls.keys)
-                obs = Observation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
-                chunk, carry = policy(weights, obs, ls.carry)
-                return chunk.astype(jnp.float32), carry
-
-            chunk, carry = jax.lax.cond(offset == 0, replan, lambda ls: (ls.chunk, ls.carry), ls)
-            action = chunk[:, offset]
+            image, offset, chunk, carry, action = self._choose(weights, ls, execute)
             env = jax.vmap(self.env.step)(ls.env, action)
-            record = {k: env.metrics[k] for k in STEP_METRICS}
-            record["action"] = action
-            record["replan"] = offset == 0
-            if image is not None and record_n:
-                record["image"] = image[:record_n]  # the observation the action was chosen from
-            nxt = ls.replace(
-                env=env,
-                prev_image=image,
-                chunk=chunk,
-                carry=carry,
-                step=ls.step + 1,
-            )
-            return nxt, record
+            return self._finish(ls, env, image, offset, chunk, carry, action)
 
         return jax.lax.scan(one_step, loop, None, length=self.length)
+
+    # ------------------------------------------------------------------ native physics: the same steps, host loop
+    def _native(self, batch: int) -> NativeEnv:
+        if batch not in self.natives:
+            self.natives[batch] = NativeEnv(self.env, batch, self.threads)
+        return self.natives[batch]
+
+    def _native_initial(self, keys, task, variant, episode):
+        k_env, k_pol, k_run = self._keys(keys)
+        start, inputs = jax.vmap(self._native(task.shape[0]).initial)(
+            k_env, task, variant, episode, jnp.zeros_like(task)
+        )
+        return start, inputs, k_pol, k_run
+
+    def _native_reset(self, keys, task, variant, episode, text) -> Loop:
+        start, inputs, k_pol, k_run = self._native_start(keys, task, variant, episode)
+        states = self._native(task.shape[0]).begin(start, inputs)
+        return self._native_loop(states, k_pol, k_run, text)
+
+    def _native_pre(self, weights, ls: Loop, execute):
+        image, offset, chunk, carry, action = self._choose(weights, ls, execute)
+        info, command = jax.vmap(self.env.command)(ls.env, action)
+        return (ls, info, image, offset, chunk, carry, action), command
+
+    def _native_post(self, c, data):
+        ls, info, *rest = c
+        env = jax.vmap(self.env.advance)(ls.env, info, data)
+        return self._finish(ls, env, *rest)
+
+    def _native_segment(self, weights, loop: Loop, execute: Int[Array, ""]):
+        native = self._native(loop.env.reward.shape[0])
+        return host_scan(
+            lambda ls: self._native_decide(weights, ls, execute), native.physics, self._native_settle, loop, self.length
+        )
 
 
 # ---------------------------------------------------------------------------------------------- the host driver
@@ -223,7 +294,7 @@ def evaluate(
         raise ValueError(f"eval.num_envs: expected >= 1, got {num_envs}")
     if not 1 <= loop.execute <= policy.horizon:
         raise ValueError(f"eval.execute_steps: {loop.execute} is not in 1..{policy.horizon} (the policy's chunk)")
-    cl = closed_loop or ClosedLoop(env, policy, loop.segment, loop.record)
+    cl = closed_loop or ClosedLoop(env, policy, loop.segment, loop.record, loop.backend, loop.threads)
     execute = jnp.int32(loop.execute)
     weights = policy.weights()
     order = sorted(range(len(specs)), key=lambda i: (specs[i].horizon, i))  # batches of one horizon where possible

@@ -28,7 +28,8 @@ from vipra_jax.data import Episode, EpisodeMeta, encode_episode
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
-from vipra_jax.envs.rollout import policy_rollout
+from vipra_jax.envs.native import NativeEnv
+from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 
 SCHEMA_VERSION = 1
 EMBODIMENTS = ("widowx250s", "floating_hand")
@@ -57,9 +58,14 @@ def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
 
 
 @functools.cache
-def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float):
-    """One compiled batched rollout per shape (shared by the videos and demos builds of one process)."""
+def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float, backend: str = "mjx", threads: int = 0):
+    """One compiled batched rollout per shape (shared by the videos and demos builds of one process).
+
+    `backend` "native": the same keys, layouts and policy with the physics in MuJoCo C (`envs/native.py`).
+    """
     env = BridgeEnv(EnvConfig(image_size=image_size))
+    if backend == "native":
+        return _native_rollout_fn(env, num_envs, num_steps, noise, threads)
 
     @jax.jit
     def rollout(key, task, embodiment, is_play):
@@ -77,10 +83,34 @@ def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float):
     return rollout
 
 
+def _native_rollout_fn(env: BridgeEnv, num_envs: int, num_steps: int, noise: float, threads: int):
+    native = NativeEnv(env, num_envs, threads)
+    run = NativeRollout(native, lambda s, c: expert_lib.collector_act(s, c, env.object_body, env.tcp_site))
+
+    @jax.jit
+    def prepare(key, task, embodiment, is_play):
+        k_reset, k_policy = jax.random.split(key)
+        zeros = jnp.zeros(num_envs, jnp.int32)
+        start, inputs = jax.vmap(native.initial)(
+            jax.random.split(k_reset, num_envs), task, zeros + T.RANDOM, zeros, embodiment
+        )
+        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(
+            jax.random.split(k_policy, num_envs), is_play
+        )
+        return start, inputs, carry
+
+    def rollout(key, task, embodiment, is_play):
+        start, inputs, carry = prepare(key, task, embodiment, is_play)
+        return run(native.begin(start, inputs), carry, num_steps)
+
+    return rollout
+
+
 def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str):
     """Run the plan in batches of `collect.num_envs`; yields (plan, Episode) in plan order."""
     c, d = cfg.collect, cfg.data
-    rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise)
+    p = cfg.physics
+    rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise, p.backend, p.threads)
     key = jax.random.PRNGKey(seed)
     for start in tqdm(range(0, len(episodes), c.num_envs), desc=desc, unit="batch", disable=None):
         chunk = episodes[start : start + c.num_envs]
@@ -119,6 +149,8 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
     del inputs
     if cfg.data.fps != 5.0:
         raise ConfigError(f"data.fps: the Bridge suite controls at 5 Hz, got {cfg.data.fps}")
+    if cfg.physics.threads < 0:
+        raise ConfigError(f"physics.threads: expected >= 0 (0: every CPU core), got {cfg.physics.threads}")
     episodes = plan(cfg, kind)
     if not episodes:
         raise ConfigError(f"collect: the plan for {kind} is empty; raise its episode counts")
@@ -157,7 +189,7 @@ def run_demos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload
 VIDEOS = Stage(
     "videos",
     SCHEMA_VERSION,
-    ("data", "collect"),
+    ("data", "collect", "physics"),
     {},
     run_videos,
     "Actionless videos: robot and floating-hand embodiments solving tasks, robot play.",
@@ -165,7 +197,7 @@ VIDEOS = Stage(
 DEMOS = Stage(
     "demos",
     SCHEMA_VERSION,
-    ("data", "collect"),
+    ("data", "collect", "physics"),
     {},
     run_demos,
     "Scripted-expert demonstrations with 7-D actions and proprio.",

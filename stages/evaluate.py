@@ -3,7 +3,8 @@
 Stages:
 - `eval` (input `policy`: a `finetune` artifact) and `eval_scratch` (a `finetune_scratch` artifact): every episode
   of the plan (`eval.tasks` x `eval.variants` x `eval.episodes` x `eval.seeds`) run on device by
-  `evals.bridge.evaluate` in the same renderer and physics the data came from. Writes `episodes.jsonl` (one row
+  `evals.bridge.evaluate` in the same renderer and physics the data came from (`physics.backend`: MJX, or
+  MuJoCo C on CPU threads). Writes `episodes.jsonl` (one row
   per episode: its metrics and policy calls), `summary.json` (per variant and task: success, first-success,
   grasp, consecutive grasp, moved-correct/-wrong object with Wilson 95 % intervals; mean jerk per action
   dimension), `table.md`, `montage.mp4` (recorded successes and failures) and `actions.npz` (executed actions of
@@ -53,7 +54,15 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
         )
     specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
     env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
-    loop = LoopConfig(execute=c.execute_steps, segment=c.segment_steps, record=c.record_per_batch)
+    if cfg.physics.threads < 0:
+        raise ConfigError(f"physics.threads: expected >= 0 (0: every CPU core), got {cfg.physics.threads}")
+    loop = LoopConfig(
+        execute=c.execute_steps,
+        segment=c.segment_steps,
+        record=c.record_per_batch,
+        backend=cfg.physics.backend,
+        threads=cfg.physics.threads,
+    )
     out = evaluate(
         env,
         VipraPolicy(policy),
@@ -130,7 +139,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
 EVAL = Stage(
     "eval",
     SCHEMA_VERSION,
-    ("data", "eval"),
+    ("data", "eval", "physics"),
     {"policy": "finetune"},
     run_eval,
     "Closed-loop evaluation of a ViPRA policy on the four SIMPLER Bridge tasks (batched MJX, on device).",
@@ -138,7 +147,7 @@ EVAL = Stage(
 EVAL_SCRATCH = Stage(
     "eval_scratch",
     SCHEMA_VERSION,
-    ("data", "eval"),
+    ("data", "eval", "physics"),
     {"policy": "finetune_scratch"},
     run_eval,
     "Closed-loop evaluation of a Scratch policy on the four SIMPLER Bridge tasks.",

@@ -211,6 +211,17 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class SimConfig:
+    """The engine that steps the Bridge physics in `collect` and `eval` (both read this section)."""
+
+    # mjx: MJX, jitted with the rest (GPU); native: MuJoCo C on CPU threads between jitted JAX halves, for machines
+    # without a GPU (`vipra_jax/envs/native.py`). The same tasks, controller and metrics; trajectories differ by
+    # float32-vs-float64 and collider details (benchmarks/RESULTS.md, "Native physics").
+    backend: Literal["mjx", "native"] = "mjx"
+    threads: int = 0  # native: worker threads, 0 = every CPU core; results are bit-identical at any count
+
+
+@dataclass(frozen=True)
 class IngestConfig:
     """Bringing outside data in: LeRobot datasets and folders of video clips -> MCAP episodes (`vipra ingest`)."""
 
@@ -237,6 +248,7 @@ class Config:
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    physics: SimConfig = field(default_factory=SimConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
 
 
