@@ -2,6 +2,7 @@
 
     python benchmarks/controller_choice.py --episodes 24 --out results.jsonl             # every task's 24-grid
     python benchmarks/controller_choice.py --tasks spoon_on_towel --episodes 4           # a quick CPU look
+    python benchmarks/controller_choice.py --controllers weld --backend native           # physics in MuJoCo C
 
 For each controller (`PhysicsConfig.controller`), the expert runs each task's episodes of one variant (no pixels;
 default SIMPLER's grid) and the row reports:
@@ -28,32 +29,67 @@ from vipra_jax.envs import expert as X  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.control import rotation_error  # noqa: E402
+from vipra_jax.envs.native import BACKENDS, NativeEnv, host_scan  # noqa: E402
 from vipra_jax.envs.scene import CONTROLLERS, PhysicsConfig  # noqa: E402
+
+
+def _record(env: BridgeEnv, s, ex) -> dict:
+    tcp = s.data.site_xpos[:, env.tcp_site]
+    rot = s.data.site_xmat[:, env.tcp_site].reshape(-1, 3, 3)
+    return {
+        "pos_err": jnp.linalg.norm(tcp - s.info["target_pos"], axis=-1),
+        "rot_err": jax.vmap(rotation_error)(rot, s.info["target_rot"]),
+        "grasp": s.metrics["grasp"],
+        "phase": ex.phase,  # the phase that chose this step's action
+        "success": s.reward,
+    }
+
+
+def _act(env: BridgeEnv, s, ex):
+    return jax.vmap(lambda s1, e1: X.act(s1, e1, env.object_body, env.tcp_site))(s, ex)
+
+
+def _start(env: BridgeEnv, task, key):
+    k_reset, k_expert = jax.random.split(key)
+    experts = jax.vmap(lambda k: X.init(k, 1.0))(jax.random.split(k_expert, task.shape[0]))
+    return jax.random.split(k_reset, task.shape[0]), experts
 
 
 def expert_trace(env: BridgeEnv, task, episode, num_steps: int, variant: int, key):
     """Per-step tracking error, grasp and expert phase of a batch of expert episodes (jit this)."""
-    batch = task.shape[0]
-    k_reset, k_expert = jax.random.split(key)
-    states = jax.vmap(lambda k, t, e: env.reset(k, t, variant, e))(jax.random.split(k_reset, batch), task, episode)
-    experts = jax.vmap(lambda k: X.init(k, 1.0))(jax.random.split(k_expert, batch))
+    reset_keys, experts = _start(env, task, key)
+    states = jax.vmap(lambda k, t, e: env.reset(k, t, variant, e))(reset_keys, task, episode)
 
     def one(c, _):
         s, ex = c
-        action, ex_next = jax.vmap(lambda s1, e1: X.act(s1, e1, env.object_body, env.tcp_site))(s, ex)
+        action, ex_next = _act(env, s, ex)
         s = jax.vmap(env.step)(s, action)
-        tcp = s.data.site_xpos[:, env.tcp_site]
-        rot = s.data.site_xmat[:, env.tcp_site].reshape(-1, 3, 3)
-        rec = {
-            "pos_err": jnp.linalg.norm(tcp - s.info["target_pos"], axis=-1),
-            "rot_err": jax.vmap(rotation_error)(rot, s.info["target_rot"]),
-            "grasp": s.metrics["grasp"],
-            "phase": ex.phase,  # the phase that chose this step's action
-            "success": s.reward,
-        }
-        return (s, ex_next), rec
+        return (s, ex_next), _record(env, s, ex)
 
     return jax.lax.scan(one, (states, experts), None, length=num_steps)[1]
+
+
+def native_expert_trace(env: BridgeEnv, task, episode, num_steps: int, variant: int, key):
+    """`expert_trace` with the physics in MuJoCo C (`vipra_jax/envs/native.py`): same keys, layouts, expert."""
+    native = NativeEnv(env, task.shape[0])
+    reset_keys, experts = jax.jit(_start, static_argnums=0)(env, task, key)
+    zeros = jnp.zeros_like(task)
+    states = native.reset(reset_keys, task, zeros + variant, episode, zeros)
+
+    @jax.jit
+    def decide(c):
+        s, ex = c
+        action, ex_next = _act(env, s, ex)
+        info, command = jax.vmap(env.command)(s, action)
+        return (s, ex, ex_next, info), command
+
+    @jax.jit
+    def settle(c, data):
+        s, ex, ex_next, info = c
+        s = jax.vmap(env.advance)(s, info, data)
+        return (s, ex_next), _record(env, s, ex)
+
+    return host_scan(decide, native.physics, settle, (states, experts), num_steps)[1]
 
 
 def summarize(trace, task) -> dict:
@@ -84,6 +120,7 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=[t.name for t in T.TASKS], choices=[t.name for t in T.TASKS])
     ap.add_argument("--episodes", type=int, default=T.EPISODES_PER_GRID, help="episodes per task (ids 0..N-1)")
     ap.add_argument("--variant", default="grid", choices=list(T.VARIANTS), help="episode layouts (grid: SIMPLER's)")
+    ap.add_argument("--backend", default="mjx", choices=BACKENDS, help="physics engine (native: weld only)")
     ap.add_argument("--arm-kp", type=float, default=PhysicsConfig().arm_kp, help="IK position actuator gain")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -97,7 +134,10 @@ def main() -> None:
     for controller in args.controllers:
         env = BridgeEnv(EnvConfig(render=False, physics=PhysicsConfig(controller=controller, arm_kp=args.arm_kp)))
         variant = T.VARIANTS[args.variant]
-        fn = jax.jit(lambda k, env=env, v=variant: expert_trace(env, task, episode, steps, v, k))
+        if args.backend == "native":
+            fn = lambda k, env=env, v=variant: native_expert_trace(env, task, episode, steps, v, k)  # noqa: E731
+        else:
+            fn = jax.jit(lambda k, env=env, v=variant: expert_trace(env, task, episode, steps, v, k))
         t0 = time.perf_counter()
         trace = jax.device_get(fn(jax.random.PRNGKey(0)))
         seconds = time.perf_counter() - t0
@@ -107,6 +147,7 @@ def main() -> None:
                 "bench": "controller",
                 "device": f"{device.platform}:{getattr(device, 'device_kind', '')}",
                 "controller": controller,
+                "backend": args.backend,
                 "arm_kp": args.arm_kp if controller == "ik" else None,
                 "task": T.TASKS[t].name,
                 "variant": args.variant,

@@ -4,12 +4,19 @@
     python benchmarks/sim_throughput.py --physics-worlds 1 64 512 1024 4096 --per-task-worlds 4096 \
         --render-worlds 1024 4096 --env-worlds 4096 --sizes 64 128                                 # GPU
     python benchmarks/sim_throughput.py --physics-worlds --render-worlds --env-worlds --eval 240 --expert 64
+    python benchmarks/sim_throughput.py --backend native --physics-worlds 8 64 256 --threads 1 2 \
+        --render-worlds 8 64 --env-worlds 8 --loop-worlds 8                                    # CPU, MuJoCo C
 
 Rows (one JSON object per line, printed and appended to --out):
-  physics      jit(vmap(scan(mjx.step))) on the full four-task scene and on per-task scenes (one model vs per task)
+  physics      jit(vmap(scan(mjx.step))) on the full four-task scene and on per-task scenes (one model vs per task);
+               with --backend native, `NativePhysics.step` (40 mj_step per world on --threads threads, plus the
+               copy-out of the fields the JAX code reads) from the randomised layouts of all four tasks
   render       the ray caster alone on N worlds
   solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
+               (--backend native: `NativeEnv.step`, the jitted JAX halves around the C substeps)
+  loop         the closed loop of evals/bridge.py (`ClosedLoop.segment`, 64² pixels) with the no-op policy and
+               with the scripted expert, for the --backend given (both: --backend mjx native)
   eval         wall time of a four-task x N-episode scripted-expert evaluation (60 steps; eggplant 120), one model
                for all tasks and, with --eval-per-task, one model per task (4 compiles)
   expert       scripted-expert success over each task's 24-episode grid and N randomised episodes
@@ -34,8 +41,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from evals.bridge import ClosedLoop, ExpertPolicy, hold_still, plan_episodes  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.native import NativeEnv  # noqa: E402
 from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
 from vipra_jax.envs.scene import PhysicsConfig, scene_xml  # noqa: E402
 
@@ -95,14 +104,36 @@ def bench_physics(n, substeps, objects=None, repeats=3, physics=None):
     }
 
 
-def bench_env(n, size, render, repeats=3, shadows=False):
+def native_reset(native: NativeEnv, n: int):
+    """Randomised layouts of the four tasks in turn, on native physics."""
+    zeros = jnp.zeros(n, jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    return native.reset(keys, jnp.arange(n) % 4, zeros + T.RANDOM, zeros, zeros)
+
+
+def bench_native_physics(n, threads, repeats=3):
+    env = BridgeEnv(EnvConfig(render=False))
+    native = NativeEnv(env, n, threads)
+    states = native_reset(native, n)
+    action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]), (n, 1))
+    command = jax.device_get(native._command(states, action)[1])
+    med, _ = timed(lambda: native.physics.step(command), repeats=repeats)
+    return {"physics_steps_per_s": n * env.substeps / med, "seconds": med, "threads": threads}
+
+
+def bench_env(n, size, render, repeats=3, shadows=False, backend="mjx"):
     env = BridgeEnv(EnvConfig(image_size=size, render=render, shadows=shadows))
     tasks = jnp.arange(n) % 4
-    states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
-        jax.random.split(jax.random.PRNGKey(0), n), tasks
-    )
     action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]), (n, 1))
-    step = jax.jit(jax.vmap(env.step))
+    if backend == "native":
+        native = NativeEnv(env, n)
+        states = native_reset(native, n)
+        step = native.step
+    else:
+        states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
+            jax.random.split(jax.random.PRNGKey(0), n), tasks
+        )
+        step = jax.jit(jax.vmap(env.step))
     med, compile_s = timed(step, states, action, repeats=repeats)
     out = {
         "control_steps_per_s": n / med,
@@ -115,6 +146,26 @@ def bench_env(n, size, render, repeats=3, shadows=False):
         r_med, _ = timed(rend, states, repeats=repeats)
         out.update(render_seconds=r_med, render_share=r_med / med)
     return out
+
+
+def bench_loop(n, size, backend, policy_name, steps=20, repeats=2):
+    """Env-steps/s of `ClosedLoop.segment` over `steps` control steps of n grid episodes (tasks in turn)."""
+    env = BridgeEnv(EnvConfig(image_size=size))
+    policy = ExpertPolicy(env) if policy_name == "expert" else hold_still(14)
+    execute = jnp.int32(1 if policy_name == "expert" else 7)
+    specs = plan_episodes([t.name for t in T.TASKS], ["grid"], episodes=max(1, -(-n // 4)), repeats=1)
+    specs = sorted(specs, key=lambda s: (s.episode, s.task))[:n]
+    cl = ClosedLoop(env, policy, steps, record=0, backend=backend)
+    i32 = lambda xs: jnp.asarray(np.array(xs, np.int32))  # noqa: E731
+    loop = cl.reset(
+        jnp.stack([s.key(0) for s in specs]),
+        i32([s.task for s in specs]),
+        i32([s.variant for s in specs]),
+        i32([s.episode for s in specs]),
+        {},
+    )
+    med, compile_s = timed(lambda: cl.segment(policy.weights(), loop, execute), repeats=repeats)
+    return {"env_steps_per_s": n * steps / med, "seconds": med, "compile_s": compile_s, "steps": steps}
 
 
 def bench_eval(n_per_task, size, per_task=False):
@@ -196,6 +247,8 @@ def bench_render(n, size, repeats=3):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backend", nargs="+", default=["mjx"], choices=["mjx", "native"], help="physics engine(s)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[0], help="native: worker threads (0: every core)")
     ap.add_argument("--physics-worlds", type=int, nargs="*", default=[1, 8], help="physics only, full scene")
     ap.add_argument("--per-task-worlds", type=int, nargs="*", default=[], help="physics only, per-task scenes")
     ap.add_argument(
@@ -203,6 +256,7 @@ def main() -> None:
     )
     ap.add_argument("--render-worlds", type=int, nargs="*", default=[8], help="the ray caster alone")
     ap.add_argument("--env-worlds", type=int, nargs="*", default=[8], help="BridgeEnv.step with pixels")
+    ap.add_argument("--loop-worlds", type=int, nargs="*", default=[], help="the eval closed loop (no-op, expert)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[64])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--eval", type=int, default=0, metavar="N", help="time an N-episodes-per-task expert evaluation")
@@ -215,7 +269,7 @@ def main() -> None:
     substeps = int(round(0.2 / PhysicsConfig().timestep))
 
     def emit(row):
-        row = {"device": dev, "jax": jax.__version__, **row}
+        row = {"device": dev, "jax": jax.__version__, "load_avg_1min": os.getloadavg()[0], **row}
         if callable(row.get("result")):  # run it, recording a failure (e.g. out of memory) instead of stopping
             fn = row.pop("result")
             try:
@@ -228,10 +282,21 @@ def main() -> None:
             with open(args.out, "a") as f:
                 f.write(line + "\n")
 
-    for n in args.physics_worlds:
+    for n in args.physics_worlds if "mjx" in args.backend else ():
         emit(
             {"bench": "physics", "scene": "all_tasks", "worlds": n, **bench_physics(n, substeps, repeats=args.repeats)}
         )
+    for n in args.physics_worlds if "native" in args.backend else ():
+        for threads in args.threads:
+            emit(
+                {
+                    "bench": "physics",
+                    "backend": "native",
+                    "scene": "all_tasks",
+                    "worlds": n,
+                    "result": lambda n=n, t=threads: bench_native_physics(n, t, args.repeats),
+                }
+            )
     for n in args.per_task_worlds:
         for spec in T.TASKS:
             emit(
@@ -272,14 +337,29 @@ def main() -> None:
             )
     for n in args.env_worlds:
         for size in args.sizes:
-            emit(
-                {
-                    "bench": "env",
-                    "size": size,
-                    "worlds": n,
-                    "result": lambda n=n, size=size: bench_env(n, size, True, args.repeats),
-                }
-            )
+            for backend in args.backend:
+                emit(
+                    {
+                        "bench": "env",
+                        "backend": backend,
+                        "size": size,
+                        "worlds": n,
+                        "result": lambda n=n, size=size, b=backend: bench_env(n, size, True, args.repeats, backend=b),
+                    }
+                )
+    for n in args.loop_worlds:
+        for backend in args.backend:
+            for policy in ("no-op", "expert"):
+                emit(
+                    {
+                        "bench": "loop",
+                        "backend": backend,
+                        "policy": policy,
+                        "size": args.sizes[0],
+                        "worlds": n,
+                        "result": lambda n=n, b=backend, p=policy: bench_loop(n, args.sizes[0], b, p),
+                    }
+                )
     if args.eval:
         for per_task in (False, True) if args.eval_per_task else (False,):
             emit(
