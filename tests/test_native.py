@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -83,14 +84,22 @@ def test_native_data_has_mjx_shapes_and_the_reset_pose(env):
     assert s.metrics["grasp"].tolist() == [0.0, 0.0] and s.metrics["success"].tolist() == [0.0, 0.0]
     # the model is the env's plus sensors: same sizes, and the sensors leave the dynamics bit-identical
     nm = native_model(env)
-    assert (nm.nq, nm.nv, nm.nbody, nm.ngeom, nm.npair, nm.nsensordata) == (
-        m.nq,
-        m.nv,
-        m.nbody,
-        m.ngeom,
-        m.npair,
-        m.npair,
-    )
+    sizes = lambda x: (x.nq, x.nv, x.nbody, x.ngeom, x.npair)  # noqa: E731
+    assert sizes(nm) == sizes(m) and nm.nsensordata == m.npair
+    np.testing.assert_array_equal(_squeeze_a_cube(nm), _squeeze_a_cube(m))
+
+
+def _squeeze_a_cube(model, steps=300):
+    """qpos after the gripper closes on a cube and the weld target lifts (MuJoCo C, one world)."""
+    d = mujoco.MjData(model)
+    cube = model.jnt_qposadr[model.joint("green_cube").id]
+    d.qpos[cube : cube + 3] = (0.22, 0.0, 0.016)
+    d.mocap_pos[0], d.mocap_quat[0] = (0.22, 0.0, 0.03), (0.7071068, 0, 0.7071068, 0)
+    for t in range(steps):
+        d.ctrl[0] = 0.014 if t >= 100 else 0.037
+        d.mocap_pos[0, 2] = 0.03 + 0.0004 * max(t - 200, 0)
+        mujoco.mj_step(model, d)
+    return d.qpos.copy()
 
 
 def test_native_refuses_what_it_cannot_run():

@@ -4,7 +4,7 @@
 observation, rendering). With `physics.backend native`, `command` and `advance` stay the jitted JAX functions of
 the MJX path and only the 40 substeps of each control period run in C: `mujoco.batch.Batch` steps every world's
 `mjSTATE_INTEGRATION` row (qpos, qvel, warm start, controls, mocap pose) on a thread pool, bit-identical at any
-thread count, 50-100x faster on a CPU than MJX there (benchmarks/RESULTS.md). The fields the JAX code reads are
+thread count, 40-65x MJX's speed on a 2-core CPU (benchmarks/RESULTS.md). The fields the JAX code reads are
 copied out after each call into a `NativeData`, which stands in for `mjx.Data` in `State.data`.
 
 The model is the env's own MJCF (the same `mjModel` MJX was put from) plus one `distance` sensor per contact pair:
@@ -13,7 +13,8 @@ pair's signed distance, including gaps under 0.5 mm that MuJoCo C would not repo
 Derived fields (positions, frames, sensors) describe the state before the last substep, as `mjx.step`'s do.
 
 Differences from MJX, measured in benchmarks/RESULTS.md ("Native physics"): float64 instead of float32, and C's
-colliders (box-box keeps up to 8 contacts where MJX keeps 4). Only the weld controller is supported: the `ik`
+colliders (box-box keeps up to 8 contacts a pair where MJX keeps 4): over the first 10 control steps of the same
+actions the TCP stays within 0.02 mm and the objects within 1 mm. Only the weld controller is supported: the `ik`
 controller solves its IK on an `mjx.Data`.
 """
 
