@@ -2,7 +2,9 @@
 
 - `videos` (actionless, for the latent action model and pretraining): the WidowX solving each task (scripted
   expert), a second embodiment (a floating two-finger hand) solving it, and the robot playing (random smooth motion).
-- `demos` (with actions and proprio, for finetuning): scripted-expert demonstrations, tasks in turn.
+- `demos` (with actions and proprio, for finetuning): scripted-expert demonstrations, tasks in turn:
+  `collect.demo_episodes` for training, then `collect.val_demo_episodes` more for validation only (finetuning
+  scores its held-out chunk MSE on them). `index.json` gives every demo's `split` ("train" or "val").
 
 All episodes use the randomised variant (the held-out variant is kept for evaluation). Usage:
     python -m stages.collect --preset tiny --seed 0
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
 from tqdm import tqdm
 
 from stages.runner import Payload, Stage
@@ -31,7 +34,9 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 from vipra_jax.envs.native import NativeEnv
 from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
+# demos: 2 added validation demos after the training ones, each index row with its split; 3: png frames
+DEMOS_SCHEMA_VERSION = 3
 EMBODIMENTS = ("widowx250s", "floating_hand")
 
 
@@ -40,6 +45,7 @@ class EpisodePlan:
     task: int
     embodiment: int
     play: bool
+    split: str = "train"  # demos: "train" or "val" (validation only, never trained on)
 
 
 def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
@@ -49,12 +55,34 @@ def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
         raise ConfigError(f"collect.tasks: unknown task(s) {unknown}; expected some of {list(T.TASK_INDEX)}")
     tasks = [T.TASK_INDEX[t] for t in c.tasks]
     if kind == "demos":
-        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)]
+        # validation demos come last, so the training demos are the same whatever their number
+        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)] + [
+            EpisodePlan(tasks[i % len(tasks)], 0, False, "val") for i in range(c.val_demo_episodes)
+        ]
     return (
         [EpisodePlan(t, 0, False) for t in tasks for _ in range(c.video_episodes_per_task)]
         + [EpisodePlan(t, 1, False) for t in tasks for _ in range(c.hand_episodes_per_task)]
         + [EpisodePlan(tasks[i % len(tasks)], 0, True) for i in range(c.play_episodes)]
     )
+
+
+def stream_seed(seed: int, kind: str) -> int:
+    """The seed of a kind's episode stream: videos and demos draw different episodes from the same stage seed."""
+    return seed * 2 + (kind == "demos")
+
+
+def batch_key(stream: int, start: int) -> Array:
+    """The key of the batch whose first episode is plan index `start` (`record` runs `collect.num_envs` at a time)."""
+    return jax.random.fold_in(jax.random.PRNGKey(stream), start)
+
+
+def world_keys(key: Array, num_envs: int) -> tuple[Array, Array]:
+    """A batch key's per-world (reset, expert) keys; world i of the batch is plan index `start + i`.
+
+    `evals.replay_demos` rebuilds a demo's reset from these, so the episode can be replayed as it was recorded.
+    """
+    k_reset, k_policy = jax.random.split(key)
+    return jax.random.split(k_reset, num_envs), jax.random.split(k_policy, num_envs)
 
 
 @functools.cache
@@ -69,13 +97,9 @@ def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float, ba
 
     @jax.jit
     def rollout(key, task, embodiment, is_play):
-        k_reset, k_policy = jax.random.split(key)
-        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(
-            jax.random.split(k_reset, num_envs), task, embodiment
-        )
-        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(
-            jax.random.split(k_policy, num_envs), is_play
-        )
+        reset_keys, policy_keys = world_keys(key, num_envs)
+        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(reset_keys, task, embodiment)
+        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(policy_keys, is_play)
         return policy_rollout(
             env, states, lambda s, c: expert_lib.collector_act(s, c, env.object_body, env.tcp_site), carry, num_steps
         )
@@ -89,14 +113,10 @@ def _native_rollout_fn(env: BridgeEnv, num_envs: int, num_steps: int, noise: flo
 
     @jax.jit
     def prepare(key, task, embodiment, is_play):
-        k_reset, k_policy = jax.random.split(key)
+        reset_keys, policy_keys = world_keys(key, num_envs)
         zeros = jnp.zeros(num_envs, jnp.int32)
-        start, inputs = jax.vmap(native.initial)(
-            jax.random.split(k_reset, num_envs), task, zeros + T.RANDOM, zeros, embodiment
-        )
-        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(
-            jax.random.split(k_policy, num_envs), is_play
-        )
+        start, inputs = jax.vmap(native.initial)(reset_keys, task, zeros + T.RANDOM, zeros, embodiment)
+        carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(policy_keys, is_play)
         return start, inputs, carry
 
     def rollout(key, task, embodiment, is_play):
@@ -109,14 +129,12 @@ def _native_rollout_fn(env: BridgeEnv, num_envs: int, num_steps: int, noise: flo
 def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str):
     """Run the plan in batches of `collect.num_envs`; yields (plan, Episode) in plan order."""
     c, d = cfg.collect, cfg.data
-    p = cfg.physics
-    rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise, p.backend, p.threads)
-    key = jax.random.PRNGKey(seed)
+    rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise, cfg.physics.backend, cfg.physics.threads)
     for start in tqdm(range(0, len(episodes), c.num_envs), desc=desc, unit="batch", disable=None):
         chunk = episodes[start : start + c.num_envs]
         padded = chunk + [chunk[-1]] * (c.num_envs - len(chunk))  # fixed shapes: one compile
         traj = rollout(
-            jax.random.fold_in(key, start),
+            batch_key(seed, start),
             jnp.array([p.task for p in padded], jnp.int32),
             jnp.array([p.embodiment for p in padded], jnp.int32),
             jnp.array([p.play for p in padded]),
@@ -156,11 +174,10 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
         raise ConfigError(f"collect: the plan for {kind} is empty; raise its episode counts")
     files, index = {}, []
     per_task: dict[str, list[bool]] = {}
-    # videos and demos draw different episodes from the same seed
-    stream_seed = seed * 2 + (kind == "demos")
-    for n, (p, ep) in enumerate(record(cfg, episodes, stream_seed, kind == "demos", f"collect {kind}")):
+    stream = stream_seed(seed, kind)
+    for n, (p, ep) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
         name = f"episodes/{kind}_{n:06d}.mcap"
-        files[name] = encode_episode(ep, jpeg_quality=cfg.data.jpeg_quality)
+        files[name] = encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
         index.append(
             {
                 "file": name,
@@ -168,12 +185,15 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
                 "embodiment": ep.meta.embodiment,
                 "steps": ep.num_steps,
                 "success": ep.meta.success,
+                **({"split": p.split} if kind == "demos" else {}),
             }
         )
         if not p.play:
             per_task.setdefault(f"{ep.meta.embodiment}/{ep.meta.task}", []).append(ep.meta.success)
     files["index.json"] = json.dumps(index, indent=1).encode()
     metrics = {"episodes": len(episodes), "steps": sum(e["steps"] for e in index)}
+    if kind == "demos":
+        metrics["val_episodes"] = sum(p.split == "val" for p in episodes)
     metrics.update({f"success/{k}": float(np.mean(v)) for k, v in sorted(per_task.items())})
     return Payload(files=files, metrics=metrics)
 
@@ -196,11 +216,11 @@ VIDEOS = Stage(
 )
 DEMOS = Stage(
     "demos",
-    SCHEMA_VERSION,
+    DEMOS_SCHEMA_VERSION,
     ("data", "collect", "physics"),
     {},
     run_demos,
-    "Scripted-expert demonstrations with 7-D actions and proprio.",
+    "Scripted-expert demonstrations with 7-D actions and proprio (training, then validation demos).",
 )
 
 

@@ -7,8 +7,10 @@ Two stages share one run function:
   architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
   cannot read pretrained weights.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
-raw), `bins.json` (AR), `text_tokenizer.json` (BPE), the training log and `eval.json`: on held-out demos, the MSE
-of sampled chunks (normalised units) against the demonstrated ones, and the loss.
+raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log
+and `eval.json`: on the demos artifact's validation demos (never trained on), the MSE of sampled chunks
+(normalised units) against the demonstrated ones, and the demo files of either split. Training uses exactly the
+first `finetune.num_demos` training demos.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
 """
@@ -17,7 +19,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import asdict
 from pathlib import Path
 
@@ -35,26 +37,29 @@ from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import step_indices
-from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
 from vipra_jax.models.policy_model import ActionShape, PolicyModel
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.policy import sampling
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
-from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn
+from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn, with_augmented_frames
 from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
-SCHEMA_VERSION = 1
+# 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
+# AR bins.json holds per-bin decode values (the mean of each bin's training actions)
+SCHEMA_VERSION = 4
 
 
 def action_shape(cfg: Config) -> ActionShape:
     c = cfg.finetune
+    if not 1 <= c.action_chunk <= cfg.data.horizon:
+        raise ConfigError(f"finetune.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.action_chunk}")
     return ActionShape(
         kind=c.head,
-        horizon=cfg.data.horizon,
+        horizon=c.action_chunk,
         action_dim=cfg.data.action_dim,
         bins=c.bins,
         action_attention=c.action_attention,
@@ -63,10 +68,29 @@ def action_shape(cfg: Config) -> ActionShape:
     )
 
 
-def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
-    """(names, image tokens [T, N], actions [T, A], instructions) of the first `num_demos` demos (0: all)."""
+def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:
+    """(training, validation) episode files of a `demos` artifact, relative to it: the first `num_demos` training
+    demos (0: all of them) and every validation demo. A demo's split is its `index.json` row's `split`; rows
+    without one (ingested demos) are training demos."""
+    paths = [str(p.relative_to(demos.path)) for p in episode_paths(demos.path / "episodes")]
+    index = demos.path / "index.json"
+    split = {r["file"]: r.get("split", "train") for r in json.loads(index.read_text())} if index.exists() else {}
+    unknown = sorted({s for s in split.values()} - {"train", "val"})
+    if unknown:
+        raise ConfigError(f"{index}: split {unknown[0]!r}; expected 'train' or 'val'")
+    train = [p for p in paths if split.get(p, "train") == "train"]
+    val = [p for p in paths if split.get(p) == "val"]
+    if num_demos > len(train):
+        raise ConfigError(
+            f"finetune.num_demos: {num_demos} training demos asked, but demos/{demos.id} has {len(train)} "
+            "(collect more with --collect.demo_episodes, or lower finetune.num_demos)"
+        )
+    return (train[:num_demos] if num_demos else train), val
+
+
+def check_inputs(inputs: Mapping[str, Artifact]) -> None:
+    """The demo tokens, the tokenizer and the pretrained model must belong together."""
     demos = inputs["demos"]
-    _, tokens = load_tokens(inputs["demo_image_tokens"])
     if inputs["demo_image_tokens"].manifest["inputs"].get("demos") != demos.id:
         raise ConfigError(
             f"--input demo_image_tokens: {inputs['demo_image_tokens'].id} was not made from demos/{demos.id}"
@@ -86,20 +110,26 @@ def load_demos(inputs: Mapping[str, Artifact], num_demos: int):
                 f"--input pretrain: {inputs['pretrain'].id} was pretrained on tokenizer/{made_by}'s "
                 f"tokens, not tokenizer/{tok_id}'s"
             )
-    paths = episode_paths(demos.path / "episodes")
-    paths = paths[:num_demos] if num_demos else paths
-    names, tok, act, instr = [], [], [], []
-    for path, ep in zip(paths, read_episodes(paths), strict=True):
-        key = str(path.relative_to(demos.path))
+
+
+def load_demos(inputs: Mapping[str, Artifact], files: list[str], with_frames: Collection[str] = ()):
+    """(image tokens [T, N], actions [T, A], instructions, frames uint8 [T, H, W, 3] or None) of these episode files
+    of the `demos` input; frames are kept only for the files in `with_frames`."""
+    demos = inputs["demos"]
+    _, tokens = load_tokens(inputs["demo_image_tokens"])
+    tok, act, instr, frames = [], [], [], []
+    for key in files:
+        path = demos.path / key
+        (ep,) = read_episodes([path])
         if ep.actions is None:
             raise ConfigError(f"{path}: a demo without actions; finetuning needs the demos artifact (make data)")
         if key not in tokens:
             raise ConfigError(f"{inputs['demo_image_tokens'].path}: no image tokens for {key}")
-        names.append(key)
         tok.append(tokens[key])
         act.append(ep.actions)
         instr.append(ep.meta.instruction)
-    return names, tok, act, instr
+        frames.append(ep.frames if key in with_frames else None)
+    return tok, act, instr, frames
 
 
 def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str]):
@@ -133,7 +163,7 @@ def chunk_batch(windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins
 
 
 def evaluate(model: PolicyModel, windows, stats, bins, cfg: Config, seed: int) -> dict[str, float]:
-    """Held-out demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
+    """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
     c = cfg.finetune
     ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, c.batch_size)]
     ids = np.resize(ids, max(c.batch_size, len(ids) - len(ids) % c.batch_size))
@@ -158,8 +188,11 @@ def bins_decode(bins: ActionBins, tokens, shape):
 
 def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.finetune
-    names, tokens, actions, instructions = load_demos(inputs, c.num_demos)
-    train_ids, held_ids = holdout_split(len(names), c.holdout_every)
+    check_inputs(inputs)
+    train_files, val_files = demo_files(inputs["demos"], c.num_demos)
+    names = train_files + val_files
+    tokens, actions, instructions, frames = load_demos(inputs, names, train_files if c.augment else ())
+    train_ids, val_ids = list(range(len(train_files))), list(range(len(train_files), len(names)))
     model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids])
     shape = model.video.shape
     table, rows = instruction_table(instructions)
@@ -171,7 +204,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         else None
     )
 
-    def windows(ids):
+    def windows(ids, pixels: bool):
         return TokenWindows(
             [tokens[i] for i in ids],
             None,
@@ -180,30 +213,47 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             text,
             [names[i] for i in ids],
             actions=[actions[i] for i in ids],
+            action_chunk=c.action_chunk,
+            images=[frames[i] for i in ids] if pixels else None,
         )
 
-    train, held = windows(train_ids), windows(held_ids or train_ids)
+    # augmentation works on pixels, so the training windows carry frames; validation scores un-augmented tokens
+    train = windows(train_ids, c.augment)
+    val_windows = windows(val_ids, False) if val_ids else None
+    loss_fn = make_loss_fn(FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min), c.future_frame_weight)
+    frozen = None
+    if c.augment:
+        tokenizer = load_tokenizer(inputs["tokenizer"])
+        if tokenizer.shape.image_size != train.images[0].shape[1]:
+            raise ConfigError(
+                f"finetune.augment: the demos' frames are {train.images[0].shape[1]} px, "
+                f"tokenizer/{inputs['tokenizer'].id} takes {tokenizer.shape.image_size} px"
+            )
+        tok_graphdef, frozen = nnx.split(tokenizer)
+        loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
+    sp3 = c.future_frame_loss
+
+    def train_batch(step: int) -> dict:
+        b = chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins)
+        if c.augment and not sp3:
+            b.pop("future_images")  # only +SP3 tokenises the future frame
+        return b
+
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
     )
     run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
-    fm = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min)
-    trained, last = train_model(
-        model,
-        optim,
-        make_loss_fn(fm, c.future_frame_weight),
-        lambda step: chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins),
-        run,
-        work_dir,
-    )
-    val = evaluate(trained, held, stats, bins, cfg, seed)
+    trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir, frozen=frozen)
+    # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
+    val = evaluate(trained, val_windows, stats, bins, cfg, seed) if val_windows is not None else None
+    report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
         "model.json": P.shape_to_json(shape),
         "action.json": json.dumps(asdict(trained.action), indent=1, sort_keys=True).encode(),
         "action_stats.json": stats.to_json(),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
-        "eval.json": json.dumps({"validation": val, "held_out_demos": len(held_ids)}, indent=1).encode(),
+        "eval.json": json.dumps(report, indent=1).encode(),
     }
     if bins is not None:
         files["bins.json"] = bins.to_json()
@@ -211,7 +261,8 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         files["text_tokenizer.json"] = bpe.spec.encode()
     metrics = {
         "steps": c.steps,
-        "demos": len(names),
+        "demos": len(train_files),
+        "val_demos": len(val_files),
         "windows": len(train),
         "init": "pretrained" if "pretrain" in inputs else "scratch",
         **{
@@ -219,7 +270,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             for k, v in last.items()
             if k in ("loss", "fm", "ce/actions", "ce/future")
         },
-        **{f"val/{k}": v for k, v in val.items()},
+        **{f"val/{k}": v for k, v in (val or {}).items()},
     }
     return Payload(files=files, metrics=metrics)
 

@@ -7,6 +7,7 @@ import pytest
 
 from stages import finetune
 from stages.runner import build
+from stages.tokenizer import tokenize_frames
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
@@ -44,8 +45,8 @@ def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames,
     a = policy.act(frames, instr)
     assert a.shape == (2, 14, 7) and np.isfinite(a).all()
     np.testing.assert_array_equal(policy.act(frames, instr), a)
-    if head == "ar":  # bin centres of the training demos: every action lies in their range
-        lo, hi = np.asarray(policy.bins.centres).min(1), np.asarray(policy.bins.centres).max(1)
+    if head == "ar":  # bin values of the training demos: every action lies in their range
+        lo, hi = np.asarray(policy.bins.values).min(1), np.asarray(policy.bins.values).max(1)
         z = (a - np.asarray(policy.stats.mean)) / np.asarray(policy.stats.std)
         assert (z >= lo - 1e-4).all() and (z <= hi + 1e-4).all()
 
@@ -104,3 +105,118 @@ def test_vipra_starts_from_the_pretrained_weights_and_scratch_does_not(pretraine
     emb = np.asarray(scratch.video.image_embed.embedding[...])
     assert emb.shape == np.asarray(video.image_embed.embedding[...]).shape
     assert not np.allclose(emb, np.asarray(video.image_embed.embedding[...]))
+
+
+@pytest.mark.slow
+def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_validation_demos(
+    pretrained, tokenized, collected, tmp_path, monkeypatch
+):
+    """Every training batch comes from the first `num_demos` training demos; the scored windows from the
+    validation demos only."""
+    store, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    index = json.loads(demos.file("index.json").read_text())
+    train_files = [r["file"] for r in index if r["split"] == "train"]
+    val_files = [r["file"] for r in index if r["split"] == "val"]
+    assert (len(train_files), len(val_files)) == (4, 2)  # tiny: 4 + 2
+    _, tokens = finetune.load_tokens(demo_tokens)
+    assert set(tokens) == set(train_files + val_files)  # demo_image_tokens covers the validation demos too
+    owner = {}  # image-token row -> the demos whose frames have it
+    for name, t in tokens.items():
+        for row in t:
+            owner.setdefault(row.tobytes(), set()).add(name)
+    batches, scored = [], []
+    real_train, real_eval = finetune.train_model, finetune.evaluate
+
+    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+        def recorded(step):
+            batches.append(batch_fn(step))
+            return batches[-1]
+
+        return real_train(model, optim, loss_fn, recorded, run, work_dir, **kw)
+
+    def spy_eval(model, windows, *args):
+        scored.append(windows)
+        return real_eval(model, windows, *args)
+
+    monkeypatch.setattr(finetune, "train_model", spy_train)
+    monkeypatch.setattr(finetune, "evaluate", spy_eval)
+    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 2, "finetune.steps": 6, "finetune.eval_windows": 8})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    report = json.loads(art.file("eval.json").read_text())
+    assert report["train_demos"] == train_files[:2] and report["val_demos"] == val_files
+    assert art.manifest["metrics"]["demos"] == 2 and art.manifest["metrics"]["val_demos"] == 2
+    assert art.manifest["metrics"]["windows"] == sum(len(tokens[f]) for f in train_files[:2])
+    assert len(batches) == 6
+    for b in batches:
+        for row in b["frames"].reshape(-1, b["frames"].shape[-1]):
+            assert owner[row.tobytes()] & set(train_files[:2]), "a training frame from outside the first 2 demos"
+    (windows,) = scored
+    assert windows.names == val_files and np.isfinite(report["validation"]["action_mse"])
+    got = windows.gather(np.arange(len(windows)))
+    assert len(windows) == sum(len(tokens[f]) for f in val_files)
+    for row in got["frames"].reshape(-1, got["frames"].shape[-1]):
+        assert owner[row.tobytes()] & set(val_files)
+
+
+@pytest.mark.slow
+def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized, collected, tmp_path):
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 5})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    with pytest.raises(C.ConfigError, match=rf"finetune.num_demos: 5 .*demos/{demos.id} has 4"):
+        build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides, chunk", [({"finetune.action_chunk": 1}, 1), ({"finetune.future_frame_loss": True}, 14)]
+)
+def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, tmp_path, demo_frames, overrides, chunk):
+    """-AC finetunes and acts in 1-action chunks; +SP3 generates the future frame before its actions."""
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, **overrides})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    assert json.loads(art.file("action.json").read_text())["horizon"] == chunk
+    assert np.isfinite(art.manifest["metrics"]["val/action_mse"])
+    policy = finetune.load_policy(Store(tok.path.parent.parent), art)
+    frames, instr = demo_frames
+    a = policy.act(frames, instr)
+    assert a.shape == (2, chunk, 7) and np.isfinite(a).all()
+    if "finetune.future_frame_loss" in overrides:
+        assert "train/ce/future" in art.manifest["metrics"]
+
+
+@pytest.mark.slow
+def test_augmented_finetuning_tokenises_pixels_in_the_step(pretrained, tokenized, collected, tmp_path, monkeypatch):
+    """`finetune.augment`: training batches carry the frames, the tokenizer rides along frozen; eval is unchanged."""
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    seen = {}
+    real_train = finetune.train_model
+
+    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+        seen["batch"], seen["frozen"] = batch_fn(0), kw.get("frozen")
+        return real_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw)
+
+    monkeypatch.setattr(finetune, "train_model", spy_train)
+    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, "finetune.augment": True})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    b = seen["batch"]
+    assert b["images"].shape == (8, 2, 64, 64, 3) and b["images"].dtype == np.uint8
+    assert "future_images" not in b  # only +SP3 tokenises the future frame
+    # the pixels are the windows' frames t-1, t: tokenised, they give the precomputed tokens of the same windows
+    pixels = b["images"].reshape(16, 64, 64, 3)
+    again = tokenize_frames(finetune.load_tokenizer(tok), pixels, C.preset("tiny").tokenizer.token_batch)
+    assert (again == b["frames"].reshape(16, -1)).mean() > 0.98
+    assert seen["frozen"] is not None  # the tokenizer's weights, passed to the step, never optimised
+    assert np.isfinite(art.manifest["metrics"]["val/action_mse"])

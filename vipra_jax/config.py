@@ -32,6 +32,9 @@ class DataConfig:
     fps: float = 5.0  # SIMPLER Bridge control rate
     horizon: int = 14  # H: future frame t+H and action chunk t..t+H-1
     action_dim: int = 7  # dx dy dz droll dpitch dyaw gripper
+    # How episodes store frames: png is lossless, so training sees the pixels the closed loop renders; jpeg
+    # (at jpeg_quality) is smaller but moves 64 px renders' pixels by up to 145/255 and flips ~8 % of image tokens.
+    frame_format: Literal["png", "jpeg"] = "png"
     jpeg_quality: int = 90
 
 
@@ -44,6 +47,7 @@ class CollectConfig:
     hand_episodes_per_task: int = 1  # actionless: a second embodiment, a floating two-finger hand, solving it
     play_episodes: int = 2  # actionless: the robot moving at random (smooth play)
     demo_episodes: int = 4  # with actions, tasks in turn: the finetuning demonstrations
+    val_demo_episodes: int = 2  # more demos, for validation only: finetuning's held-out chunk MSE is scored on them
     max_steps: int = 20  # control steps per recorded episode (SIMPLER evaluates 60, eggplant 120)
     num_envs: int = 8  # worlds per batched rollout
     noise: float = 1.0  # scale of the expert's speed/waypoint/pause variation
@@ -75,6 +79,14 @@ class LatentConfig:
     code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
     discard_threshold: float = 0.015
     max_codebook_update_step: int = 120_000  # the official replacement schedule is scaled to end here
+    # Where a dead code restarts: "copy" of a used code (official), or "latent": a continuous latent of the current
+    # batch (docs/latent_collapse.md: the official copies are exact float32 duplicates and revive nothing).
+    code_restart: Literal["copy", "latent"] = "latent"
+    holdout_every: int = 10  # every n-th video episode is held out of training; code statistics are measured on it
+    # Quality gate on the held-out code statistics: a codebook below this perplexity, or with a code unused, has
+    # collapsed; on_collapse says whether the stage warns (the artifact is still built) or refuses.
+    min_perplexity: float = 4.0
+    on_collapse: Literal["warn", "refuse"] = "warn"
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
     flow_weight: float = 0.1  # 0 switches the flow-consistency term off (the ablation)
@@ -169,16 +181,19 @@ class FinetuneConfig:
 
     init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
     head: Literal["fm", "ar"] = "fm"
+    action_chunk: int = 14  # actions per chunk, at finetuning and inference (1: the -AC ablation); <= data.horizon
     action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
     bins: int = 256  # AR: quantile bins per action dimension
-    future_frame_loss: bool = False  # +SP3: the future-frame token CE also in finetuning
+    future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
     future_frame_weight: float = 1.0
-    num_demos: int = 16  # demos used (the first n of the artifact), 0 = all
+    num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
     time_beta_a: float = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
     dropout: float = 0.1  # in the noisy-action encoder
+    # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
+    augment: bool = False
     lr: float = 1e-3
     warmup_steps: int = 0
     weight_decay: float = 0.0
@@ -186,8 +201,7 @@ class FinetuneConfig:
     batch_size: int = 8
     steps: int = 30
     fsdp: int = 1
-    holdout_every: int = 5  # every n-th demo is held out; sampled chunks are scored against it
-    eval_windows: int = 32
+    eval_windows: int = 32  # windows of the validation demos whose sampled chunks are scored
     log_every: int = 5
     checkpoint_every: int = 10
     max_to_keep: int = 2
@@ -202,7 +216,7 @@ class EvalConfig:
     episodes: int = 2  # per task and variant (grid ids cycle 0..23; SIMPLER: 24)
     seeds: int = 1  # k: every episode is run k times with another policy seed (and another draw off the grid)
     max_steps: int = 30  # episode length cap; 0: SIMPLER's (60, eggplant 120). Tiny demos last 20 steps
-    execute_steps: int = 7  # actions executed per 14-action chunk before replanning (14: open loop)
+    execute_steps: int = 7  # actions executed per chunk before replanning (14: open loop); <= finetune.action_chunk
     num_envs: int = 8  # episodes simulated at once
     segment_steps: int = 30  # control steps per compiled call (SIMPLER's episodes last 60, eggplant 120)
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
@@ -264,8 +278,9 @@ def _tiny() -> Config:
 
 
 def _small() -> Config:
-    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> eval fits
-    # about one 10-minute command on one H100 (the GPU lease here is 30 minutes a session).
+    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> both evals
+    # fit about 20 minutes of one H100/H200 (the GPU lease here is 30 minutes a session). An H200 run with steps
+    # cut to 600/500/600/500 took: videos 94 s, latent 167 s, tokenizer 42 s, pretrain 58 s, finetune 31 s.
     return Config(
         preset="small",
         data=DataConfig(image_size=64),
@@ -274,6 +289,7 @@ def _small() -> Config:
             hand_episodes_per_task=64,
             play_episodes=128,
             demo_episodes=100,
+            val_demo_episodes=20,
             max_steps=60,
             num_envs=512,
         ),
@@ -289,12 +305,12 @@ def _small() -> Config:
             dim_head=32,
             code_grid=2,
             lr=3e-4,
-            warmup_steps=300,
+            warmup_steps=150,
             batch_size=64,
-            steps=2_000,
-            flow_kickin_step=1_000,
-            flow_warmup_steps=300,
-            max_codebook_update_step=1_600,
+            steps=1_000,
+            flow_kickin_step=600,
+            flow_warmup_steps=200,
+            max_codebook_update_step=900,  # replacements through 90 % of the run (official: 120k of 300k)
             log_every=50,
             checkpoint_every=500,
             label_batch=256,
@@ -307,7 +323,7 @@ def _small() -> Config:
             lr=1e-3,
             warmup_steps=200,
             batch_size=128,
-            steps=1_500,
+            steps=800,
             log_every=100,
             checkpoint_every=500,
             token_batch=1024,
@@ -324,18 +340,18 @@ def _small() -> Config:
             warmup_steps=200,
             weight_decay=0.01,
             batch_size=64,
-            steps=2_000,
+            steps=1_200,
             eval_windows=512,
             log_every=100,
             checkpoint_every=500,
         ),
         finetune=FinetuneConfig(
             num_demos=100,
+            augment=True,
             lr=1e-4,
             warmup_steps=100,
             batch_size=64,
-            steps=1_500,
-            holdout_every=10,
+            steps=1_000,
             eval_windows=256,
             log_every=100,
             checkpoint_every=500,
@@ -363,7 +379,8 @@ def _paper() -> Config:
             video_episodes_per_task=6_000,
             hand_episodes_per_task=6_000,
             play_episodes=6_000,
-            demo_episodes=200,
+            demo_episodes=100,  # SIMPLER: 100 multi-task trajectories (paper)
+            val_demo_episodes=20,
             max_steps=60,
             num_envs=4096,
         ),
@@ -431,8 +448,14 @@ def _paper() -> Config:
             log_every=100,
             checkpoint_every=1_000,
         ),
-        finetune=FinetuneConfig(
-            num_demos=100, lr=4e-4, batch_size=512, steps=30_001, log_every=100, checkpoint_every=1_000
+        finetune=FinetuneConfig(  # steps: the paper's SIMPLER finetune (the LIBERO script runs 30k)
+            num_demos=100,
+            augment=True,
+            lr=4e-4,
+            batch_size=512,
+            steps=12_000,
+            log_every=100,
+            checkpoint_every=1_000,
         ),
         eval=EvalConfig(
             max_steps=0,
