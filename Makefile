@@ -13,7 +13,7 @@ PRESET ?= tiny
 SEED   ?= 0
 ARGS   ?=
 
-.PHONY: setup demo test repro lint clean data latent latent-analysis tokenizer pretrain finetune eval report ablations bench
+.PHONY: setup demo cpu-science test repro lint clean data latent latent-analysis tokenizer pretrain finetune eval report ablations bench
 
 setup: ## create .venv and install the package with dev tools
 	$(PYTHON) -m venv $(VENV)
@@ -58,6 +58,9 @@ report: ## Table 1: ViPRA-FM/AR and Scratch-FM/AR evaluated and tabulated, with 
 
 ablations: ## the ablation table (-AC, -SP2, -LA, +SP3, Scratch), reusing every artifact that already exists
 	$(PY) -m stages.pipeline ablations --preset $(PRESET) --seed $(SEED) $(ARGS)
+
+cpu-science: ## the cpu preset's chain (native physics; ViPRA-FM vs Scratch-FM, 96 episodes per task and variant; ~1 h, background)
+	$(PY) -m stages.pipeline demo --preset cpu --seed $(SEED) $(ARGS)
 
 repro: ## reproducibility: the tiny pipeline built twice into fresh stores, every payload hash compared
 	$(PY) -m stages.pipeline repro --preset tiny --seed $(SEED) $(ARGS)

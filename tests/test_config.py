@@ -123,3 +123,13 @@ def test_from_dict_refuses_unknown_sections_and_fields():
         C.from_dict(d)
     with pytest.raises(C.ConfigError, match="trainer: unknown key"):
         C.from_dict({"preset": "tiny", "trainer": {}})
+
+
+def test_cpu_preset_runs_native_physics_and_evaluates_96_episodes_per_task_and_variant():
+    cfg = C.preset("cpu")
+    assert cfg.physics.backend == "native" and C.preset("small").physics.backend == "mjx"
+    assert cfg.eval.episodes * cfg.eval.seeds == 96 and set(cfg.eval.variants) == {"grid", "held_out"}
+    c = cfg.collect
+    actionless = len(C.SIMPLER_TASKS) * (c.video_episodes_per_task + c.hand_episodes_per_task) + c.play_episodes
+    assert actionless >= 300 and c.demo_episodes == cfg.finetune.num_demos == 100
+    assert cfg.latent.max_codebook_update_step < cfg.latent.steps

@@ -370,6 +370,91 @@ def _small() -> Config:
     )
 
 
+def _cpu() -> Config:
+    # Between tiny and small: collect -> latent -> tokenizer -> pretrain -> ViPRA-FM and Scratch-FM -> both evals on
+    # a 2-core CPU, with MuJoCo C physics (`physics.backend native`), sized by estimate for <= 90 minutes from the
+    # measured native rates (benchmarks/RESULTS.md, "Native physics"): ~350 actionless episodes against 100 demos,
+    # 24 layouts x 4 seeds = 96 episodes per task on the grid and the held-out variant.
+    return Config(
+        preset="cpu",
+        data=DataConfig(image_size=64),
+        collect=CollectConfig(
+            video_episodes_per_task=48,
+            hand_episodes_per_task=24,
+            play_episodes=64,
+            demo_episodes=100,
+            val_demo_episodes=20,
+            max_steps=60,
+            num_envs=64,
+        ),
+        latent=LatentConfig(
+            frames=6,
+            dim=64,
+            vit_depth=2,
+            vit_heads=4,
+            enc_depth=2,
+            dec_depth=2,
+            heads=4,
+            dim_head=16,
+            lr=1e-3,
+            warmup_steps=50,
+            batch_size=16,
+            steps=600,
+            flow_kickin_step=400,
+            flow_warmup_steps=100,
+            max_codebook_update_step=540,
+            log_every=25,
+            checkpoint_every=200,
+            label_batch=64,
+        ),
+        tokenizer=TokenizerConfig(
+            levels=(8, 8, 8),
+            channels=48,
+            batch_size=32,
+            steps=600,
+            log_every=50,
+            checkpoint_every=200,
+            token_batch=128,
+        ),
+        pretrain=PretrainConfig(
+            width=128,
+            depth=4,
+            heads=4,
+            kv_heads=4,
+            mlp_dim=384,
+            lr=1e-3,
+            warmup_steps=50,
+            batch_size=32,
+            steps=800,
+            eval_windows=128,
+            log_every=50,
+            checkpoint_every=200,
+        ),
+        finetune=FinetuneConfig(
+            num_demos=100,
+            lr=3e-4,
+            warmup_steps=50,
+            batch_size=32,
+            steps=800,
+            eval_windows=128,
+            log_every=50,
+            checkpoint_every=200,
+        ),
+        eval=EvalConfig(
+            max_steps=0,
+            variants=("grid", "held_out"),
+            episodes=24,
+            seeds=4,
+            num_envs=64,
+            segment_steps=60,
+            record_per_batch=4,
+            montage_episodes=16,
+            smoothness_episodes=32,
+        ),
+        physics=SimConfig(backend="native"),
+    )
+
+
 def _paper() -> Config:
     # reference/anchors.md §1.2 (LAQ), §1.6-1.8 (policy); not trainable here, but must build, shard and step.
     return Config(
@@ -471,7 +556,7 @@ def _paper() -> Config:
     )
 
 
-PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper}
+PRESETS = {"tiny": _tiny, "cpu": _cpu, "small": _small, "paper": _paper}
 
 
 def preset(name: str) -> Config:
