@@ -123,7 +123,13 @@ def test_backend_is_a_command_line_switch_that_changes_collect_and_eval_ids():
 def test_a_short_native_collect(tmp_path):
     cfg = C.override(
         C.preset("tiny"),
-        {"physics.backend": "native", "collect.demo_episodes": 2, "collect.max_steps": 6, "collect.num_envs": 2},
+        {
+            "physics.backend": "native",
+            "collect.demo_episodes": 2,
+            "collect.val_demo_episodes": 0,
+            "collect.max_steps": 6,
+            "collect.num_envs": 2,
+        },
     )
     art = build(collect.DEMOS, cfg, 0, Store(tmp_path))
     assert art.config["physics"] == {"backend": "native", "threads": 0}
