@@ -71,14 +71,22 @@ class MetricTables:
         )
 
 
+def contacts(data) -> tuple[Int[Array, "ncon 2"], Float[Array, " ncon"]]:
+    """(geom pairs, signed distances) of the contacts of an `mjx.Data` or of a `native.NativeData`."""
+    if isinstance(data, mjx.Data):
+        c = data._impl.contact  # MJX 3.17 keeps contacts in the implementation data
+        return c.geom, c.dist
+    return data.contact_geom, data.contact_dist
+
+
 def touching(tables: MetricTables, data: mjx.Data, geoms, obj: Int[Array, ""]) -> Array:
     """Whether any of the collision geoms `geoms` (an id or ids) touches any collision geom of object `obj`."""
-    c = data._impl.contact  # MJX 3.17 keeps contacts in the implementation data
+    geom, dist = contacts(data)
     owner = jnp.asarray(tables.geom_object)
-    g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    g1, g2 = geom[:, 0], geom[:, 1]
     geoms = jnp.atleast_1d(jnp.asarray(geoms))
     in1, in2 = jnp.isin(g1, geoms), jnp.isin(g2, geoms)
-    close = c.dist <= CONTACT_DIST
+    close = dist <= CONTACT_DIST
     hit = (in1 & (owner[g2] == obj)) | (in2 & (owner[g1] == obj))
     return jnp.any(close & hit)
 
@@ -126,7 +134,15 @@ def finger_forces(tables: MetricTables, data: mjx.Data, obj: Int[Array, ""]) -> 
 
 
 def grasping(tables: MetricTables, data: mjx.Data, obj: Int[Array, ""]) -> Array:
-    """SIMPLER's check_grasp: both fingers pushed open by `obj` with enough force, within the angle."""
+    """SIMPLER's check_grasp: both fingers pushed open by `obj` with enough force, within the angle.
+
+    The native backend's state carries no constraint forces, so there grasp is the contact test (both pads within
+    CONTACT_DIST of the source): on the scripted expert's episodes the two agree on 4319 of 4320 steps
+    (docs/differences.md).
+    """
+    if not isinstance(data, mjx.Data):
+        left, right = tables.finger_geoms
+        return touching(tables, data, left, obj) & touching(tables, data, right, obj)
     force = finger_forces(tables, data, obj)
     axis_y = data.xmat[jnp.asarray(tables.finger_bodies)][:, :, 1]  # each finger body's y axis in the world
     opening = axis_y * jnp.array([1.0, -1.0])[:, None]
