@@ -20,7 +20,10 @@ def rope(x: Float[Array, "B T H D"], theta: float = 10_000.0) -> Float[Array, "B
 
 
 class Attention(nnx.Module):
-    """Multi-head self-attention over axis 1 of [B, T, D] (fused qkv, as DINOv2; the official LAQ projects q and kv separately, the same function)."""
+    """Multi-head self-attention over axis 1 of [B, T, D].
+
+    One fused qkv projection, as DINOv2; the official LAQ projects q and kv separately (the same function).
+    """
 
     def __init__(self, dim: int, heads: int, dim_head: int, *, rngs: nnx.Rngs):
         self.heads, self.dim_head = heads, dim_head
