@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-# MJX on CPU deadlocks for batches of >= 128 worlds without this (reference/sim_notes.md §3.2).
+# MJX on CPU deadlocks for batches of >= 128 worlds without this (docs/sources.md §5).
 export XLA_FLAGS ?= --xla_cpu_enable_concurrency_optimized_scheduler=false
 # JAX's persistent compilation cache: the MJX step and the models compile once per shape across processes (tests,
 # stages, the two repro builds). Compiled code is the same either way (the tiny collect gives the same payload

@@ -5,7 +5,7 @@ Builds three artifacts, in order, from one config and seed:
   (`lam.json`), the training log (`metrics.jsonl`) and code statistics on a fixed evaluation set (`codes.json`).
 - `labels` (videos) and `demo_labels` (demos): for every step t of every episode, the codes of transitions
   t -> t+1 ... t+13 -> t+14, read from a 16-frame window [t-1 .. t+14] clamped to the episode, exactly like the
-  official labeller (reference/anchors.md §1.5): `labels.npz` maps each episode file to uint8 [T, 14, C].
+  official labeller (docs/sources.md §1): `labels.npz` maps each episode file to uint8 [T, 14, C].
 Usage:
     python -m stages.latent --preset tiny --seed 0
 """

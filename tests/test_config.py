@@ -21,7 +21,7 @@ def test_presets_build_and_differ():
 
 def test_paper_preset_carries_published_hyperparameters():
     lat = C.preset("paper").latent
-    # laq/configs/config.py of the official code (reference/anchors.md §1.2)
+    # laq/configs/config.py of the official code (docs/sources.md §1)
     assert (lat.dim, lat.patch_size, lat.enc_depth, lat.dec_depth, lat.heads, lat.dim_head) == (768, 14, 6, 8, 16, 64)
     assert (lat.codebook_size, lat.quant_dim, lat.code_grid**2) == (8, 32, 16)
     assert (lat.lr, lat.batch_size, lat.steps, lat.max_grad_norm) == (1e-4, 18, 300_000, 6.0)

@@ -19,7 +19,7 @@ def minilm():
 
 
 def test_minilm_sentence_embeddings_match_sentence_transformers(minilm):
-    # reference/ml_deps.md §1.5: sentence-transformers 6.3.0 (torch) on the same weights gives these cosines
+    # docs/sources.md §6: sentence-transformers 6.3.0 (torch) on the same weights gives these cosines
     e = minilm.sentence_embedding(["pick up the red block", "grasp the red cube", "The weather is sunny today"])
     assert e.shape == (3, 384)
     np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)

@@ -1,9 +1,9 @@
 """Configs as code: one frozen dataclass per pipeline stage, named presets, typed overrides.
 
-A `Config` holds one section per stage (DESIGN §3). A stage's artifact id covers only the sections it declares,
+A `Config` holds one section per stage (docs/sources.md §7). A stage's artifact id covers only the sections it declares,
 so changing `finetune.lr` never invalidates a `latent` artifact. Overrides are dotted keys (`latent.lr=3e-4`),
 parsed against the field's annotated type; unknown keys and values of the wrong type are refused with the key's
-name. The `paper` preset carries the official code's published hyperparameters (reference/anchors.md §1).
+name. The `paper` preset carries the official code's published hyperparameters (docs/sources.md §1).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class CollectConfig:
 
 @dataclass(frozen=True)
 class LatentConfig:
-    """Latent action model (LAQ): ViT + ST-transformer IDM encoder, NSVQ, causal FiLM decoder (anchors.md §1.2-1.5)."""
+    """Latent action model (LAQ): ViT + ST-transformer IDM encoder, NSVQ, causal FiLM decoder (docs/sources.md §1)."""
 
     frames: int = 4  # frames per training clip (official 8)
     frame_stride: int = 1  # steps between clip frames (official: SSv2 2, robot data 1)
@@ -137,7 +137,7 @@ class TokenizerConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """LLaMA-style model over [text][frame t-1][frame t][frame t+H][latent chunk] (anchors.md §1.6-1.7)."""
+    """LLaMA-style model over [text][frame t-1][frame t][frame t+H][latent chunk] (docs/sources.md §2)."""
 
     width: int = 64
     depth: int = 2
@@ -456,7 +456,7 @@ def _cpu() -> Config:
 
 
 def _paper() -> Config:
-    # reference/anchors.md §1.2 (LAQ), §1.6-1.8 (policy); not trainable here, but must build, shard and step.
+    # docs/sources.md §1 (LAQ), §2 (policy); not trainable here, but must build, shard and step.
     return Config(
         preset="paper",
         data=DataConfig(image_size=224),

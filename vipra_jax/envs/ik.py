@@ -2,7 +2,7 @@
 
 Damped least squares on the 6 arm joints, a few Gauss-Newton iterations per control step (`mjx.kinematics` +
 `mjx.com_pos` + `mjx.jac`), each clipped to the joint ranges. The joint targets feed position actuators; the arm
-bodies carry `gravcomp`, so the actuators only fight inertia and contacts, not gravity (reference/sim_notes.md §3.1).
+bodies carry `gravcomp`, so the actuators only fight inertia and contacts, not gravity (docs/sources.md §5).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ With `PhysicsConfig(controller="ik")` the weld is left out and position actuator
 targets from differential IK (`vipra_jax/envs/ik.py`); benchmarks/controller_choice.py compares the two.
 
 Contacts: `contype=conaffinity=0` everywhere and explicit `<pair>`s for the contacts that matter, because default
-filtering went NaN in MJX and MJX has no cylinder-box collider (reference/sim_notes.md §2, §6). Cylinders are
+filtering went NaN in MJX and MJX has no cylinder-box collider (docs/sources.md §5). Cylinders are
 visual only (the plate); their collision stand-ins are boxes.
 """
 

@@ -2,7 +2,7 @@
 
 Positions are in the robot's frame (base at the origin, facing +x). SIMPLER's Bridge robot stands at (0.147, 0.028)
 facing -x in its world, so a SIMPLER world point (x, y) is (0.147 - x, 0.028 - y) here and yaws gain pi
-(reference/anchors.md §8.2). The eggplant task uses SIMPLER's sink setup (robot at (0.127, 0.06)).
+(docs/sources.md §3). The eggplant task uses SIMPLER's sink setup (robot at (0.127, 0.06)).
 
 Variants (`variant` argument):
   0 GRID       SIMPLER's 24 episodes per task, nominal colours, light and camera.

@@ -1,4 +1,4 @@
-"""The latent action model (LAQ, as the official ViPRA code builds it; reference/anchors.md §1.3).
+"""The latent action model (LAQ, as the official ViPRA code builds it; docs/sources.md §1).
 
 Encoder: a per-frame DINOv2-shaped ViT, then a bidirectional ST-transformer over the clip. The latent of transition
 t -> t+1 is read at frame t+1 (`tokens[:, 1:]`), projected to `quant_dim` and downsampled by stride-(1, 2, 2) 3-D

@@ -1,10 +1,10 @@
-"""Noise-substitution vector quantisation (NSVQ), as the official ViPRA code does it (reference/anchors.md §1.4).
+"""Noise-substitution vector quantisation (NSVQ), as the official ViPRA code does it (docs/sources.md §1).
 
 Training replaces the quantisation error by noise of the same norm, `out = x + ||x - q|| / (||n|| + 1e-8) * n`, so
 gradients reach the encoder unchanged and the codebook only through `||x - q||`; there is no codebook or commitment
 loss. Inference returns the hard code `q`. Usage counts live in the train state; codes used less than
 `threshold` of the time since the last replacement are overwritten by copies of used codes (plus 1e-8 noise) on
-the official step schedule, inside the jitted step (jafar's pattern, reference/anchors.md §4).
+the official step schedule, inside the jitted step (jafar's pattern, docs/sources.md §4).
 """
 
 from __future__ import annotations

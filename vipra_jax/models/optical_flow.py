@@ -1,7 +1,7 @@
 """A frozen, weight-free, differentiable optical-flow estimator in JAX, standing in for RAFT.
 
 The official flow-consistency loss runs torchvision's RAFT (frozen) on reconstructed and true frames. RAFT's
-weights cannot be had offline (no package ships them, reference/ml_deps.md §1.3), so this module estimates flow by
+weights cannot be had offline (no package ships them, docs/sources.md §6), so this module estimates flow by
 coarse-to-fine Horn–Schunck (default) or Lucas–Kanade with iterative warping: no parameters, jittable and
 reverse-differentiable, so the loss can push the decoder's frames towards the true motion. Measured on 64x64
 synthetic shifts of up to 4 px: see tests/test_flow.py (Horn–Schunck < 0.2 px mean end-point error).

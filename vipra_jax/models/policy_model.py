@@ -7,7 +7,7 @@ future frame's tokens greedily over the prefix cache, then the actions attend to
 actions are coupled to the predicted frame, and inference pays for generating it). Action positions follow the
 context in training and inference alike.
 
-- FM (ViPRA's `ActionEncoder` / `action_head`, reference/anchors.md §1.6, §1.8): H action tokens, each
+- FM (ViPRA's `ActionEncoder` / `action_head`, docs/sources.md §2): H action tokens, each
   `MLP([Linear(a_i), sinusoid(t)])`, GELU, dropout; a linear velocity head. The action block is causal (ViPRA) or
   bidirectional (pi0) by `action_attention`.
 - AR: H x A tokens, one per action dimension, from per-dimension quantile bins; embedding = bin + dimension

@@ -1,6 +1,6 @@
 """The multimodal video model: text, image-token and latent-action embeddings around the LLaMA-style decoder.
 
-Pretraining sequence (the official layout, reference/anchors.md §1.6-1.7), one causal stream:
+Pretraining sequence (the official layout, docs/sources.md §2), one causal stream:
 
     [text x L] [frame t-1: N codes, <eof>] [frame t: N codes, <eov>] [frame t+H: N codes, <eov>]
     [latent chunk: K x (C codes, <sep>)]

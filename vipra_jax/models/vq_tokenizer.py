@@ -1,11 +1,11 @@
 """Image tokenizer: a convolutional autoencoder with finite scalar quantisation (FSQ, Mentzer et al. 2023).
 
-No pretrained image VQ model can be had offline (reference/ml_deps.md §1.6), so the tokenizer is trained in-project.
+No pretrained image VQ model can be had offline (docs/sources.md §6), so the tokenizer is trained in-project.
 FSQ instead of a learned VQ codebook: each of the `len(levels)` latent channels is bounded by tanh and rounded to
 `levels[i]` values (straight-through), so the implicit codebook of prod(levels) codes cannot collapse and needs no
 commitment loss, EMA or dead-code resets. The encoder halves the resolution `log2(downsample)` times with strided
 3x3 convs; the decoder doubles it with conv + depth-to-space (pixel shuffle), since XLA:CPU's ConvTranspose backward
-is ~6x slower (reference/ml_deps.md §3.2). Frames in [0, 1]; the decoder output is clipped to [0, 1] only when
+is ~6x slower (docs/sources.md §6). Frames in [0, 1]; the decoder output is clipped to [0, 1] only when
 detokenizing for display.
 """
 

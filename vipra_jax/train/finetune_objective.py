@@ -1,6 +1,6 @@
 """The finetuning objectives: flow matching (ViPRA-FM) or action-bin cross-entropy (ViPRA-AR), + SP3.
 
-FM, exactly as the official code (reference/anchors.md §1.8): B ~ Beta(a, b), t = (1 - sigma) (1 - B) (t = 0 noise,
+FM, exactly as the official code (docs/sources.md §2): B ~ Beta(a, b), t = (1 - sigma) (1 - B) (t = 0 noise,
 t = 1 data, so most samples sit near the noise end), x_t = (1 - (1 - sigma) t) eps + t a, target velocity
 v = a - (1 - sigma) eps, loss = mean ||v_hat - v||^2 over the chunk. In the paper's s = 1 - t this is
 u_s = s eps + (1 - s) a. +SP3 puts the future frame between the prefix and the actions (the actions attend to it)
