@@ -1,4 +1,4 @@
-"""Weld vs differential-IK end-effector control, judged under the scripted expert (issue 3, docs/sources.md §7).
+"""Weld vs differential-IK end-effector control, judged under the scripted expert (docs/simulation.md).
 
     python benchmarks/controller_choice.py --episodes 24 --out results.jsonl             # every task's 24-grid
     python benchmarks/controller_choice.py --tasks spoon_on_towel --episodes 4           # a quick CPU look

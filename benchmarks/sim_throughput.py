@@ -1,4 +1,4 @@
-"""Simulation throughput of the MJX Bridge suite (docs/sources.md §7): physics, rendering, and both together.
+"""Simulation throughput of the MJX Bridge suite (docs/simulation.md): physics, rendering, and both together.
 
     python benchmarks/sim_throughput.py --physics-worlds 1 8 --render-worlds 8 --env-worlds 8     # CPU (make bench)
     python benchmarks/sim_throughput.py --physics-worlds 1 64 512 1024 4096 --per-task-worlds 4096 \

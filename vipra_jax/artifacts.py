@@ -1,4 +1,4 @@
-"""Content-addressed artifact store: the contract between stages (docs/sources.md §7).
+"""Content-addressed artifact store: the contract between stages (docs/artifacts.md).
 
 An artifact is `<root>/<stage>/<id>/` with `manifest.json` and payload files. The id is the first 16 hex digits
 of sha256 over the canonical JSON of {stage, schema_version, config, inputs, seed}, so the same recipe always

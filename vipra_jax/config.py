@@ -1,9 +1,9 @@
 """Configs as code: one frozen dataclass per pipeline stage, named presets, typed overrides.
 
-A `Config` holds one section per stage (docs/sources.md §7). A stage's artifact id covers only the sections it declares,
-so changing `finetune.lr` never invalidates a `latent` artifact. Overrides are dotted keys (`latent.lr=3e-4`),
-parsed against the field's annotated type; unknown keys and values of the wrong type are refused with the key's
-name. The `paper` preset carries the official code's published hyperparameters (docs/sources.md §1).
+A `Config` holds one section per stage (docs/stages.md, "Configs"). A stage's artifact id covers only the sections
+it declares, so changing `finetune.lr` never invalidates a `latent` artifact. Overrides are dotted keys
+(`latent.lr=3e-4`), parsed against the field's annotated type; unknown keys and values of the wrong type are refused
+with the key's name. The `paper` preset carries the official code's published hyperparameters (docs/sources.md §1).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""An episode in memory, and the MCAP layout it is stored in (docs/sources.md §7).
+"""An episode in memory, and the MCAP layout it is stored in (docs/data_format.md).
 
 One MCAP file holds one episode: per control step a camera frame (Foxglove `CompressedImage`, PNG or JPEG, JSON
 encoding), a 7-D action and a proprio state, plus one metadata record with the episode's facts. Actionless

@@ -1,4 +1,4 @@
-"""LeRobot datasets on disk (v2.1 and v3.0), read episode by episode (README "Bringing your own data").
+"""LeRobot datasets on disk (v2.1 and v3.0), read episode by episode (docs/data_format.md, "Bringing your own data").
 
 v2.1: `meta/info.json`, `meta/episodes.jsonl` ({episode_index, tasks, length}), `meta/tasks.jsonl`, one parquet per
 episode (`data_path` template with `episode_chunk`, `episode_index`) and one mp4 per episode and camera

@@ -1,4 +1,4 @@
-"""Windowed samples over episodes, the unit every training stage reads (docs/sources.md §7).
+"""Windowed samples over episodes, in pixels (docs/data_format.md, "Training windows").
 
 A window at step t holds frames (t-1, t), the future frame t+H, the action chunk t..t+H-1 and the instruction
 (and, once labelled, the latent action chunk). Frame t-1 is clamped to 0 and t+H to the last frame. Actions past
