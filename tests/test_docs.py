@@ -187,7 +187,8 @@ def test_the_citation_checker_catches_what_it_should(tmp_path, monkeypatch):
 
 
 def test_the_outside_reference_patterns_match_and_spare_ordinary_text():
-    outside = ["../" + "shared/x", "DESIGN" + ".md", "DESIGN" + " §3", "reference" + "/anchors.md", "vipra_" + "paper.tex"]
+    outside = ["../" + "shared/x", "DESIGN" + ".md", "DESIGN" + " §3", "reference" + "/anchors.md"]
+    outside.append("vipra_" + "paper.tex")
     ordinary = ["docs/design.md", "the design", "a reference model", "referenced in docs/sources.md"]
     assert all(any(rx.search(s) for rx in OUTSIDE) for s in outside)
     assert not any(rx.search(s) for rx in OUTSIDE for s in ordinary)
