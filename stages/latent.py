@@ -193,9 +193,11 @@ def collapse_findings(stats: dict, min_perplexity: float) -> list[str]:
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
     data, heldout, sources = corpus(cfg, inputs)
-    model = build_model(cfg, seed)
-    if c.pretrained_encoder:
+    if c.pretrained_encoder:  # outside weights: built eagerly, then loaded
+        model = build_model(cfg, seed)
         load_dinov2(model.encoder_vit, c.pretrained_encoder)
+    else:  # fresh weights: built sharded inside train_model's jit
+        model = lambda: build_model(cfg, seed)  # noqa: E731
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lpips_graphdef, lpips_state = nnx.split(lpips) if lpips is not None else (None, None)
     run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "latent")

@@ -236,7 +236,8 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             raise ConfigError(f"pretrain.mix_weights: {len(c.mix_weights)} weights for {len(parts)} sources")
         train = MixtureWindows(per_source, list(c.mix_weights) or [len(w) for w in per_source])
     held = windows(held_ids or train_ids)
-    model = build_model(cfg, shape, seed)
+    # fresh weights are built sharded inside train_model's jit; outside ones (init_from) eagerly, then loaded
+    model = build_model(cfg, shape, seed) if c.init_from else (lambda: build_model(cfg, shape, seed))
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
     )

@@ -174,7 +174,7 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
         held = ClipDataset([episodes[i] for i in held_ids or train_ids], frames=1)
     if data.image_hw != (cfg.data.image_size,) * 2:
         raise ConfigError(f"data.image_size: {cfg.data.image_size}, but the videos have {data.image_hw} frames")
-    model = VQTokenizer(shape, rngs=nnx.Rngs(seed))
+    model = lambda: VQTokenizer(shape, rngs=nnx.Rngs(seed))  # noqa: E731  (built sharded in train_model)
     lpips = LPIPS("alex") if c.lpips_weight > 0 else None
     lp_graphdef, lp_state = nnx.split(lpips) if lpips is not None else (None, None)
     optim = OptimConfig(

@@ -20,7 +20,15 @@ from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.log import MetricLogger
 from vipra_jax.train.loop import fit
 from vipra_jax.train.optim import OptimConfig, build_optimizer
-from vipra_jax.train.state import LossFn, PostUpdate, init_state, make_train_step
+from vipra_jax.train.state import (
+    LossFn,
+    PostUpdate,
+    abstract_state,
+    init_sharded_state,
+    init_state,
+    make_train_step,
+    split_model,
+)
 
 
 @dataclass(frozen=True)
@@ -36,7 +44,7 @@ class RunConfig:
 
 
 def train_model(
-    model: nnx.Module,
+    model: nnx.Module | Callable[[], nnx.Module],
     optim: OptimConfig,
     loss_fn: LossFn,
     batch_fn: Callable[[int], Any],
@@ -46,16 +54,35 @@ def train_model(
     post_update: PostUpdate | None = None,
     frozen: Any = None,
 ) -> tuple[nnx.Module, dict]:
-    """Train `model` in place of a copy; returns (the trained model on the host, the last logged metrics)."""
+    """Train a model; returns (the trained model on the host, the last logged metrics).
+
+    `model` is either a function that builds it (fresh weights: built sharded inside one jit, see
+    `init_sharded_state`) or a built module whose weights came from elsewhere (a checkpoint, pretrained weights);
+    build the latter from host arrays (`nnx.eval_shape` + numpy values) and it too reaches the devices only as shards.
+    The step donates the state, so the old parameters and moments are freed as the new ones are written.
+    """
     mesh = sharding.make_mesh(fsdp=run.fsdp)
     if run.batch_size % mesh.size:
         raise ConfigError(f"{run.section}.batch_size: {run.batch_size} is not divisible by the {mesh.size} devices")
-    tx = build_optimizer(optim, nnx.state(model, nnx.Param))
-    graphdef, state = init_state(model, tx, run.seed)
+    shard = lambda tree: sharding.tree_shardings(tree, mesh)  # noqa: E731
+    if not isinstance(model, nnx.Module) and mesh.size == 1:
+        # one device holds everything either way; the eager build keeps earlier artifacts' bits (XLA fuses
+        # `normal * stddev` initialisers inside a jit and moves some embedding values by one ulp)
+        model = model()
+    if isinstance(model, nnx.Module):
+        tx = build_optimizer(optim, nnx.state(model, nnx.Param))
+        graphdef, params, buffers = split_model(model)
+        graphdef, abstract = abstract_state(lambda: nnx.merge(graphdef, params, buffers), tx, run.seed)
+        state_sh = shard(abstract)
+        params, buffers = jax.device_put((params, buffers), (state_sh.params, state_sh.buffers))
+        state = jax.jit(lambda p, b: init_state(nnx.merge(graphdef, p, b), tx, run.seed)[1], out_shardings=state_sh)(
+            params, buffers
+        )
+    else:
+        tx = build_optimizer(optim, nnx.state(nnx.eval_shape(model), nnx.Param))
+        graphdef, state, state_sh = init_sharded_state(model, tx, run.seed, shard)
     step_fn = make_train_step(graphdef, tx, loss_fn, post_update)
-    state_sh = sharding.tree_shardings(state, mesh)
-    state = jax.device_put(state, state_sh)
-    jitted = jax.jit(step_fn, out_shardings=(state_sh, None))
+    jitted = jax.jit(step_fn, out_shardings=(state_sh, None), donate_argnums=0)
     logger = MetricLogger(work_dir / "metrics.jsonl", work_dir / "tensorboard")
     checkpointer = Checkpointer(work_dir / "checkpoints", run.checkpoint_every, run.max_to_keep)
     try:

@@ -32,6 +32,7 @@ def split_model(model: nnx.Module) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
 
 
 def init_state(model: nnx.Module, tx: optax.GradientTransformation, seed: int) -> tuple[nnx.GraphDef, TrainState]:
+    """The train state of a built model (its values wherever they live: host arrays, one device, sharded)."""
     graphdef, params, buffers = split_model(model)
     state = TrainState(
         step=jax.numpy.int32(0),
@@ -41,6 +42,31 @@ def init_state(model: nnx.Module, tx: optax.GradientTransformation, seed: int) -
         rng=jax.random.PRNGKey(seed),
     )
     return graphdef, state
+
+
+def abstract_state(
+    make_model: Callable[[], nnx.Module], tx: optax.GradientTransformation, seed: int
+) -> tuple[nnx.GraphDef, TrainState]:
+    """The train state's structure, shapes and dtypes (`jax.ShapeDtypeStruct` leaves); nothing is allocated."""
+    graphdef = nnx.split(nnx.eval_shape(make_model), nnx.Param, ...)[0]
+    return graphdef, jax.eval_shape(lambda: init_state(make_model(), tx, seed)[1])
+
+
+def init_sharded_state(
+    make_model: Callable[[], nnx.Module],
+    tx: optax.GradientTransformation,
+    seed: int,
+    shardings: Callable[[TrainState], Any],
+) -> tuple[nnx.GraphDef, TrainState, Any]:
+    """Build the model and its optimiser state inside one jit whose outputs are laid out by `shardings(abstract)`:
+    each device computes only its own shard of every parameter and moment, so a model larger than one device's
+    memory is never materialised whole (the eager alternative builds it on device 0, then moves it). Returns
+    (graphdef, state, the state's shardings). The values equal an eager build's: the same PRNG draws, in one program.
+    """
+    graphdef, abstract = abstract_state(make_model, tx, seed)
+    state_sh = shardings(abstract)
+    state = jax.jit(lambda: init_state(make_model(), tx, seed)[1], out_shardings=state_sh)()
+    return graphdef, state, state_sh
 
 
 LossFn = Callable[[nnx.Module, Any, Array, Array, Any], tuple[Array, dict[str, Array]]]
