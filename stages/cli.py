@@ -1,9 +1,9 @@
 """`vipra`: manage the artifact store and check episode files.
 
-vipra artifacts ls [--stage S]          one line per artifact, oldest first
+vipra artifacts ls [--stage S]          one line per artifact, oldest first, with its code version
 vipra artifacts show ID                 the manifest (ID may be a prefix or stage/prefix)
 vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
-vipra artifacts gc [--keep N] [--dry-run]
+vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]
 vipra episodes validate PATH ...        read and check MCAP episode files (or directories of them)
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
@@ -18,24 +18,68 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from stages.runner import DEFAULT_STORE_ENV, default_store
-from vipra_jax.artifacts import ArtifactCorrupted, ArtifactError, Store
+from vipra_jax import code_version as code_lib
+from vipra_jax.artifacts import Artifact, ArtifactCorrupted, ArtifactError, Store
+from vipra_jax.code_version import CodeVersion
+
+LEGACY_NOTE = (
+    "built before code versions entered artifact ids: the code that built them is unknown, so no build uses them; "
+    "`vipra artifacts gc --legacy` removes them"
+)
 
 
 def _store(args: argparse.Namespace) -> Store:
     return Store(args.store) if args.store else default_store()
 
 
+class _Today:
+    """Today's code version of each module named in manifests, computed once per module."""
+
+    def __init__(self) -> None:
+        self._seen: dict[str, CodeVersion | None] = {}
+
+    def mark(self, art: Artifact) -> str:
+        """'' if today's code built it, '*' if other code did, '?' if its module's source is not found."""
+        module = art.code.module
+        if module not in self._seen:
+            self._seen[module] = code_lib.current(module)
+        today = self._seen[module]
+        return "?" if today is None else "" if today.version == art.code.version else "*"
+
+
 def _cmd_ls(args: argparse.Namespace) -> int:
-    arts = _store(args).list(args.stage)
-    if not arts:
-        print(f"no artifacts in {_store(args).root}")
-        return 0
-    print(f"{'stage':<12} {'id':<16} {'created (UTC)':<19} {'seed':>5}  {'files':>5}  {'MiB':>8}  inputs")
-    for a in arts:
-        size = sum(f["bytes"] for f in a.manifest["files"].values()) / 2**20
-        ins = ", ".join(f"{r}={i}" for r, i in a.inputs.items()) or "-"
-        created = a.manifest["created"][:19]
-        print(f"{a.stage:<12} {a.id:<16} {created:<19} {a.seed:>5}  {len(a.files):>5}  {size:>8.2f}  {ins}")
+    store = _store(args)
+    arts, legacy, unfinished = store.list(args.stage), store.legacy(args.stage), store.unfinished()
+    if not arts and not legacy:
+        print(f"no artifacts in {store.root}")
+    if arts:
+        today = _Today()
+        print(
+            f"{'stage':<17} {'id':<16} {'code':<9} {'created (UTC)':<19} {'seed':>5}  {'files':>5}  {'MiB':>8}  inputs"
+        )
+        marks = []
+        for a in arts:
+            size = sum(f["bytes"] for f in a.manifest["files"].values()) / 2**20
+            ins = ", ".join(f"{r}={i}" for r, i in a.inputs.items()) or "-"
+            created = a.manifest["created"][:19]
+            marks.append(today.mark(a))
+            code = a.code.version[:8] + marks[-1]
+            print(
+                f"{a.stage:<17} {a.id:<16} {code:<9} {created:<19} {a.seed:>5}  {len(a.files):>5}  {size:>8.2f}  {ins}"
+            )
+        if "*" in marks:
+            print("* built by other code than this checkout's: a build never reuses it (it is taken only if named)")
+        if "?" in marks:
+            print("? the module that built it is not in this checkout")
+    for path in legacy:
+        print(f"{'LEGACY ' + path.parent.name:<17} {path.name:<16}")
+    if legacy:
+        print(f"{len(legacy)} legacy artifact(s), {LEGACY_NOTE}")
+    if unfinished and not args.stage:
+        print(
+            f"{len(unfinished)} unfinished build(s) in {store.root / '.work'}: they resume only when the same recipe "
+            "and code are built again; `vipra artifacts gc --work` removes them"
+        )
     return 0
 
 
@@ -48,20 +92,25 @@ def _cmd_show(args: argparse.Namespace) -> int:
 def _cmd_verify(args: argparse.Namespace) -> int:
     store = _store(args)
     targets = [store.find(i, verify=False) for i in args.ids] if args.ids else store.list()
-    bad = 0
+    legacy = [] if args.ids else store.legacy()
+    bad, today = 0, _Today()
     for a in targets:
         try:
             store.verify(a.stage, a.id, deep=True)
-            print(f"ok       {a.stage}/{a.id} ({len(a.files)} files)")
+            other = {"*": ", built by other code than this checkout's", "?": ", its module is not in this checkout"}
+            note = other.get(today.mark(a), "")
+            print(f"ok       {a.stage}/{a.id} ({len(a.files)} files, code {a.code.version}{note})")
         except ArtifactCorrupted as e:
             bad += 1
             print(f"CORRUPT  {a.stage}/{a.id}: {e}")
-    print(f"{len(targets) - bad} ok, {bad} corrupt")
-    return 1 if bad else 0
+    for path in legacy:
+        print(f"LEGACY   {path.parent.name}/{path.name}")
+    print(f"{len(targets) - bad} ok, {bad} corrupt" + (f", {len(legacy)} legacy ({LEGACY_NOTE})" if legacy else ""))
+    return 1 if bad or legacy else 0
 
 
 def _cmd_gc(args: argparse.Namespace) -> int:
-    removed = _store(args).gc(keep=args.keep, dry_run=args.dry_run)
+    removed = _store(args).gc(keep=args.keep, legacy=args.legacy, work=args.work, dry_run=args.dry_run)
     verb = "would remove" if args.dry_run else "removed"
     for p in removed:
         print(f"{verb} {p}")
@@ -112,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_verify)
     p = asub.add_parser("gc", help="remove dead builds; with --keep N also old unreferenced artifacts")
     p.add_argument("--keep", type=int, default=None, help="keep the N newest per stage (and their inputs)")
+    p.add_argument("--legacy", action="store_true", help="also artifacts built before code versions entered ids")
+    p.add_argument("--work", action="store_true", help="also the checkpoints of unfinished (killed) builds")
     p.add_argument("--dry-run", action="store_true")
     p.set_defaults(fn=_cmd_gc)
 

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from stages.runner import DEFAULT_STORE_ENV, default_store
+from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import ArtifactError, Store
 from vipra_jax.config import ConfigError
@@ -25,6 +26,9 @@ from vipra_jax.data.ingest import fingerprint, ingest
 from vipra_jax.data.lerobot import LeRobotDataset
 from vipra_jax.data.video_folder import clips, read_labels
 from vipra_jax.data.video_io import IngestError
+
+# The code an ingested artifact is built by: this module and everything it imports (the source readers included).
+CODE = code_lib.of_module(__name__)
 
 
 def _stderr(s: str) -> None:
@@ -44,7 +48,7 @@ def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: S
         "fps": ds.fps,
     }
     log(f"[ingest] LeRobot {ds.version} at {path}: {len(ds)} episodes, camera {ds.camera}, {ds.fps:g} fps")
-    return ingest(ds.episodes(), kind=kind, cfg=cfg, store=store, source_info=info, log=log)
+    return ingest(ds.episodes(), kind=kind, cfg=cfg, store=store, source_info=info, code=CODE, log=log)
 
 
 def ingest_videos(directory: str | Path, labels: str | Path, cfg: config_lib.Config, store: Store, log=_stderr):
@@ -57,7 +61,7 @@ def ingest_videos(directory: str | Path, labels: str | Path, cfg: config_lib.Con
         "labelled_clips": len(table),
     }
     log(f"[ingest] {len(table)} labelled clips in {directory}")
-    return ingest(clips(directory, table), kind="videos", cfg=cfg, store=store, source_info=info, log=log)
+    return ingest(clips(directory, table), kind="videos", cfg=cfg, store=store, source_info=info, code=CODE, log=log)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -2,8 +2,10 @@
 
 A stage module defines `run(cfg, inputs, seed) -> Payload`, a pure function of its config sections, its input
 artifacts and the seed, and `STAGE = Stage(...)` naming those, plus `main = STAGE.main`. The runner does all the IO:
-it picks the input artifacts (the latest of each producing stage, or the ids given), asks the store for the
-artifact id, and only on a miss (or `--force`) calls `run` and writes its payload into the build directory.
+it picks the input artifacts (the ids given, or else the latest of each producing stage that today's code built),
+asks the store for the artifact id, and only on a miss (or `--force`) calls `run` and writes its payload into the
+build directory. A stage's code version (docs/code_version.md) is taken when its `Stage` is made, that is when its
+module is imported, and is part of every id it builds.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
-from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store, artifact_id
+from vipra_jax.artifacts import MAKE_TARGET, MANIFEST, Artifact, ArtifactError, Store, artifact_id
+from vipra_jax.code_version import CodeVersion
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
 
@@ -49,8 +53,12 @@ class Stage:
     # Input roles that may be left out (a report over whichever evaluations exist); they are never resolved to
     # the latest artifact, only taken when given, and only the given ones enter the artifact id.
     optional: tuple[str, ...] = ()
+    # The code `run` executes: its module and the package modules that module imports, hashed when the Stage is
+    # made (at import, so an edit made while a pipeline runs is not mistaken for the code it runs).
+    code: CodeVersion = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "code", code_lib.of_module(self.run.__module__))
         unknown = [s for s in self.sections if s not in config_lib.SECTIONS]
         if unknown:
             raise ConfigError(f"stage {self.name}: sections {unknown} are not config sections {config_lib.SECTIONS}")
@@ -69,10 +77,47 @@ def default_store() -> Store:
     return Store(os.environ.get(DEFAULT_STORE_ENV, "artifacts"))
 
 
+def latest_built_by_this_code(
+    store: Store, producer: str, role: str, log: Callable[[str], None] = lambda s: None
+) -> Artifact:
+    """The newest artifact of `producer` whose code version is today's code of the module that built it.
+
+    Newer artifacts built by other code are passed over (and said so); when there is none built by this code the
+    error names the modules that changed, so an input is never silently taken from other code.
+    """
+    arts = store.list(producer)
+    if not arts:
+        return store.latest(producer)  # raises, naming the make target (and any legacy artifacts)
+    now: dict[str, CodeVersion | None] = {}
+    for skipped, art in enumerate(reversed(arts)):
+        module = art.code.module
+        if module not in now:
+            now[module] = code_lib.current(module)
+        if now[module] is not None and now[module].version == art.code.version:
+            if skipped:
+                log(f"input {role}: passed over {skipped} newer {producer} artifact(s) built by other code")
+            return store.load(producer, art.id)
+    newest = arts[-1]
+    today = now[newest.code.module]
+    what = (
+        f"{', '.join(code_lib.changed(newest.code, today)[:6])} changed since"
+        if today is not None
+        else f"its module {newest.code.module} is not found"
+    )
+    raise ArtifactError(
+        f"{producer}: no artifact in {store.root} was built by this code (the newest, {newest.id}: {what}); "
+        f"rebuild it (make {MAKE_TARGET.get(producer, producer)}) or name one: --input {role}={newest.id}"
+    )
+
+
 def resolve_inputs(
-    stage: Stage, store: Store, chosen: Mapping[str, str | Artifact] | None = None
+    stage: Stage,
+    store: Store,
+    chosen: Mapping[str, str | Artifact] | None = None,
+    log: Callable[[str], None] = lambda s: None,
 ) -> dict[str, Artifact]:
-    """Each input role as an artifact: the given one (object, id or id prefix) or the producer's latest."""
+    """Each input role as an artifact: the given one (object, id or id prefix, any code), or else the producer's
+    latest built by today's code."""
     chosen = dict(chosen or {})
     unknown = sorted(set(chosen) - set(stage.inputs))
     if unknown:
@@ -88,7 +133,7 @@ def resolve_inputs(
         if isinstance(ref, Artifact):
             art = ref
         elif ref == "latest":
-            art = store.latest(producer)
+            art = latest_built_by_this_code(store, producer, role, log)
         else:
             art = store.find(f"{producer}/{ref}")
         if art.stage != producer:
@@ -123,16 +168,16 @@ def build(
     log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
 ) -> Artifact:
     """Build (or reuse) `stage`'s artifact for this config, inputs and seed."""
-    resolved = resolve_inputs(stage, store, inputs)
-    called = []
+    resolved = resolve_inputs(stage, store, inputs, log)
     input_ids = {r: a.id for r, a in resolved.items()}
-    id_ = artifact_id(stage.name, stage.schema_version, stage.config_of(cfg), input_ids, seed)
-    work_dir = store.root / ".work" / stage.name / id_
+    id_ = artifact_id(
+        stage.name, stage.schema_version, stage.config_of(cfg), input_ids, seed, code_version=stage.code.version
+    )
+    work_dir = store.work_path(stage.name, id_)
 
     def produce(build_dir: Path) -> Mapping[str, Any]:
-        called.append(True)
         names = ", ".join(f"{r}={a.stage}/{a.id}" for r, a in resolved.items()) or "no inputs"
-        log(f"[{stage.name}] building (preset {cfg.preset}, seed {seed}, {names})")
+        log(f"[{stage.name}] building (preset {cfg.preset}, seed {seed}, code {stage.code.version}, {names})")
         if stage.resumable:
             if force and work_dir.exists():  # --force means from scratch, not from an old run's checkpoints
                 shutil.rmtree(work_dir)
@@ -144,7 +189,7 @@ def build(
         return payload.metrics
 
     art, built = store.build(
-        stage.name, stage.schema_version, stage.config_of(cfg), resolved, seed, produce, force=force
+        stage.name, stage.schema_version, stage.config_of(cfg), resolved, seed, produce, code=stage.code, force=force
     )
     if built:
         if stage.resumable:
@@ -194,6 +239,9 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
         help=f"input artifact by id (default: latest); roles: {', '.join(roles) or 'none'}",
     )
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    parser.add_argument(
+        "--print-code", action="store_true", help="print the code version and the modules it covers, and exit"
+    )
     try:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
@@ -206,6 +254,11 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
                     indent=2,
                 )
             )
+            return 0
+        if args.print_code:
+            import json  # noqa: PLC0415
+
+            print(json.dumps({s.name: s.code.record() for s in stages}, indent=2))
             return 0
         store = Store(args.store) if args.store else default_store()
         chosen = _parse_inputs(args.input)

@@ -9,6 +9,9 @@ import time
 from pathlib import Path
 
 from vipra_jax.artifacts import Store
+from vipra_jax.code_version import CodeVersion
+
+CODE = CodeVersion("tests.store_worker", {"tests.store_worker": "0" * 64})
 
 
 def main() -> None:
@@ -24,7 +27,7 @@ def main() -> None:
         (build_dir / "sub" / "second.txt").write_text("complete\n")
         return {"value": 1.0}
 
-    art, built = Store(root).build("toy", 1, {"a": 1}, {}, 0, produce)
+    art, built = Store(root).build("toy", 1, {"a": 1}, {}, 0, produce, code=CODE)
     print(f"{art.path} {built}", flush=True)
 
 

@@ -12,9 +12,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stages import cli
-from vipra_jax.artifacts import ArtifactCorrupted, ArtifactError, Store, artifact_id, canonical_json
+from vipra_jax.artifacts import (
+    ArtifactCorrupted,
+    ArtifactError,
+    LegacyArtifact,
+    Store,
+    artifact_id,
+    canonical_json,
+)
+from vipra_jax.code_version import CodeVersion
 
 WORKER = Path(__file__).with_name("store_worker.py")
+# The code a test's `produce` stands for; the runner's tests use real stage modules' versions.
+CODE = CodeVersion("tests.toy", {"tests.toy": "1" * 64})
+OTHER_CODE = CodeVersion("tests.toy", {"tests.toy": "2" * 64})
+V = CODE.version
 
 leaf = st.one_of(
     st.integers(-(10**6), 10**6), st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=8), st.booleans()
@@ -32,37 +44,40 @@ ids = st.dictionaries(
 @settings(max_examples=200, deadline=None)
 @given(cfg=configs, inputs=ids, seed=st.integers(0, 2**31))
 def test_id_is_deterministic_and_ignores_key_order(cfg, inputs, seed):
-    a = artifact_id("latent", 1, cfg, inputs, seed)
+    a = artifact_id("latent", 1, cfg, inputs, seed, code_version=V)
     reordered = json.loads(json.dumps(dict(reversed(list(cfg.items())))))
-    b = artifact_id("latent", 1, reordered, dict(reversed(list(inputs.items()))), seed)
+    b = artifact_id("latent", 1, reordered, dict(reversed(list(inputs.items()))), seed, code_version=V)
     assert a == b and len(a) == 16 and int(a, 16) >= 0
-    recipe = {"stage": "latent", "schema_version": 1, "config": cfg, "inputs": inputs, "seed": seed}
+    recipe = {"stage": "latent", "schema_version": 1, "code_version": V, "config": cfg, "inputs": inputs, "seed": seed}
     assert a == hashlib.sha256(canonical_json(recipe).encode()).hexdigest()[:16]
 
 
 @settings(max_examples=200, deadline=None)
 @given(cfg=configs, inputs=ids, seed=st.integers(0, 2**31), data=st.data())
 def test_id_changes_with_every_part_of_the_recipe(cfg, inputs, seed, data):
-    base = artifact_id("latent", 1, cfg, inputs, seed)
-    assert artifact_id("pretrain", 1, cfg, inputs, seed) != base
-    assert artifact_id("latent", 2, cfg, inputs, seed) != base
-    assert artifact_id("latent", 1, cfg, inputs, seed + 1) != base
-    assert artifact_id("latent", 1, {**cfg, "extra_key": 0}, inputs, seed) != base
+    base = artifact_id("latent", 1, cfg, inputs, seed, code_version=V)
+    assert artifact_id("pretrain", 1, cfg, inputs, seed, code_version=V) != base
+    assert artifact_id("latent", 2, cfg, inputs, seed, code_version=V) != base
+    assert artifact_id("latent", 1, cfg, inputs, seed + 1, code_version=V) != base
+    assert artifact_id("latent", 1, {**cfg, "extra_key": 0}, inputs, seed, code_version=V) != base
+    assert artifact_id("latent", 1, cfg, inputs, seed, code_version=OTHER_CODE.version) != base
     if cfg:
         key = data.draw(st.sampled_from(sorted(cfg)))
         new = data.draw(leaf.filter(lambda v: canonical_json(v) != canonical_json(cfg[key])))
-        assert artifact_id("latent", 1, {**cfg, key: new}, inputs, seed) != base
+        assert artifact_id("latent", 1, {**cfg, key: new}, inputs, seed, code_version=V) != base
     if inputs:
         role = data.draw(st.sampled_from(sorted(inputs)))
         other = "f" * 16 if inputs[role] != "f" * 16 else "0" * 16
-        assert artifact_id("latent", 1, cfg, {**inputs, role: other}, seed) != base
+        assert artifact_id("latent", 1, cfg, {**inputs, role: other}, seed, code_version=V) != base
 
 
-def test_id_refuses_non_int_seed_and_nan():
+def test_id_refuses_non_int_seed_nan_and_a_bad_code_version():
     with pytest.raises(ArtifactError, match="seed: expected an int"):
-        artifact_id("x", 1, {}, {}, 1.5)
+        artifact_id("x", 1, {}, {}, 1.5, code_version=V)
     with pytest.raises(ValueError):
-        artifact_id("x", 1, {"lr": float("nan")}, {}, 0)
+        artifact_id("x", 1, {"lr": float("nan")}, {}, 0, code_version=V)
+    with pytest.raises(ArtifactError, match="code_version: expected 16 hex digits, got 'main'"):
+        artifact_id("x", 1, {}, {}, 0, code_version="main")
 
 
 def _produce(build_dir: Path, content: bytes = b"hello") -> dict:
@@ -74,13 +89,15 @@ def _produce(build_dir: Path, content: bytes = b"hello") -> dict:
 
 def test_build_writes_manifest_with_hashes_and_recipe(tmp_path):
     store = Store(tmp_path)
-    src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce)
-    art, built = store.build("latent", 3, {"lr": 0.1}, {"videos": src}, 7, _produce)
+    src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce, code=CODE)
+    art, built = store.build("latent", 3, {"lr": 0.1}, {"videos": src}, 7, _produce, code=CODE)
     assert built
     m = json.loads((art.path / "manifest.json").read_text())
     assert m["stage"] == "latent" and m["schema_version"] == 3 and m["seed"] == 7
     assert m["config"] == {"lr": 0.1} and m["inputs"] == {"videos": src.id}
-    assert m["id"] == artifact_id("latent", 3, {"lr": 0.1}, {"videos": src.id}, 7) == art.path.name
+    assert m["code_version"] == V and m["code"] == {"version": V, "module": "tests.toy", "modules": CODE.modules}
+    assert m["id"] == artifact_id("latent", 3, {"lr": 0.1}, {"videos": src.id}, 7, code_version=V) == art.path.name
+    assert art.code == CODE
     assert m["files"] == {
         "weights.bin": {"sha256": hashlib.sha256(b"hello").hexdigest(), "bytes": 5},
         "nested/stats.json": {"sha256": hashlib.sha256(b'{"mean": 0}').hexdigest(), "bytes": 11},
@@ -98,16 +115,16 @@ def test_cache_hit_skips_the_build_and_force_rebuilds(tmp_path):
         calls.append(d)
         return _produce(d, content=f"build {len(calls)}".encode())
 
-    a1, built1 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce)
-    a2, built2 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce)
+    a1, built1 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce, code=CODE)
+    a2, built2 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce, code=CODE)
     assert (built1, built2, len(calls)) == (True, False, 1)
     assert a1.path == a2.path and a2.manifest == a1.manifest
-    a3, built3 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce, force=True)
+    a3, built3 = store.build("latent", 1, {"lr": 0.1}, {}, 0, produce, code=CODE, force=True)
     assert built3 and len(calls) == 2 and a3.path == a1.path
     assert (a3.path / "weights.bin").read_bytes() == b"build 2"
     assert store.load("latent", a3.id).manifest["files"]["weights.bin"]["bytes"] == 7
     assert sorted(p.name for p in (tmp_path / ".tmp").iterdir()) == []
-    _, built4 = store.build("latent", 1, {"lr": 0.2}, {}, 0, produce)
+    _, built4 = store.build("latent", 1, {"lr": 0.2}, {}, 0, produce, code=CODE)
     assert built4 and len(store.list("latent")) == 2
 
 
@@ -119,16 +136,16 @@ def test_failed_build_leaves_nothing_behind(tmp_path):
         raise RuntimeError("training diverged")
 
     with pytest.raises(RuntimeError, match="training diverged"):
-        store.build("latent", 1, {}, {}, 0, broken)
+        store.build("latent", 1, {}, {}, 0, broken, code=CODE)
     assert store.list() == [] and list((tmp_path / ".tmp").iterdir()) == []
-    art, built = store.build("latent", 1, {}, {}, 0, _produce)  # the lock was released
+    art, built = store.build("latent", 1, {}, {}, 0, _produce, code=CODE)  # the lock was released
     assert built and store.load("latent", art.id).id == art.id
 
 
 @pytest.mark.parametrize("deep", [False, True])
 def test_flipping_one_byte_is_detected_and_names_the_file(tmp_path, deep):
     store = Store(tmp_path)
-    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)))
+    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)), code=CODE)
     store.load("latent", art.id)  # warms the size+mtime record
     target = art.path / "weights.bin"
     data = bytearray(target.read_bytes())
@@ -140,7 +157,7 @@ def test_flipping_one_byte_is_detected_and_names_the_file(tmp_path, deep):
 
 def test_deep_verify_catches_a_flip_that_kept_its_mtime(tmp_path):
     store = Store(tmp_path)
-    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)))
+    art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)), code=CODE)
     target = art.path / "weights.bin"
     st = target.stat()
     target.write_bytes(b"\x01" + bytes(999))
@@ -152,7 +169,7 @@ def test_deep_verify_catches_a_flip_that_kept_its_mtime(tmp_path):
 
 def test_missing_extra_and_edited_manifest_are_refused(tmp_path):
     store = Store(tmp_path)
-    art, _ = store.build("latent", 1, {}, {}, 0, _produce)
+    art, _ = store.build("latent", 1, {}, {}, 0, _produce, code=CODE)
     (art.path / "stray.txt").write_text("?")
     with pytest.raises(ArtifactCorrupted, match=r"stray\.txt: file not in manifest\.json"):
         store.load("latent", art.id)
@@ -165,8 +182,80 @@ def test_missing_extra_and_edited_manifest_are_refused(tmp_path):
     (art.path / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ArtifactCorrupted, match="recipe hashes to"):
         store.load("latent", art.id)
+    m["seed"] = 0
+    m["code"]["modules"]["tests.toy"] = "3" * 64  # a code record that does not hash to the manifest's version
+    (art.path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ArtifactCorrupted, match="field 'code' or 'code_version': code record: its modules hash"):
+        store.load("latent", art.id)
     with pytest.raises(ArtifactError, match="latent/0000000000000000: no such artifact"):
         store.load("latent", "0" * 16)
+
+
+def test_other_code_builds_its_own_artifact(tmp_path):
+    store = Store(tmp_path)
+    a, built_a = store.build("latent", 1, {"lr": 0.1}, {}, 0, _produce, code=CODE)
+    b, built_b = store.build("latent", 1, {"lr": 0.1}, {}, 0, _produce, code=OTHER_CODE)
+    assert built_a and built_b and a.id != b.id
+    assert (a.code, b.code) == (CODE, OTHER_CODE)
+    assert store.build("latent", 1, {"lr": 0.1}, {}, 0, _produce, code=CODE) == (a, False)
+
+
+def _make_legacy(store: Store, stage: str = "collect") -> Path:
+    """An artifact exactly as the store wrote it before code versions: no code fields, the old recipe's id."""
+    art, _ = store.build(stage, 1, {"n": 1}, {}, 0, _produce, code=CODE)
+    m = json.loads((art.path / "manifest.json").read_text())
+    del m["code_version"], m["code"]
+    recipe = {k: m[k] for k in ("stage", "schema_version", "config", "inputs", "seed")}
+    m["id"] = hashlib.sha256(canonical_json(recipe).encode()).hexdigest()[:16]
+    (art.path / "manifest.json").write_text(json.dumps(m))
+    old = art.path.parent / m["id"]
+    art.path.rename(old)
+    return old
+
+
+def test_an_old_store_is_reported_and_never_reused(tmp_path, capsys):
+    store = Store(tmp_path)
+    old = _make_legacy(store)
+    assert store.list() == [] and store.legacy() == [old] and store.legacy("collect") == [old]
+    with pytest.raises(ArtifactError, match=r"collect: no artifact in .*1 older one\(s\) there were built before code"):
+        store.latest("collect")
+    with pytest.raises(LegacyArtifact, match=r"built before code versions entered artifact ids .*make collect"):
+        store.find(f"collect/{old.name[:6]}")
+    with pytest.raises(LegacyArtifact, match="no 'code_version' in its manifest.json"):
+        store.load("collect", old.name)
+    new, built = store.build("collect", 1, {"n": 1}, {}, 0, _produce, code=CODE)
+    assert built and new.id != old.name and store.list() == [new]
+
+    base = ["artifacts", "--store", str(tmp_path)]
+    assert cli.main([*base, "ls"]) == 0
+    out = capsys.readouterr().out
+    assert f"LEGACY collect    {old.name}" in out and "1 legacy artifact(s), built before code versions" in out
+    assert cli.main([*base, "verify"]) == 1
+    out = capsys.readouterr().out
+    assert f"LEGACY   collect/{old.name}" in out and "1 ok, 0 corrupt, 1 legacy" in out
+    assert cli.main([*base, "show", old.name[:6]]) == 2
+    assert "never reused" in capsys.readouterr().err
+    assert store.gc() == [] and old.exists()  # only on request
+    assert cli.main([*base, "gc", "--legacy"]) == 0
+    assert f"removed {old}" in capsys.readouterr().out and not old.exists() and new.path.exists()
+    assert cli.main([*base, "verify"]) == 0
+
+
+def test_gc_removes_finished_builds_work_and_unfinished_ones_only_when_asked(tmp_path, capsys):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, _produce, code=CODE)
+    done = store.work_path("latent", art.id)
+    killed = store.work_path("latent", "f" * 16)
+    for d in (done, killed):
+        d.mkdir(parents=True)
+        (d / "ckpt").write_bytes(b"x")
+    assert store.unfinished() == [killed]
+    assert cli.main(["artifacts", "--store", str(tmp_path), "ls"]) == 0
+    assert "1 unfinished build(s)" in capsys.readouterr().out
+    assert store.gc() == [done] and killed.exists()
+    with store._lock("latent", "f" * 16):  # a live builder holds it
+        assert store.gc(work=True) == []
+    assert store.gc(work=True) == [killed] and not killed.exists() and art.path.exists()
 
 
 def _start_worker(tmp_path: Path, calls: Path, delay: float) -> subprocess.Popen:
@@ -212,12 +301,12 @@ def test_a_builder_killed_midway_leaves_no_artifact_and_gc_cleans_up(tmp_path):
 
 def test_gc_keep_prunes_old_unreferenced_artifacts_but_keeps_inputs(tmp_path):
     store = Store(tmp_path)
-    old_src, _ = store.build("collect", 1, {"n": 1}, {}, 0, _produce)
-    new_src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce)
-    user, _ = store.build("latent", 1, {}, {"videos": old_src}, 0, _produce)
+    old_src, _ = store.build("collect", 1, {"n": 1}, {}, 0, _produce, code=CODE)
+    new_src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce, code=CODE)
+    user, _ = store.build("latent", 1, {}, {"videos": old_src}, 0, _produce, code=CODE)
     removed = store.gc(keep=1)
     assert new_src.path not in removed and user.path not in removed and old_src.path not in removed
-    orphan, _ = store.build("latent", 1, {"lr": 2}, {"videos": new_src}, 0, _produce)
+    orphan, _ = store.build("latent", 1, {"lr": 2}, {"videos": new_src}, 0, _produce, code=CODE)
     removed = store.gc(keep=1)  # the orphan is the newest latent now, so `user` and then old_src go
     assert user.path in removed and old_src.path in removed
     assert {a.id for a in store.list()} == {new_src.id, orphan.id}
@@ -225,15 +314,18 @@ def test_gc_keep_prunes_old_unreferenced_artifacts_but_keeps_inputs(tmp_path):
 
 def test_cli_ls_show_verify_gc(tmp_path, capsys):
     store = Store(tmp_path)
-    art, _ = store.build("latent", 1, {"lr": 0.1}, {}, 5, _produce)
+    art, _ = store.build("latent", 1, {"lr": 0.1}, {}, 5, _produce, code=CODE)
     base = ["artifacts", "--store", str(tmp_path)]
     assert cli.main([*base, "ls"]) == 0
     out = capsys.readouterr().out
-    assert art.id in out and "latent" in out
+    assert f"latent            {art.id} {V[:8]}?" in out and "? the module that built it is not in" in out
     assert cli.main([*base, "show", art.id[:6]]) == 0
-    assert json.loads(capsys.readouterr().out)["seed"] == 5
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["seed"] == 5 and shown["code_version"] == V
     assert cli.main([*base, "verify"]) == 0
-    assert "1 ok, 0 corrupt" in capsys.readouterr().out
+    assert (
+        f"ok       latent/{art.id} (2 files, code {V}, its module is not in this checkout)" in capsys.readouterr().out
+    )
     (art.path / "weights.bin").write_bytes(b"HELLO")
     assert cli.main([*base, "verify", f"latent/{art.id}"]) == 1
     assert "CORRUPT  latent/" in capsys.readouterr().out

@@ -116,7 +116,10 @@ def test_backend_is_a_command_line_switch_that_changes_collect_and_eval_ids():
     assert cfg.physics.backend == "native" and cfg.physics.threads == 2
     base = C.preset("tiny")
     for stage in (collect.VIDEOS, collect.DEMOS, eval_stage.EVAL, eval_stage.EVAL_SCRATCH):
-        ids = {artifact_id(stage.name, stage.schema_version, stage.config_of(c), {}, 0) for c in (base, cfg)}
+        ids = {
+            artifact_id(stage.name, stage.schema_version, stage.config_of(c), {}, 0, code_version=stage.code.version)
+            for c in (base, cfg)
+        }
         assert len(ids) == 2, stage.name
 
 

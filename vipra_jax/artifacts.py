@@ -1,11 +1,13 @@
 """Content-addressed artifact store: the contract between stages (docs/sources.md §7).
 
 An artifact is `<root>/<stage>/<id>/` with `manifest.json` and payload files. The id is the first 16 hex digits
-of sha256 over the canonical JSON of {stage, schema_version, config, inputs, seed}, so the same recipe always
-lands in the same place and is built once. A build runs in `<root>/.tmp/`, is hashed, fsynced and renamed into
-place; a per-id lock makes a second concurrent builder wait and then reuse the first one's result. Loading
-checks every payload file against the manifest (size + sha256; the hash is skipped when a file's size and
-mtime match a record made when it was last hashed).
+of sha256 over the canonical JSON of {stage, schema_version, code_version, config, inputs, seed}, so the same
+recipe built by the same code (docs/code_version.md) always lands in the same place and is built once; an
+artifact whose manifest has no code version was built before code entered ids and is never loaded or reused.
+A build runs in `<root>/.tmp/`, is hashed, fsynced and renamed into place; a per-id lock makes a second
+concurrent builder wait and then reuse the first one's result. Loading checks every payload file against the
+manifest (size + sha256; the hash is skipped when a file's size and mtime match a record made when it was last
+hashed).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vipra_jax.code_version import CodeVersion, CodeVersionError
+
 MANIFEST = "manifest.json"
 ID_LEN = 16
 _HASH_CHUNK = 1 << 20
@@ -46,18 +50,45 @@ class ArtifactCorrupted(ArtifactError):
     """A payload file does not match the manifest; the message names the file."""
 
 
+class LegacyArtifact(ArtifactError):
+    """An artifact built before code versions entered ids: whatever code built it is unknown, so it is never used."""
+
+
+def legacy_message(path: Path, stage: str) -> str:
+    return (
+        f"{path}: built before code versions entered artifact ids (no 'code_version' in its {MANIFEST}), so the "
+        f"code that built it is unknown and it is never reused; rebuild it (make {MAKE_TARGET.get(stage, stage)}) "
+        "and remove old ones with `vipra artifacts gc --legacy`"
+    )
+
+
 def canonical_json(obj: Any) -> str:
     """JSON with sorted keys and no whitespace: one text per value, the basis of ids."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
 def artifact_id(
-    stage: str, schema_version: int, config: Mapping[str, Any], inputs: Mapping[str, str], seed: int
+    stage: str,
+    schema_version: int,
+    config: Mapping[str, Any],
+    inputs: Mapping[str, str],
+    seed: int,
+    *,
+    code_version: str,
 ) -> str:
-    """Deterministic id of the artifact a stage would build from this recipe."""
+    """Deterministic id of the artifact a stage would build from this recipe with this code."""
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ArtifactError(f"seed: expected an int, got {seed!r}")
-    recipe = {"stage": stage, "schema_version": schema_version, "config": config, "inputs": dict(inputs), "seed": seed}
+    if not isinstance(code_version, str) or not re.fullmatch(r"[0-9a-f]{16}", code_version):
+        raise ArtifactError(f"code_version: expected 16 hex digits, got {code_version!r}")
+    recipe = {
+        "stage": stage,
+        "schema_version": schema_version,
+        "code_version": code_version,
+        "config": config,
+        "inputs": dict(inputs),
+        "seed": seed,
+    }
     return hashlib.sha256(canonical_json(recipe).encode()).hexdigest()[:ID_LEN]
 
 
@@ -144,6 +175,10 @@ class Artifact:
         return self.manifest["seed"]
 
     @property
+    def code(self) -> CodeVersion:
+        return CodeVersion.from_record(self.manifest["code"])
+
+    @property
     def metrics(self) -> Mapping[str, Any]:
         return self.manifest["metrics"]
 
@@ -173,6 +208,17 @@ class Store:
     def _verified_path(self, stage: str, id_: str) -> Path:
         return self.root / ".verified" / stage / f"{id_}.json"
 
+    def work_path(self, stage: str, id_: str) -> Path:
+        """Where a resumable build keeps its checkpoints; keyed by the id, so only the same recipe and code resume."""
+        return self.root / ".work" / stage / id_
+
+    def unfinished(self) -> list[Path]:
+        """Work directories of builds that stopped before their artifact was made (they resume when rebuilt)."""
+        wroot = self.root / ".work"
+        if not wroot.is_dir():
+            return []
+        return [d for d in sorted(wroot.glob("*/*")) if d.is_dir() and not self.exists(d.parent.name, d.name)]
+
     @contextlib.contextmanager
     def _lock(self, stage: str, id_: str) -> Iterator[None]:
         path = self._lock_path(stage, id_)
@@ -196,14 +242,28 @@ class Store:
             manifest = json.loads(mpath.read_text())
         except json.JSONDecodeError as e:
             raise ArtifactCorrupted(f"{mpath}: not valid JSON ({e})") from None
-        for key in ("stage", "id", "schema_version", "config", "inputs", "seed", "files", "metrics", "created"):
+        required = ("stage", "id", "schema_version", "config", "inputs", "seed", "files", "metrics", "created")
+        for key in required:
             if key not in manifest:
                 raise ArtifactCorrupted(f"{mpath}: missing field {key!r}")
         if manifest["id"] != path.name or manifest["stage"] != path.parent.name:
             raise ArtifactCorrupted(f"{mpath}: names {manifest['stage']}/{manifest['id']} but lies at {path}")
-        recipe_id = artifact_id(
-            manifest["stage"], manifest["schema_version"], manifest["config"], manifest["inputs"], manifest["seed"]
-        )
+        if "code_version" not in manifest and "code" not in manifest:
+            raise LegacyArtifact(legacy_message(path, manifest["stage"]))
+        try:
+            code = CodeVersion.from_record(manifest["code"])
+            if code.version != manifest["code_version"]:
+                raise CodeVersionError(f"code_version {manifest['code_version']} but the record is {code.version}")
+            recipe_id = artifact_id(
+                manifest["stage"],
+                manifest["schema_version"],
+                manifest["config"],
+                manifest["inputs"],
+                manifest["seed"],
+                code_version=manifest["code_version"],
+            )
+        except (KeyError, TypeError, AttributeError, CodeVersionError, ArtifactError) as e:
+            raise ArtifactCorrupted(f"{mpath}: field 'code' or 'code_version': {e}") from None
         if recipe_id != manifest["id"]:
             raise ArtifactCorrupted(f"{mpath}: recipe hashes to {recipe_id}, not its id {manifest['id']}")
         return manifest
@@ -260,31 +320,50 @@ class Store:
         tmp.write_text(json.dumps(records))
         os.replace(tmp, path)
 
-    def list(self, stage: str | None = None) -> list[Artifact]:
-        """All artifacts (manifest read, payload not verified), oldest first."""
+    def _artifact_dirs(self, stage: str | None) -> Iterator[Path]:
         if not self.root.is_dir():
-            return []
+            return
         stages = (
             [stage]
             if stage
             else sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
         )
-        out = []
         for s in stages:
             sdir = self.root / s
-            if not sdir.is_dir():
-                continue
-            for d in sorted(sdir.iterdir()):
-                if (d / MANIFEST).is_file():
-                    with contextlib.suppress(ArtifactError):
-                        out.append(Artifact(d, self._read_manifest(d)))
+            if sdir.is_dir():
+                yield from (d for d in sorted(sdir.iterdir()) if (d / MANIFEST).is_file())
+
+    def list(self, stage: str | None = None) -> list[Artifact]:
+        """All usable artifacts (manifest read, payload not verified), oldest first; legacy ones are not listed."""
+        out = []
+        for d in self._artifact_dirs(stage):
+            with contextlib.suppress(ArtifactError):
+                out.append(Artifact(d, self._read_manifest(d)))
         return sorted(out, key=lambda a: (a.manifest["created"], a.stage, a.id))
+
+    def legacy(self, stage: str | None = None) -> list[Path]:
+        """Artifacts built before code versions entered ids (never loaded or reused), by path."""
+        out = []
+        for d in self._artifact_dirs(stage):
+            try:
+                self._read_manifest(d)
+            except LegacyArtifact:
+                out.append(d)
+            except ArtifactError:
+                pass
+        return out
 
     def latest(self, stage: str) -> Artifact:
         found = self.list(stage)
         if not found:
             target = MAKE_TARGET.get(stage, stage)
-            raise ArtifactError(f"{stage}: no artifact in {self.root}; build it first (make {target})")
+            old = self.legacy(stage)
+            note = (
+                f" ({len(old)} older one(s) there were built before code versions entered ids and are never reused)"
+                if old
+                else ""
+            )
+            raise ArtifactError(f"{stage}: no artifact in {self.root}{note}; build it first (make {target})")
         return self.load(stage, found[-1].id)
 
     def find(self, prefix: str, *, verify: bool = True) -> Artifact:
@@ -292,6 +371,9 @@ class Store:
         stage, _, pre = prefix.rpartition("/")
         matches = [a for a in self.list(stage or None) if a.id.startswith(pre)]
         if not matches:
+            old = [d for d in self.legacy(stage or None) if d.name.startswith(pre)]
+            if len(old) == 1:
+                raise LegacyArtifact(legacy_message(old[0], old[0].parent.name))
             raise ArtifactError(f"{prefix}: no artifact id starts with this in {self.root}")
         if len(matches) > 1:
             raise ArtifactError(f"{prefix}: ambiguous, matches {[f'{a.stage}/{a.id}' for a in matches]}")
@@ -307,17 +389,19 @@ class Store:
         seed: int,
         produce: Callable[[Path], Mapping[str, Any]],
         *,
+        code: CodeVersion,
         force: bool = False,
     ) -> tuple[Artifact, bool]:
-        """Build (or reuse) the artifact for this recipe; returns (artifact, built).
+        """Build (or reuse) the artifact for this recipe and code; returns (artifact, built).
 
         `produce(build_dir)` writes the payload into an empty directory and returns metrics (JSON values).
+        `code` is the version of the code `produce` runs: it is part of the id and recorded in the manifest.
         A cache hit returns the existing artifact without calling it, unless `force`.
         """
         if not _STAGE_NAME.fullmatch(stage):
             raise ArtifactError(f"stage: {stage!r} is not a valid stage name (lowercase letters, digits, _)")
         input_ids = {role: a.id for role, a in inputs.items()}
-        id_ = artifact_id(stage, schema_version, config, input_ids, seed)
+        id_ = artifact_id(stage, schema_version, config, input_ids, seed, code_version=code.version)
         final = self.path_of(stage, id_)
         with self._lock(stage, id_):
             if self.exists(stage, id_) and not force:
@@ -340,6 +424,8 @@ class Store:
                     "stage": stage,
                     "id": id_,
                     "schema_version": schema_version,
+                    "code_version": code.version,
+                    "code": code.record(),
                     "config": config,
                     "inputs": input_ids,
                     "seed": seed,
@@ -368,11 +454,15 @@ class Store:
             return self.verify(stage, id_, deep=True), True
 
     # ---------------------------------------------------------------- maintenance
-    def gc(self, *, keep: int | None = None, dry_run: bool = False) -> list[Path]:
-        """Remove leftovers of dead builds, stale records and (with `keep`) old unreferenced artifacts.
+    def gc(
+        self, *, keep: int | None = None, legacy: bool = False, work: bool = False, dry_run: bool = False
+    ) -> list[Path]:
+        """Remove leftovers of dead builds, stale records and, if asked, old artifacts and unfinished builds.
 
         With `keep=N`, each stage keeps its N newest artifacts and everything they (transitively) use as
-        inputs; the rest goes. Returns the paths removed (or that would be, with `dry_run`).
+        inputs; the rest goes. `legacy` removes artifacts built before code versions entered ids; `work` the
+        checkpoints of unfinished builds that no live process holds (by default only those of finished ones
+        go). Returns the paths removed (or that would be, with `dry_run`).
         """
         doomed: list[Path] = []
         tmp_root = self.root / ".tmp"
@@ -393,6 +483,14 @@ class Store:
                 live.add(i)
                 stack.extend(by_id[i].inputs.values())
             doomed += [a.path for a in arts if a.id not in live]
+        if legacy:
+            doomed += self.legacy()
+        wroot = self.root / ".work"
+        if wroot.is_dir():
+            for d in sorted(wroot.glob("*/*")):
+                finished = self.exists(d.parent.name, d.name)
+                if d.is_dir() and (work or finished) and self._lock_free(d.parent.name, d.name):
+                    doomed.append(d)
         vroot = self.root / ".verified"
         if vroot.is_dir():
             for rec in sorted(vroot.rglob("*.json")):

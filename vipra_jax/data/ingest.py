@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.code_version import CodeVersion
 from vipra_jax.config import Config, to_dict
 from vipra_jax.data.episode import Episode, EpisodeError, EpisodeMeta
 from vipra_jax.data.lerobot import SourceEpisode
@@ -132,9 +133,14 @@ def ingest(
     cfg: Config,
     store: Store,
     source_info: Mapping[str, Any],
+    code: CodeVersion,
     log: Callable[[str], None] = print,
 ) -> Artifact:
-    """Write every usable episode of `source` into a `kind` ("videos" / "demos") artifact of `store`."""
+    """Write every usable episode of `source` into a `kind` ("videos" / "demos") artifact of `store`.
+
+    `code` is the version of the code that reads the source and writes the episodes (the caller's module, which
+    imports the source readers), part of the artifact id.
+    """
     if kind not in ("videos", "demos"):
         raise IngestError(f"kind: expected 'videos' or 'demos', got {kind!r}")
     if kind == "demos" and not cfg.ingest.keep_actions:
@@ -178,7 +184,7 @@ def ingest(
             "instructions": len({r["instruction"] for r in index}),
         }
 
-    art, built = store.build(kind, SCHEMA_VERSION, config, {}, 0, produce)
+    art, built = store.build(kind, SCHEMA_VERSION, config, {}, 0, produce, code=code)
     log(
         f"[ingest] {'built' if built else 'cache hit'} {kind}/{art.id}: {art.metrics['episodes']} episodes, "
         f"{art.metrics['skipped']} skipped -> {art.path}"
