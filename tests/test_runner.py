@@ -1,4 +1,6 @@
+import importlib.util
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -6,6 +8,7 @@ import toy_stages
 from toy_stages import STATS, VIDEOS
 
 from stages.runner import Payload, Stage, build
+from vipra_jax import code_version as code_lib
 from vipra_jax import config as C
 from vipra_jax.artifacts import ArtifactError, Store
 from vipra_jax.config import ConfigError
@@ -140,3 +143,117 @@ def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
     assert "field 'metrics' differs" in diffs[1]
     build(VIDEOS, C.override(TINY, {"collect.video_episodes_per_task": 2}), 0, a)
     assert any("only in" in d and d.startswith("toy_videos/") for d in compare_stores(a, b))
+
+
+# ---------------------------------------------------------------------------------------------- code versions
+SOURCE_A = """import json
+
+from stages.runner import Payload
+
+K = 1
+
+
+def run(cfg, inputs, seed, work_dir=None):
+    WORK_DIRS.append(work_dir)
+    return Payload(files={"a.json": json.dumps({"k": K, "seed": seed}).encode()})
+
+
+WORK_DIRS = []
+"""
+SOURCE_B = """import json
+
+from stages.runner import Payload
+
+
+def run(cfg, inputs, seed):
+    a = json.loads(inputs["a"].file("a.json").read_text())
+    return Payload(files={"b.json": json.dumps({"k2": 2 * a["k"]}).encode()})
+"""
+
+
+def _module(path, source: str, monkeypatch):
+    """`source` written to `path` and imported afresh under the file's name (as an edited stage would be)."""
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, path.stem, mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _stages(mod_a, mod_b):
+    a = Stage("toy_a", 1, ("data",), {}, mod_a.run, resumable=True)
+    return a, Stage("toy_b", 1, ("data",), {"a": "toy_a"}, mod_b.run)
+
+
+def test_stage_code_is_its_module_and_the_package_modules_it_imports():
+    code = VIDEOS.code
+    assert code.module == "toy_stages" and code == STATS.code
+    assert {"toy_stages", "stages.runner", "vipra_jax.artifacts", "vipra_jax.data.mcap_io"} <= set(code.modules)
+    assert "episodes" not in code.modules  # a test helper, not a package module
+    assert code.version == code_lib.of_module("toy_stages").version
+
+
+def test_a_source_edit_moves_its_stage_and_downstream_ids_not_an_unrelated_one(tmp_path, monkeypatch):
+    store = Store(tmp_path / "store")
+    path_a, path_b = tmp_path / "toy_code_a.py", tmp_path / "toy_code_b.py"
+    mod_b = _module(path_b, SOURCE_B, monkeypatch)
+    stage_a, stage_b = _stages(_module(path_a, SOURCE_A, monkeypatch), mod_b)
+    a0 = build(stage_a, TINY, 0, store)
+    b0 = build(stage_b, TINY, 0, store, {"a": a0})
+    c0 = build(VIDEOS, TINY, 0, store)
+    assert a0.manifest["code"] == stage_a.code.record() and a0.code.module == "toy_code_a"
+
+    # A comment or docstring is not code: same id, a cache hit.
+    commented = _module(path_a, '"""A docstring."""\n' + SOURCE_A.replace("K = 1", "K = 1  # why"), monkeypatch)
+    assert _stages(commented, mod_b)[0].code == stage_a.code
+    assert build(_stages(commented, mod_b)[0], TINY, 0, store).id == a0.id
+
+    # A real edit: a new id for the stage and for what uses it, none for the unrelated stage.
+    edited_a, _ = _stages(_module(path_a, SOURCE_A.replace("K = 1", "K = 2"), monkeypatch), mod_b)
+    a1 = build(edited_a, TINY, 0, store)
+    b1 = build(stage_b, TINY, 0, store, {"a": a1})
+    assert a1.id != a0.id and b1.id != b0.id and stage_b.code.version == b0.code.version
+    assert json.loads(b1.file("b.json").read_text()) == {"k2": 4}
+    assert build(VIDEOS, TINY, 0, store).id == c0.id
+    assert len(store.list("toy_a")) == 2
+
+
+def test_latest_inputs_come_only_from_this_code(tmp_path, monkeypatch):
+    store = Store(tmp_path / "store")
+    path_a = tmp_path / "toy_code_a.py"
+    mod_b = _module(tmp_path / "toy_code_b.py", SOURCE_B, monkeypatch)
+    a0 = build(_stages(_module(path_a, SOURCE_A, monkeypatch), mod_b)[0], TINY, 0, store)
+    a1 = build(_stages(_module(path_a, SOURCE_A.replace("K = 1", "K = 2"), monkeypatch), mod_b)[0], TINY, 0, store)
+    stage_b = _stages(sys.modules["toy_code_a"], mod_b)[1]
+    assert build(stage_b, TINY, 0, store).inputs == {"a": a1.id}  # the newest, and today's code built it
+
+    path_a.write_text(SOURCE_A)  # the code is back to what built a0: a1 is passed over, and said so
+    logs = []
+    assert build(stage_b, TINY, 0, store, log=logs.append).inputs == {"a": a0.id}
+    assert "input a: passed over 1 newer toy_a artifact(s) built by other code" in logs
+
+    path_a.write_text(SOURCE_A.replace("K = 1", "K = 3"))  # code that built neither: refused, unless named
+    with pytest.raises(ArtifactError, match=rf"toy_a: no artifact .* built by this code \(the newest, {a1.id}: "):
+        build(stage_b, TINY, 0, store)
+    with pytest.raises(ArtifactError, match=rf"toy_code_a changed since\); .* --input a={a1.id}"):
+        build(stage_b, TINY, 0, store)
+    assert build(stage_b, TINY, 0, store, {"a": a1.id[:6]}).inputs == {"a": a1.id}
+
+
+def test_a_resumable_build_works_in_a_directory_of_its_own_code(tmp_path, monkeypatch):
+    store = Store(tmp_path / "store")
+    mod_b = _module(tmp_path / "toy_code_b.py", SOURCE_B, monkeypatch)
+    dirs = []
+    for k in (1, 2):
+        mod_a = _module(tmp_path / "toy_code_a.py", SOURCE_A.replace("K = 1", f"K = {k}"), monkeypatch)
+        art = build(_stages(mod_a, mod_b)[0], TINY, 0, store)
+        dirs += mod_a.WORK_DIRS
+        assert [store.work_path("toy_a", art.id)] == mod_a.WORK_DIRS and not dirs[-1].exists()  # removed when built
+    assert dirs[0] != dirs[1]  # checkpoints of one code are never resumed by another
+
+
+def test_print_code_shows_the_modules_the_id_covers(capsys):
+    assert STATS.main(["--print-code"]) == 0
+    record = json.loads(capsys.readouterr().out)["toy_stats"]
+    assert record == STATS.code.record() and "stages.runner" in record["modules"]
