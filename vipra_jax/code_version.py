@@ -170,7 +170,7 @@ def _imported(sure: frozenset[str], maybe: frozenset[str], root: Path) -> set[st
     return {m for m in out if module_file(m, root)}
 
 
-# (module, sha256 of its bytes) -> (normalised hash, imported names): each file's content is parsed once
+# (module, sha256 of its bytes, is a package) -> (normalised hash, imported names): each content is parsed once
 _PARSED: dict[tuple[str, str, bool], tuple[str, frozenset[str], frozenset[str]]] = {}
 
 
@@ -208,7 +208,7 @@ def code_version(module: str, *, root: Path = ROOT, file: Path | None = None) ->
         if name not in CONFIG_MODULES:
             hashes[name] = digest
         for m in sorted(imports - seen):
-            todo.append((m, module_file(m, root) or Path(m)))  # `_imports` keeps only modules with a file
+            todo.append((m, module_file(m, root) or Path(m)))  # `_imported` keeps only modules with a file
     return CodeVersion(module, hashes)
 
 
