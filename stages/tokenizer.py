@@ -49,7 +49,7 @@ PICTURE_FRAMES = 8
 def tokenizer_shape(cfg: Config) -> TokenizerShape:
     c = cfg.tokenizer
     try:
-        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks)
+        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks, c.patch)
     except ValueError as e:
         raise ConfigError(str(e)) from None
 

@@ -1,4 +1,5 @@
-"""The image tokenizer: FSQ's code maps, pixel shuffle, and reconstruction that improves with training."""
+"""The image tokenizer: FSQ's code maps, pixel shuffle, latents that stay unsaturated, and reconstruction that improves
+with training."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +8,15 @@ import pytest
 from flax import nnx
 
 from tests.lam_helpers import moving_squares
-from vipra_jax.models.vq_tokenizer import FSQ, TokenizerShape, VQTokenizer, depth_to_space, psnr
+from vipra_jax.models import nsvq
+from vipra_jax.models.vq_tokenizer import (
+    FSQ,
+    TokenizerShape,
+    VQTokenizer,
+    depth_to_space,
+    psnr,
+    space_to_depth,
+)
 from vipra_jax.train.optim import OptimConfig, build_optimizer
 from vipra_jax.train.state import init_state, make_train_step
 
@@ -47,11 +56,23 @@ def test_depth_to_space_places_channels_as_2x2_pixels():
         assert y[1, 2 * i + a, 2 * j + b, c] == xn[1, i, j, (2 * a + b) * 2 + c]
 
 
+def test_space_to_depth_inverts_depth_to_space():
+    x = jax.random.normal(jax.random.key(0), (2, 8, 8, 3))
+    y = space_to_depth(x, 2)
+    assert y.shape == (2, 4, 4, 12)
+    np.testing.assert_array_equal(np.asarray(depth_to_space(y, 2)), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(y[0, 1, 2, 3:6]), np.asarray(x[0, 2, 5]))  # pixel (2i, 2j + 1)
+
+
 def test_shape_validation_names_the_field():
     with pytest.raises(ValueError, match="power of 2"):
         TokenizerShape(image_size=64, downsample=6)
     with pytest.raises(ValueError, match="not divisible"):
         TokenizerShape(image_size=40, downsample=16)
+    with pytest.raises(ValueError, match="patch must be a power of 2 that divides downsample"):
+        TokenizerShape(image_size=64, downsample=4, patch=8)
+    with pytest.raises(ValueError, match="patch"):
+        TokenizerShape(image_size=64, downsample=8, patch=3)
     s = TokenizerShape(image_size=64, downsample=8, levels=(8, 8, 8))
     assert (s.grid, s.tokens_per_frame, s.codebook_size) == (8, 64, 512)
 
@@ -87,3 +108,38 @@ def test_tokens_decode_and_reconstruction_improves_with_training():
     assert int(tokens.min()) >= 0 and int(tokens.max()) < shape.codebook_size
     out = m.detokenize(tokens)
     assert out.shape == (8, 32, 32, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+
+
+def _train(shape: TokenizerShape, frames: np.ndarray, steps: int, lr: float):
+    """`steps` L1 steps at batch 16 (AdamW, clipped); returns (graphdef, state) after training."""
+    model = VQTokenizer(shape, rngs=nnx.Rngs(0))
+    tx = build_optimizer(OptimConfig(lr=lr), nnx.state(model, nnx.Param))
+
+    def loss_fn(m, batch, step, key, frozen):
+        x = batch.astype(jnp.float32) / 255
+        recon, _ = m(x)
+        loss = jnp.mean(jnp.abs(recon - x))
+        return loss, {"loss": loss}
+
+    graphdef, state = init_state(model, tx, 0)
+    step = jax.jit(make_train_step(graphdef, tx, loss_fn))
+    rng = np.random.default_rng(0)
+    for _ in range(steps):
+        state, _ = step(state, jnp.asarray(frames[rng.integers(0, len(frames), 16)]))
+    return graphdef, state
+
+
+@pytest.mark.parametrize("patch", [1, 2])
+def test_latents_stay_in_tanh_range_and_use_many_codes(patch):
+    # Without the GroupNorm before the latent projection the latents ran to |z| ~ 35 within 20 steps at the `cpu`
+    # preset (FSQ 8x8x8), where tanh is flat: nearly every token took the same code (batch perplexity ~1.0).
+    shape = TokenizerShape(image_size=32, channels=16, downsample=4, levels=(8, 8, 8), patch=patch)
+    frames = moving_squares(64, frames=1, size=32, seed=1)[:, 0]
+    graphdef, state = _train(shape, frames, 40, 3e-3)
+    m = nnx.merge(graphdef, state.params, state.buffers)
+    x = jnp.asarray(frames, jnp.float32) / 255
+    z = m.encode(x)
+    assert z.shape == (64, 8, 8, 3)
+    assert float(jnp.mean(jnp.abs(z))) < 3.0  # tanh'(3) ~ 0.01: beyond it the straight-through gradient is gone
+    ppl = float(nsvq.perplexity(nsvq.usage(m.tokenize(x), shape.codebook_size)))
+    assert ppl > 8.0, ppl

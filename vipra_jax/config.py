@@ -119,6 +119,7 @@ class TokenizerConfig:
     channels: int = 32
     downsample: int = 8  # image_size / downsample tokens per side (a power of 2)
     res_blocks: int = 1
+    patch: int = 1  # pixels folded into channels per side before the first conv: patch 2 makes a CPU step ~6x cheaper
     lpips_weight: float = 0.0  # perceptual term (AlexNet-LPIPS) on top of L1
     lr: float = 1e-3
     warmup_steps: int = 0
@@ -410,6 +411,7 @@ def _cpu() -> Config:
         tokenizer=TokenizerConfig(
             levels=(8, 8, 8),
             channels=48,
+            patch=2,  # 0.95 s/step instead of 6 s here, at the same PSNR and code usage over 160 steps
             batch_size=32,
             steps=600,
             log_every=50,

@@ -3,7 +3,11 @@
 No pretrained image VQ model can be had offline (docs/sources.md §6), so the tokenizer is trained in-project.
 FSQ instead of a learned VQ codebook: each of the `len(levels)` latent channels is bounded by tanh and rounded to
 `levels[i]` values (straight-through), so the implicit codebook of prod(levels) codes cannot collapse and needs no
-commitment loss, EMA or dead-code resets. The encoder halves the resolution `log2(downsample)` times with strided
+commitment loss, EMA or dead-code resets -- provided the latents stay inside tanh's working range: the encoder
+ends in GroupNorm + SiLU before its 1x1 projection (as VQGAN's does), because without it the latents drifted to
+|z| ~ 35 within 20 steps, where tanh is flat, the straight-through gradient vanishes and nearly every token took one
+code (docs/tokenizer.md). The encoder first folds `patch` x `patch` pixels into channels (space-to-depth; the
+decoder unfolds its output the same way), then halves the resolution `log2(downsample / patch)` times with strided
 3x3 convs; the decoder doubles it with conv + depth-to-space (pixel shuffle), since XLA:CPU's ConvTranspose backward
 is ~6x slower (docs/sources.md §6). Frames in [0, 1]; the decoder output is clipped to [0, 1] only when
 detokenizing for display.
@@ -28,10 +32,15 @@ class TokenizerShape:
     downsample: int = 8  # image_size / downsample tokens per side
     levels: tuple[int, ...] = (4, 4, 4)  # FSQ levels per latent channel; codebook = prod(levels)
     res_blocks: int = 1  # residual blocks per resolution
+    patch: int = 1  # pixels folded into channels per side before the first conv (1: none); divides downsample
 
     def __post_init__(self) -> None:
         if self.downsample < 1 or self.downsample & (self.downsample - 1):
             raise ValueError(f"tokenizer: downsample must be a power of 2, got {self.downsample}")
+        if self.patch < 1 or self.patch & (self.patch - 1) or self.downsample % self.patch:
+            raise ValueError(
+                f"tokenizer: patch must be a power of 2 that divides downsample ({self.downsample}), got {self.patch}"
+            )
         if self.image_size % self.downsample:
             raise ValueError(
                 f"tokenizer: image_size {self.image_size} is not divisible by downsample {self.downsample}"
@@ -94,6 +103,13 @@ class ResBlock(nnx.Module):
         return x + self.conv2(jax.nn.silu(self.norm2(h)))
 
 
+def space_to_depth(x: Float[Array, "B H W C"], r: int) -> Float[Array, "B Hr Wr Cr"]:
+    """The inverse of `depth_to_space`: each r x r block of pixels becomes r*r*C channels."""
+    b, h, w, c = x.shape
+    x = x.reshape(b, h // r, r, w // r, r, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h // r, w // r, r * r * c)
+
+
 def depth_to_space(x: Float[Array, "B H W C"], r: int) -> Float[Array, "B Hr Wr Cr"]:
     b, h, w, c = x.shape
     x = x.reshape(b, h, w, r, r, c // (r * r)).transpose(0, 1, 3, 2, 4, 5)
@@ -104,12 +120,14 @@ class VQTokenizer(nnx.Module):
     def __init__(self, shape: TokenizerShape, *, rngs: nnx.Rngs):
         self.shape = shape
         self.fsq = FSQ(shape.levels)
-        ch, n_down, n_lat = shape.channels, int(math.log2(shape.downsample)), len(shape.levels)
-        self.stem = nnx.Conv(3, ch, (3, 3), rngs=rngs)
+        ch, n_lat, p = shape.channels, len(shape.levels), shape.patch
+        n_down = int(math.log2(shape.downsample // p))
+        self.stem = nnx.Conv(3 * p * p, ch, (3, 3), rngs=rngs)
         self.enc_blocks = nnx.List(
             [nnx.List([ResBlock(ch, rngs=rngs) for _ in range(shape.res_blocks)]) for _ in range(n_down + 1)]
         )
         self.downs = nnx.List([nnx.Conv(ch, ch, (3, 3), strides=(2, 2), rngs=rngs) for _ in range(n_down)])
+        self.latent_norm = nnx.GroupNorm(ch, num_groups=math.gcd(ch, 8), rngs=rngs)
         self.to_latent = nnx.Conv(ch, n_lat, (1, 1), rngs=rngs)
         self.from_latent = nnx.Conv(n_lat, ch, (3, 3), rngs=rngs)
         self.dec_blocks = nnx.List(
@@ -117,17 +135,18 @@ class VQTokenizer(nnx.Module):
         )
         self.ups = nnx.List([nnx.Conv(ch, 4 * ch, (3, 3), rngs=rngs) for _ in range(n_down)])
         self.out_norm = nnx.GroupNorm(ch, num_groups=math.gcd(ch, 8), rngs=rngs)
-        self.to_pixels = nnx.Conv(ch, 3, (3, 3), rngs=rngs)
+        self.to_pixels = nnx.Conv(ch, 3 * p * p, (3, 3), rngs=rngs)
 
     def encode(self, frames: Float[Array, "B H W 3"]) -> Float[Array, "B h w C"]:
         """Continuous latents (before quantisation) of frames in [0, 1]."""
-        x = self.stem(frames * 2 - 1)
+        x = frames * 2 - 1
+        x = self.stem(space_to_depth(x, self.shape.patch) if self.shape.patch > 1 else x)
         for i, blocks in enumerate(self.enc_blocks):
             for blk in blocks:
                 x = blk(x)
             if i < len(self.downs):
                 x = self.downs[i](x)
-        return self.to_latent(x)
+        return self.to_latent(jax.nn.silu(self.latent_norm(x)))
 
     def decode(self, codes: Float[Array, "B h w C"]) -> Float[Array, "B H W 3"]:
         x = self.from_latent(codes)
@@ -136,7 +155,10 @@ class VQTokenizer(nnx.Module):
                 x = blk(x)
             if i < len(self.ups):
                 x = depth_to_space(self.ups[i](x), 2)
-        return (self.to_pixels(jax.nn.silu(self.out_norm(x))) + 1) / 2
+        x = self.to_pixels(jax.nn.silu(self.out_norm(x)))
+        if self.shape.patch > 1:
+            x = depth_to_space(x, self.shape.patch)
+        return (x + 1) / 2
 
     def __call__(self, frames: Float[Array, "B H W 3"]) -> tuple[Float[Array, "B H W 3"], Int[Array, "B h w"]]:
         q = self.fsq.quantize(self.encode(frames))
