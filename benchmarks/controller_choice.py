@@ -58,7 +58,7 @@ def _start(env: BridgeEnv, task, key):
 def expert_trace(env: BridgeEnv, task, episode, num_steps: int, variant: int, key):
     """Per-step tracking error, grasp and expert phase of a batch of expert episodes (jit this)."""
     reset_keys, experts = _start(env, task, key)
-    states = jax.vmap(lambda k, t, e: env.reset(k, t, variant, e))(reset_keys, task, episode)
+    states = jax.vmap(lambda k, t, e: env.reset_to(k, t, variant, e))(reset_keys, task, episode)
 
     def one(c, _):
         s, ex = c
@@ -74,7 +74,7 @@ def native_expert_trace(env: BridgeEnv, task, episode, num_steps: int, variant: 
     native = NativeEnv(env, task.shape[0])
     reset_keys, experts = jax.jit(_start, static_argnums=0)(env, task, key)
     zeros = jnp.zeros_like(task)
-    states = native.reset(reset_keys, task, zeros + variant, episode, zeros)
+    states = native.reset_to(reset_keys, task, zeros + variant, episode, zeros)
 
     @jax.jit
     def decide(c):

@@ -56,7 +56,7 @@ def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=N
     look = jax.jit(lambda s: observe(env, s))
     if backend == "native":
         native = NativeEnv(env, b, threads=0)
-        s = native.reset(keys, task, zeros + T.GRID, episode, zeros)
+        s = native.reset_to(keys, task, zeros + T.GRID, episode, zeros)
         choose = jax.jit(act)
         records, taken = [look(s)], []
         for t in range(steps):
@@ -69,7 +69,7 @@ def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=N
 
     @jax.jit
     def mjx_run(keys, experts, actions):
-        s = jax.vmap(lambda k, t, e: env.reset(k, t, T.GRID, e))(keys, task, episode)
+        s = jax.vmap(lambda k, t, e: env.reset_to(k, t, T.GRID, e))(keys, task, episode)
 
         def one(c, a):
             s, e = c

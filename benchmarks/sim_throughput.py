@@ -108,7 +108,7 @@ def native_reset(native: NativeEnv, n: int):
     """Randomised layouts of the four tasks in turn, on native physics."""
     zeros = jnp.zeros(n, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    return native.reset(keys, jnp.arange(n) % 4, zeros + T.RANDOM, zeros, zeros)
+    return native.reset_to(keys, jnp.arange(n) % 4, zeros + T.RANDOM, zeros, zeros)
 
 
 def bench_native_physics(n, threads, repeats=3):
@@ -118,7 +118,7 @@ def bench_native_physics(n, threads, repeats=3):
     action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]), (n, 1))
     command = jax.device_get(native._command(states, action)[1])
     med, _ = timed(lambda: native.physics.step(command), repeats=repeats)
-    return {"physics_steps_per_s": n * env.substeps / med, "seconds": med, "threads": threads}
+    return {"physics_steps_per_s": n * env.n_substeps / med, "seconds": med, "threads": threads}
 
 
 def bench_env(n, size, render, repeats=3, shadows=False, backend="mjx"):
@@ -130,14 +130,14 @@ def bench_env(n, size, render, repeats=3, shadows=False, backend="mjx"):
         states = native_reset(native, n)
         step = native.step
     else:
-        states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
+        states = jax.jit(jax.vmap(lambda k, t: env.reset_to(k, t, T.RANDOM, 0)))(
             jax.random.split(jax.random.PRNGKey(0), n), tasks
         )
         step = jax.jit(jax.vmap(env.step))
     med, compile_s = timed(step, states, action, repeats=repeats)
     out = {
         "control_steps_per_s": n / med,
-        "physics_steps_per_s": n * env.substeps / med,
+        "physics_steps_per_s": n * env.n_substeps / med,
         "seconds": med,
         "compile_s": compile_s,
     }
@@ -237,7 +237,7 @@ def bench_expert(variant, n, size, montage=None):
 
 def bench_render(n, size, repeats=3):
     env = BridgeEnv(EnvConfig(image_size=size))
-    states = jax.jit(jax.vmap(lambda k, t: env.reset(k, t, T.RANDOM, 0)))(
+    states = jax.jit(jax.vmap(lambda k, t: env.reset_to(k, t, T.RANDOM, 0)))(
         jax.random.split(jax.random.PRNGKey(0), n), jnp.arange(n) % 4
     )
     rend = jax.jit(jax.vmap(lambda s: env.render(s.data, s.info["layout"])[0]))

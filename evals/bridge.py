@@ -166,7 +166,7 @@ class ClosedLoop:
 
     def _reset(self, keys, task, variant, episode, text) -> Loop:
         k_env, k_pol, k_run = self._keys(keys)
-        states = jax.vmap(self.env.reset)(k_env, task, variant, episode)
+        states = jax.vmap(self.env.reset_to)(k_env, task, variant, episode)
         return self._loop(states, k_pol, k_run, text)
 
     def _loop(self, states, k_pol, k_run, text) -> Loop:

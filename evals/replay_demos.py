@@ -74,7 +74,7 @@ class DemoReplayLoop(ClosedLoop):
 
     def _reset(self, keys, task, variant, episode, text):
         loop = super()._reset(keys, task, variant, episode, text)
-        states = jax.vmap(lambda k, t, v: self.env.reset(k, t, v, 0, 0))(keys, task, variant)
+        states = jax.vmap(lambda k, t, v: self.env.reset_to(k, t, v, 0, 0))(keys, task, variant)
         return loop.replace(env=states, prev_image=states.obs.get("image"), carry=episode)
 
 

@@ -98,7 +98,7 @@ def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float, ba
     @jax.jit
     def rollout(key, task, embodiment, is_play):
         reset_keys, policy_keys = world_keys(key, num_envs)
-        states = jax.vmap(lambda k, t, e: env.reset(k, t, T.RANDOM, 0, e))(reset_keys, task, embodiment)
+        states = jax.vmap(lambda k, t, e: env.reset_to(k, t, T.RANDOM, 0, e))(reset_keys, task, embodiment)
         carry = jax.vmap(lambda k, p: expert_lib.collector_init(k, p, noise))(policy_keys, is_play)
         return policy_rollout(
             env, states, lambda s, c: expert_lib.collector_act(s, c, env.object_body, env.tcp_site), carry, num_steps

@@ -25,7 +25,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def reset(env):
-    return jax.jit(env.reset, static_argnums=2)
+    return jax.jit(env.reset_to, static_argnums=2)
 
 
 @pytest.fixture(scope="module")
@@ -270,7 +270,7 @@ def test_ik_solves_a_reachable_pose(ik_env):
 @pytest.mark.parametrize("controller", ["weld", "ik"])
 def test_control_moves_the_tcp_by_the_commanded_delta(controller, env, reset, step, ik_env):
     if controller == "ik":
-        env, reset, step = ik_env, jax.jit(ik_env.reset, static_argnums=2), jax.jit(ik_env.step)
+        env, reset, step = ik_env, jax.jit(ik_env.reset_to, static_argnums=2), jax.jit(ik_env.step)
     assert env.mj_model.nu == (1 + len(ARM_JOINTS) if controller == "ik" else 1)
     state = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
     start = np.asarray(state.data.site_xpos[env.tcp_site])
@@ -339,7 +339,7 @@ def test_per_task_scene_matches_the_full_scene(env, reset, step):
     action = jnp.array([0.02, 0.01, -0.02, 0.0, 0.0, 0.1, -1.0])
     full_state = step(reset(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action)
     small_state = jax.jit(small.step)(
-        jax.jit(small.reset, static_argnums=2)(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action
+        jax.jit(small.reset_to, static_argnums=2)(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action
     )
     for name in ("green_cube", "yellow_cube"):
         i = OBJECT_INDEX[name]

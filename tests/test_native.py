@@ -64,11 +64,15 @@ def test_native_is_deterministic_at_any_thread_count(env):
     assert runs[0].policy_calls.tolist() == [12, 12]
 
 
-def test_native_data_has_mjx_shapes_and_the_reset_pose(env):
-    native = NativeEnv(env, 2, threads=1)
+@pytest.fixture(scope="module")
+def native(env):
+    return NativeEnv(env, 2, threads=1)
+
+
+def test_native_data_has_mjx_shapes_and_the_reset_pose(env, native):
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     task, zeros = jnp.array([2, 3]), jnp.zeros(2, jnp.int32)
-    s = native.reset(keys, task, zeros, jnp.array([0, 5]), zeros)
+    s = native.reset_to(keys, task, zeros, jnp.array([0, 5]), zeros)
     m = env.mj_model
     d = s.data
     assert d.qpos.shape == (2, m.nq) and d.xpos.shape == (2, m.nbody, 3) and d.geom_xmat.shape == (2, m.ngeom, 3, 3)
@@ -87,6 +91,20 @@ def test_native_data_has_mjx_shapes_and_the_reset_pose(env):
     sizes = lambda x: (x.nq, x.nv, x.nbody, x.ngeom, x.npair)  # noqa: E731
     assert sizes(nm) == sizes(m) and nm.nsensordata == m.npair
     np.testing.assert_array_equal(_squeeze_a_cube(nm), _squeeze_a_cube(m))
+
+
+def test_native_env_has_the_contract_of_the_vmapped_env(env, native):
+    assert native.unwrapped is env and native.backend == "native" and native.action_size == env.action_size == 7
+    assert native.observation_size == env.observation_size == {"proprio": (8,)}
+    assert native.n_substeps == env.n_substeps == native.physics.substeps and native.dt == env.dt
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    s = native.reset(keys)  # drawn as jax.vmap(env.reset) draws: the task and episode from the key
+    key, task, variant, episode, embodiment = jax.vmap(env.draw)(keys)
+    assert s.info["layout"].task.tolist() == task.tolist() and set(variant.tolist()) == {T.RANDOM}
+    again = native.reset_to(key, task, variant, episode, embodiment)
+    np.testing.assert_array_equal(s.data.qpos, again.data.qpos)
+    np.testing.assert_array_equal(s.obs["proprio"], again.obs["proprio"])
+    assert not np.array_equal(s.data.qpos[0], s.data.qpos[1])
 
 
 def _squeeze_a_cube(model, steps=300):

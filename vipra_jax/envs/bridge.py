@@ -1,9 +1,11 @@
-"""The MJX WidowX Bridge environment: pure `reset(rng, task, ...) -> State` and `step(State, action) -> State`.
+"""The MJX WidowX Bridge environment behind MuJoCo Playground's `MjxEnv` contract (docs/env_contract.md).
 
-In the style of MuJoCo Playground's `MjxEnv`: a `State(data, obs, reward, done, metrics, info)` pytree, batched with
-`jax.vmap`, physics substeps in `lax.scan`, pixels rendered in the same jit. Brax's `PipelineEnv` was not used: its
-MJX pipeline converts every substep's `mjx.Data` into brax's own state (extra transforms per substep) and brax itself
-warns that it is unmaintained; nothing else of brax fits an env that owns its model and renderer.
+`reset(rng) -> State` draws the task, episode, variant and embodiment from the `EnvConfig`; `reset_to(rng, task,
+variant, episode, embodiment)` starts a given episode (what the stages and evals call); `step(State, action) ->
+State`; `action_size`, `observation_size`, `dt`, `sim_dt`, `n_substeps`, `unwrapped`. A `State(data, obs, reward,
+done, metrics, info)` pytree, batched with `jax.vmap`, physics substeps in `lax.scan`, pixels rendered in the same
+jit. brax's training wrappers drive it through `vipra_jax.envs.brax_wrappers`. brax's `PipelineEnv` is not used: its
+MJX pipeline converts every substep's `mjx.Data` into brax's own state, and the env owns its model and renderer.
 """
 
 from __future__ import annotations
@@ -48,6 +50,13 @@ ROBOT_BODIES = (
 )
 ACTION_DIM = 7
 PROPRIO_DIM = 8  # tcp position (3), tcp quaternion (4), gripper opening (0 closed .. 1 open)
+# obs["state"] (EnvConfig.state_obs): tcp position (3), gripper opening (1), source object position (3), target
+# object position (3), source minus tcp (3): what a state-based policy needs to reach, grasp and place.
+STATE_DIM = 13
+# "success": SIMPLER's sparse 0/1 success, what the stages and evals read. "reach_grasp": dense, for RL:
+# 1 - tanh(5 * |tcp - source|) (Playground's pick-cube shaping) plus 1 while both fingers grasp the source.
+REWARDS = ("success", "reach_grasp")
+REACH_SHARPNESS = 5.0  # 1/m: the reach term is 0.24 at 20 cm (about the home pose's distance), 0.76 at 5 cm
 
 
 @dataclass(frozen=True)
@@ -62,11 +71,23 @@ class EnvConfig:
     # None: one model holding every task's objects (one compile, mixed-task batches). A tuple of task names: a
     # model with only those tasks' objects, which steps faster (benchmarks/RESULTS.md) but serves only those tasks.
     tasks: tuple[str, ...] | None = None
+    # What `reset(rng)` draws: a task uniformly from `tasks` (every task for None), an episode of the 24-episode grid
+    # uniformly (GRID reads it), and this variant and embodiment. `reset_to` takes all four explicitly.
+    variant: str = "random"
+    embodiment: int = 0
+    reward: str = "success"  # one of REWARDS
+    state_obs: bool = False  # add obs["state"] (STATE_DIM floats) for state-based policies
 
     def __post_init__(self):
         unknown = [t for t in self.tasks or () if t not in T.TASK_INDEX]
         if unknown:
             raise ValueError(f"env.tasks: unknown task(s) {unknown}; expected names from {list(T.TASK_INDEX)}")
+        if self.variant not in T.VARIANTS:
+            raise ValueError(f"env.variant: expected one of {list(T.VARIANTS)}, got {self.variant!r}")
+        if self.embodiment not in (0, 1):
+            raise ValueError(f"env.embodiment: expected 0 (arm) or 1 (floating hand), got {self.embodiment!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"env.reward: expected one of {REWARDS}, got {self.reward!r}")
 
 
 # What `begin`, `advance` and every reader of `State.data` use of the physics state: an `mjx.Data`, or the same
@@ -102,10 +123,13 @@ def _yaw_quat(yaw):
 
 
 class BridgeEnv:
-    """The Bridge tasks in one model; `task` is an argument of `reset`, so one compiled step serves them all.
+    """The Bridge tasks in one model; `task` is an argument of `reset_to`, so one compiled step serves them all.
 
-    With `EnvConfig.tasks` the model holds only those tasks' objects; `reset` must then be given one of them.
+    With `EnvConfig.tasks` the model holds only those tasks' objects; `reset_to` must then be given one of them
+    (`reset` draws only those).
     """
+
+    backend = "mjx"  # brax's `Env.backend`: which physics steps `State.data`
 
     def __init__(self, cfg: EnvConfig = EnvConfig()):
         self.cfg = cfg
@@ -113,7 +137,8 @@ class BridgeEnv:
         self.mj_model = mujoco.MjModel.from_xml_string(scene_xml(cfg.physics, self.objects))
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         m = self.mj_model
-        self.substeps = int(round(1.0 / cfg.control_hz / m.opt.timestep))
+        self._n_substeps = int(round(1.0 / cfg.control_hz / m.opt.timestep))
+        self.reset_tasks = np.array([T.TASK_INDEX[t] for t in cfg.tasks or T.TASK_INDEX], np.int32)
         # Indexed by OBJECTS order in every model; an object the model lacks maps to the world body (never moves)
         # and to qpos address -1 (nothing to place).
         self.present = np.array([o.name in self.objects for o in OBJECTS])
@@ -162,8 +187,49 @@ class BridgeEnv:
             raise RuntimeError(f"home pose: the TCP settled at {tcp}, not at {self.cfg.home_tcp}")
         return d.qpos.copy()
 
+    # ------------------------------------------------------------------ the MjxEnv contract's sizes and rates
+    @property
+    def action_size(self) -> int:
+        return ACTION_DIM
+
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        """Each observation's shape, from `reset`'s abstract output (traced, never compiled or run)."""
+        obs = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs
+        return {k: v.shape for k, v in obs.items()}
+
+    @property
+    def sim_dt(self) -> float:
+        return float(self.mj_model.opt.timestep)
+
+    @property
+    def n_substeps(self) -> int:
+        return self._n_substeps
+
+    @property
+    def dt(self) -> float:
+        """The control period: `n_substeps` physics steps (0.2 s at 5 Hz)."""
+        return self._n_substeps * self.sim_dt
+
+    @property
+    def unwrapped(self) -> BridgeEnv:
+        return self
+
     # ------------------------------------------------------------------ reset / step (pure, jittable)
-    def reset(
+    def reset(self, rng: Array) -> State:
+        """A new episode drawn from the config (`draw`): what brax's wrappers and `jax.vmap` call."""
+        return self.reset_to(*self.draw(rng))
+
+    def draw(self, rng: Array) -> tuple[Array, Int[Array, ""], Int[Array, ""], Int[Array, ""], Int[Array, ""]]:
+        """`reset_to`'s arguments (key, task, variant, episode, embodiment) for a key, as `EnvConfig` asks."""
+        k_draw, k_episode = jax.random.split(rng)
+        k_task, k_grid = jax.random.split(k_draw)
+        task = jnp.asarray(self.reset_tasks)[jax.random.randint(k_task, (), 0, len(self.reset_tasks))]
+        episode = jax.random.randint(k_grid, (), 0, T.EPISODES_PER_GRID)
+        variant = jnp.int32(T.VARIANTS[self.cfg.variant])
+        return k_episode, task, variant, episode, jnp.int32(self.cfg.embodiment)
+
+    def reset_to(
         self,
         rng: Array,
         task: Int[Array, ""],
@@ -184,7 +250,7 @@ class BridgeEnv:
         data = self._physics(state.data.replace(**command))
         return self.advance(state, info, data)
 
-    # The pieces of `reset` and `step` around the physics, so that another engine (`native.py`: MuJoCo C) can run
+    # The pieces of `reset_to` and `step` around the physics, so that another engine (`native.py`: MuJoCo C) can run
     # the physics between them and every bit of task logic stays here.
     def initial(
         self,
@@ -245,6 +311,7 @@ class BridgeEnv:
             "rng": start.rng,
         }
         metrics = step_metrics(self.tables, data, layout, settled, jnp.int32(0))
+        del metrics["grasp_run"]  # a counter, kept in info: every metric is a float brax can sum over an episode
         # SIMPLER keeps only the grasp stats ever-true; moved_correct/-wrong are read at the final step
         info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp")}
         zero = jnp.float32(0.0)
@@ -269,27 +336,48 @@ class BridgeEnv:
         step = info["step"] + 1
         layout = info["layout"]
         metrics = step_metrics(self.tables, data, layout, info["settled_pos"], info["grasp_run"])
+        grasp_run = metrics.pop("grasp_run")
         success = metrics["success"]
         info.update(
             step=step,
-            grasp_run=metrics["grasp_run"],
+            grasp_run=grasp_run,
             first_success=jnp.where((info["first_success"] < 0) & (success > 0), step, info["first_success"]),
             ever={k: jnp.maximum(v, metrics[k]) for k, v in info["ever"].items()},
         )
         done = (step >= jnp.asarray(T.TASK_MAX_STEPS)[layout.task]).astype(jnp.float32)
         return state.replace(
-            data=data, obs=self._observe(data, layout), reward=success, done=done, metrics=metrics, info=info
+            data=data,
+            obs=self._observe(data, layout),
+            reward=self.step_reward(data, layout, metrics),
+            done=done,
+            metrics=metrics,
+            info=info,
         )
 
     def _physics(self, data: mjx.Data) -> mjx.Data:
-        return jax.lax.scan(lambda d, _: (mjx.step(self.mjx_model, d), None), data, None, length=self.substeps)[0]
+        return jax.lax.scan(lambda d, _: (mjx.step(self.mjx_model, d), None), data, None, length=self._n_substeps)[0]
+
+    def _objects(self, data: PhysicsData, layout: T.Layout) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+        """The (source, target) objects' positions: their bodies' frames."""
+        body = jnp.asarray(self.object_body)
+        return data.xpos[body[jnp.asarray(T.SOURCE)[layout.task]]], data.xpos[body[jnp.asarray(T.TARGET)[layout.task]]]
+
+    def step_reward(self, data: PhysicsData, layout: T.Layout, metrics: dict[str, Array]) -> Float[Array, ""]:
+        """The reward `EnvConfig.reward` names, for the state after a step (`metrics` are its `step_metrics`)."""
+        if self.cfg.reward == "success":
+            return metrics["success"]
+        source, _ = self._objects(data, layout)
+        reach = 1.0 - jnp.tanh(REACH_SHARPNESS * jnp.linalg.norm(source - data.site_xpos[self.tcp_site]))
+        return (reach + metrics["grasp"]).astype(jnp.float32)
 
     def _observe(self, data: mjx.Data, layout: T.Layout) -> dict[str, Array]:
         opening = (data.qpos[self.finger_qpos] - 0.015) / 0.022
-        proprio = jnp.concatenate(
-            [data.site_xpos[self.tcp_site], mat_to_quat(data.site_xmat[self.tcp_site].reshape(3, 3)), opening[None]]
-        )
+        tcp = data.site_xpos[self.tcp_site]
+        proprio = jnp.concatenate([tcp, mat_to_quat(data.site_xmat[self.tcp_site].reshape(3, 3)), opening[None]])
         obs = {"proprio": proprio.astype(jnp.float32)}
+        if self.cfg.state_obs:
+            source, target = self._objects(data, layout)
+            obs["state"] = jnp.concatenate([tcp, opening[None], source, target, source - tcp]).astype(jnp.float32)
         if self.cfg.render:
             obs["image"] = self.render(data, layout)[0]
         return obs

@@ -91,7 +91,7 @@ class NativePhysics:
             raise ValueError(f"native physics: num_worlds ({num_worlds}) must be >= 1 and threads ({threads}) >= 0")
         self.model = native_model(env)
         self.num_worlds = num_worlds
-        self.substeps = env.substeps
+        self.substeps = env.n_substeps
         self.batch = mjbatch.Batch(self.model, num_worlds, nthread=threads)
         b = self.batch
         self._inputs = {k: b.bind(k) for k in ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat")}
@@ -141,26 +141,61 @@ class NativePhysics:
 
 
 class NativeEnv:
-    """A batch of `BridgeEnv` episodes on `NativePhysics`: `reset` and `step` as `jax.vmap(env.reset/step)` give.
+    """A batch of `BridgeEnv` episodes on `NativePhysics`, behind the env contract of `VmapWrapper(env)`.
 
-    The JAX halves (`initial`, `begin`, `command`, `advance`) are jitted once per instance.
+    `reset(rng)` ([B, 2] keys, drawn from the config as `env.reset` draws), `reset_to(rng, task, variant, episode,
+    embodiment)` (each [B]), `step(states, actions)`, `action_size`, `observation_size`, `dt`, `n_substeps` and
+    `unwrapped` (the per-episode `BridgeEnv`), as brax's `VmapWrapper` gives them for the MJX env. It is host-side
+    (the physics state lives in the C worlds), so jitted trainers such as brax's PPO cannot drive it. The JAX
+    halves (`initial`, `begin`, `command`, `advance`) are jitted once per instance.
     """
+
+    backend = "native"
 
     def __init__(self, env, num_worlds: int, threads: int = 0):
         self.env = env
         self.physics = NativePhysics(env, num_worlds, threads)
         self.num_worlds = num_worlds
+        self._draw = jax.jit(jax.vmap(env.draw))
         self._initial = jax.jit(jax.vmap(self.initial))
         self._begin = jax.jit(jax.vmap(env.begin))
         self._command = jax.jit(jax.vmap(env.command))
         self._advance = jax.jit(jax.vmap(env.advance))
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        return self.env.observation_size
+
+    @property
+    def dt(self) -> float:
+        return self.env.dt
+
+    @property
+    def sim_dt(self) -> float:
+        return self.env.sim_dt
+
+    @property
+    def n_substeps(self) -> int:
+        return self.env.n_substeps
+
+    @property
+    def unwrapped(self):
+        return self.env
 
     def initial(self, rng, task, variant, episode, embodiment):
         """One episode's `Start` and its first physics inputs (traceable; vmap it)."""
         start = self.env.initial(rng, task, variant, episode, embodiment)
         return start, self.env.initial_inputs(start)
 
-    def reset(self, rng: Array, task: Array, variant: Array, episode: Array, embodiment: Array):
+    def reset(self, rng: Array):
+        """New episodes drawn from the env's config, one per key (`rng` [B, 2]), as `jax.vmap(env.reset)` draws."""
+        return self.reset_to(*self._draw(rng))
+
+    def reset_to(self, rng: Array, task: Array, variant: Array, episode: Array, embodiment: Array):
         """New episodes (every argument [B]; `rng` [B, 2])."""
         return self.begin(*self._initial(rng, task, variant, episode, embodiment))
 

@@ -45,7 +45,7 @@ def expert_rollout(
     batch = task.shape[0]
     k_reset, k_expert = jax.random.split(key)
     reset_keys = jax.random.split(k_reset, batch)
-    states = jax.vmap(lambda k, t, e: env.reset(k, t, variant, e))(reset_keys, task, episode)
+    states = jax.vmap(lambda k, t, e: env.reset_to(k, t, variant, e))(reset_keys, task, episode)
     experts = jax.vmap(lambda k: expert_lib.init(k, noise))(jax.random.split(k_expert, batch))
     return _scan(env, states, experts, lambda s, e: expert_lib.act(s, e, env.object_body, env.tcp_site), num_steps)
 
@@ -116,7 +116,7 @@ def native_expert_rollout(
     k_reset, k_expert = jax.random.split(key)
     reset_keys = jax.random.split(k_reset, batch)
     zeros = jnp.zeros(batch, jnp.int32)
-    states = native.reset(reset_keys, task, zeros + variant, episode, zeros)
+    states = native.reset_to(reset_keys, task, zeros + variant, episode, zeros)
     experts = jax.vmap(lambda k: expert_lib.init(k, noise))(jax.random.split(k_expert, batch))
     run = NativeRollout(native, lambda s, e: expert_lib.act(s, e, env.object_body, env.tcp_site))
     return run(states, experts, num_steps)
