@@ -24,15 +24,13 @@ from flax import nnx
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from evals.bridge import ClosedLoop, VipraPolicy, hold_still, plan_episodes
-from stages import finetune as F
-from stages import pretrain as P
-from stages import tokenizer as TK
 from vipra_jax import config as C
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
-from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.models.build import tokenizer_shape, video_shape
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.vq_tokenizer import VQTokenizer
+from vipra_jax.policy.build import policy_model
 from vipra_jax.policy.normalize import ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 
@@ -42,9 +40,9 @@ STEPS = 60
 def random_policy(cfg: C.Config) -> Policy:
     instructions = [t.instruction for t in T.TASKS]
     bpe = BPETokenizer.train(instructions, cfg.pretrain.bpe_vocab)
-    cfg = C.override(cfg, {"pretrain.text_encoder": "bpe"})
-    tshape = TK.tokenizer_shape(cfg)
-    shape = P.model_shape(
+    cfg = C.override(cfg, {"pretrain.text_encoder": "bpe", "finetune.head": "fm"})
+    tshape = tokenizer_shape(cfg)
+    shape = video_shape(
         cfg,
         bpe.vocab_size,
         int(np.prod(tshape.levels)),
@@ -52,10 +50,10 @@ def random_policy(cfg: C.Config) -> Policy:
         cfg.latent.codebook_size,
         cfg.latent.code_grid**2,
     )
-    model = PolicyModel(shape, F.action_shape(cfg), rngs=nnx.Rngs(0))
+    model = policy_model(cfg, shape, 0)
     tok = VQTokenizer(tshape, rngs=nnx.Rngs(1))
     stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
-    return Policy(model, tok, stats, TextRows("bpe", shape.text_len, bpe), flow_steps=cfg.finetune.flow_steps)
+    return Policy(model, tok, stats, TextRows("bpe", shape.text_len, bpe))
 
 
 def time_loop(env, policy, n: int, execute: int, repeats: int) -> tuple[float, float]:
@@ -64,7 +62,7 @@ def time_loop(env, policy, n: int, execute: int, repeats: int) -> tuple[float, f
     cl = ClosedLoop(env, policy, STEPS, record=0)
     keys = jnp.stack([s.key(0) for s in specs])
     i32 = lambda xs: jnp.asarray(np.array(xs, np.int32))  # noqa: E731
-    text = {k: jnp.asarray(v) for k, v in policy.text([T.TASKS[s.task].instruction for s in specs]).items()}
+    text = jax.tree.map(jnp.asarray, policy.text([T.TASKS[s.task].instruction for s in specs]))
     state = cl.reset(
         keys, i32([s.task for s in specs]), i32([s.variant for s in specs]), i32([s.episode for s in specs]), text
     )

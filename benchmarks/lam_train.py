@@ -18,11 +18,11 @@ import jax
 import numpy as np
 from flax import nnx
 
-from stages import latent as L
 from vipra_jax import config as C
+from vipra_jax.models.build import build_lam
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.train import sharding
-from vipra_jax.train.lam_objective import make_loss_fn, make_post_update
+from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update, optimizer_config
 from vipra_jax.train.optim import build_optimizer
 from vipra_jax.train.state import init_state, make_train_step
 
@@ -41,15 +41,15 @@ def main() -> None:
         overrides["latent.flow_weight"] = 0.0
     cfg = C.override(cfg, overrides)
     c = cfg.latent
-    model = L.build_model(cfg, 0)
-    tx = build_optimizer(L.optimizer_config(cfg), nnx.state(model, nnx.Param))
+    model = build_lam(cfg, 0)
+    tx = build_optimizer(optimizer_config(cfg), nnx.state(model, nnx.Param))
     graphdef, state = init_state(model, tx, 0)
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lp_g, lp_s = nnx.split(lpips) if lpips is not None else (None, None)
     step = make_train_step(
         graphdef,
         tx,
-        make_loss_fn(L.loss_weights(cfg), L.flow_config(cfg), lp_g),
+        make_loss_fn(loss_weights(cfg), flow_config(cfg), lp_g),
         make_post_update(c.discard_threshold, c.max_codebook_update_step),
     )
     mesh = sharding.make_mesh(fsdp=c.fsdp)

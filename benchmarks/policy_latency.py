@@ -3,9 +3,10 @@
     python benchmarks/policy_latency.py --config small --batch 1 1024 [--out rows.jsonl]
     python benchmarks/policy_latency.py --config 7b --batch 1 --repeats 100
 
-The timed function is the policy's sampler (`policy.sampling.sample_fm`: prefix once, then 10 suffix passes of 14
-action tokens against its cache) or the uncached reference (`euler_uncached`: the whole sequence every step), on
-random token inputs of the preset's layout (text + frames t-1, t) and random weights cast to `--param-dtype`.
+The timed function is the FM policy's sampler (`FlowMatchingPolicy.sample_actions`: prefix once, then 10 suffix passes
+of 14 action tokens against its cache) or the uncached reference (`integrate_uncached`: the whole sequence every
+step), on random token inputs of the preset's layout (text + frames t-1, t) and random weights cast to
+`--param-dtype`.
 Jitted with the weights as an argument; `block_until_ready`; median of `--repeats` calls after warm-up.
 """
 
@@ -23,17 +24,16 @@ from flax import nnx
 from pretrain_mfu import CONFIGS  # benchmarks/ is on sys.path when run as a script
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
-from stages import finetune as F
-from stages import pretrain as P
 from vipra_jax import config as C
-from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.data.batch import Observation
+from vipra_jax.models.build import transformer_shape
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy import sampling
+from vipra_jax.policy.build import action_shape, policy_model
 
 
 def build(config: str, dtype: str, image_tokens: int | None, text_len: int | None):
     cfg = C.preset(config if config in C.PRESETS else "paper")
-    t = P.transformer_shape(cfg)
+    t = transformer_shape(cfg)
     if config in CONFIGS:
         t = dataclasses.replace(t, **CONFIGS[config])
     t = dataclasses.replace(t, dtype=dtype, remat="none")
@@ -52,13 +52,15 @@ def build(config: str, dtype: str, image_tokens: int | None, text_len: int | Non
     return cfg, shape
 
 
-def inputs(shape: VideoModelShape, b: int) -> dict:
+def inputs(shape: VideoModelShape, b: int) -> Observation:
     r = np.random.default_rng(0)
-    return {
-        "text_features": jnp.asarray(r.normal(size=(b, shape.text_len, 384)).astype(np.float32)),
-        "text_valid": jnp.ones((b, shape.text_len), bool),
-        "frames": jnp.asarray(r.integers(0, shape.image_codes, (b, 2, shape.image_tokens)), jnp.int32),
-    }
+    return Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(b, shape.text_len, 384)).astype(np.float32)),
+            "text_valid": jnp.ones((b, shape.text_len), bool),
+            "frames": jnp.asarray(r.integers(0, shape.image_codes, (b, 2, shape.image_tokens)), jnp.int32),
+        }
+    )
 
 
 def time_fn(fn, args, repeats: int, warmup: int = 3) -> tuple[float, float]:
@@ -88,8 +90,9 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len)
-    action = F.action_shape(cfg)
-    model = PolicyModel(shape, action, rngs=nnx.Rngs(0))
+    cfg = C.override(cfg, {"finetune.head": "fm"})  # the timed sampler is the flow-matching one
+    action = action_shape(cfg)
+    model = policy_model(cfg, shape, 0)
     graphdef, state = nnx.split(model)
     del model
     state = jax.tree.map(
@@ -99,21 +102,22 @@ def main() -> None:
     steps = cfg.finetune.flow_steps
 
     @jax.jit
-    def cached(st, batch, noise):
-        return sampling.sample_fm(nnx.merge(graphdef, st), batch, noise, steps)
+    def cached(st, obs, key):
+        return nnx.merge(graphdef, st).sample_actions(key, obs)
 
     @jax.jit
-    def uncached(st, batch, noise):
-        return sampling.euler_uncached(nnx.merge(graphdef, st), batch, noise, steps)
+    def uncached(st, obs, key):
+        noise = jax.random.normal(key, (obs.batch_size, action.horizon, action.action_dim))
+        return nnx.merge(graphdef, st).integrate_uncached(obs, noise)
 
     prefix_len = shape.text_len + 2 * (shape.image_tokens + 1)
     for b in args.batch:
         batch = inputs(shape, b)
-        noise = jax.random.normal(jax.random.PRNGKey(0), (b, action.horizon, action.action_dim))
+        key = jax.random.PRNGKey(0)
         for name, fn in (("cached", cached), ("uncached", uncached)):
             if name == "uncached" and args.no_uncached:
                 continue
-            dt, compile_s = time_fn(fn, (state, batch, noise), args.repeats)
+            dt, compile_s = time_fn(fn, (state, batch, key), args.repeats)
             row = {
                 "config": args.config,
                 "device": jax.devices()[0].device_kind,

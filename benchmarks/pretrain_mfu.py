@@ -22,8 +22,9 @@ import numpy as np
 from flax import nnx
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
-from stages import pretrain as P
 from vipra_jax import config as C
+from vipra_jax.data.batch import TokenBatch
+from vipra_jax.models.build import transformer_shape
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train import sharding
@@ -48,17 +49,19 @@ def model_flops_per_step(shape: VideoModelShape, batch: int) -> float:
     return batch * (dec + 6.0 * d * heads)
 
 
-def random_batch(shape: VideoModelShape, batch: int, seed: int = 0) -> dict:
+def random_batch(shape: VideoModelShape, batch: int, seed: int = 0) -> TokenBatch:
     r = np.random.default_rng(seed)
-    return {
-        "text_ids": r.integers(3, shape.text_vocab, (batch, shape.text_len), dtype=np.int32),
-        "text_valid": np.ones((batch, shape.text_len), bool),
-        "frames": r.integers(0, shape.image_codes, (batch, 2, shape.image_tokens), dtype=np.int32),
-        "future": r.integers(0, shape.image_codes, (batch, shape.image_tokens), dtype=np.int32),
-        "latents": r.integers(
-            0, shape.latent_codes, (batch, shape.latent_chunk, shape.codes_per_transition), dtype=np.int32
-        ),
-    }
+    return TokenBatch.from_dict(
+        {
+            "text_ids": r.integers(3, shape.text_vocab, (batch, shape.text_len), dtype=np.int32),
+            "text_valid": np.ones((batch, shape.text_len), bool),
+            "frames": r.integers(0, shape.image_codes, (batch, 2, shape.image_tokens), dtype=np.int32),
+            "future": r.integers(0, shape.image_codes, (batch, shape.image_tokens), dtype=np.int32),
+            "latents": r.integers(
+                0, shape.latent_codes, (batch, shape.latent_chunk, shape.codes_per_transition), dtype=np.int32
+            ),
+        }
+    )
 
 
 def peak_flops(override: float | None) -> float:
@@ -89,7 +92,7 @@ def main() -> None:
     args = ap.parse_args()
 
     cfg = C.preset(args.config if args.config in C.PRESETS else "small")
-    tshape = P.transformer_shape(cfg)
+    tshape = transformer_shape(cfg)
     if args.config in CONFIGS:
         tshape = dataclasses.replace(tshape, **CONFIGS[args.config])
     tshape = dataclasses.replace(

@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Float, Int, UInt8
 
+from vipra_jax.data import batch as batch_lib
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
@@ -44,7 +45,7 @@ class Observation:
 
     frames: UInt8[Array, "B 2 H W 3"] | None  # frames t-1 and t (t-1 = t at the first step); None without pixels
     proprio: Float[Array, "B 8"]
-    text: dict[str, Array]  # the policy's own text inputs for each episode's instruction (`ChunkPolicy.text`)
+    text: batch_lib.Text | None  # the policy's text rows of each episode's instruction (`ChunkPolicy.text`)
     step: Int[Array, ""]  # control step t
     keys: Array  # [B] one key per episode for this call
     state: State  # the privileged simulator state: only scripted policies may read it
@@ -58,8 +59,8 @@ class ChunkPolicy(Protocol):
     def weights(self) -> Any:
         """Arrays `__call__` reads, passed to the jit as an argument (never closed over)."""
 
-    def text(self, instructions: Sequence[str]) -> dict[str, np.ndarray]:
-        """Host-side per-episode text inputs (empty for policies that ignore the instruction)."""
+    def text(self, instructions: Sequence[str]) -> batch_lib.Text | None:
+        """Host-side per-episode text rows (None for policies that ignore the instruction)."""
 
     def init(self, keys: Array, states: State) -> Any:
         """The policy's own carry for a batch of freshly reset episodes."""
@@ -121,7 +122,7 @@ class Loop:
     carry: Any
     step: Int[Array, ""]
     keys: Array  # [B]
-    text: dict[str, Array]
+    text: batch_lib.Text | None
 
 
 @dataclass(frozen=True)
@@ -318,7 +319,7 @@ def evaluate(
         idx = idx + [idx[-1]] * (num_envs - real)  # pad the last batch with copies (results discarded)
         batch = [specs[i] for i in idx]
         keys = jnp.stack([s.key(seed) for s in batch])
-        text = {k: jnp.asarray(v) for k, v in policy.text([instructions[s.task] for s in batch]).items()}
+        text = jax.tree.map(jnp.asarray, policy.text([instructions[s.task] for s in batch]))
         tic = time.perf_counter()
         tasks, variants = as_i32([s.task for s in batch]), as_i32([s.variant for s in batch])
         state = cl.reset(keys, tasks, variants, as_i32([s.episode for s in batch]), text)
@@ -371,9 +372,8 @@ class VipraPolicy:
     def __call__(self, weights, obs: Observation, carry):
         if obs.frames is None:
             raise ValueError("eval: this policy needs pixels; the env was built with render=False")
-        shape = (self.horizon, self.policy.action.action_dim)
-        noise = jax.vmap(lambda k: jax.random.normal(k, shape))(obs.keys)
-        return self.policy.chunk(weights, obs.frames, obs.text, noise), carry
+        # one key per episode, so an episode's sample does not depend on the batch it runs in
+        return self.policy.chunk(weights, batch_lib.Observation(obs.text, images=obs.frames), obs.keys), carry
 
 
 class ExpertPolicy:
@@ -388,7 +388,7 @@ class ExpertPolicy:
         return ()
 
     def text(self, instructions):
-        return {}
+        return None
 
     def init(self, keys, states):
         return jax.vmap(lambda k: expert_lib.init(k, self.noise))(keys)
@@ -409,7 +409,7 @@ class ReplayPolicy:
         return jnp.asarray(self.table)
 
     def text(self, instructions):
-        return {}
+        return None
 
     def init(self, keys, states):
         return ()

@@ -27,11 +27,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from stages.latent import load_lam  # noqa: E402
-from stages.runner import default_store  # noqa: E402
 from vipra_jax.artifacts import Store  # noqa: E402
 from vipra_jax.data import episode_paths, read_episodes  # noqa: E402
+from vipra_jax.models.build import load_lam  # noqa: E402
 from vipra_jax.models.lam import LatentActionModel  # noqa: E402
+from vipra_jax.store_env import default_store  # noqa: E402
 
 DIRECTIONS = {"up": (2, 1), "down": (2, -1), "left": (1, 1), "right": (1, -1)}  # (action dim, sign); +y is left
 MOTION_THRESHOLD = 0.005  # m per step: smaller commanded motions count as still

@@ -6,8 +6,8 @@ recorded episodes? If they do not, the convention between the data and the evalu
 gripper sign, clamping, chunk slicing, reset layout), and no policy trained on that data can score.
 
 Each demo of a `collect`-built `demos` artifact is reset exactly as `stages.collect.record` reset it: the plan
-(`collect.plan`) gives its task, its plan index n gives its batch (starting at n - n % collect.num_envs) and its
-world in that batch, and `collect.batch_key` / `collect.world_keys` its reset key (randomised variant, robot
+(`collect_plan.plan`) gives its task, its plan index n gives its batch (starting at n - n % collect.num_envs) and
+its world in that batch, and `collect_plan.batch_key` / `world_keys` its reset key (randomised variant, robot
 embodiment). The reset frame must equal the demo's first recorded frame bit for bit (jpeg demos: the reset frame
 encoded at the demo's quality must decode to it), otherwise the reset was not reconstructed and the replay means
 nothing. The recorded actions then run open loop through the evaluation's loop (`ReplayPolicy` chunks of 14,
@@ -37,10 +37,9 @@ from jaxtyping import Array, Float, Int  # noqa: E402
 
 from evals import scoring  # noqa: E402
 from evals.bridge import ClosedLoop, EpisodeSpec, LoopConfig, Observation, ReplayPolicy, evaluate  # noqa: E402
-from stages import collect  # noqa: E402
 from vipra_jax import config as config_lib  # noqa: E402
 from vipra_jax.artifacts import Artifact, ArtifactError, Store  # noqa: E402
-from vipra_jax.data import Episode, read_episode  # noqa: E402
+from vipra_jax.data import Episode, collect_plan, read_episode  # noqa: E402
 from vipra_jax.data.mcap_io import encode_frame  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
@@ -118,10 +117,10 @@ def collect_config(demos: Artifact) -> config_lib.Config:
 
 def reset_keys(cfg: config_lib.Config, seed: int, n: int) -> Int[np.ndarray, "N 2"]:
     """The reset keys of the first n demos, as `collect.record` drew them batch by batch."""
-    stream, m = collect.stream_seed(seed, "demos"), cfg.collect.num_envs
+    stream, m = collect_plan.stream_seed(seed, "demos"), cfg.collect.num_envs
     keys = []
     for start in range(0, n, m):
-        batch, _ = collect.world_keys(collect.batch_key(stream, start), m)
+        batch, _ = collect_plan.world_keys(collect_plan.batch_key(stream, start), m)
         keys.extend(np.asarray(batch)[: n - start])
     return np.stack(keys)
 
@@ -130,12 +129,12 @@ def load_demos(demos: Artifact, max_demos: int = 0) -> tuple[config_lib.Config, 
     cfg = collect_config(demos)
     where = f"demos/{demos.id}"
     index = json.loads(demos.file("index.json").read_text())
-    plan = collect.plan(cfg, "demos")
+    plan = collect_plan.plan(cfg, "demos")
     if len(index) != len(plan):
         raise ReplayError(f"{where}: index.json has {len(index)} rows, its collect config plans {len(plan)} demos")
     n = min(len(index), max_demos) if max_demos > 0 else len(index)
     keys = reset_keys(cfg, demos.seed, n)
-    stream = collect.stream_seed(demos.seed, "demos")
+    stream = collect_plan.stream_seed(demos.seed, "demos")
     out = []
     for i, (row, p) in enumerate(zip(index[:n], plan[:n], strict=True)):
         ep = read_episode(demos.file(row["file"]))
@@ -144,10 +143,10 @@ def load_demos(demos: Artifact, max_demos: int = 0) -> tuple[config_lib.Config, 
             raise ReplayError(f"{row['file']}: task {ep.meta.task!r} (index {row['task']!r}), its plan says {name!r}")
         if ep.actions is None:
             raise ReplayError(f"{row['file']}: no /action channel; a demo needs its actions to be replayed")
-        if ep.meta.seed != stream or ep.meta.embodiment != collect.EMBODIMENTS[0]:
+        if ep.meta.seed != stream or ep.meta.embodiment != collect_plan.EMBODIMENTS[0]:
             raise ReplayError(
                 f"{row['file']}: metadata seed {ep.meta.seed} / embodiment {ep.meta.embodiment!r}, expected the "
-                f"demos stream seed {stream} and {collect.EMBODIMENTS[0]!r}"
+                f"demos stream seed {stream} and {collect_plan.EMBODIMENTS[0]!r}"
             )
         out.append(Demo(i, row["file"], p.task, row.get("split", "train"), tuple(int(k) for k in keys[i]), ep))
     return cfg, out

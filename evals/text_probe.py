@@ -20,12 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stages import pretrain as P
-from stages.runner import default_store
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
+from vipra_jax.data.batch import Text
 from vipra_jax.data.episode import holdout_split
+from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import TokenWindows
+from vipra_jax.models.build import load_pretrained
+from vipra_jax.models.text import text_rows
+from vipra_jax.store_env import default_store
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
 # Held-out wordings (never seen in training) of the four SIMPLER instructions.
@@ -54,10 +57,14 @@ PARAPHRASES = {
 TASKS = list(PARAPHRASES)
 
 
+def _text(cfg, texts: list[str], bpe) -> Text:
+    return text_rows(cfg.pretrain.text_encoder, cfg.pretrain.text_len, texts, bpe)
+
+
 def _windows_with(base: TokenWindows, texts: list[str], episode_text: list[str], cfg, bpe) -> TokenWindows:
     """The same windows, each episode's instruction replaced by `episode_text[e]` (rows from `texts`)."""
     rows = np.array([texts.index(s) for s in episode_text], np.int32)
-    return TokenWindows(base.tokens, base.labels, rows, base.horizon, P.text_rows(cfg, texts, bpe))
+    return TokenWindows(base.tokens, base.labels, rows, base.horizon, _text(cfg, texts, bpe))
 
 
 def _mean_terms(model, windows: TokenWindows, ids: np.ndarray, batch: int) -> dict[str, float]:
@@ -69,12 +76,12 @@ def _mean_terms(model, windows: TokenWindows, ids: np.ndarray, batch: int) -> di
     return {k: float(np.mean(v)) for k, v in out.items() if k in ("ce/latents", "ce/future")}
 
 
-def text_representation(model, text: dict[str, np.ndarray]) -> np.ndarray:
+def text_representation(model, text: Text) -> np.ndarray:
     """Mean-pooled hidden states of the decoder over the text segment alone (causal: text sees only text)."""
-    x = model.embed_text({k: jnp.asarray(v) for k, v in text.items()})
+    x = model.embed_text(jax.tree.map(jnp.asarray, text))
     b, t, _ = x.shape
     h, _ = model.transformer(x, jnp.broadcast_to(jnp.arange(t), (b, t)))
-    m = text["text_valid"][..., None].astype(np.float32)
+    m = np.asarray(text.valid)[..., None].astype(np.float32)
     e = (np.asarray(h, np.float32) * m).sum(1) / m.sum(1)
     return e / np.linalg.norm(e, axis=-1, keepdims=True)
 
@@ -83,10 +90,10 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
     art = store.find(f"pretrain/{pretrain_id}")
     saved = art.manifest["config"]
     cfg = C.override(C.preset("tiny"), {f"{sec}.{k}": v for sec in ("data", "pretrain") for k, v in saved[sec].items()})
-    roles = ("videos", "labels", "image_tokens")  # what load_inputs reads
-    inputs = {r: store.find(f"{P.PRETRAIN.inputs[r]}/{art.manifest['inputs'][r]}") for r in roles}
-    model, bpe = P.load_pretrained(art)
-    names, tokens, labels, instructions, _, _ = P.load_inputs(inputs)
+    roles = ("videos", "labels", "image_tokens")  # what load_token_corpus reads; each role is its stage's name
+    inputs = {r: store.find(f"{r}/{art.manifest['inputs'][r]}") for r in roles}
+    model, bpe = load_pretrained(art)
+    names, tokens, labels, instructions, _, _ = load_token_corpus(inputs)
     _, held = holdout_split(len(names), cfg.pretrain.holdout_every)
     held = [i for i in held if instructions[i] in PARAPHRASES] or [
         i for i in range(len(names)) if instructions[i] in PARAPHRASES
@@ -98,7 +105,7 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
         [labels[i] for i in held],
         np.zeros(len(held), np.int32),
         cfg.data.horizon,
-        P.text_rows(cfg, texts, bpe),
+        _text(cfg, texts, bpe),
     )
     ids = np.random.default_rng(0).permutation(len(base))[:windows_per_case]
     b = cfg.pretrain.batch_size
@@ -111,7 +118,7 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
     cases["wrong_task"] = _mean_terms(model, _windows_with(base, texts, wrong, cfg, bpe), ids, b)
     para = {k: float(np.mean([cases[f"paraphrase_{i}"][k] for i in range(3)])) for k in cases["own"]}
     # retrieval: is each paraphrase's text representation nearest its own instruction's?
-    rep = text_representation(model, P.text_rows(cfg, texts, bpe))
+    rep = text_representation(model, _text(cfg, texts, bpe))
     task_rep = rep[[texts.index(t) for t in TASKS]]
     hits = [int(np.argmax(task_rep @ rep[texts.index(p)]) == i) for i, t in enumerate(TASKS) for p in PARAPHRASES[t]]
     return {

@@ -15,12 +15,10 @@ from __future__ import annotations
 import functools
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
 from tqdm import tqdm
 
 from stages.runner import Payload, Stage
@@ -28,6 +26,7 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import Episode, EpisodeMeta, encode_episode
+from vipra_jax.data.collect_plan import EMBODIMENTS, EpisodePlan, batch_key, plan, stream_seed, world_keys
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
@@ -37,52 +36,6 @@ from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
 # demos: 2 added validation demos after the training ones, each index row with its split; 3: png frames
 DEMOS_SCHEMA_VERSION = 3
-EMBODIMENTS = ("widowx250s", "floating_hand")
-
-
-@dataclass(frozen=True)
-class EpisodePlan:
-    task: int
-    embodiment: int
-    play: bool
-    split: str = "train"  # demos: "train" or "val" (validation only, never trained on)
-
-
-def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
-    c = cfg.collect
-    unknown = [t for t in c.tasks if t not in T.TASK_INDEX]
-    if unknown or not c.tasks:
-        raise ConfigError(f"collect.tasks: unknown task(s) {unknown}; expected some of {list(T.TASK_INDEX)}")
-    tasks = [T.TASK_INDEX[t] for t in c.tasks]
-    if kind == "demos":
-        # validation demos come last, so the training demos are the same whatever their number
-        return [EpisodePlan(tasks[i % len(tasks)], 0, False) for i in range(c.demo_episodes)] + [
-            EpisodePlan(tasks[i % len(tasks)], 0, False, "val") for i in range(c.val_demo_episodes)
-        ]
-    return (
-        [EpisodePlan(t, 0, False) for t in tasks for _ in range(c.video_episodes_per_task)]
-        + [EpisodePlan(t, 1, False) for t in tasks for _ in range(c.hand_episodes_per_task)]
-        + [EpisodePlan(tasks[i % len(tasks)], 0, True) for i in range(c.play_episodes)]
-    )
-
-
-def stream_seed(seed: int, kind: str) -> int:
-    """The seed of a kind's episode stream: videos and demos draw different episodes from the same stage seed."""
-    return seed * 2 + (kind == "demos")
-
-
-def batch_key(stream: int, start: int) -> Array:
-    """The key of the batch whose first episode is plan index `start` (`record` runs `collect.num_envs` at a time)."""
-    return jax.random.fold_in(jax.random.PRNGKey(stream), start)
-
-
-def world_keys(key: Array, num_envs: int) -> tuple[Array, Array]:
-    """A batch key's per-world (reset, expert) keys; world i of the batch is plan index `start + i`.
-
-    `evals.replay_demos` rebuilds a demo's reset from these, so the episode can be replayed as it was recorded.
-    """
-    k_reset, k_policy = jax.random.split(key)
-    return jax.random.split(k_reset, num_envs), jax.random.split(k_policy, num_envs)
 
 
 @functools.cache

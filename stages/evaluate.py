@@ -29,12 +29,12 @@ from evals import report as R
 from evals import scoring
 from evals.bridge import LoopConfig, VipraPolicy, evaluate, plan_episodes
 from evals.video import write_montage
-from stages.finetune import load_policy
 from stages.runner import Payload, Stage
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.policy.build import load_policy
 
 # 2: grasp is SIMPLER's check_grasp (contact forces), moved_correct/-wrong are final-step values; summary.json
 # names the action chunk and +SP3

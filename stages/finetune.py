@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Collection, Mapping
-from dataclasses import asdict
 from pathlib import Path
 
 import jax
@@ -28,44 +27,29 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from stages import pretrain as P
 from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
-from stages.tokenizer import load_tokenizer, load_tokens
 from vipra_jax import config as config_lib
-from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
+from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.clips import step_indices
+from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models.build import load_pretrained, load_tokenizer, video_shape
+from vipra_jax.models.policy_model import PolicyModel
 from vipra_jax.models.text import BPETokenizer
-from vipra_jax.policy import sampling
+from vipra_jax.policy.build import fit_bins, policy_files, policy_model
 from vipra_jax.policy.normalize import ActionBins, ActionStats
-from vipra_jax.policy.policy import Policy, TextRows
-from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn, with_augmented_frames
+from vipra_jax.policy.policy import TextRows
+from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 from vipra_jax.train.optim import OptimConfig
-from vipra_jax.train.params_io import load_npz_into, state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
 # 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
 # AR bins.json holds per-bin decode values (the mean of each bin's training actions)
 SCHEMA_VERSION = 4
-
-
-def action_shape(cfg: Config) -> ActionShape:
-    c = cfg.finetune
-    if not 1 <= c.action_chunk <= cfg.data.horizon:
-        raise ConfigError(f"finetune.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.action_chunk}")
-    return ActionShape(
-        kind=c.head,
-        horizon=c.action_chunk,
-        action_dim=cfg.data.action_dim,
-        bins=c.bins,
-        action_attention=c.action_attention,
-        future_frame_loss=c.future_frame_loss,
-        dropout=c.dropout,
-    )
 
 
 def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:
@@ -132,17 +116,18 @@ def load_demos(inputs: Mapping[str, Artifact], files: list[str], with_frames: Co
     return tok, act, instr, frames
 
 
-def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str]):
+def _base_model(
+    cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str], bins: ActionBins | None = None
+) -> tuple[PolicyModel, BPETokenizer | None]:
     """(policy model, BPE or None): pretrained video weights, or the same architecture at random init."""
-    action = action_shape(cfg)
     if "pretrain" in inputs:
-        video, bpe = P.load_pretrained(inputs["pretrain"])
-        model = PolicyModel(video.shape, action, rngs=nnx.Rngs(seed))
+        video, bpe = load_pretrained(inputs["pretrain"])
+        model = policy_model(cfg, video.shape, seed, bins)
         nnx.update(model.video, nnx.state(video))
         return model, bpe
     tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
     bpe = BPETokenizer.train(instructions, cfg.pretrain.bpe_vocab) if cfg.pretrain.text_encoder == "bpe" else None
-    shape = P.model_shape(
+    shape = video_shape(
         cfg,
         bpe.vocab_size if bpe else 0,
         tok_shape.codebook_size,
@@ -150,40 +135,36 @@ def _base_model(cfg: Config, inputs: Mapping[str, Artifact], seed: int, instruct
         cfg.latent.codebook_size,
         cfg.latent.code_grid**2,
     )
-    return PolicyModel(shape, action, rngs=nnx.Rngs(seed)), bpe
+    return policy_model(cfg, shape, seed, bins), bpe
 
 
-def chunk_batch(windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins: ActionBins | None) -> dict:
+def chunk_batch(
+    windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins: ActionBins | None, *, future: bool
+) -> tuple[Observation, Actions]:
+    """The windows `ids` as the policy reads them: normalised chunks, their bins where `bins` are given, and frame
+    t+H (tokens, and pixels where the windows carry them) only where `future` (+SP3 predicts it)."""
     b = windows.gather(ids)
-    b["actions"] = stats.normalize(b["actions"]).astype(np.float32)
-    if bins is not None:
-        b["action_tokens"] = bins.encode(b["actions"]).reshape(len(ids), -1).astype(np.int32)
-    b.pop("action_mask")
-    return b
+    chunk = stats.normalize(b.actions).astype(np.float32)
+    tokens = None if bins is None else bins.encode(chunk).reshape(len(ids), -1).astype(np.int32)
+    obs = b.obs if future else b.obs.replace(future=None, future_images=None)
+    return obs, Actions(chunk, tokens)
 
 
-def evaluate(model: PolicyModel, windows, stats, bins, cfg: Config, seed: int) -> dict[str, float]:
+def evaluate(model: PolicyModel, windows, stats, cfg: Config, seed: int) -> dict[str, float]:
     """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
     c = cfg.finetune
     ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, c.batch_size)]
     ids = np.resize(ids, max(c.batch_size, len(ids) - len(ids) % c.batch_size))
-    if model.action.kind == "fm":
-        fn = jax.jit(lambda m, b, k: sampling.sample_fm(m, b, jax.random.normal(k, b["actions"].shape), c.flow_steps))
-    else:
-        fn = jax.jit(lambda m, b, k: bins_decode(bins, sampling.decode_ar(m, b), b["actions"].shape))
+    fn = jax.jit(lambda m, obs, k: m.sample_actions(k, obs))
     errs, first = [], []
     key = jax.random.PRNGKey(seed)
     for s in range(0, len(ids), c.batch_size):
-        batch = chunk_batch(windows, ids[s : s + c.batch_size], stats, bins)
+        obs, actions = chunk_batch(windows, ids[s : s + c.batch_size], stats, None, future=False)
         key, sub = jax.random.split(key)
-        pred = np.asarray(fn(model, {k: jnp.asarray(v) for k, v in batch.items()}, sub))
-        errs.append(np.mean((pred - batch["actions"]) ** 2))
-        first.append(np.mean((pred[:, 0] - batch["actions"][:, 0]) ** 2))
+        pred = np.asarray(fn(model, jax.tree.map(jnp.asarray, obs), sub))
+        errs.append(np.mean((pred - actions.chunk) ** 2))
+        first.append(np.mean((pred[:, 0] - actions.chunk[:, 0]) ** 2))
     return {"action_mse": float(np.mean(errs)), "first_action_mse": float(np.mean(first)), "windows": int(len(ids))}
-
-
-def bins_decode(bins: ActionBins, tokens, shape):
-    return bins.decode(tokens.reshape(shape))
 
 
 def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
@@ -193,16 +174,14 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     names = train_files + val_files
     tokens, actions, instructions, frames = load_demos(inputs, names, train_files if c.augment else ())
     train_ids, val_ids = list(range(len(train_files))), list(range(len(train_files), len(names)))
-    model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids])
+    train_actions = np.concatenate([actions[i] for i in train_ids])
+    stats = ActionStats.fit(train_actions)
+    # before the model: the AR head decodes with its bins (fitting takes no random draws)
+    bins = fit_bins(cfg, stats.normalize(train_actions))
+    model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids], bins)
     shape = model.video.shape
     table, rows = instruction_table(instructions)
     text = TextRows(shape.text_encoder, shape.text_len, bpe).rows(table)
-    stats = ActionStats.fit(np.concatenate([actions[i] for i in train_ids]))
-    bins = (
-        ActionBins.fit(stats.normalize(np.concatenate([actions[i] for i in train_ids])), c.bins)
-        if c.head == "ar"
-        else None
-    )
 
     def windows(ids, pixels: bool):
         return TokenWindows(
@@ -220,7 +199,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     # augmentation works on pixels, so the training windows carry frames; validation scores un-augmented tokens
     train = windows(train_ids, c.augment)
     val_windows = windows(val_ids, False) if val_ids else None
-    loss_fn = make_loss_fn(FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min), c.future_frame_weight)
+    loss_fn = make_loss_fn()
     frozen = None
     if c.augment:
         tokenizer = load_tokenizer(inputs["tokenizer"])
@@ -231,13 +210,10 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             )
         tok_graphdef, frozen = nnx.split(tokenizer)
         loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
-    sp3 = c.future_frame_loss
 
-    def train_batch(step: int) -> dict:
-        b = chunk_batch(train, step_indices(len(train), step, c.batch_size, seed), stats, bins)
-        if c.augment and not sp3:
-            b.pop("future_images")  # only +SP3 tokenises the future frame
-        return b
+    def train_batch(step: int) -> tuple[Observation, Actions]:
+        ids = step_indices(len(train), step, c.batch_size, seed)
+        return chunk_batch(train, ids, stats, bins, future=c.future_frame_loss)  # only +SP3 reads frame t+H
 
     optim = OptimConfig(
         lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
@@ -245,20 +221,13 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
     trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir, frozen=frozen)
     # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
-    val = evaluate(trained, val_windows, stats, bins, cfg, seed) if val_windows is not None else None
+    val = evaluate(trained, val_windows, stats, cfg, seed) if val_windows is not None else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
     files = {
-        "params.npz": state_to_npz(nnx.state(trained)),
-        "model.json": P.shape_to_json(shape),
-        "action.json": json.dumps(asdict(trained.action), indent=1, sort_keys=True).encode(),
-        "action_stats.json": stats.to_json(),
+        **policy_files(trained, stats, bpe),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps(report, indent=1).encode(),
     }
-    if bins is not None:
-        files["bins.json"] = bins.to_json()
-    if bpe is not None:
-        files["text_tokenizer.json"] = bpe.spec.encode()
     metrics = {
         "steps": c.steps,
         "demos": len(train_files),
@@ -273,22 +242,6 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         **{f"val/{k}": v for k, v in (val or {}).items()},
     }
     return Payload(files=files, metrics=metrics)
-
-
-def load_policy(store: Store, art: Artifact) -> Policy:
-    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs)."""
-    shape = P.shape_from_json(art.file("model.json").read_text())
-    action = ActionShape(**json.loads(art.file("action.json").read_text()))
-    model = PolicyModel(shape, action, rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
-    bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
-    bins = ActionBins.from_json(art.file("bins.json").read_text()) if action.kind == "ar" else None
-    steps = int(art.manifest["config"]["finetune"]["flow_steps"])
-    stats = ActionStats.from_json(art.file("action_stats.json").read_text())
-    return Policy(
-        model, tokenizer, stats, TextRows(shape.text_encoder, shape.text_len, bpe), bins=bins, flow_steps=steps
-    )
 
 
 _INPUTS = {"demos": "demos", "demo_image_tokens": "demo_image_tokens", "tokenizer": "tokenizer"}

@@ -34,68 +34,18 @@ from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, Streamin
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
-from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights
+from vipra_jax.models.build import build_lam, lam_shape, load_lam
+from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lpips import LPIPS
-from vipra_jax.models.optical_flow import FlowConfig
 from vipra_jax.models.vit import load_dinov2
-from vipra_jax.train.lam_objective import make_loss_fn, make_post_update
-from vipra_jax.train.optim import OptimConfig
-from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update, optimizer_config
+from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
 SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
 LABEL_SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
 HISTORY = 1  # H_P: frames before t in a labelling window (official)
 EVAL_CLIPS = 64  # fixed clips whose hard codes give the artifact's code statistics
-
-
-def lam_shape(cfg: Config) -> LAMShape:
-    c = cfg.latent
-    return LAMShape(
-        image_size=cfg.data.image_size,
-        patch_size=c.patch_size,
-        dim=c.dim,
-        vit_depth=c.vit_depth,
-        vit_heads=c.vit_heads,
-        vit_registers=c.vit_registers,
-        enc_depth=c.enc_depth,
-        dec_depth=c.dec_depth,
-        heads=c.heads,
-        dim_head=c.dim_head,
-        quant_dim=c.quant_dim,
-        codebook_size=c.codebook_size,
-        code_grid=c.code_grid,
-        peg=c.peg,
-    )
-
-
-def loss_weights(cfg: Config) -> LossWeights:
-    c = cfg.latent
-    return LossWeights(c.lpips_weight, c.flow_weight, c.flow_kickin_step, c.flow_warmup_steps)
-
-
-def flow_config(cfg: Config) -> FlowConfig:
-    c = cfg.latent
-    return FlowConfig(method=c.flow_method, levels=c.flow_levels, warps=c.flow_warps, iters=c.flow_iters)
-
-
-def build_model(cfg: Config, seed: int) -> LatentActionModel:
-    try:
-        return LatentActionModel(lam_shape(cfg), rngs=nnx.Rngs(seed))
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
-def optimizer_config(cfg: Config) -> OptimConfig:
-    c = cfg.latent
-    mults = (("encoder_vit", c.pretrained_lr_mult),) if c.pretrained_encoder else ()
-    return OptimConfig(
-        lr=c.lr,
-        weight_decay=c.weight_decay,
-        max_grad_norm=c.max_grad_norm,
-        warmup_steps=c.warmup_steps,
-        lr_multipliers=mults,
-    )
 
 
 def load_videos(art: Artifact) -> list:
@@ -193,7 +143,7 @@ def collapse_findings(stats: dict, min_perplexity: float) -> list[str]:
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
     data, heldout, sources = corpus(cfg, inputs)
-    model = build_model(cfg, seed)
+    model = build_lam(cfg, seed)
     if c.pretrained_encoder:
         load_dinov2(model.encoder_vit, c.pretrained_encoder)
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
@@ -243,14 +193,6 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "codes/findings": findings,
     }
     return Payload(files=files, metrics=metrics)
-
-
-def load_lam(art: Artifact) -> LatentActionModel:
-    """The trained model of a `latent` artifact."""
-    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
-    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
 
 
 def label_windows(num_steps: int, horizon: int) -> np.ndarray:

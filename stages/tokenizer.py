@@ -34,24 +34,17 @@ from vipra_jax.data.clips import ClipDataset, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
+from vipra_jax.models.build import load_tokenizer, tokenizer_shape, tokenizer_shape_dict
 from vipra_jax.models.lpips import LPIPS
-from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer, psnr
+from vipra_jax.models.vq_tokenizer import VQTokenizer, psnr
 from vipra_jax.train.optim import OptimConfig
-from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.run import RunConfig, train_model
 
 SCHEMA_VERSION = 1
 TOKENS_SCHEMA_VERSION = 1
 EVAL_FRAMES = 256
 PICTURE_FRAMES = 8
-
-
-def tokenizer_shape(cfg: Config) -> TokenizerShape:
-    c = cfg.tokenizer
-    try:
-        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
 
 
 def make_loss_fn(lpips_weight: float, lpips_graphdef):
@@ -197,7 +190,7 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
     stats["held_out_episodes"] = len(held_ids)
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
-        "tokenizer.json": json.dumps(shape_dict(shape), indent=1, sort_keys=True).encode(),
+        "tokenizer.json": json.dumps(tokenizer_shape_dict(shape), indent=1, sort_keys=True).encode(),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps(stats, indent=1).encode(),
         "reconstructions.png": picture(pool[:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),
@@ -209,29 +202,6 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
         **{f"eval/{k}": v for k, v in stats.items()},
     }
     return Payload(files=files, metrics=metrics)
-
-
-def shape_dict(shape: TokenizerShape) -> dict:
-    return {**shape.__dict__, "levels": list(shape.levels)}
-
-
-def read_shape(path: Path) -> TokenizerShape:
-    d = json.loads(path.read_text())
-    return TokenizerShape(**{**d, "levels": tuple(d["levels"])})
-
-
-def load_tokenizer(art: Artifact) -> VQTokenizer:
-    """The trained tokenizer of a `tokenizer` artifact."""
-    model = VQTokenizer(read_shape(art.file("tokenizer.json")), rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
-
-
-def load_tokens(art: Artifact) -> tuple[TokenizerShape, dict[str, np.ndarray]]:
-    """An `image_tokens` artifact: (tokenizer shape, {episode file relative to its dataset: int32 [T, N]})."""
-    with np.load(art.file("tokens.npz")) as z:
-        tokens = {k: z[k] for k in z.files}
-    return read_shape(art.file("tokenizer.json")), tokens
 
 
 def _run_tokens(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from stages.finetune import chunk_batch
+from vipra_jax.data.batch import Observation, Text, TokenBatch
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 
 
@@ -65,10 +66,11 @@ def test_the_ar_path_closes_the_gripper_in_jax_and_in_the_training_batches():
     # the finetune stage's batches tokenise the same way
     class Windows:
         def gather(self, ids):
-            return {"actions": a[ids][:, None], "action_mask": np.ones((len(ids), 1), bool)}
+            obs = Observation(Text(np.ones((len(ids), 1), bool), ids=np.zeros((len(ids), 1), np.int32)))
+            return TokenBatch(obs, actions=a[ids][:, None], action_mask=np.ones((len(ids), 1), bool))
 
-    batch = chunk_batch(Windows(), np.arange(10), stats, bins)
-    np.testing.assert_array_equal(batch["action_tokens"].reshape(10, 7), tok[:10])
+    _, actions = chunk_batch(Windows(), np.arange(10), stats, bins, future=False)
+    np.testing.assert_array_equal(actions.tokens.reshape(10, 7), tok[:10])
 
 
 def test_empty_bins_decode_inside_the_data_range_and_json_round_trips():

@@ -9,11 +9,13 @@ import numpy as np
 from flax import nnx
 
 from vipra_jax.data import augment as A
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.data.batch import Actions, Observation
+from vipra_jax.models.policy_model import ActionShape
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
-from vipra_jax.train.finetune_objective import FlowMatching, make_loss_fn, with_augmented_frames
+from vipra_jax.policy.build import make_policy_model
+from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 
 NO_COLOUR = dataclasses.replace(A.AugmentConfig(), colour_p=0.0)
 
@@ -76,34 +78,38 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
         codes_per_transition=4,
         latent_chunk=14,
     )
-    model = PolicyModel(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
+    model = make_policy_model(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
     r = np.random.default_rng(0)
     images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
     future = r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
-    batch = {
-        "text_features": jnp.asarray(r.normal(size=(3, 4, 384)), jnp.float32),
-        "text_valid": jnp.ones((3, 4), bool),
-        "actions": jnp.asarray(r.normal(size=(3, 14, 7)), jnp.float32),
-    }
+    obs = Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(3, 4, 384)), jnp.float32),
+            "text_valid": jnp.ones((3, 4), bool),
+            "images": images,
+            "future_images": future,
+        }
+    )
+    actions = Actions(jnp.asarray(r.normal(size=(3, 14, 7)), jnp.float32))
     graphdef, state = nnx.split(tok)
     seen = {}
 
     def inner(model, b, step, key, frozen):
-        seen.update(b)
+        seen["obs"], seen["actions"] = b
         return jnp.float32(0), {}
 
     key = jax.random.key(3)
-    with_augmented_frames(inner, graphdef)(model, {**batch, "images": images, "future_images": future}, 0, key, state)
-    assert "images" not in seen and seen["frames"].shape == (3, 2, 4) and seen["future"].shape == (3, 4)
+    with_augmented_frames(inner, graphdef)(model, (obs, actions), 0, key, state)
+    got = seen["obs"]
+    assert got.images is None and got.future_images is None and seen["actions"] is actions
+    assert got.frames.shape == (3, 2, 4) and got.future.shape == (3, 4)
     # the tokens are those of the augmented pixels, with the key the wrapper splits off
     x = jnp.concatenate([images.reshape(6, 16, 16, 3), future]).astype(jnp.float32) / 255
     want = tok.tokenize(A.augment_images(jax.random.split(key)[0], x)).reshape(9, -1)
-    np.testing.assert_array_equal(np.asarray(seen["frames"]).reshape(6, -1), np.asarray(want[:6]))
-    np.testing.assert_array_equal(np.asarray(seen["future"]), np.asarray(want[6:]))
+    np.testing.assert_array_equal(np.asarray(got.frames).reshape(6, -1), np.asarray(want[:6]))
+    np.testing.assert_array_equal(np.asarray(got.future), np.asarray(want[6:]))
     plain = tok.tokenize(x).reshape(9, -1)
     assert not np.array_equal(np.asarray(plain), np.asarray(want))  # augmentation changed some tokens
     # and the real loss runs on them: finite, with the +SP3 future-frame term
-    loss, m = with_augmented_frames(make_loss_fn(FlowMatching()), graphdef)(
-        model, {**batch, "images": images, "future_images": future}, 0, key, state
-    )
+    loss, m = with_augmented_frames(make_loss_fn(), graphdef)(model, (obs, actions), 0, key, state)
     assert np.isfinite(float(loss)) and {"fm", "ce/future"} <= set(m)

@@ -45,7 +45,7 @@ def test_tiny_collect_builds_videos_and_demos(built):
     # the expert approaches the cube: the TCP ends lower than it started
     assert demo.proprio[-1, 2] < demo.proprio[0, 2] - 0.05
     windows = WindowedDataset([demo], horizon=14)
-    assert next(windows.batches(4, seed=0))["actions"].shape == (4, 14, 7)
+    assert next(windows.batches(4, seed=0)).actions.shape == (4, 14, 7)
 
 
 @pytest.mark.slow

@@ -102,9 +102,10 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
 
 
 def test_mixture_windows_put_each_source_sample_in_its_slot():
+    from vipra_jax.data.batch import Text
     from vipra_jax.data.token_windows import MixtureWindows, TokenWindows
 
-    text = {"text_ids": np.zeros((1, 4), np.int32), "text_valid": np.ones((1, 4), bool)}
+    text = Text(np.ones((1, 4), bool), ids=np.zeros((1, 4), np.int32))
 
     def source(value, n_eps):
         tokens = [np.full((10, 3), value, np.int32) for _ in range(n_eps)]
@@ -114,28 +115,31 @@ def test_mixture_windows_put_each_source_sample_in_its_slot():
     mix = MixtureWindows([source(5, 3), source(7, 1)], [1.0, 3.0])
     src, _ = mix.draws(4, 32, seed=1)
     b = mix.batch(4, 32, seed=1)
-    np.testing.assert_array_equal(b["frames"][:, 0, 0], np.where(src == 0, 5, 7))  # each sample from its source
-    np.testing.assert_array_equal(b["latents"][:, 0, 0], np.where(src == 0, 5, 7))
-    assert b["text_ids"].shape == (32, 4) and abs(mix.counts(50, 32, 1)[1] / 1600 - 0.75) < 0.04
+    np.testing.assert_array_equal(b.obs.frames[:, 0, 0], np.where(src == 0, 5, 7))  # each sample from its source
+    np.testing.assert_array_equal(b.latents[:, 0, 0], np.where(src == 0, 5, 7))
+    assert b.obs.text.ids.shape == (32, 4) and b.obs.text.features is None and b.actions is None
+    assert abs(mix.counts(50, 32, 1)[1] / 1600 - 0.75) < 0.04
 
 
 def test_token_windows_give_k_action_chunks_and_the_pixels_of_their_frames():
+    from vipra_jax.data.batch import Text
     from vipra_jax.data.token_windows import TokenWindows
 
-    text = {"text_ids": np.zeros((1, 4), np.int32), "text_valid": np.ones((1, 4), bool)}
+    text = Text(np.ones((1, 4), bool), ids=np.zeros((1, 4), np.int32))
     tokens = [np.arange(6)[:, None].repeat(3, 1).astype(np.int32)]  # frame t's tokens are all t
     actions = [np.arange(6, dtype=np.float32)[:, None].repeat(7, 1)]
     images = [np.arange(6, dtype=np.uint8)[:, None, None, None].repeat(4, 1).repeat(4, 2).repeat(3, 3)]
     w = TokenWindows(tokens, None, [0], 3, text, ["ep"], actions=actions, action_chunk=1, images=images)
     b = w.gather(np.array([0, 4]))
-    assert b["actions"].shape == (2, 1, 7) and b["actions"][:, 0, 0].tolist() == [0.0, 4.0]  # a chunk of 1
-    assert b["images"].shape == (2, 2, 4, 4, 3) and b["future_images"].shape == (2, 4, 4, 3)
+    o = b.obs
+    assert b.actions.shape == (2, 1, 7) and b.actions[:, 0, 0].tolist() == [0.0, 4.0]  # a chunk of 1
+    assert o.images.shape == (2, 2, 4, 4, 3) and o.future_images.shape == (2, 4, 4, 3) and b.latents is None
     # pixels and tokens of the same frames: t-1 (clamped at 0), t and t+H (clamped at the end)
-    np.testing.assert_array_equal(b["images"][:, :, 0, 0, 0], b["frames"][:, :, 0])
-    np.testing.assert_array_equal(b["future_images"][:, 0, 0, 0], b["future"][:, 0])
-    assert b["future"][:, 0].tolist() == [3, 5] and w.names == ["ep"]
-    full = TokenWindows(tokens, None, [0], 3, text, actions=actions)
-    assert full.gather(np.array([4]))["actions"].shape == (1, 3, 7) and "images" not in full.gather(np.array([4]))
+    np.testing.assert_array_equal(o.images[:, :, 0, 0, 0], o.frames[:, :, 0])
+    np.testing.assert_array_equal(o.future_images[:, 0, 0, 0], o.future[:, 0])
+    assert o.future[:, 0].tolist() == [3, 5] and w.names == ["ep"]
+    full = TokenWindows(tokens, None, [0], 3, text, actions=actions).gather(np.array([4]))
+    assert full.actions.shape == (1, 3, 7) and full.obs.images is None
 
 
 @pytest.mark.slow

@@ -185,11 +185,13 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
     from flax import nnx
 
     from evals.bridge import VipraPolicy
-    from vipra_jax.models.policy_model import ActionShape, PolicyModel
+    from vipra_jax.models.fm_policy import FlowMatching
+    from vipra_jax.models.policy_model import ActionShape
     from vipra_jax.models.text import BPETokenizer
     from vipra_jax.models.transformer import TransformerShape
     from vipra_jax.models.video_model import VideoModelShape
     from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
+    from vipra_jax.policy.build import make_policy_model
     from vipra_jax.policy.normalize import ActionStats
     from vipra_jax.policy.policy import Policy, TextRows
 
@@ -205,10 +207,10 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
         codes_per_transition=4,
         latent_chunk=1,
     )
-    model = PolicyModel(video, ActionShape(horizon=1), rngs=nnx.Rngs(0))
+    model = make_policy_model(video, ActionShape(horizon=1), rngs=nnx.Rngs(0), flow=FlowMatching(steps=2))
     tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
     stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
-    policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe), flow_steps=2)
+    policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe))
     frames = np.random.default_rng(0).integers(0, 256, (2, 2, 16, 16, 3), dtype=np.uint8)
     assert policy.act(frames, [T.TASKS[0].instruction] * 2).shape == (2, 1, 7)
     env = BridgeEnv(EnvConfig(image_size=16))

@@ -90,14 +90,14 @@ def test_eval_refuses_to_execute_more_actions_than_the_policy_returns(evaluated)
 
 
 def test_the_ablation_variants_change_what_the_paper_changed():
-    from stages import finetune
+    from vipra_jax.policy.build import action_shape
 
     cfg = C.preset("tiny")
     v = {role: pipeline.variant(cfg, **sections) for role, sections in pipeline.ABLATION_VARIANTS.items()}
     for role, c in v.items():  # every variant's evaluation can run its policy's chunks
-        assert 1 <= c.eval.execute_steps <= finetune.action_shape(c).horizon, role
+        assert 1 <= c.eval.execute_steps <= action_shape(c).horizon, role
     no_ac = v["no_ac"]  # -AC: 1-step latents in pretraining, 1-step actions in finetuning and at inference
-    assert (no_ac.pretrain.latent_chunk, finetune.action_shape(no_ac).horizon, no_ac.eval.execute_steps) == (1, 1, 1)
+    assert (no_ac.pretrain.latent_chunk, action_shape(no_ac).horizon, no_ac.eval.execute_steps) == (1, 1, 1)
     sp3 = v["plus_sp3"]  # +SP3: future-frame prediction in finetuning, not in pretraining
-    assert not sp3.pretrain.future_frame and finetune.action_shape(sp3).future_frame_loss
-    assert finetune.action_shape(v["vipra"]).horizon == 14 and v["vipra"].pretrain.future_frame
+    assert not sp3.pretrain.future_frame and action_shape(sp3).future_frame_loss
+    assert action_shape(v["vipra"]).horizon == 14 and v["vipra"].pretrain.future_frame

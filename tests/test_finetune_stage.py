@@ -11,6 +11,11 @@ from stages.tokenizer import tokenize_frames
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
+from vipra_jax.data.token_corpus import load_tokens
+from vipra_jax.models.ar_policy import BinnedPolicy
+from vipra_jax.models.build import load_pretrained, load_tokenizer
+from vipra_jax.models.fm_policy import FlowMatchingPolicy
+from vipra_jax.policy.build import load_policy
 
 # the tests that share the session's artifact store run on one pytest-xdist worker
 pytestmark = pytest.mark.xdist_group("store")
@@ -40,13 +45,15 @@ def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames,
     m = art.manifest["metrics"]
     assert m["init"] == "pretrained" and np.isfinite(m["val/action_mse"])
     assert ("bins.json" in art.files) == (head == "ar")
-    policy = finetune.load_policy(store, art)
+    policy = load_policy(store, art)
+    assert type(policy.model) is {"fm": FlowMatchingPolicy, "ar": BinnedPolicy}[head]
     frames, instr = demo_frames
     a = policy.act(frames, instr)
     assert a.shape == (2, 14, 7) and np.isfinite(a).all()
     np.testing.assert_array_equal(policy.act(frames, instr), a)
     if head == "ar":  # bin values of the training demos: every action lies in their range
-        lo, hi = np.asarray(policy.bins.values).min(1), np.asarray(policy.bins.values).max(1)
+        values = np.asarray(policy.model.bins.values)
+        lo, hi = values.min(1), values.max(1)
         z = (a - np.asarray(policy.stats.mean)) / np.asarray(policy.stats.std)
         assert (z >= lo - 1e-4).all() and (z <= hi + 1e-4).all()
 
@@ -72,7 +79,7 @@ def test_scratch_has_no_pretrain_input_and_builds_without_one(collected, tokeniz
     )
     assert again.manifest["payload_digest"] == art.manifest["payload_digest"]  # bitwise reproducible
     frames, instr = demo_frames
-    assert finetune.load_policy(Store(tok.path.parent.parent), art).act(frames, instr).shape == (2, 14, 7)
+    assert load_policy(Store(tok.path.parent.parent), art).act(frames, instr).shape == (2, 14, 7)
 
 
 @pytest.mark.slow
@@ -87,15 +94,13 @@ def test_vipra_starts_from_the_pretrained_weights_and_scratch_does_not(pretraine
     import jax
     from flax import nnx
 
-    from stages import pretrain
-
     store, _, pre = pretrained
     _, tok, _, demo_tokens = tokenized
     _, _, demos = collected
     cfg = C.preset("tiny")
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     model, _ = finetune._base_model(cfg, inputs, 0, ["put carrot on plate"])
-    video, _ = pretrain.load_pretrained(pre)
+    video, _ = load_pretrained(pre)
     ours = jax.tree.leaves(nnx.state(model.video, nnx.Param))
     theirs = jax.tree.leaves(nnx.state(video, nnx.Param))
     assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(ours, theirs, strict=True))
@@ -120,7 +125,7 @@ def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_va
     train_files = [r["file"] for r in index if r["split"] == "train"]
     val_files = [r["file"] for r in index if r["split"] == "val"]
     assert (len(train_files), len(val_files)) == (4, 2)  # tiny: 4 + 2
-    _, tokens = finetune.load_tokens(demo_tokens)
+    _, tokens = load_tokens(demo_tokens)
     assert set(tokens) == set(train_files + val_files)  # demo_image_tokens covers the validation demos too
     owner = {}  # image-token row -> the demos whose frames have it
     for name, t in tokens.items():
@@ -150,14 +155,14 @@ def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_va
     assert art.manifest["metrics"]["demos"] == 2 and art.manifest["metrics"]["val_demos"] == 2
     assert art.manifest["metrics"]["windows"] == sum(len(tokens[f]) for f in train_files[:2])
     assert len(batches) == 6
-    for b in batches:
-        for row in b["frames"].reshape(-1, b["frames"].shape[-1]):
+    for obs, _ in batches:
+        for row in obs.frames.reshape(-1, obs.frames.shape[-1]):
             assert owner[row.tobytes()] & set(train_files[:2]), "a training frame from outside the first 2 demos"
     (windows,) = scored
     assert windows.names == val_files and np.isfinite(report["validation"]["action_mse"])
-    got = windows.gather(np.arange(len(windows)))
+    got = windows.gather(np.arange(len(windows))).obs
     assert len(windows) == sum(len(tokens[f]) for f in val_files)
-    for row in got["frames"].reshape(-1, got["frames"].shape[-1]):
+    for row in got.frames.reshape(-1, got.frames.shape[-1]):
         assert owner[row.tobytes()] & set(val_files)
 
 
@@ -186,7 +191,7 @@ def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, t
     art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     assert json.loads(art.file("action.json").read_text())["horizon"] == chunk
     assert np.isfinite(art.manifest["metrics"]["val/action_mse"])
-    policy = finetune.load_policy(Store(tok.path.parent.parent), art)
+    policy = load_policy(Store(tok.path.parent.parent), art)
     frames, instr = demo_frames
     a = policy.act(frames, instr)
     assert a.shape == (2, chunk, 7) and np.isfinite(a).all()
@@ -211,12 +216,12 @@ def test_augmented_finetuning_tokenises_pixels_in_the_step(pretrained, tokenized
     cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, "finetune.augment": True})
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
-    b = seen["batch"]
-    assert b["images"].shape == (8, 2, 64, 64, 3) and b["images"].dtype == np.uint8
-    assert "future_images" not in b  # only +SP3 tokenises the future frame
+    b, _ = seen["batch"]
+    assert b.images.shape == (8, 2, 64, 64, 3) and b.images.dtype == np.uint8
+    assert b.future_images is None and b.future is None  # only +SP3 reads (and tokenises) the future frame
     # the pixels are the windows' frames t-1, t: tokenised, they give the precomputed tokens of the same windows
-    pixels = b["images"].reshape(16, 64, 64, 3)
-    again = tokenize_frames(finetune.load_tokenizer(tok), pixels, C.preset("tiny").tokenizer.token_batch)
-    assert (again == b["frames"].reshape(16, -1)).mean() > 0.98
+    pixels = b.images.reshape(16, 64, 64, 3)
+    again = tokenize_frames(load_tokenizer(tok), pixels, C.preset("tiny").tokenizer.token_batch)
+    assert (again == b.frames.reshape(16, -1)).mean() > 0.98
     assert seen["frozen"] is not None  # the tokenizer's weights, passed to the step, never optimised
     assert np.isfinite(art.manifest["metrics"]["val/action_mse"])

@@ -11,6 +11,7 @@ from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
+from vipra_jax.models.build import load_lam
 
 # the tests that share the session's artifact store run on one pytest-xdist worker
 pytestmark = pytest.mark.xdist_group("store")
@@ -30,7 +31,7 @@ def test_tiny_latent_trains_and_reports_codes(trained):
     assert 1.0 <= codes["perplexity"] <= cfg.codebook_size
     assert np.array(codes["counts_per_position"]).shape == (cfg.code_grid**2, cfg.codebook_size)
     assert not (store.root / ".work" / "latent" / lam.id).exists()  # checkpoints removed once the artifact exists
-    model = latent.load_lam(lam)
+    model = load_lam(lam)
     assert model.shape.codebook_size == cfg.codebook_size
 
 

@@ -13,7 +13,10 @@ from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
+from vipra_jax.data.token_corpus import load_token_corpus, load_tokens
 from vipra_jax.data.token_windows import TokenWindows
+from vipra_jax.models.build import load_pretrained, load_tokenizer
+from vipra_jax.models.text import text_rows
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
 # the tests that share the session's artifact store run on one pytest-xdist worker
@@ -32,7 +35,7 @@ def test_tokenizer_artifact_reports_psnr_and_usage_and_tokenises_every_frame(col
     png = cv2.imread(str(tok.file("reconstructions.png")))
     assert png.shape == (2 * 64, tokenizer.PICTURE_FRAMES * 64, 3)
     for art, source in ((tokens, videos), (demo_tokens, demos)):
-        shape, table = tokenizer.load_tokens(art)
+        shape, table = load_tokens(art)
         paths = episode_paths(source.path / "episodes")
         assert sorted(table) == sorted(str(p.relative_to(source.path)) for p in paths)
         ep = read_episode(paths[0])
@@ -40,12 +43,12 @@ def test_tokenizer_artifact_reports_psnr_and_usage_and_tokenises_every_frame(col
         assert first.shape == (ep.num_steps, shape.tokens_per_frame) == (ep.num_steps, 64)
         assert first.dtype == np.int32 and first.min() >= 0 and first.max() < 64
     # the stored tokens are what the stored tokenizer gives
-    model = tokenizer.load_tokenizer(tok)
+    model = load_tokenizer(tok)
     ep = read_episode(episode_paths(videos.path / "episodes")[0])
     again = tokenizer.tokenize_frames(model, ep.frames[:5], 8)
     np.testing.assert_array_equal(
         again,
-        tokenizer.load_tokens(tokens)[1][str(episode_paths(videos.path / "episodes")[0].relative_to(videos.path))][:5],
+        load_tokens(tokens)[1][str(episode_paths(videos.path / "episodes")[0].relative_to(videos.path))][:5],
     )
 
 
@@ -59,7 +62,7 @@ def test_pretrain_learns_and_reports_validation_losses(pretrained):
     m = art.manifest["metrics"]
     assert m["sequence_length"] == 16 + 3 * 65 + 14 * 5
     assert {"val/ce/latents", "val/ce/future", "val/ce/frame"} <= set(m) and "val/ce/text" not in m  # MiniLM
-    model, bpe = pretrain.load_pretrained(art)
+    model, bpe = load_pretrained(art)
     assert bpe is None and model.shape.text_encoder == "minilm"
     png = cv2.imread(str(art.file("predictions.png")))  # frame t, true t+H, predicted t+H
     assert png.shape[0] == 3 * 64 and png.shape[1] % 64 == 0 and png.shape[1] >= 64
@@ -77,12 +80,12 @@ def test_pretrain_bpe_without_future_frame(trained, tokenized, tmp_path):
     assert m["sequence_length"] == 16 + 2 * 65 + 14 * 5  # -SP2: no future frame tokens
     assert "val/ce/text" in m and "val/ce/future" not in m and "val/ce/latents" in m
     assert cv2.imread(str(art.file("predictions.png"))).shape[0] == 2 * 64  # no predicted row without the future frame
-    model, bpe = pretrain.load_pretrained(art)
+    model, bpe = load_pretrained(art)
     assert bpe is not None and bpe.decode(bpe.encode(["put carrot on plate"], 16)[0][0]) == "put carrot on plate"
     # the loaded weights reproduce the artifact's validation numbers on its own windows
-    names, tok, lab, instr, _, _ = pretrain.load_inputs(inputs)
+    names, tok, lab, instr, _, _ = load_token_corpus(inputs)
     table = sorted(set(instr))
-    text = pretrain.text_rows(cfg, table, bpe)
+    text = text_rows("bpe", cfg.pretrain.text_len, table, bpe)
     rows = np.array([table.index(s) for s in instr])
     w = TokenWindows(tok, lab, rows, 14, text, names)
     terms = jax.device_get(pretrain_losses(model, w.gather(np.arange(8))))

@@ -11,6 +11,7 @@ from stages import collect
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.data import collect_plan
 
 # 4 demos, 2 worlds a batch (demos 2 and 3 come from the second batch's key); 45 steps let the expert stack the
 # cube (its first success comes at about step 40), the carrot needs longer: recorded failures must replay too
@@ -83,13 +84,13 @@ def test_a_flipped_gripper_sign_is_detected(replays):
 def test_reset_keys_follow_collects_batches():
     cfg = C.override(C.preset("tiny"), DEMOS)
     keys = R.reset_keys(cfg, 0, 3)
-    stream = collect.stream_seed(0, "demos")
-    first, _ = collect.world_keys(collect.batch_key(stream, 0), 2)
-    second, _ = collect.world_keys(collect.batch_key(stream, 2), 2)
+    stream = collect_plan.stream_seed(0, "demos")
+    first, _ = collect_plan.world_keys(collect_plan.batch_key(stream, 0), 2)
+    second, _ = collect_plan.world_keys(collect_plan.batch_key(stream, 2), 2)
     np.testing.assert_array_equal(keys, np.concatenate([np.asarray(first), np.asarray(second)[:1]]))
     assert keys.shape == (3, 2) and len({tuple(k) for k in keys.tolist()}) == 3
     # videos and demos of one stage seed draw different streams
-    assert collect.stream_seed(0, "videos") != stream == collect.stream_seed(0, "demos")
+    assert collect_plan.stream_seed(0, "videos") != stream == collect_plan.stream_seed(0, "demos")
 
 
 @pytest.mark.slow

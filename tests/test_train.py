@@ -142,6 +142,7 @@ def test_sharded_training_on_8_devices_matches_one_device(tmp_path):
 VIDEO_SHARDED_SCRIPT = r"""
 import json, sys, jax, jax.numpy as jnp, numpy as np
 from flax import nnx
+from vipra_jax.data.batch import TokenBatch
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train import sharding
@@ -154,10 +155,10 @@ shape = VideoModelShape(TransformerShape(width=64, depth=2, heads=4, kv_heads=2,
                         8, 4, 14)
 def batch(k):
     r = np.random.default_rng(k)
-    return {"text_ids": r.integers(3, 64, (8, 8)).astype(np.int32), "text_valid": np.ones((8, 8), bool),
-            "frames": r.integers(0, 32, (8, 2, 16)).astype(np.int32),
+    return TokenBatch.from_dict({"text_ids": r.integers(3, 64, (8, 8)).astype(np.int32),
+            "text_valid": np.ones((8, 8), bool), "frames": r.integers(0, 32, (8, 2, 16)).astype(np.int32),
             "future": r.integers(0, 32, (8, 16)).astype(np.int32),
-            "latents": r.integers(0, 8, (8, 14, 4)).astype(np.int32)}
+            "latents": r.integers(0, 8, (8, 14, 4)).astype(np.int32)})
 out, states = {}, {}
 for name, mesh in (("one", sharding.make_mesh(devices=jax.devices()[:1])), ("eight", sharding.make_mesh(fsdp=4))):
     model = VideoModel(shape, rngs=nnx.Rngs(0))

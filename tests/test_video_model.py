@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from vipra_jax.data.batch import TokenBatch, check
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train.optim import OptimConfig, build_optimizer
@@ -20,18 +21,33 @@ BASE = VideoModelShape(
 )
 
 
-def batch(shape: VideoModelShape, b: int = 2, seed: int = 0) -> dict:
+def batch(shape: VideoModelShape, b: int = 2, seed: int = 0) -> TokenBatch:
     r = np.random.default_rng(seed)
     out = {
-        "text_ids": r.integers(3, max(shape.text_vocab, 4), (b, shape.text_len)).astype(np.int32),
         "text_valid": np.ones((b, shape.text_len), bool),
-        "text_features": r.normal(size=(b, shape.text_len, 384)).astype(np.float32),
         "frames": r.integers(0, shape.image_codes, (b, 2, shape.image_tokens)).astype(np.int32),
         "future": r.integers(0, shape.image_codes, (b, shape.image_tokens)).astype(np.int32),
         "latents": r.integers(0, shape.latent_codes, (b, 14, shape.codes_per_transition)).astype(np.int32),
     }
+    if shape.text_encoder == "bpe":
+        out["text_ids"] = r.integers(3, max(shape.text_vocab, 4), (b, shape.text_len)).astype(np.int32)
+    else:
+        out["text_features"] = r.normal(size=(b, shape.text_len, 384)).astype(np.float32)
     out["text_valid"][:, -2:] = False
-    return {k: jnp.asarray(v) for k, v in out.items()}
+    return jax.tree.map(jnp.asarray, TokenBatch.from_dict(out))
+
+
+def _with(b: TokenBatch, **obs) -> TokenBatch:
+    return b.replace(obs=b.obs.replace(**obs))
+
+
+def test_the_spec_describes_the_pretraining_batch():
+    spec = BASE.inputs_spec(2)
+    b = batch(BASE)
+    check(b.replace(latents=b.latents[:, :14]), spec)
+    assert spec.obs.text.ids.shape == (2, 6) and spec.obs.text.features is None and spec.obs.future.shape == (2, 9)
+    minilm = dataclasses.replace(BASE, text_encoder="minilm", future_frame=False, latent_actions=False).inputs_spec(1)
+    assert minilm.obs.text.features.shape == (1, 6, 384) and minilm.obs.future is None and minilm.latents is None
 
 
 def test_layout_is_the_official_order():
@@ -65,13 +81,13 @@ def test_later_segments_never_change_earlier_logits():
     model = VideoModel(BASE, rngs=nnx.Rngs(0))
     b = batch(BASE)
     base = model(b)
-    moved = model({**b, "latents": (b["latents"] + 3) % 8})
+    moved = model(b.replace(latents=(b.latents + 3) % 8))
     for name in ("text", "frame", "future"):
         np.testing.assert_array_equal(np.asarray(moved[name]), np.asarray(base[name]))
     # the first latent code is predicted before any latent token is seen; every later one sees the moved codes
     np.testing.assert_array_equal(np.asarray(moved["latents"][:, 0, 0]), np.asarray(base["latents"][:, 0, 0]))
     assert float(jnp.abs(moved["latents"][:, 0, 1:] - base["latents"][:, 0, 1:]).min()) > 0
-    moved = model({**b, "future": (b["future"] + 5) % 16})
+    moved = model(_with(b, future=(b.obs.future + 5) % 16))
     assert float(jnp.abs(moved["latents"] - base["latents"]).max()) > 0  # the chunk is conditioned on the future
     np.testing.assert_array_equal(np.asarray(moved["frame"]), np.asarray(base["frame"]))
 
@@ -86,7 +102,7 @@ def test_loss_weights_and_text_mask():
     assert "ce/frame" in terms and float(total_loss({"ce/frame": terms["ce/frame"]}, w)) == 0.0
     # padded text positions carry no loss: changing their targets leaves the text CE unchanged
     b = batch(BASE)
-    other = {**b, "text_ids": b["text_ids"].at[:, -2:].set(1)}
+    other = _with(b, text=b.obs.text.replace(ids=b.obs.text.ids.at[:, -2:].set(1)))
     np.testing.assert_allclose(float(pretrain_losses(model, other)["ce/text"]), float(terms["ce/text"]), rtol=1e-6)
 
 
@@ -108,21 +124,21 @@ def test_loss_falls_when_latents_follow_the_frames():
     losses = []
     for i in range(40):
         b = batch(shape, b=8, seed=i)
-        lat = jnp.broadcast_to((b["frames"][:, 1, :1] % 8)[:, :, None], (8, 14, 4)).astype(jnp.int32)
-        state, m = step(state, {**b, "latents": lat, "future": b["frames"][:, 1]})
+        lat = jnp.broadcast_to((b.obs.frames[:, 1, :1] % 8)[:, :, None], (8, 14, 4)).astype(jnp.int32)
+        state, m = step(state, _with(b, future=b.obs.frames[:, 1]).replace(latents=lat))
         losses.append(float(m["loss"]))
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
 
 
 def test_paper_preset_builds_a_llama_2_7b_shaped_decoder_abstractly():
-    from stages import pretrain
     from vipra_jax import config as C
+    from vipra_jax.models.build import transformer_shape, video_shape
 
     cfg = C.preset("paper")
-    t = pretrain.transformer_shape(cfg)
+    t = transformer_shape(cfg)
     assert (t.width, t.depth, t.heads, t.mlp_dim, t.dim_head) == (4096, 32, 32, 11008, 128)
     assert abs(t.num_params() - 6.476e9) / 6.476e9 < 0.002  # LLaMA-2-7B without its 32000 x 4096 embeddings/head
-    shape = pretrain.model_shape(cfg, 32000, 8192, 196, 8, 16)
+    shape = video_shape(cfg, 32000, 8192, 196, 8, 16)
     abstract = nnx.eval_shape(lambda: VideoModel(shape, rngs=nnx.Rngs(0)))
     params = nnx.state(abstract, nnx.Param)
     assert params["transformer"]["layers"]["q_proj"]["kernel"].get_value().shape == (32, 4096, 4096)

@@ -1,3 +1,4 @@
+import jax
 import numpy as np
 import pytest
 from episodes import make_episode
@@ -62,8 +63,8 @@ def test_shuffling_is_a_function_of_seed_and_epoch(episodes):
     assert not np.array_equal(a, ds.order(seed=1, epoch=0))
     assert not np.array_equal(a, ds.order(seed=0, epoch=1))
     again = WindowedDataset(episodes, horizon=H)  # a new dataset object, same order
-    first = [bt["step"].tolist() for bt in again.batches(8, seed=0)]
-    assert first == [bt["step"].tolist() for bt in ds.batches(8, seed=0)]
+    first = [bt.step.tolist() for bt in again.batches(8, seed=0)]
+    assert first == [bt.step.tolist() for bt in ds.batches(8, seed=0)]
 
 
 def test_batches_stack_arrays_and_drop_the_ragged_tail(episodes):
@@ -71,22 +72,23 @@ def test_batches_stack_arrays_and_drop_the_ragged_tail(episodes):
     batches = list(ds.batches(16, seed=3))
     assert len(batches) == len(ds) // 16
     b = batches[0]
-    assert b["frames"].shape == (16, 2, 16, 16, 3) and b["frames"].dtype == np.uint8
-    assert b["future_frame"].shape == (16, 16, 16, 3)
-    assert b["actions"].shape == (16, H, 7) and b["actions"].dtype == np.float32
-    assert b["action_mask"].shape == (16, H) and len(b["instruction"]) == 16
-    seen = np.concatenate([np.stack([x["episode"], x["step"]], 1) for x in ds.batches(16, seed=3, drop_last=False)])
+    assert b.frames.shape == (16, 2, 16, 16, 3) and b.frames.dtype == np.uint8
+    assert b.future_frame.shape == (16, 16, 16, 3)
+    assert b.actions.shape == (16, H, 7) and b.actions.dtype == np.float32
+    assert b.action_mask.shape == (16, H) and len(b.instruction) == 16 and b.latents is None
+    seen = np.concatenate([np.stack([x.episode, x.step], 1) for x in ds.batches(16, seed=3, drop_last=False)])
     assert len({tuple(r) for r in seen}) == len(ds)
     j = to_device(b)
-    assert j["actions"].shape == (16, H, 7) and float(j["actions"].sum()) == pytest.approx(float(b["actions"].sum()))
-    assert j["instruction"] == b["instruction"]
+    assert isinstance(j.actions, jax.Array) and j.actions.shape == (16, H, 7)
+    assert float(j.actions.sum()) == pytest.approx(float(b.actions.sum()))
+    assert j.instruction == b.instruction and j.latents is None
 
 
 def test_latent_chunks_pass_through(episodes):
     lat = [np.full((ep.num_steps, H, 4), i, np.int32) for i, ep in enumerate(episodes)]
     ds = WindowedDataset(episodes, horizon=H, latents=lat)
     assert ds[25].latents.shape == (H, 4) and (ds[25].latents == 1).all()
-    assert next(ds.batches(4, seed=0))["latents"].shape == (4, H, 4)
+    assert next(ds.batches(4, seed=0)).latents.shape == (4, H, 4)
     with pytest.raises(EpisodeError, match=r"latents\[1\]: expected \[T=9, H=14, C\]"):
         WindowedDataset(episodes, horizon=H, latents=[lat[0], lat[0], lat[2]])
 
@@ -94,7 +96,7 @@ def test_latent_chunks_pass_through(episodes):
 def test_actionless_videos_and_mixed_inputs():
     vids = [make_episode(num_steps=6, size=16, seed=i, actions=False) for i in range(2)]
     ds = WindowedDataset(vids, horizon=H)
-    assert ds[0].actions is None and "actions" not in next(ds.batches(4, seed=0))
+    assert ds[0].actions is None and next(ds.batches(4, seed=0)).actions is None
     with pytest.raises(EpisodeError, match="mixes episodes with and without actions"):
         WindowedDataset([vids[0], make_episode(num_steps=6, size=16)], horizon=H)
     with pytest.raises(EpisodeError, match="episode 1 .* frames are \\(32, 32\\)"):

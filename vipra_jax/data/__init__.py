@@ -11,13 +11,14 @@ from vipra_jax.data.mcap_io import (
     write_episode,
     write_episodes,
 )
-from vipra_jax.data.windows import Window, WindowedDataset, collate, pad_action_chunk, to_device
+from vipra_jax.data.windows import Window, WindowBatch, WindowedDataset, collate, pad_action_chunk, to_device
 
 __all__ = [
     "Episode",
     "EpisodeError",
     "EpisodeMeta",
     "Window",
+    "WindowBatch",
     "WindowedDataset",
     "collate",
     "encode_episode",

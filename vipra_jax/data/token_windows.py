@@ -5,16 +5,18 @@ Built from three artifacts' payloads: per-episode image tokens [T, N] (`image_to
 (`labels`) and each episode's instruction (the `videos` metadata). Frame t-1 is clamped to 0 and t+H to the last
 frame, as `data.windows`. Text rows come from a table with one row per distinct instruction, so the frozen MiniLM
 runs once per instruction, not once per sample. The batch of step k is a pure function of (seed, k), so a resumed
-run reads the same batches.
+run reads the same batches. A batch is a `data.batch.TokenBatch` (numpy leaves).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
+import jax
 import numpy as np
 from jaxtyping import Int32
 
+from vipra_jax.data.batch import Observation, Text, TokenBatch
 from vipra_jax.data.clips import mixture_counts, mixture_draws, step_indices
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.windows import pad_action_chunk
@@ -27,13 +29,13 @@ class TokenWindows:
         labels: Sequence[np.ndarray] | None,
         instruction_ids: Sequence[int],
         horizon: int,
-        text: Mapping[str, np.ndarray],
+        text: Text,
         names: Sequence[str] | None = None,
         actions: Sequence[np.ndarray] | None = None,
         action_chunk: int | None = None,
         images: Sequence[np.ndarray] | None = None,
     ):
-        """`text`: arrays with one row per instruction id (`text_ids` or `text_features`, and `text_valid`);
+        """`text`: one row per instruction id (BPE ids or MiniLM features, and the validity mask);
         `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+K-1, K = `action_chunk`
         (default: the horizon H); `images`: per episode uint8 [T, H, W, 3] frames, giving each window the pixels of
         frames t-1, t (`images`) and t+H (`future_images`) as well, for augmentation before tokenising."""
@@ -71,7 +73,7 @@ class TokenWindows:
         self.instruction_ids = np.asarray(instruction_ids, np.int32)
         self.horizon = horizon
         self.action_chunk = horizon if action_chunk is None else action_chunk
-        self.text = {k: np.asarray(v) for k, v in text.items()}
+        self.text = jax.tree.map(np.asarray, text)
         lengths = np.array([len(t) for t in self.tokens])
         self.index = np.stack(
             [np.repeat(np.arange(len(lengths)), lengths), np.concatenate([np.arange(n) for n in lengths])], axis=1
@@ -80,7 +82,7 @@ class TokenWindows:
     def __len__(self) -> int:
         return len(self.index)
 
-    def gather(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+    def gather(self, ids: np.ndarray) -> TokenBatch:
         e, t = self.index[ids, 0], self.index[ids, 1]
         frames = np.empty((len(ids), 2, self.tokens[0].shape[1]), np.int32)
         future = np.empty((len(ids), self.tokens[0].shape[1]), np.int32)
@@ -88,25 +90,26 @@ class TokenWindows:
             tok = self.tokens[ei]
             frames[j, 0], frames[j, 1] = tok[max(ti - 1, 0)], tok[ti]
             future[j] = tok[min(ti + self.horizon, len(tok) - 1)]
-        out = {"frames": frames, "future": future}
+        images = future_images = latents = actions = mask = None
         if self.images is not None:
             prev = [self.images[ei][max(ti - 1, 0)] for ei, ti in zip(e, t, strict=True)]
             cur = [self.images[ei][ti] for ei, ti in zip(e, t, strict=True)]
-            out["images"] = np.stack([np.stack(prev), np.stack(cur)], axis=1)
-            out["future_images"] = np.stack(
+            images = np.stack([np.stack(prev), np.stack(cur)], axis=1)
+            future_images = np.stack(
                 [self.images[ei][min(ti + self.horizon, len(self.images[ei]) - 1)] for ei, ti in zip(e, t, strict=True)]
             )
         if self.labels is not None:
-            out["latents"] = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
+            latents = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
         if self.actions is not None:
             chunks = [pad_action_chunk(self.actions[ei], ti, self.action_chunk) for ei, ti in zip(e, t, strict=True)]
-            out["actions"] = np.stack([c for c, _ in chunks])
-            out["action_mask"] = np.stack([m for _, m in chunks])
+            actions = np.stack([c for c, _ in chunks])
+            mask = np.stack([m for _, m in chunks])
         rows = self.instruction_ids[e]
-        out.update({k: v[rows] for k, v in self.text.items()})
-        return out
+        text = jax.tree.map(lambda v: v[rows], self.text)
+        obs = Observation(text, frames, future, images, future_images)
+        return TokenBatch(obs, latents, actions, mask)
 
-    def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
+    def batch(self, step: int, batch_size: int, seed: int) -> TokenBatch:
         return self.gather(step_indices(len(self), step, batch_size, seed))
 
 
@@ -138,15 +141,15 @@ class MixtureWindows:
     def draws(self, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         return mixture_draws([len(s) for s in self.sources], self.weights, step, batch_size, seed, salt=23)
 
-    def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
+    def batch(self, step: int, batch_size: int, seed: int) -> TokenBatch:
         src, ids = self.draws(step, batch_size, seed)
         parts = {s: self.sources[s].gather(ids[src == s]) for s in np.unique(src)}
-        keys = next(iter(parts.values())).keys()
-        out = {k: np.empty((batch_size, *parts[src[0]][k].shape[1:]), parts[src[0]][k].dtype) for k in keys}
+        first, treedef = jax.tree.flatten(parts[src[0]])
+        out = [np.empty((batch_size, *x.shape[1:]), x.dtype) for x in first]
         for s, part in parts.items():
-            for k in keys:
-                out[k][src == s] = part[k]
-        return out
+            for o, x in zip(out, jax.tree.leaves(part), strict=True):
+                o[src == s] = x
+        return jax.tree.unflatten(treedef, out)
 
     def counts(self, steps: int, batch_size: int, seed: int) -> np.ndarray:
         return mixture_counts([len(s) for s in self.sources], self.weights, steps, batch_size, seed, salt=23)

@@ -3,11 +3,13 @@
 A window at step t holds frames (t-1, t), the future frame t+H, the action chunk t..t+H-1 and the instruction
 (and, once labelled, the latent action chunk). Frame t-1 is clamped to 0 and t+H to the last frame. Actions past
 the episode end are padded with zero deltas and the last gripper value (the official `delta-eef` rule), and
-`action_mask` marks the real ones. Shuffling is a pure function of (seed, epoch).
+`action_mask` marks the real ones. Shuffling is a pure function of (seed, epoch). Batches are `WindowBatch`es
+of pixels and strings on the host (this module never imports jax: `to_device` does, for callers that train).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -89,32 +91,49 @@ class WindowedDataset:
         """The sample order of one epoch: a permutation fixed by (seed, epoch)."""
         return np.random.default_rng([seed, epoch]).permutation(len(self))
 
-    def batches(self, batch_size: int, seed: int, epoch: int = 0, *, drop_last: bool = True) -> Iterator[dict]:
-        """Shuffled batches of stacked numpy arrays (plus `instruction`: a list of strings)."""
+    def batches(self, batch_size: int, seed: int, epoch: int = 0, *, drop_last: bool = True) -> Iterator[WindowBatch]:
+        """Shuffled batches of stacked windows."""
         order = self.order(seed, epoch)
         stop = len(order) - len(order) % batch_size if drop_last else len(order)
         for start in range(0, stop, batch_size):
             yield collate([self[int(i)] for i in order[start : start + batch_size]])
 
 
-def collate(windows: Sequence[Window]) -> dict:
-    batch = {
-        "frames": np.stack([w.frames for w in windows]),
-        "future_frame": np.stack([w.future_frame for w in windows]),
-        "action_mask": np.stack([w.action_mask for w in windows]),
-        "episode": np.array([w.episode for w in windows], np.int32),
-        "step": np.array([w.step for w in windows], np.int32),
-        "instruction": [w.instruction for w in windows],
-    }
-    if windows[0].actions is not None:
-        batch["actions"] = np.stack([w.actions for w in windows])
-    if windows[0].latents is not None:
-        batch["latents"] = np.stack([w.latents for w in windows])
-    return batch
+@dataclass(frozen=True)
+class WindowBatch:
+    """Windows stacked along a leading batch axis; `actions` (videos have none) and `latents` (before labelling)
+    may be absent."""
+
+    frames: UInt8[np.ndarray, "B 2 H W 3"]
+    future_frame: UInt8[np.ndarray, "B H W 3"]
+    action_mask: Bool[np.ndarray, "B K"]
+    episode: Int32[np.ndarray, " B"]
+    step: Int32[np.ndarray, " B"]
+    instruction: tuple[str, ...]
+    actions: Float32[np.ndarray, "B K A"] | None = None
+    latents: Int32[np.ndarray, "B K C"] | None = None
 
 
-def to_device(batch: dict) -> dict:
-    """The numeric arrays of a batch as jax arrays (strings stay on the host)."""
+def collate(windows: Sequence[Window]) -> WindowBatch:
+    return WindowBatch(
+        frames=np.stack([w.frames for w in windows]),
+        future_frame=np.stack([w.future_frame for w in windows]),
+        action_mask=np.stack([w.action_mask for w in windows]),
+        episode=np.array([w.episode for w in windows], np.int32),
+        step=np.array([w.step for w in windows], np.int32),
+        instruction=tuple(w.instruction for w in windows),
+        actions=None if windows[0].actions is None else np.stack([w.actions for w in windows]),
+        latents=None if windows[0].latents is None else np.stack([w.latents for w in windows]),
+    )
+
+
+def to_device(batch: WindowBatch) -> WindowBatch:
+    """The numeric arrays of a batch as jax arrays (the instructions stay host strings)."""
     import jax.numpy as jnp  # noqa: PLC0415 (jax is imported only by callers that train)
 
-    return {k: v if k == "instruction" else jnp.asarray(v) for k, v in batch.items()}
+    arrays = {
+        f.name: jnp.asarray(getattr(batch, f.name))
+        for f in dataclasses.fields(batch)
+        if f.name != "instruction" and getattr(batch, f.name) is not None
+    }
+    return dataclasses.replace(batch, **arrays)

@@ -1,37 +1,40 @@
-"""The policy network: the pretrained video model plus an action head, flow matching (FM) or autoregressive bins (AR).
+"""The policy network: the pretrained video model plus an action head, behind one interface.
+
+`PolicyModel` is the base: `compute_loss(rng, obs, actions)` for finetuning and `sample_actions(rng, obs)` for
+inference, both over typed batches (`data.batch`). Its heads are siblings: `FlowMatchingPolicy` (ViPRA-FM,
+models/fm_policy.py) and `BinnedPolicy` (ViPRA-AR, models/ar_policy.py); `policy.build` picks one from the config.
 
 Training sequence: [prefix: text, frame t-1, frame t] [frame t+H: +SP3 only] [actions]. The prefix is causal, as
 in pretraining, so its KV cache is the pretrained model's. The context the actions attend to is the prefix, and with
 +SP3 also the future frame: as the official `generate_latent_state_action_pred`, +SP3 inference first generates the
 future frame's tokens greedily over the prefix cache, then the actions attend to prefix + generated frame (so the
 actions are coupled to the predicted frame, and inference pays for generating it). Action positions follow the
-context in training and inference alike.
-
-- FM (ViPRA's `ActionEncoder` / `action_head`, docs/sources.md §2): H action tokens, each
-  `MLP([Linear(a_i), sinusoid(t)])`, GELU, dropout; a linear velocity head. The action block is causal (ViPRA) or
-  bidirectional (pi0) by `action_attention`.
-- AR: H x A tokens, one per action dimension, from per-dimension quantile bins; embedding = bin + dimension
-  embeddings; a linear head over the bins; causal.
+context in training and inference alike. Everything about the context (passes, masks, positions, caches) lives in
+the base; a head says how many tokens a chunk takes, whether its block is causal, how it embeds and reads them.
 """
 
 from __future__ import annotations
 
-import math
+import abc
 from dataclasses import dataclass
 from typing import Literal
 
-import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
+from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.models.transformer import KVCache, extend_cache
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.policy import sampling
+from vipra_jax.policy.normalize import ActionBins
+from vipra_jax.train.pretrain_objective import cross_entropy
 
 
 @dataclass(frozen=True)
 class ActionShape:
-    kind: Literal["fm", "ar"] = "fm"
+    kind: Literal["fm", "ar"] = "fm"  # the head: flow matching or autoregressive bins
     horizon: int = 14  # actions per chunk (`finetune.action_chunk`; 1 is the -AC ablation)
     action_dim: int = 7
     bins: int = 256  # AR only
@@ -41,66 +44,86 @@ class ActionShape:
     )
     dropout: float = 0.1
 
-    @property
-    def action_tokens(self) -> int:
-        return self.horizon * (self.action_dim if self.kind == "ar" else 1)
 
+class PolicyModel(nnx.Module, abc.ABC):
+    """The video model and an action head. A head's parameters are created after the video model's, from the same
+    `rngs`. `future_frame_weight` weighs +SP3's future-frame CE in the loss."""
 
-def time_embedding(t: Float[Array, " B"], dim: int, max_period: float = 1e4) -> Float[Array, "B D"]:
-    """Sinusoidal embedding of t in [0, 1] used raw (ViPRA's convention)."""
-    half = dim // 2
-    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
-    args = t[:, None].astype(jnp.float32) * freqs[None]
-    return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
-
-
-class PolicyModel(nnx.Module):
-    def __init__(self, video_shape: VideoModelShape, action: ActionShape, *, rngs: nnx.Rngs):
+    def __init__(
+        self, video_shape: VideoModelShape, action: ActionShape, *, future_frame_weight: float = 1.0, rngs: nnx.Rngs
+    ):
         self.video = VideoModel(video_shape, rngs=rngs)
         self.action = action
-        d = video_shape.transformer.width
-        if action.kind == "fm":
-            self.action_in = nnx.Linear(action.action_dim, d // 2, rngs=rngs)
-            self.action_mlp1 = nnx.Linear(d // 2 + d // 2, d, rngs=rngs)
-            self.action_mlp2 = nnx.Linear(d, d, rngs=rngs)
-            self.action_out = nnx.Linear(d, action.action_dim, rngs=rngs)
-        else:
-            self.bin_embed = nnx.Embed(action.bins, d, embedding_init=nnx.initializers.normal(0.02), rngs=rngs)
-            self.dim_embed = nnx.Param(jax.random.normal(rngs.params(), (action.action_dim, d)) * 0.02)
-            self.bin_head = nnx.Linear(d, action.bins, use_bias=False, rngs=rngs)
+        self.future_frame_weight = future_frame_weight
 
-    # ------------------------------------------------------------ embeddings
+    # ------------------------------------------------------------ what a head defines
 
-    def embed_noisy_actions(
-        self, x: Float[Array, "B H A"], t: Float[Array, " B"], key: Array | None = None
-    ) -> Float[Array, "B H D"]:
-        d = self.video.shape.transformer.width
-        a = self.action_in(x)
-        te = jnp.broadcast_to(time_embedding(t, d // 2)[:, None], a.shape)
-        h = jax.nn.gelu(self.action_mlp1(jnp.concatenate([a, te], axis=-1)))
-        if key is not None and self.action.dropout > 0:  # training
-            keep = jax.random.bernoulli(key, 1 - self.action.dropout, h.shape)
-            h = jnp.where(keep, h / (1 - self.action.dropout), 0.0)
-        return self.action_mlp2(h)
+    @classmethod
+    @abc.abstractmethod
+    def create(
+        cls,
+        video_shape: VideoModelShape,
+        action: ActionShape,
+        *,
+        rngs: nnx.Rngs,
+        flow=None,
+        bins: ActionBins | None = None,
+        future_frame_weight: float = 1.0,
+    ) -> PolicyModel:
+        """The head from the settings every head is offered (FM's `flow`, AR's `bins`); each takes its own."""
 
-    def embed_action_tokens(self, tokens: Int[Array, "B K"], start: int = 0) -> Float[Array, "B K D"]:
-        dims = (start + jnp.arange(tokens.shape[1])) % self.action.action_dim
-        return self.bin_embed(tokens) + self.dim_embed[...][dims]
+    @classmethod
+    def fit_bins(cls, action: ActionShape, actions: Float[np.ndarray, "N A"]) -> ActionBins | None:
+        """Bins the head tokenises normalised training actions into, fitted on them (none by default)."""
+        del action, actions
+        return None
+
+    @property
+    @abc.abstractmethod
+    def action_tokens(self) -> int:
+        """Tokens of one action chunk in the sequence."""
+
+    @property
+    @abc.abstractmethod
+    def causal_actions(self) -> bool:
+        """Whether an action token sees only the action tokens before it (else the whole block)."""
+
+    @abc.abstractmethod
+    def compute_loss(self, rng: Array, obs: Observation, actions: Actions) -> tuple[Float[Array, ""], dict]:
+        """(loss, metrics) of a batch: the head's action loss, + SP3's future-frame CE; `rng` draws its noise."""
+
+    @abc.abstractmethod
+    def sample_actions(self, rng: Array, obs: Observation) -> Float[Array, "B H A"]:
+        """Normalised action chunks for observations of image tokens. `rng`: one key, or one per example ([B] keys,
+        so that an example's sample does not depend on the batch it is in)."""
+
+    @abc.abstractmethod
+    def actions_spec(self, batch_size: int) -> Actions:
+        """Shapes and dtypes of the `Actions` that `compute_loss` reads."""
+
+    def head_files(self) -> dict[str, bytes]:
+        """Files an artifact needs besides the weights to rebuild this head (none by default)."""
+        return {}
+
+    def inputs_spec(self, batch_size: int) -> tuple[Observation, Actions]:
+        """Shapes and dtypes of a finetuning batch: (observation of image tokens, actions)."""
+        obs = self.video.shape.observation_spec(batch_size, future=self.action.future_frame_loss)
+        return obs, self.actions_spec(batch_size)
 
     # ------------------------------------------------------------ masks and positions
 
     def _suffix_mask(self, b: int, context_len: int) -> Bool[Array, "B K S"]:
         """Action queries against [context | actions] keys: the whole context, and their own block."""
-        k = self.action.action_tokens
+        k = self.action_tokens
         own = jnp.ones((k, k), bool)
-        if self.action.kind == "ar" or self.action.action_attention == "causal":
+        if self.causal_actions:
             own = jnp.tril(own)
         full = jnp.concatenate([jnp.ones((k, context_len), bool), own], axis=1)
         return jnp.broadcast_to(full, (b, k, context_len + k))
 
     def training_mask(self, b: int, prefix_len: int, future_len: int) -> Bool[Array, "B T T"]:
         """[prefix | future | actions]: prefix and future causal; actions see prefix and future, and their block."""
-        k = self.action.action_tokens
+        k = self.action_tokens
         context = prefix_len + future_len
         t = context + k
         causal = jnp.tril(jnp.ones((t, t), bool))
@@ -109,9 +132,9 @@ class PolicyModel(nnx.Module):
 
     # ------------------------------------------------------------ passes
 
-    def prefix(self, batch: dict) -> tuple[KVCache, Float[Array, "B D"]]:
+    def prefix(self, obs: Observation) -> tuple[KVCache, Float[Array, "B D"]]:
         """Run text + frames t-1, t once: (their KV cache, the last prefix hidden state)."""
-        x = self.video.embed_prefix(batch)
+        x = self.video.embed_prefix(obs)
         b, t, _ = x.shape
         h, cache = self.video.transformer(x, jnp.broadcast_to(jnp.arange(t), (b, t)))
         return cache, h[:, -1]
@@ -128,6 +151,15 @@ class PolicyModel(nnx.Module):
         )
         return extend_cache(cache, own), h[:, -1]
 
+    def context(self, obs: Observation) -> tuple[KVCache, Float[Array, "B D"], Int[Array, "B N"] | None]:
+        """What the actions attend to at inference: (its cache, the hidden state predicting the first action token,
+        the future-frame codes generated with +SP3, else None)."""
+        cache, h_last = self.prefix(obs)
+        if not self.action.future_frame_loss:
+            return cache, h_last, None
+        future, cache, h_last = sampling.generate_future(self.video, cache, h_last)
+        return cache, h_last, future
+
     def suffix(self, cache: KVCache, x: Float[Array, "B K D"]) -> Float[Array, "B K D"]:
         """The whole action block against the context cache; the cache is not changed (openpi's functional form)."""
         b, k, _ = x.shape
@@ -137,22 +169,18 @@ class PolicyModel(nnx.Module):
         )
         return h
 
-    def velocity(self, cache: KVCache, x: Float[Array, "B H A"], t: Float[Array, " B"]) -> Float[Array, "B H A"]:
-        """FM: the velocity field at (x, t) given the prefix cache (one suffix pass)."""
-        return self.action_out(self.suffix(cache, self.embed_noisy_actions(x, t))).astype(jnp.float32)
-
     def full_forward(
-        self, batch: dict, suffix: Float[Array, "B K D"], with_future: bool = False
+        self, obs: Observation, suffix: Float[Array, "B K D"], with_future: bool = False
     ) -> tuple[Float[Array, "B K D"], dict]:
-        """One pass over [prefix | future (+SP3) | suffix embeddings], no cache: (suffix hidden states,
-        {"last_context": [B, 1, D] (predicts the first AR token), "future": logits when `with_future`})."""
+        """One pass over [prefix | future (+SP3: `obs.future`) | suffix embeddings], no cache: (suffix hidden
+        states, {"last_context": [B, 1, D] (predicts the first AR token), "future": logits when `with_future`})."""
         v = self.video
-        prefix = v.embed_prefix(batch)
+        prefix = v.embed_prefix(obs)
         b, p, _ = prefix.shape
         parts, pos = [prefix], [jnp.arange(p)]
         n = 0
         if with_future:
-            fut = v.embed_frame(batch["future"], v.shape.eov)
+            fut = v.embed_frame(obs.future, v.shape.eov)
             n = fut.shape[1]
             parts.append(fut)
             pos.append(p + jnp.arange(n))
@@ -167,3 +195,14 @@ class PolicyModel(nnx.Module):
             tokens = v.shape.image_tokens  # position p - 1 + j predicts future token j
             aux["future"] = v.image_head(h[:, p - 1 : p - 1 + tokens]).astype(jnp.float32)
         return h[:, p + n :], aux
+
+    def add_future_loss(
+        self, obs: Observation, aux: dict, loss: Float[Array, ""], metrics: dict
+    ) -> tuple[Float[Array, ""], dict]:
+        """The head's action loss + (with +SP3) `future_frame_weight` x the future frame's token CE."""
+        if self.action.future_frame_loss:
+            ce, metrics["acc/future"] = cross_entropy(aux["future"], obs.future)
+            metrics["ce/future"] = ce
+            loss = loss + self.future_frame_weight * ce
+        metrics["loss"] = loss
+        return loss, metrics

@@ -6,7 +6,7 @@
 - BPE: a byte-level BPE trained on the dataset's instructions (`tokenizers`), embedded by the policy and trained with
   the next-token text loss, as the official model's LLaMA text tokens are.
 
-Both give `[B, L]` rows padded/truncated to a fixed length with a validity mask.
+Both give `[B, L]` rows padded/truncated to a fixed length with a validity mask (`text_rows`: a `data.batch.Text`).
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
+
+from vipra_jax.data.batch import Text
 
 MINILM_WIDTH = 384
 _MINILM_LAYERS, _MINILM_HEADS = 6, 12
@@ -175,3 +177,17 @@ class MiniLM:
         h, mask = self.features(texts, length)
         e = h.sum(1) / mask.sum(1, keepdims=True)
         return e / np.linalg.norm(e, axis=-1, keepdims=True)
+
+
+def text_rows(
+    encoder: str, length: int, texts: Sequence[str], bpe: BPETokenizer | None = None, minilm: MiniLM | None = None
+) -> Text:
+    """One row per text: BPE ids (`encoder` "bpe", by `bpe`) or frozen MiniLM features (by `minilm`, else a fresh
+    encoder), with the validity mask."""
+    if encoder == "bpe":
+        if bpe is None:
+            raise ValueError("text_encoder bpe: no BPE tokenizer given")
+        ids, valid = bpe.encode(texts, length)
+        return Text(valid, ids=ids)
+    features, valid = (minilm or MiniLM()).features(texts, length)
+    return Text(valid, features=features)

@@ -9,7 +9,7 @@ The future frame (the "latent state") reuses the image vocabulary, embedding and
 is the LAM codebook plus the separator. Segment positions are static, so each head runs only on the positions that
 predict its tokens (position p predicts token p + 1). Ablations drop segments: no future frame (-SP2), no latents
 (-LA), K = 1 (-AC). Text is either BPE ids (own embedding and head, next-token loss) or frozen MiniLM features
-projected to the width (inputs only).
+projected to the width (inputs only). Inputs are typed (`data.batch`): an `Observation` and the latent chunk.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
+from vipra_jax.data.batch import Observation, Text, TokenBatch, spec
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import Transformer, TransformerShape
 
@@ -79,6 +80,21 @@ class VideoModelShape:
         start, n = list(self.spans().values())[-1]
         return start + n
 
+    def observation_spec(self, batch_size: int, *, future: bool) -> Observation:
+        """Shapes and dtypes of an observation of image tokens (`future`: with frame t+H's tokens)."""
+        b, n, length = batch_size, self.image_tokens, self.text_len
+        if self.text_encoder == "bpe":
+            text = Text(spec((b, length), bool), ids=spec((b, length), "int32"))
+        else:
+            text = Text(spec((b, length), bool), features=spec((b, length, MINILM_WIDTH), "float32"))
+        return Observation(text, spec((b, 2, n), "int32"), spec((b, n), "int32") if future else None)
+
+    def inputs_spec(self, batch_size: int) -> TokenBatch:
+        """Shapes and dtypes of a pretraining batch (what `pretrain_losses` reads)."""
+        obs = self.observation_spec(batch_size, future=self.future_frame)
+        latents = spec((batch_size, self.latent_chunk, self.codes_per_transition), "int32")
+        return TokenBatch(obs, latents if self.latent_actions else None)
+
 
 def _embed(num: int, dim: int, rngs: nnx.Rngs) -> nnx.Embed:
     return nnx.Embed(num, dim, embedding_init=nnx.initializers.normal(0.02), rngs=rngs)
@@ -106,11 +122,11 @@ class VideoModel(nnx.Module):
 
     # ------------------------------------------------------------ embeddings
 
-    def embed_text(self, batch: dict) -> Float[Array, "B L D"]:
+    def embed_text(self, text: Text) -> Float[Array, "B L D"]:
         if self.shape.text_encoder == "bpe":
-            return self.text_embed(batch["text_ids"])
-        valid = batch["text_valid"][..., None].astype(jnp.float32)
-        return self.text_proj(batch["text_features"]) * valid + self.text_pad[...] * (1 - valid)
+            return self.text_embed(text.ids)
+        valid = text.valid[..., None].astype(jnp.float32)
+        return self.text_proj(text.features) * valid + self.text_pad[...] * (1 - valid)
 
     def embed_frame(self, tokens: Int[Array, "B N"], end: int) -> Float[Array, "B N1 D"]:
         end_col = jnp.full((tokens.shape[0], 1), end, tokens.dtype)
@@ -121,30 +137,30 @@ class VideoModel(nnx.Module):
         sep = jnp.full((b, k, 1), self.shape.separator, codes.dtype)
         return self.latent_embed(jnp.concatenate([codes, sep], axis=2).reshape(b, -1))
 
-    def embed_prefix(self, batch: dict) -> Float[Array, "B Tp D"]:
+    def embed_prefix(self, obs: Observation) -> Float[Array, "B Tp D"]:
         """[text][frame t-1][frame t]: the conditioning every stage shares (the policy's prefix)."""
         s = self.shape
         return jnp.concatenate(
             [
-                self.embed_text(batch),
-                self.embed_frame(batch["frames"][:, 0], s.eof),
-                self.embed_frame(batch["frames"][:, 1], s.eov),
+                self.embed_text(obs.text),
+                self.embed_frame(obs.frames[:, 0], s.eof),
+                self.embed_frame(obs.frames[:, 1], s.eov),
             ],
             axis=1,
         )
 
-    def embed(self, batch: dict) -> Float[Array, "B T D"]:
+    def embed(self, batch: TokenBatch) -> Float[Array, "B T D"]:
         s = self.shape
-        parts = [self.embed_prefix(batch)]
+        parts = [self.embed_prefix(batch.obs)]
         if s.future_frame:
-            parts.append(self.embed_frame(batch["future"], s.eov))
+            parts.append(self.embed_frame(batch.obs.future, s.eov))
         if s.latent_actions:
-            parts.append(self.embed_latents(batch["latents"][:, : s.latent_chunk]))
+            parts.append(self.embed_latents(batch.latents[:, : s.latent_chunk]))
         return jnp.concatenate(parts, axis=1)
 
     # ------------------------------------------------------------ forward
 
-    def __call__(self, batch: dict) -> dict[str, Float[Array, "..."]]:
+    def __call__(self, batch: TokenBatch) -> dict[str, Float[Array, "..."]]:
         """Teacher-forced logits (float32) for every predicted segment:
         text [B, L-1, Vt] (BPE only), frame / future [B, N, Vi], latents [B, K, C, Vl]."""
         s = self.shape

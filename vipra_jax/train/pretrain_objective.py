@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from vipra_jax.data.batch import TokenBatch
 from vipra_jax.models.video_model import VideoModel
 
 
@@ -34,17 +35,18 @@ def cross_entropy(
     return (nll * m).sum() / denom, (hit * m).sum() / denom
 
 
-def pretrain_losses(model: VideoModel, batch: dict) -> dict[str, Array]:
+def pretrain_losses(model: VideoModel, batch: TokenBatch) -> dict[str, Array]:
     """Per-term CE and accuracy: ce/{latents,future,text,frame}, acc/{...} for the segments the model has."""
     logits = model(batch)
-    targets = {"frame": batch["frames"][:, 1], "future": batch.get("future"), "latents": None, "text": None}
+    obs = batch.obs
+    targets = {"frame": obs.frames[:, 1], "future": obs.future, "latents": None, "text": None}
     if "latents" in logits:
-        targets["latents"] = batch["latents"][:, : model.shape.latent_chunk]
+        targets["latents"] = batch.latents[:, : model.shape.latent_chunk]
     out = {}
     for name, lg in logits.items():
         mask = None
         if name == "text":
-            tgt, mask = batch["text_ids"][:, 1:], batch["text_valid"][:, 1:]
+            tgt, mask = obs.text.ids[:, 1:], obs.text.valid[:, 1:]
         else:
             tgt = targets[name]
         out[f"ce/{name}"], out[f"acc/{name}"] = cross_entropy(lg, tgt, mask)
@@ -57,7 +59,7 @@ def total_loss(terms: dict[str, Array], w: PretrainWeights) -> Float[Array, ""]:
 
 
 def make_loss_fn(weights: PretrainWeights):
-    """For `train.state.make_train_step`: batches as `data.token_windows` builds them."""
+    """For `train.state.make_train_step`: `TokenBatch`es as `data.token_windows` gathers them."""
 
     def loss_fn(model: VideoModel, batch, step, key, frozen):
         del step, key, frozen

@@ -1,0 +1,167 @@
+"""Models from the config and from artifacts: each model's shape from its config section, its shape file, and the
+trained model of the artifact a stage wrote.
+
+- the video model (`pretrain`): `transformer_shape`, `video_shape`, `build_video_model` (random or HF LLaMA init),
+  `model.json` (`video_shape_to_json` / `video_shape_from_json`), `load_pretrained`;
+- the image tokenizer (`tokenizer`): `tokenizer_shape`, `tokenizer.json`, `load_tokenizer`;
+- the latent action model (`latent`): `lam_shape`, `build_lam`, `load_lam`.
+Stages, evaluations and benchmarks all build and load through here, so a shape is read the same way everywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from flax import nnx
+
+from vipra_jax.artifacts import Artifact
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.models.hf_llama import load_hf_llama
+from vipra_jax.models.lam import LAMShape, LatentActionModel
+from vipra_jax.models.text import BPETokenizer
+from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
+from vipra_jax.train.params_io import load_npz_into
+
+# ---------------------------------------------------------------------------------------------- the video model
+
+
+def transformer_shape(cfg: Config) -> TransformerShape:
+    c = cfg.pretrain
+    try:
+        return TransformerShape(
+            width=c.width,
+            depth=c.depth,
+            heads=c.heads,
+            kv_heads=c.kv_heads,
+            mlp_dim=c.mlp_dim,
+            rope_theta=c.rope_theta,
+            dtype=c.dtype,
+            scan_layers=c.scan_layers,
+            remat=c.remat,
+        )
+    except ValueError as e:
+        raise ConfigError(f"pretrain: {e}") from None
+
+
+def video_shape(
+    cfg: Config, text_vocab: int, image_codes: int, image_tokens: int, latent_codes: int, codes: int
+) -> VideoModelShape:
+    """The `pretrain` section's video model over these vocabularies (BPE, image tokenizer, LAM codebook)."""
+    c = cfg.pretrain
+    if not 1 <= c.latent_chunk <= cfg.data.horizon:
+        raise ConfigError(f"pretrain.latent_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.latent_chunk}")
+    if c.text_len < 2:
+        raise ConfigError(f"pretrain.text_len: expected >= 2, got {c.text_len}")
+    return VideoModelShape(
+        transformer=transformer_shape(cfg),
+        text_encoder=c.text_encoder,
+        text_vocab=text_vocab,
+        text_len=c.text_len,
+        image_codes=image_codes,
+        image_tokens=image_tokens,
+        latent_codes=latent_codes,
+        codes_per_transition=codes,
+        latent_chunk=c.latent_chunk,
+        future_frame=c.future_frame,
+        latent_actions=c.latent_actions,
+    )
+
+
+def video_shape_to_json(shape: VideoModelShape) -> bytes:
+    return json.dumps(dataclasses.asdict(shape), indent=1, sort_keys=True).encode()
+
+
+def video_shape_from_json(text: str) -> VideoModelShape:
+    d = json.loads(text)
+    return VideoModelShape(**{**d, "transformer": TransformerShape(**d["transformer"])})
+
+
+def build_video_model(cfg: Config, shape: VideoModelShape, seed: int) -> VideoModel:
+    """Random init from `seed`, then `pretrain.init_from`'s HF LLaMA decoder (and its embeddings and head, where the
+    BPE vocabulary matches) if set."""
+    model = VideoModel(shape, rngs=nnx.Rngs(seed))
+    if cfg.pretrain.init_from:
+        extras = load_hf_llama(model.transformer, cfg.pretrain.init_from)
+        head = extras.get("lm_head")
+        if shape.text_encoder == "bpe" and head is not None and head.shape == model.text_head.kernel.shape[::-1]:
+            model.text_head.kernel[...] = head.T
+            model.text_embed.embedding[...] = extras["embed_tokens"]
+    return model
+
+
+def load_pretrained(art: Artifact) -> tuple[VideoModel, BPETokenizer | None]:
+    """The trained model of a `pretrain` artifact and its BPE text tokenizer (None with MiniLM)."""
+    shape = video_shape_from_json(art.file("model.json").read_text())
+    model = VideoModel(shape, rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
+    return model, bpe
+
+
+# ---------------------------------------------------------------------------------------------- the image tokenizer
+
+
+def tokenizer_shape(cfg: Config) -> TokenizerShape:
+    c = cfg.tokenizer
+    try:
+        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def tokenizer_shape_dict(shape: TokenizerShape) -> dict:
+    return {**shape.__dict__, "levels": list(shape.levels)}
+
+
+def read_tokenizer_shape(path: Path) -> TokenizerShape:
+    d = json.loads(path.read_text())
+    return TokenizerShape(**{**d, "levels": tuple(d["levels"])})
+
+
+def load_tokenizer(art: Artifact) -> VQTokenizer:
+    """The trained tokenizer of a `tokenizer` artifact."""
+    model = VQTokenizer(read_tokenizer_shape(art.file("tokenizer.json")), rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    return model
+
+
+# ---------------------------------------------------------------------------------------------- the latent action model
+
+
+def lam_shape(cfg: Config) -> LAMShape:
+    c = cfg.latent
+    return LAMShape(
+        image_size=cfg.data.image_size,
+        patch_size=c.patch_size,
+        dim=c.dim,
+        vit_depth=c.vit_depth,
+        vit_heads=c.vit_heads,
+        vit_registers=c.vit_registers,
+        enc_depth=c.enc_depth,
+        dec_depth=c.dec_depth,
+        heads=c.heads,
+        dim_head=c.dim_head,
+        quant_dim=c.quant_dim,
+        codebook_size=c.codebook_size,
+        code_grid=c.code_grid,
+        peg=c.peg,
+    )
+
+
+def build_lam(cfg: Config, seed: int) -> LatentActionModel:
+    try:
+        return LatentActionModel(lam_shape(cfg), rngs=nnx.Rngs(seed))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def load_lam(art: Artifact) -> LatentActionModel:
+    """The trained model of a `latent` artifact."""
+    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
+    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
+    load_npz_into(model, art.file("params.npz"))
+    return model

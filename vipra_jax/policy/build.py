@@ -1,0 +1,118 @@
+"""Policies from the config and from artifacts: the one place the action head's class is chosen.
+
+- `action_shape(cfg)`: the `finetune` section's head (its kind, chunk, bins, attention, +SP3, dropout);
+- `make_policy_model(video, action, ...)`: `FlowMatchingPolicy` or `BinnedPolicy` by `action.kind` (`HEADS`), with
+  the section's training settings (`policy_model(cfg, video, ...)` reads them from a config); `fit_bins`: what the
+  head fits on the training actions before it is built (AR's bins);
+- `policy_files(model, stats, bpe)`: the model's part of a `finetune` artifact (`params.npz`, `model.json`,
+  `action.json`, `action_stats.json`, the head's own files such as AR's `bins.json`, BPE's `text_tokenizer.json`);
+- `load_policy(store, art)`: the `Policy` of such an artifact.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import numpy as np
+from flax import nnx
+from jaxtyping import Float
+
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import Artifact, Store
+from vipra_jax.config import Config, ConfigError
+from vipra_jax.models.ar_policy import BinnedPolicy
+from vipra_jax.models.build import load_tokenizer, video_shape_from_json, video_shape_to_json
+from vipra_jax.models.fm_policy import FlowMatching, FlowMatchingPolicy
+from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models.text import BPETokenizer
+from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.policy.policy import Policy, TextRows
+from vipra_jax.train.params_io import load_npz_into, state_to_npz
+
+
+def action_shape(cfg: Config) -> ActionShape:
+    c = cfg.finetune
+    if not 1 <= c.action_chunk <= cfg.data.horizon:
+        raise ConfigError(f"finetune.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.action_chunk}")
+    return ActionShape(
+        kind=c.head,
+        horizon=c.action_chunk,
+        action_dim=cfg.data.action_dim,
+        bins=c.bins,
+        action_attention=c.action_attention,
+        future_frame_loss=c.future_frame_loss,
+        dropout=c.dropout,
+    )
+
+
+HEADS: dict[str, type[PolicyModel]] = {"fm": FlowMatchingPolicy, "ar": BinnedPolicy}
+
+
+def head_class(action: ActionShape) -> type[PolicyModel]:
+    """The class of the head `action.kind` names (the one place FM vs AR is decided)."""
+    if action.kind not in HEADS:
+        raise ConfigError(f"finetune.head: expected one of {sorted(HEADS)}, got {action.kind!r}")
+    return HEADS[action.kind]
+
+
+def make_policy_model(
+    video: VideoModelShape,
+    action: ActionShape,
+    *,
+    rngs: nnx.Rngs,
+    flow: FlowMatching | None = None,
+    bins: ActionBins | None = None,
+    future_frame_weight: float = 1.0,
+) -> PolicyModel:
+    """The head `action.kind` names over the video model: FM takes `flow` (its time distribution and Euler steps),
+    AR its fitted `bins` (None: it can train but not sample)."""
+    return head_class(action).create(
+        video, action, rngs=rngs, flow=flow, bins=bins, future_frame_weight=future_frame_weight
+    )
+
+
+def fit_bins(cfg: Config, actions: Float[np.ndarray, "N A"]) -> ActionBins | None:
+    """The bins the configured head tokenises these normalised training actions into (AR), else None (FM)."""
+    action = action_shape(cfg)
+    return head_class(action).fit_bins(action, actions)
+
+
+def training_settings(cfg: Config) -> dict:
+    """The `finetune` section's settings that are not architecture (not in `action.json`)."""
+    c = cfg.finetune
+    flow = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min, c.flow_steps)
+    return {"flow": flow, "future_frame_weight": c.future_frame_weight}
+
+
+def policy_model(cfg: Config, video: VideoModelShape, seed: int, bins: ActionBins | None = None) -> PolicyModel:
+    """The config's policy over `video`, its parameters initialised from `seed`."""
+    return make_policy_model(video, action_shape(cfg), rngs=nnx.Rngs(seed), bins=bins, **training_settings(cfg))
+
+
+def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
+    files = {
+        "params.npz": state_to_npz(nnx.state(model)),
+        "model.json": video_shape_to_json(model.video.shape),
+        "action.json": json.dumps(asdict(model.action), indent=1, sort_keys=True).encode(),
+        "action_stats.json": stats.to_json(),
+        **model.head_files(),
+    }
+    if bpe is not None:
+        files["text_tokenizer.json"] = bpe.spec.encode()
+    return files
+
+
+def load_policy(store: Store, art: Artifact) -> Policy:
+    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs)."""
+    shape = video_shape_from_json(art.file("model.json").read_text())
+    action = ActionShape(**json.loads(art.file("action.json").read_text()))
+    bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None
+    settings = training_settings(config_lib.from_dict(art.manifest["config"]))
+    model = make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings)
+    load_npz_into(model, art.file("params.npz"))
+    tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
+    bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
+    stats = ActionStats.from_json(art.file("action_stats.json").read_text())
+    return Policy(model, tokenizer, stats, TextRows(shape.text_encoder, shape.text_len, bpe))
