@@ -23,6 +23,8 @@ BASE = VideoModelShape(
 
 def batch(shape: VideoModelShape, b: int = 2, seed: int = 0) -> TokenBatch:
     r = np.random.default_rng(seed)
+    ids = r.integers(3, max(shape.text_vocab, 4), (b, shape.text_len)).astype(np.int32)
+    features = r.normal(size=(b, shape.text_len, 384)).astype(np.float32)
     out = {
         "text_valid": np.ones((b, shape.text_len), bool),
         "frames": r.integers(0, shape.image_codes, (b, 2, shape.image_tokens)).astype(np.int32),
@@ -30,9 +32,9 @@ def batch(shape: VideoModelShape, b: int = 2, seed: int = 0) -> TokenBatch:
         "latents": r.integers(0, shape.latent_codes, (b, 14, shape.codes_per_transition)).astype(np.int32),
     }
     if shape.text_encoder == "bpe":
-        out["text_ids"] = r.integers(3, max(shape.text_vocab, 4), (b, shape.text_len)).astype(np.int32)
+        out["text_ids"] = ids
     else:
-        out["text_features"] = r.normal(size=(b, shape.text_len, 384)).astype(np.float32)
+        out["text_features"] = features
     out["text_valid"][:, -2:] = False
     return jax.tree.map(jnp.asarray, TokenBatch.from_dict(out))
 
