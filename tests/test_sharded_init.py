@@ -22,15 +22,15 @@ from vipra_jax.train.state import abstract_state, init_sharded_state, init_state
 PAPER_SCRIPT = r"""
 import json, math, jax, numpy as np
 from vipra_jax.config import PRESETS
-from stages import pretrain as P
+from vipra_jax.models.build import build_video_model, video_shape
 from vipra_jax.train import sharding
 from vipra_jax.train.optim import OptimConfig, build_optimizer
 from vipra_jax.train.state import abstract_state, init_state
 from flax import nnx
 assert len(jax.devices()) == 8, jax.devices()
 cfg = PRESETS["paper"]()
-shape = P.model_shape(cfg, 0, 8192, 196, cfg.latent.codebook_size, cfg.latent.code_grid ** 2)
-make = lambda: P.build_model(cfg, shape, 0)
+shape = video_shape(cfg, 0, 8192, 196, cfg.latent.codebook_size, cfg.latent.code_grid ** 2)
+make = lambda: build_video_model(cfg, shape, 0)
 tx = build_optimizer(OptimConfig(lr=1e-4, weight_decay=0.01), nnx.state(nnx.eval_shape(make), nnx.Param))
 graphdef, abstract = abstract_state(make, tx, 0)
 mesh = sharding.make_mesh(fsdp=8)
