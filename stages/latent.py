@@ -275,7 +275,7 @@ def _infer_windows(graphdef):
     @jax.jit
     def infer(state, frames, idx):
         model = nnx.merge(graphdef, state)
-        return model.infer_codes(frames[idx].astype(jnp.float32) / 255)
+        return model.infer_window_codes(frames.astype(jnp.float32) / 255, idx)
 
     return infer
 

@@ -113,11 +113,15 @@ class LatentActionModel(nnx.Module):
         )
         self.to_pixels = nnx.Linear(s.dim, s.patch_size * s.patch_size * 3, rngs=rngs)
 
-    def encode(self, frames: Float[Array, "B T H W 3"]) -> Float[Array, "B T1 C Q"]:
-        """Continuous latents (before quantisation) of the T-1 transitions of each clip."""
-        b, t = frames.shape[:2]
+    def frame_tokens(self, frames: Float[Array, "N H W 3"]) -> Float[Array, "N P D"]:
+        """The per-frame ViT's patch tokens: they depend on the frame alone, so windows that share frames can share
+        them (labelling runs the ViT once per frame, not once per window the frame is in)."""
+        return self.encoder_vit(frames)
+
+    def encode_tokens(self, tokens: Float[Array, "B T P D"]) -> Float[Array, "B T1 C Q"]:
+        """Continuous latents of the T-1 transitions of clips given as `frame_tokens`."""
+        b, t = tokens.shape[:2]
         s = self.shape
-        tokens = self.encoder_vit(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, s.grid**2, s.dim)
         tokens = self.encoder(tokens)[:, 1:]
         z = self.to_quant(tokens).reshape(b, t - 1, s.grid, s.grid, s.quant_dim)
         for i, conv in enumerate(self.vq_down):
@@ -125,6 +129,13 @@ class LatentActionModel(nnx.Module):
             if i < len(self.vq_down) - 1:
                 z = jax.nn.leaky_relu(z)
         return z.reshape(b, t - 1, s.codes_per_transition, s.quant_dim)
+
+    def encode(self, frames: Float[Array, "B T H W 3"]) -> Float[Array, "B T1 C Q"]:
+        """Continuous latents (before quantisation) of the T-1 transitions of each clip."""
+        b, t = frames.shape[:2]
+        s = self.shape
+        tokens = self.frame_tokens(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, s.grid**2, s.dim)
+        return self.encode_tokens(tokens)
 
     def quantize(self, z: Float[Array, "B T1 C Q"], key: Array | None) -> tuple[Array, Int[Array, "B T1 C"]]:
         """NSVQ with `key` (training), hard codes without."""
@@ -156,6 +167,11 @@ class LatentActionModel(nnx.Module):
     def infer_codes(self, frames: Float[Array, "B T H W 3"]) -> Int[Array, "B T1 C"]:
         """Hard code ids of every transition of each clip (labelling)."""
         return self.quantize(self.encode(frames), None)[1]
+
+    def infer_window_codes(self, frames: Float[Array, "N H W 3"], idx: Int[Array, "B T"]) -> Int[Array, "B T1 C"]:
+        """`infer_codes` of the clips `frames[idx]`, with the ViT run once per frame of the span."""
+        tokens = self.frame_tokens(frames)
+        return self.quantize(self.encode_tokens(tokens[idx]), None)[1]
 
 
 @dataclass(frozen=True)
