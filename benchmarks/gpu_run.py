@@ -111,13 +111,23 @@ def _steps(*names: str) -> list[dict]:
 GPU_PLAN["steps"] += [
     {"name": "collect", "cmd": "python -m stages.collect --preset small --store $STORE", "timeout": 400},
     {"name": "latent", "cmd": "python -m stages.latent --preset small --store $STORE", "timeout": 600},
+    {"name": "tokenizer", "cmd": "python -m stages.tokenizer --preset small --store $STORE", "timeout": 480},
 ]
-# A lease too short for the chain (< ~20 minutes): every benchmark, then the small LAM on the small videos (its
-# speed, held-out code statistics and the action probe against a random-init LAM).
+# A lease too short for the chain (< ~20 minutes): the two code-usage questions first -- the small LAM on the small
+# videos (speed, held-out code statistics, the action probe against a random-init LAM) and the small image
+# tokenizer (held-out PSNR and code usage after the encoder-norm fix, docs/tokenizer.md) -- then the benchmarks.
 GPU_SHORT_PLAN = {
     "env": GPU_PLAN["env"],
     "steps": _steps(
-        "latency_small", "mfu_small", "collect", "latent", "latent_analysis", "latency_7b", "mfu_1b", "eval_throughput"
+        "collect",
+        "latent",
+        "latent_analysis",
+        "tokenizer",
+        "eval_throughput",
+        "latency_small",
+        "mfu_small",
+        "latency_7b",
+        "mfu_1b",
     ),
 }
 PLANS = {"gpu": GPU_PLAN, "gpu-short": GPU_SHORT_PLAN}
