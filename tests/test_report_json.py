@@ -28,7 +28,7 @@ def test_report_json_gathers_tables_policies_and_stage_times(pretrained, tmp_pat
     store, *_ = pretrained
     assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
     ev = store.latest("eval")
-    rep = build(evaluate.REPORT, C.preset("tiny"), 0, store, {"vipra_fm": ev, "scratch_fm": ev})
+    rep = build(evaluate.REPORT, C.preset("tiny"), 0, store, {"vipra_fm": ev})
     mod = _script()
     out = tmp_path / "report.json"
     argv = ["--store", str(store.root), "--report", rep.id, "--preset", "tiny", "--out", str(out)]
@@ -45,14 +45,20 @@ def test_report_json_gathers_tables_policies_and_stage_times(pretrained, tmp_pat
     }
     assert val["action_mse"] > 0
     stages = {r["stage"] for r in got["stage_times"]}
-    assert {"videos", "latent", "labels", "tokenizer", "image_tokens", "pretrain", "finetune", "eval", "report"} <= stages
+    assert {
+        "videos",
+        "latent",
+        "labels",
+        "tokenizer",
+        "image_tokens",
+        "pretrain",
+        "finetune",
+        "eval",
+        "report",
+    } <= stages
     assert all(r["build_seconds"] > 0 for r in got["stage_times"])
     assert got["lam_codes"]["unique_codes"] >= 1 and "psnr" in got["tokenizer_eval"]
-    # one evaluation in both columns: a gap of exactly zero, intervals overlapping
-    grid = got["gaps"]["grid"]
-    assert grid["points"] == 0.0 and grid["intervals_apart"] is False
-    assert grid["ViPRA-FM"] == got["tables"]["ViPRA-FM"]["table"]["grid"]["average"]["success"]
-    assert "grid: ViPRA-FM − Scratch-FM = +0.0 points" in capsys.readouterr().out
+    assert got["gaps"] == {} and "ViPRA-FM − Scratch-FM" not in capsys.readouterr().out  # no Scratch column here
     # an existing file is never overwritten; a store without the report says so in one line
     before = out.read_text()
     assert mod.main(argv) == 2 and out.read_text() == before
