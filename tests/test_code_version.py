@@ -1,5 +1,6 @@
 """Code versions: what counts as a code change, which stages' ids it reaches, and that it is deterministic."""
 
+import ast
 import dataclasses
 import importlib.util
 import json
@@ -8,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import types
+import typing
 from pathlib import Path
 
 import pytest
@@ -62,13 +64,25 @@ def test_the_closure_follows_imports_into_the_packages_only():
     assert "evals.scoring" in evaluate.EVAL.code.modules and "evals.scoring" not in finetune.FINETUNE.code.modules
     assert not any(m.split(".")[0] not in cv.PACKAGES for m in evaluate.EVAL.code.modules)  # no jax, no numpy
     assert "vipra_jax.config" not in lat.modules  # config is data: it is in the id as config values
+    assert "vipra_jax.presets" not in lat.modules and "vipra_jax.presets" in cv.CONFIG_MODULES
     assert all(len(h) == 64 for h in lat.modules.values()) and len(lat.version) == 16
 
 
+def _config_classes(cls: type) -> set[type]:
+    """`cls` and every config class nested in it (sections, their model/optim/run/runtime parts), with bases."""
+    out = {c for c in cls.__mro__ if c is not object}
+    for tp in typing.get_type_hints(cls).values():
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            out |= _config_classes(tp)
+    return out
+
+
 def test_config_sections_hold_data_only():
-    # vipra_jax.config is left out of code versions because it only holds values (hashed as the config); a method
-    # or property there would be behaviour that changes payloads without changing ids.
-    classes = [C.Config] + [type(getattr(C.preset("tiny"), s)) for s in C.SECTIONS]
+    # vipra_jax.config and vipra_jax.presets are left out of code versions because they only hold values (hashed
+    # as the config); a method or property of a config class, or a preset that computed instead of listing values,
+    # would be behaviour that changes payloads without changing ids.
+    classes = sorted(_config_classes(C.Config), key=lambda c: c.__name__)
+    assert {C.LatentModelConfig, C.OptimConfig, C.RunConfig, C.CorpusRuntime, C.Runtime} <= set(classes)
     behaviour = [
         f"{cls.__name__}.{name}"
         for cls in classes
@@ -79,6 +93,27 @@ def test_config_sections_hold_data_only():
         f"{behaviour}: config sections carry behaviour; move it out of vipra_jax.config or remove vipra_jax.config "
         "from code_version.CONFIG_MODULES so its source counts"
     )
+
+
+def test_presets_are_literal_values():
+    # vipra_jax.presets is left out of code versions too: each preset must be the defaults plus literal keys, so
+    # what it contributes to a build is exactly the config values in the id.
+    tree = ast.parse((cv.ROOT / "vipra_jax" / "presets.py").read_text())
+    found = []
+    for node in tree.body:
+        if not isinstance(node, ast.FunctionDef) or node.name.startswith("_"):
+            continue
+        body = [b for b in node.body if not (isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant))]
+        assert len(body) == 1 and isinstance(body[0], ast.Return), f"presets.{node.name}: more than one return"
+        call = body[0].value
+        assert isinstance(call, ast.Call) and getattr(call.func, "id", None) == "_preset", node.name
+        name, keys = (ast.literal_eval(a) for a in call.args)  # raises unless both are literals
+        assert name == node.name and all(k.count(".") >= 1 for k in keys), node.name
+        found.append(node.name)
+    from vipra_jax import presets
+
+    assert sorted(found) == sorted(presets.PRESETS) == ["cpu", "paper", "small", "tiny"]
+    assert all(presets.PRESETS[n].__name__ == n for n in found)
 
 
 def _copy_packages(dest: Path) -> Path:
@@ -119,7 +154,9 @@ def test_versions_do_not_depend_on_the_install_path_and_change_only_with_what_a_
 
     # Editing the config module (presets, schema) moves no code version.
     _edit(root / "vipra_jax" / "config.py", "SIMPLER_TASKS = (", "UNUSED = 1\nSIMPLER_TASKS = (")
+    _edit(root / "vipra_jax" / "presets.py", '"latent.flow_levels": 2', '"latent.flow_levels": 3')
     assert cv.code_version("stages.tokenizer", root=root).version == before["stages.tokenizer"].version
+    assert cv.code_version("stages.latent", root=root).version == after["stages.latent"].version
 
 
 def _pipeline_ids(monkeypatch, codes: dict[str, str]) -> dict[str, str]:
@@ -142,7 +179,7 @@ def _pipeline_ids(monkeypatch, codes: dict[str, str]) -> dict[str, str]:
     monkeypatch.setattr(pipeline, "build", plan)
     tiny = C.preset("tiny")
     for trunk, init in (("vipra", "pretrained"), ("scratch", "scratch")):
-        chain = pipeline.build_chain(pipeline.variant(tiny, finetune={"init": init}), 0, None)
+        chain = pipeline.build_chain(pipeline.variant(tiny, {"finetune.init": init}), 0, None)
         ids.update({(k if k not in ("policy", "eval") else f"{trunk}_{k}"): a.id for k, a in chain.items()})
     return ids
 

@@ -1,30 +1,33 @@
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
 from vipra_jax import config as C
+from vipra_jax import presets
 
 
 def test_presets_build_and_differ():
     tiny, small, paper = (C.preset(n) for n in ("tiny", "small", "paper"))
     assert (tiny.preset, small.preset, paper.preset) == ("tiny", "small", "paper")
-    assert tiny.latent.dim < small.latent.dim < paper.latent.dim
-    assert tiny.pretrain.width < small.pretrain.width < paper.pretrain.width
+    assert tiny.latent.model.dim < small.latent.model.dim < paper.latent.model.dim
+    assert tiny.pretrain.model.width < small.pretrain.model.width < paper.pretrain.model.width
     # demos: training + validation-only, and exactly the training ones are finetuned on
     for cfg, split in ((tiny, (4, 2)), (small, (100, 20)), (paper, (100, 20))):
         assert (cfg.collect.demo_episodes, cfg.collect.val_demo_episodes) == split
-        assert cfg.finetune.num_demos == split[0] and cfg.finetune.action_chunk == cfg.data.horizon == 14
+        assert cfg.finetune.num_demos == split[0] and cfg.finetune.model.action_chunk == cfg.data.horizon == 14
     # the official finetune loader augments (img_aug); tiny stays fast without it
     assert (tiny.finetune.augment, small.finetune.augment, paper.finetune.augment) == (False, True, True)
 
 
 def test_paper_preset_carries_published_hyperparameters():
     lat = C.preset("paper").latent
+    m = lat.model
     # laq/configs/config.py of the official code (docs/sources.md §1)
-    assert (lat.dim, lat.patch_size, lat.enc_depth, lat.dec_depth, lat.heads, lat.dim_head) == (768, 14, 6, 8, 16, 64)
-    assert (lat.codebook_size, lat.quant_dim, lat.code_grid**2) == (8, 32, 16)
-    assert (lat.lr, lat.batch_size, lat.steps, lat.max_grad_norm) == (1e-4, 18, 300_000, 6.0)
+    assert (m.dim, m.patch_size, m.enc_depth, m.dec_depth, m.heads, m.dim_head) == (768, 14, 6, 8, 16, 64)
+    assert (m.codebook_size, m.quant_dim, m.code_grid**2) == (8, 32, 16)
+    assert (lat.optim.lr, lat.run.batch_size, lat.run.steps, lat.optim.max_grad_norm) == (1e-4, 18, 300_000, 6.0)
     assert (lat.flow_kickin_step, lat.flow_warmup_steps, lat.flow_weight, lat.lpips_weight) == (
         60_000,
         10_000,
@@ -32,7 +35,7 @@ def test_paper_preset_carries_published_hyperparameters():
         0.5,
     )
     pre = C.preset("paper").pretrain
-    assert (pre.lr, pre.batch_size, pre.latent_action_weight, pre.latent_state_weight, pre.text_weight) == (
+    assert (pre.optim.lr, pre.run.batch_size, pre.latent_action_weight, pre.latent_state_weight, pre.text_weight) == (
         4e-5,
         320,
         0.48,
@@ -40,15 +43,15 @@ def test_paper_preset_carries_published_hyperparameters():
         0.02,
     )
     ft = C.preset("paper").finetune
-    assert (ft.lr, ft.batch_size, ft.flow_steps, ft.time_beta_a, ft.time_beta_b) == (4e-4, 512, 10, 1.5, 1.0)
-    assert (ft.steps, ft.num_demos, C.preset("paper").collect.demo_episodes) == (12_000, 100, 100)  # SIMPLER
+    assert (ft.optim.lr, ft.run.batch_size, ft.flow_steps, ft.time_beta_a, ft.time_beta_b) == (4e-4, 512, 10, 1.5, 1.0)
+    assert (ft.run.steps, ft.num_demos, C.preset("paper").collect.demo_episodes) == (12_000, 100, 100)  # SIMPLER
     assert C.preset("paper").data.horizon == 14
 
 
 def test_configs_are_frozen():
     cfg = C.preset("tiny")
     with pytest.raises(dataclasses.FrozenInstanceError):
-        cfg.latent.lr = 1.0
+        cfg.latent.optim.lr = 1.0
 
 
 def test_cli_overrides_preset_then_keys():
@@ -56,9 +59,11 @@ def test_cli_overrides_preset_then_keys():
         [
             "--preset",
             "small",
-            "--latent.lr",
+            "--latent.optim.lr",
             "3e-4",
-            "--finetune.future_frame_loss=false",
+            "--finetune.model.future_frame_loss=false",
+            "--pretrain.model.depth",
+            "12",
             "--collect.tasks",
             "stack_cube,carrot_on_plate",
             "--seed",
@@ -66,33 +71,46 @@ def test_cli_overrides_preset_then_keys():
         ]
     )
     assert cfg.preset == "small"
-    assert cfg.latent.lr == 3e-4
-    assert cfg.latent.dim == C.preset("small").latent.dim  # untouched keys keep the preset's values
-    assert cfg.finetune.future_frame_loss is False
+    assert cfg.latent.optim.lr == 3e-4 and cfg.pretrain.model.depth == 12  # depth 3 keys
+    assert cfg.latent.model.dim == C.preset("small").latent.model.dim  # untouched keys keep the preset's values
+    assert cfg.latent.optim.warmup_steps == C.preset("small").latent.optim.warmup_steps  # ... also beside the changed
+    assert cfg.finetune.model.future_frame_loss is False
     assert cfg.collect.tasks == ("stack_cube", "carrot_on_plate")
     assert rest == ["--seed", "3"]
 
 
 def test_preset_applies_before_overrides_wherever_it_appears():
-    cfg, _ = C.parse_args(["--latent.steps", "7", "--preset", "small"])
-    assert cfg.preset == "small" and cfg.latent.steps == 7
+    cfg, _ = C.parse_args(["--latent.run.steps", "7", "--preset", "small"])
+    assert cfg.preset == "small" and cfg.latent.run.steps == 7
 
 
 def test_int_accepts_underscores_and_float_accepts_ints():
-    cfg = C.override(C.preset("tiny"), {"latent.steps": "120_000", "latent.lr": 1})
-    assert cfg.latent.steps == 120_000 and cfg.latent.lr == 1.0 and isinstance(cfg.latent.lr, float)
+    cfg = C.override(C.preset("tiny"), {"latent.run.steps": "120_000", "latent.optim.lr": 1})
+    assert cfg.latent.run.steps == 120_000 and cfg.latent.optim.lr == 1.0 and isinstance(cfg.latent.optim.lr, float)
 
 
 @pytest.mark.parametrize(
     "key,value,fragment",
     [
-        ("latnt.lr", "1", "latnt.lr: unknown key (did you mean 'latent'?)"),
-        ("latent.lrr", "1", "latent.lrr: unknown key (did you mean 'lr'?)"),
-        ("latent", "1", "latent: expected a dotted key"),
-        ("latent.lr", "fast", "latent.lr: expected float, got 'fast'"),
-        ("latent.steps", "3.5", "latent.steps: expected int, got '3.5'"),
-        ("latent.steps", True, "latent.steps: expected int, got True"),
-        ("finetune.future_frame_loss", "maybe", "finetune.future_frame_loss: expected bool"),
+        ("latnt.lr", "1", "latnt.lr: unknown key (did you mean latent.optim.lr?)"),
+        ("latent.lrr", "1", "latent.lrr: unknown key (did you mean latent.optim.lr?)"),
+        # the old flat keys find their new depth
+        ("latent.lr", "1", "latent.lr: unknown key (did you mean latent.optim.lr?)"),
+        ("pretrain.depth", "1", "pretrain.depth: unknown key (did you mean pretrain.model.depth?)"),
+        ("latent.stream", "1", "latent.stream: unknown key (did you mean latent.runtime.stream?)"),
+        ("finetune.head", "ar", "finetune.head: unknown key (did you mean finetune.model.head?)"),
+        ("pretrain.model.dpth", "1", "pretrain.model.dpth: unknown key (did you mean pretrain.model.depth?)"),
+        (
+            "latent.frames.x",
+            "1",
+            "latent.frames.x: unknown key (did you mean latent.frames?); latent.frames is a value",
+        ),
+        ("latent", "1", "latent: expected a dotted key like latent.<field>"),
+        ("latent.model", "1", "latent.model: expected a dotted key like latent.model.<field>"),
+        ("latent.optim.lr", "fast", "latent.optim.lr: expected float, got 'fast'"),
+        ("latent.run.steps", "3.5", "latent.run.steps: expected int, got '3.5'"),
+        ("latent.run.steps", True, "latent.run.steps: expected int, got True"),
+        ("finetune.model.future_frame_loss", "maybe", "finetune.model.future_frame_loss: expected bool"),
         ("latent.lpips_net", "resnet", "latent.lpips_net: expected one of 'alex', 'vgg'"),
         ("data.camera", 3, "data.camera: expected str, got 3"),
     ],
@@ -106,23 +124,44 @@ def test_bad_keys_and_types_are_refused_with_the_key(key, value, fragment):
 def test_unknown_preset_and_missing_value():
     with pytest.raises(C.ConfigError, match="preset: unknown preset 'huge'"):
         C.parse_args(["--preset", "huge"])
-    with pytest.raises(C.ConfigError, match="latent.lr: missing value"):
-        C.parse_args(["--latent.lr"])
+    with pytest.raises(C.ConfigError, match="latent.optim.lr: missing value"):
+        C.parse_args(["--latent.optim.lr"])
 
 
 def test_dict_round_trip_through_json():
-    cfg, _ = C.parse_args(["--preset", "small", "--pretrain.depth", "3", "--eval.tasks", "stack_cube"])
+    cfg, _ = C.parse_args(
+        [
+            "--preset",
+            "small",
+            "--pretrain.model.depth",
+            "3",
+            "--latent.runtime.stream",
+            "true",
+            "--eval.tasks",
+            "stack_cube",
+        ]
+    )
     back = C.from_dict(json.loads(json.dumps(C.to_dict(cfg))))
-    assert back == cfg
+    assert back == cfg and back.pretrain.model.depth == 3 and back.latent.runtime.stream is True
+    # a manifest's config: only some parts, runtime left out; the rest comes from the preset
+    part = C.from_dict(json.loads(json.dumps({"preset": "small", **C.hashed(cfg, ["pretrain.model", "eval"])})))
+    assert part.pretrain.model == cfg.pretrain.model and part.eval == cfg.eval
+    assert part.latent == C.preset("small").latent
 
 
 def test_from_dict_refuses_unknown_sections_and_fields():
     d = C.to_dict(C.preset("tiny"))
-    d["pretrain"]["widht"] = 3
-    with pytest.raises(C.ConfigError, match=r"pretrain\.widht: unknown key \(did you mean 'width'\?\)"):
+    d["pretrain"]["model"]["widht"] = 3
+    with pytest.raises(
+        C.ConfigError, match=r"pretrain\.model\.widht: unknown key \(did you mean pretrain\.model\.width\?\)"
+    ):
         C.from_dict(d)
     with pytest.raises(C.ConfigError, match="trainer: unknown key"):
         C.from_dict({"preset": "tiny", "trainer": {}})
+    with pytest.raises(C.ConfigError, match="latent.model: expected a mapping of fields, got 3"):
+        C.from_dict({"latent": {"model": 3}})
+    with pytest.raises(C.ConfigError, match="latent.frames: expected int, got"):
+        C.from_dict({"latent": {"frames": {"a": 1}}})
 
 
 def test_cpu_preset_runs_native_physics_and_evaluates_96_episodes_per_task_and_variant():
@@ -132,4 +171,107 @@ def test_cpu_preset_runs_native_physics_and_evaluates_96_episodes_per_task_and_v
     c = cfg.collect
     actionless = len(C.SIMPLER_TASKS) * (c.video_episodes_per_task + c.hand_episodes_per_task) + c.play_episodes
     assert actionless >= 300 and c.demo_episodes == cfg.finetune.num_demos == 100
-    assert cfg.latent.max_codebook_update_step < cfg.latent.steps
+    assert cfg.latent.max_codebook_update_step < cfg.latent.run.steps
+
+
+# ---------------------------------------------------------------------------------------------- the nested layout
+# Where the fields of the flat layout (one dataclass per section, tests/presets_flat_layout.json) went.
+MOVED = {
+    "latent": {
+        "model": "patch_size dim vit_depth vit_heads vit_registers enc_depth dec_depth heads dim_head peg quant_dim "
+        "codebook_size code_grid",
+        "optim": "lr warmup_steps weight_decay max_grad_norm",
+        "run": "steps batch_size fsdp log_every",
+        "runtime": "stream prefetch checkpoint_every max_to_keep",
+    },
+    "tokenizer": {
+        "model": "levels channels downsample res_blocks patch",
+        "optim": "lr warmup_steps weight_decay max_grad_norm",
+        "run": "steps batch_size log_every",
+        "runtime": "stream prefetch checkpoint_every max_to_keep",
+    },
+    "pretrain": {
+        "model": "width depth heads kv_heads mlp_dim rope_theta dtype scan_layers remat "
+        "text_encoder text_len bpe_vocab future_frame latent_actions latent_chunk",
+        "optim": "lr warmup_steps weight_decay max_grad_norm",
+        "run": "steps batch_size fsdp log_every",
+        "runtime": "checkpoint_every max_to_keep",
+    },
+    "finetune": {
+        "model": "head action_chunk action_attention bins future_frame_loss dropout",
+        "optim": "lr warmup_steps weight_decay max_grad_norm",
+        "run": "steps batch_size fsdp log_every",
+        "runtime": "checkpoint_every max_to_keep",
+    },
+    "ingest": {"runtime": "prefetch"},
+}
+# Keys the flat layout did not have, at the values the code used for them then.
+ADDED = {
+    **{
+        f"{s}.optim.{k}": v
+        for s in ("latent", "tokenizer", "pretrain", "finetune")
+        for k, v in (("b1", 0.9), ("b2", 0.999))
+    },
+    "pretrain.model.head_dim": 0,  # TransformerShape's defaults
+    "pretrain.model.norm_eps": 1e-5,
+    "tokenizer.run.fsdp": 1,  # the tokenizer stage passed fsdp=1
+}
+
+
+def _leaves(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def _new_key(section: str, name: str) -> str:
+    part = next((p for p, names in MOVED.get(section, {}).items() if name in names.split()), None)
+    return f"{section}.{part}.{name}" if part else f"{section}.{name}"
+
+
+@pytest.mark.parametrize("name", ["tiny", "cpu", "small", "paper"])
+def test_every_preset_keeps_every_value_of_the_flat_layout(name):
+    flat = json.loads((Path(__file__).parent / "presets_flat_layout.json").read_text())[name]
+    want = {"preset": flat.pop("preset"), **ADDED}
+    for section, fields in flat.items():
+        want.update({_new_key(section, k): v for k, v in fields.items()})
+    got = _leaves(C.to_dict(C.preset(name)))
+    assert sorted(got) == sorted(want)  # no key lost, none unaccounted for
+    assert {k: v for k, v in got.items() if got[k] != want[k]} == {}
+    assert C.preset(name) == presets.PRESETS[name]()
+
+
+def test_keys_go_any_depth_and_runtime_parts_are_left_out_of_the_hashed_config():
+    cfg = C.override(C.preset("tiny"), {"pretrain.model.depth": 12, "latent.runtime.prefetch": "0"})
+    assert cfg.pretrain.model.depth == 12 and cfg.latent.runtime.prefetch == 0
+    assert "latent.runtime.stream" in C.leaf_keys() and "pretrain.model.depth" in C.leaf_keys()
+    h = C.hashed(cfg, ["latent", "pretrain.model.depth", "ingest"])
+    assert set(h) == {"latent", "pretrain", "ingest"} and h["pretrain"] == {"model": {"depth": 12}}
+    assert "runtime" not in h["latent"] and "runtime" not in h["ingest"] and h["latent"]["model"]["dim"] == 32
+    streamed = C.override(cfg, {"latent.runtime.stream": True})
+    assert C.hashed(streamed, ["latent", "pretrain.model.depth", "ingest"]) == h and "prefetch" not in str(h)
+    assert C.hashed(cfg, ["latent"], exclude=["latent.label_batch", "latent.model.dim"])["latent"]["model"] == {
+        k: v for k, v in C.to_dict(cfg.latent.model).items() if k != "dim"
+    }
+
+
+def test_a_shape_is_built_from_its_model_part_field_for_field():
+    from vipra_jax.models import build
+    from vipra_jax.models.lam import LAMShape
+    from vipra_jax.models.transformer import TransformerShape
+    from vipra_jax.models.video_model import VideoModelShape
+    from vipra_jax.models.vq_tokenizer import TokenizerShape
+
+    names = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
+    cfg = C.preset("paper")
+    assert names(LAMShape) == names(C.LatentModelConfig) | {"image_size"}
+    assert build.lam_shape(cfg) == LAMShape(image_size=224, **dataclasses.asdict(cfg.latent.model))
+    assert names(TokenizerShape) == names(C.TokenizerModelConfig) | {"image_size"}
+    assert build.tokenizer_shape(cfg).levels == (8, 8, 8, 4, 4) and build.tokenizer_shape(cfg).image_size == 224
+    # every video-model field lands in the transformer's or the video model's shape (bpe_vocab sizes the BPE)
+    video = names(TransformerShape) | names(VideoModelShape) | {"bpe_vocab"}
+    assert names(C.VideoModelConfig) <= video and names(TransformerShape) <= names(C.VideoModelConfig)
+    shape = build.video_shape(cfg, 0, 8192, 196, 8, 16)
+    assert (shape.transformer.width, shape.transformer.depth, shape.transformer.rope_theta) == (4096, 32, 5e7)
+    assert (shape.text_len, shape.latent_chunk, shape.latent_codes, shape.codes_per_transition) == (128, 14, 8, 16)

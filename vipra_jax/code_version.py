@@ -6,8 +6,8 @@ in the file counts, also those inside functions, and importing `a.b.c` counts `a
 `__init__` runs). Each module is hashed by its syntax tree without docstrings, so comments, docstrings and
 formatting never change a version and any other edit does. Modules are named by their dotted names, not paths, so
 the version does not depend on where the checkout or install lives; only `.py` sources are read (no `__pycache__`).
-`vipra_jax.config` is left out: it is the config schema and presets, data whose effect on a build is the
-config values, which the artifact id already holds (a test keeps it free of behaviour).
+`vipra_jax.config` and `vipra_jax.presets` are left out: they are the config schema and the presets, data whose
+effect on a build is the config values, which the artifact id already holds (a test keeps them free of behaviour).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 NORMALISER = 1
 PACKAGES = ("vipra_jax", "stages", "evals")
 # Modules that hold only config data: their content reaches a payload only as config values, already in the id.
-CONFIG_MODULES = frozenset({"vipra_jax.config"})
+CONFIG_MODULES = frozenset({"vipra_jax.config", "vipra_jax.presets"})
 ROOT = Path(__file__).resolve().parent.parent  # the directory holding the packages (checkout or site-packages)
 VERSION_LEN = 16
 

@@ -1,15 +1,25 @@
-"""Configs as code: one frozen dataclass per pipeline stage, named presets, typed overrides.
+"""Configs as code: one frozen dataclass per pipeline stage, nested `model` / `optim` / `run` / `runtime` parts,
+typed dotted overrides at any depth. The presets (`tiny`, `cpu`, `small`, `paper`) are in `vipra_jax.presets`.
 
-A `Config` holds one section per stage (docs/stages.md, "Configs"). A stage's artifact id covers only the sections
-it declares, so changing `finetune.lr` never invalidates a `latent` artifact. Overrides are dotted keys
-(`latent.lr=3e-4`), parsed against the field's annotated type; unknown keys and values of the wrong type are refused
-with the key's name. The `paper` preset carries the official code's published hyperparameters (docs/sources.md §1).
+A `Config` holds one section per stage (docs/stages.md, "Configs"). A training section (`latent`, `tokenizer`,
+`pretrain`, `finetune`) holds
+- `model`: the architecture, the fields its model's shape is built from (`vipra_jax.models.build`,
+  `vipra_jax.policy.build`), so an architecture field is declared once, here;
+- `optim`: the optimiser (one `OptimConfig` type for every section);
+- `run`: what the run computes besides them: steps, batch size, device layout, log rows;
+- `runtime`: how the run is carried out, never what it computes (checkpoint cadence, streaming, prefetch). It is left
+  out of artifact ids (`hashed`), so e.g. `--latent.runtime.stream true` reuses the in-memory artifact.
+A stage's artifact id covers only the parts it declares, so changing `finetune.optim.lr` never invalidates a
+`latent` artifact. Overrides are dotted keys (`latent.optim.lr=3e-4`, `pretrain.model.depth=12`), parsed against
+the field's annotated type; unknown keys and values of the wrong type are refused with the key's name and, for a
+key that is not there, the closest one at any depth (`latent.lr`: did you mean latent.optim.lr?).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -21,6 +31,146 @@ SIMPLER_TASKS = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in
 
 class ConfigError(ValueError):
     """A config key or value that cannot be accepted; the message names the key."""
+
+
+# ---------------------------------------------------------------------------------------------- shared parts
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with global-norm clipping and a linear warm-up (`vipra_jax.train.optim.build_optimizer`)."""
+
+    lr: float = 1e-3
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0  # 0: no clipping
+    b1: float = 0.9
+    b2: float = 0.999
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A training run's length, batch and device layout, and its log rows."""
+
+    steps: int = 30
+    batch_size: int = 8
+    fsdp: int = 1  # devices per parameter shard (mesh ('data', 'fsdp') over every local device)
+    # rows of `metrics.jsonl`, which is part of the payload (and the last row is the manifest's train metrics)
+    log_every: int = 5
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """Base of every `runtime` part: how a build is carried out, never what it computes; left out of artifact ids.
+
+    A field belongs here only if no value of it changes a payload byte. Inference batch sizes do not qualify:
+    batched matmuls and convolutions round differently at another batch size (the LAM's latents move by ulps),
+    so `latent.label_batch` and `tokenizer.token_batch` stay in the id."""
+
+
+@dataclass(frozen=True)
+class TrainRuntime(Runtime):
+    """Checkpointing of a training run (a killed run resumes bit for bit from any checkpoint)."""
+
+    checkpoint_every: int = 10
+    max_to_keep: int = 2
+
+
+@dataclass(frozen=True)
+class CorpusRuntime(TrainRuntime):
+    """A training run over episode files: in memory or streamed (the same batches either way), prefetched."""
+
+    stream: bool = False  # read from the episode files on demand instead of loading the corpus into memory
+    prefetch: int = 2  # batches prepared on a thread ahead of the training step (0: none)
+
+
+@dataclass(frozen=True)
+class IngestRuntime(Runtime):
+    prefetch: int = 4  # episodes decoded ahead of the writer (bounded: memory holds at most this many)
+
+
+# ---------------------------------------------------------------------------------------------- model parts
+
+
+@dataclass(frozen=True)
+class LatentModelConfig:
+    """The LAM's architecture: `LAMShape(image_size=data.image_size, **these)` (docs/sources.md §1)."""
+
+    patch_size: int = 8
+    dim: int = 32
+    vit_depth: int = 1  # per-frame DINOv2-shaped encoder (official: ViT-B/14, 12 blocks)
+    vit_heads: int = 2
+    vit_registers: int = 0
+    enc_depth: int = 1
+    dec_depth: int = 1
+    heads: int = 2
+    dim_head: int = 16
+    peg: bool = True
+    quant_dim: int = 32
+    codebook_size: int = 8
+    code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
+
+
+@dataclass(frozen=True)
+class TokenizerModelConfig:
+    """The image tokenizer's architecture: `TokenizerShape(image_size=data.image_size, **these)`."""
+
+    levels: tuple[int, ...] = (4, 4, 4)  # FSQ levels per latent channel; codebook size = their product
+    channels: int = 32
+    downsample: int = 8  # image_size / downsample tokens per side (a power of 2)
+    res_blocks: int = 1
+    patch: int = 1  # pixels folded into channels per side before the first conv: patch 2 makes a CPU step ~6x cheaper
+
+
+@dataclass(frozen=True)
+class VideoModelConfig:
+    """The video model's architecture: the `TransformerShape` fields, the `VideoModelShape` fields that are not
+    vocabulary sizes (those come from the input artifacts), and the BPE vocabulary to train (text_encoder=bpe)."""
+
+    width: int = 64
+    depth: int = 2
+    heads: int = 4
+    kv_heads: int = 4  # < heads: grouped-query attention
+    mlp_dim: int = 128
+    head_dim: int = 0  # 0: width // heads
+    rope_theta: float = 10_000.0
+    norm_eps: float = 1e-5
+    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
+    scan_layers: bool = True
+    remat: Literal["none", "full", "dots"] = "none"
+    text_encoder: Literal["minilm", "bpe"] = "minilm"
+    text_len: int = 16  # text positions (padded/truncated)
+    bpe_vocab: int = 384  # BPE vocabulary trained on the instructions (text_encoder=bpe)
+    latent_chunk: int = 14  # latent transitions in the chunk (1: the -AC ablation); <= data.horizon
+    future_frame: bool = True  # False: the -SP2 ablation (no future frame tokens, no latent-state loss)
+    latent_actions: bool = True  # False: the -LA ablation (no latent action tokens, no latent-action loss)
+
+
+@dataclass(frozen=True)
+class ActionModelConfig:
+    """The action head's architecture (`ActionShape`: `head` is its `kind`, `action_chunk` its `horizon`)."""
+
+    head: Literal["fm", "ar"] = "fm"  # flow matching (ViPRA-FM) or action bins (ViPRA-AR)
+    action_chunk: int = 14  # actions per chunk, at finetuning and inference (1: the -AC ablation); <= data.horizon
+    action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
+    bins: int = 256  # AR: quantile bins per action dimension
+    future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
+    dropout: float = 0.1  # in the noisy-action encoder
+
+
+def _optim(**kw: Any) -> Any:
+    return field(default_factory=functools.partial(OptimConfig, **kw))
+
+
+def _run(**kw: Any) -> Any:
+    return field(default_factory=functools.partial(RunConfig, **kw))
+
+
+def _part(cls: type) -> Any:
+    return field(default_factory=cls)
+
+
+# ---------------------------------------------------------------------------------------------- sections
 
 
 @dataclass(frozen=True)
@@ -57,26 +207,15 @@ class CollectConfig:
 class LatentConfig:
     """Latent action model (LAQ): ViT + ST-transformer IDM encoder, NSVQ, causal FiLM decoder (docs/sources.md §1)."""
 
+    model: LatentModelConfig = _part(LatentModelConfig)
+    optim: OptimConfig = _optim(max_grad_norm=6.0)
+    run: RunConfig = _run(batch_size=8)
+    runtime: CorpusRuntime = _part(CorpusRuntime)
     frames: int = 4  # frames per training clip (official 8)
     frame_stride: int = 1  # steps between clip frames (official: SSv2 2, robot data 1)
     # Sampling weights of the `videos`, `videos_2`, `videos_3` inputs (a weighted corpus, e.g. robot + human
     # clips); empty: one source, or every clip of every source equally likely.
     mix_weights: tuple[float, ...] = ()
-    stream: bool = False  # read clips from the episode files on demand instead of loading the corpus into memory
-    prefetch: int = 2  # batches prepared on a thread ahead of the training step (0: none)
-    patch_size: int = 8
-    dim: int = 32
-    vit_depth: int = 1  # per-frame DINOv2-shaped encoder (official: ViT-B/14, 12 blocks)
-    vit_heads: int = 2
-    vit_registers: int = 0
-    enc_depth: int = 1
-    dec_depth: int = 1
-    heads: int = 2
-    dim_head: int = 16
-    peg: bool = True
-    quant_dim: int = 32
-    codebook_size: int = 8
-    code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
     discard_threshold: float = 0.015
     max_codebook_update_step: int = 120_000  # the official replacement schedule is scaled to end here
     # Where a dead code restarts: "copy" of a used code (official), or "latent": a continuous latent of the current
@@ -98,16 +237,6 @@ class LatentConfig:
     flow_iters: int = 30
     pretrained_encoder: str = ""  # a DINOv2 checkpoint (.safetensors/.npz, DINOv2 key layout) for the per-frame ViT
     pretrained_lr_mult: float = 0.1  # learning-rate multiplier of a pretrained encoder (official)
-    lr: float = 1e-3
-    warmup_steps: int = 0
-    weight_decay: float = 0.0
-    max_grad_norm: float = 6.0
-    batch_size: int = 8
-    steps: int = 30
-    fsdp: int = 1  # devices per parameter shard (mesh ('data', 'fsdp') over every local device)
-    log_every: int = 5
-    checkpoint_every: int = 10
-    max_to_keep: int = 2
     label_batch: int = 16  # windows per labelling call
 
 
@@ -115,46 +244,23 @@ class LatentConfig:
 class TokenizerConfig:
     """Image tokenizer trained in-project: conv autoencoder + FSQ (frames -> grid of discrete tokens)."""
 
-    levels: tuple[int, ...] = (4, 4, 4)  # FSQ levels per latent channel; codebook size = their product
-    channels: int = 32
-    downsample: int = 8  # image_size / downsample tokens per side (a power of 2)
-    res_blocks: int = 1
-    patch: int = 1  # pixels folded into channels per side before the first conv: patch 2 makes a CPU step ~6x cheaper
+    model: TokenizerModelConfig = _part(TokenizerModelConfig)
+    optim: OptimConfig = _optim(max_grad_norm=1.0)
+    run: RunConfig = _run(batch_size=16)  # frames per step
+    runtime: CorpusRuntime = _part(CorpusRuntime)
     lpips_weight: float = 0.0  # perceptual term (AlexNet-LPIPS) on top of L1
-    lr: float = 1e-3
-    warmup_steps: int = 0
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    batch_size: int = 16  # frames per step
-    steps: int = 30
     holdout_every: int = 10  # every n-th episode is held out of training; PSNR and code usage are measured on them
-    stream: bool = False  # read frames from the episode files on demand instead of loading the corpus into memory
-    prefetch: int = 2  # batches prepared on a thread ahead of the training step (0: none)
-    log_every: int = 5
-    checkpoint_every: int = 10
-    max_to_keep: int = 2
-    token_batch: int = 64  # frames per tokenizing call
+    token_batch: int = 64  # frames per tokenizing call (also the held-out evaluation's)
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
     """LLaMA-style model over [text][frame t-1][frame t][frame t+H][latent chunk] (docs/sources.md §2)."""
 
-    width: int = 64
-    depth: int = 2
-    heads: int = 4
-    kv_heads: int = 4  # < heads: grouped-query attention
-    mlp_dim: int = 128
-    rope_theta: float = 10_000.0
-    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
-    scan_layers: bool = True
-    remat: Literal["none", "full", "dots"] = "none"
-    text_encoder: Literal["minilm", "bpe"] = "minilm"
-    text_len: int = 16  # text positions (padded/truncated)
-    bpe_vocab: int = 384  # BPE vocabulary trained on the instructions (text_encoder=bpe)
-    future_frame: bool = True  # False: the -SP2 ablation (no future frame tokens, no latent-state loss)
-    latent_actions: bool = True  # False: the -LA ablation (no latent action tokens, no latent-action loss)
-    latent_chunk: int = 14  # latent transitions in the chunk (1: the -AC ablation); <= data.horizon
+    model: VideoModelConfig = _part(VideoModelConfig)
+    optim: OptimConfig = _optim(max_grad_norm=1.0)
+    run: RunConfig = _run(batch_size=8)
+    runtime: TrainRuntime = _part(TrainRuntime)
     # Sampling weights of the (`videos`, `labels`, `image_tokens`) and (`videos_2`, `labels_2`, `image_tokens_2`)
     # inputs; empty: one source, or every window of both equally likely.
     mix_weights: tuple[float, ...] = ()
@@ -162,18 +268,8 @@ class PretrainConfig:
     latent_state_weight: float = 0.48
     text_weight: float = 0.02  # BPE text CE; MiniLM features are inputs only, so it has no text loss
     init_from: str = ""  # a Hugging Face LLaMA checkpoint (safetensors, optionally sharded) for the decoder
-    lr: float = 1e-3
-    warmup_steps: int = 0
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    batch_size: int = 8
-    steps: int = 30
-    fsdp: int = 1
     holdout_every: int = 10  # every n-th episode is held out; validation losses are measured on them
     eval_windows: int = 64
-    log_every: int = 5
-    checkpoint_every: int = 10
-    max_to_keep: int = 2
 
 
 @dataclass(frozen=True)
@@ -181,31 +277,19 @@ class FinetuneConfig:
     """Action decoder over the pretrained model: flow matching (ViPRA-FM) or action bins (ViPRA-AR)."""
 
     init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
-    head: Literal["fm", "ar"] = "fm"
-    action_chunk: int = 14  # actions per chunk, at finetuning and inference (1: the -AC ablation); <= data.horizon
-    action_attention: Literal["causal", "bidirectional"] = "causal"  # FM action block: ViPRA causal, pi0 bidirectional
-    bins: int = 256  # AR: quantile bins per action dimension
-    future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
+    model: ActionModelConfig = _part(ActionModelConfig)
+    optim: OptimConfig = _optim(max_grad_norm=1.0)
+    run: RunConfig = _run(batch_size=8)
+    runtime: TrainRuntime = _part(TrainRuntime)
     future_frame_weight: float = 1.0
     num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
     time_beta_a: float = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: float = 1.0
     sigma_min: float = 0.001
-    dropout: float = 0.1  # in the noisy-action encoder
     # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
     augment: bool = False
-    lr: float = 1e-3
-    warmup_steps: int = 0
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    batch_size: int = 8
-    steps: int = 30
-    fsdp: int = 1
     eval_windows: int = 32  # windows of the validation demos whose sampled chunks are scored
-    log_every: int = 5
-    checkpoint_every: int = 10
-    max_to_keep: int = 2
 
 
 @dataclass(frozen=True)
@@ -217,7 +301,8 @@ class EvalConfig:
     episodes: int = 2  # per task and variant (grid ids cycle 0..23; SIMPLER: 24)
     seeds: int = 1  # k: every episode is run k times with another policy seed (and another draw off the grid)
     max_steps: int = 30  # episode length cap; 0: SIMPLER's (60, eggplant 120). Tiny demos last 20 steps
-    execute_steps: int = 7  # actions executed per chunk before replanning (14: open loop); <= finetune.action_chunk
+    # actions executed per chunk before replanning (14: open loop); <= finetune.model.action_chunk
+    execute_steps: int = 7
     num_envs: int = 8  # episodes simulated at once
     segment_steps: int = 30  # control steps per compiled call (SIMPLER's episodes last 60, eggplant 120)
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
@@ -250,324 +335,103 @@ class IngestConfig:
     embodiment: str = ""  # stored in each episode's metadata; "" = "lerobot" / "human"
     min_steps: int = 15  # episodes shorter than this after resampling (a window: H + 1) are skipped
     on_error: Literal["skip", "refuse"] = "skip"  # a bad episode: skip it (counted in the manifest) or stop
-    prefetch: int = 4  # episodes decoded ahead of the writer (bounded: memory holds at most this many)
+    runtime: IngestRuntime = _part(IngestRuntime)
 
 
 @dataclass(frozen=True)
 class Config:
     preset: str = "tiny"
-    data: DataConfig = field(default_factory=DataConfig)
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    latent: LatentConfig = field(default_factory=LatentConfig)
-    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
-    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
-    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    physics: SimConfig = field(default_factory=SimConfig)
-    ingest: IngestConfig = field(default_factory=IngestConfig)
+    data: DataConfig = _part(DataConfig)
+    collect: CollectConfig = _part(CollectConfig)
+    latent: LatentConfig = _part(LatentConfig)
+    tokenizer: TokenizerConfig = _part(TokenizerConfig)
+    pretrain: PretrainConfig = _part(PretrainConfig)
+    finetune: FinetuneConfig = _part(FinetuneConfig)
+    eval: EvalConfig = _part(EvalConfig)
+    physics: SimConfig = _part(SimConfig)
+    ingest: IngestConfig = _part(IngestConfig)
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
 
 
-def _tiny() -> Config:
-    # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss
-    return Config(
-        preset="tiny",
-        latent=LatentConfig(flow_kickin_step=15, flow_warmup_steps=10, flow_levels=2, flow_warps=1, flow_iters=10),
-    )
-
-
-def _small() -> Config:
-    # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> both evals
-    # fit about 20 minutes of one H100/H200 (the GPU lease here is 30 minutes a session). An H200 run with steps
-    # cut to 600/500/600/500 took: videos 94 s, latent 167 s, tokenizer 42 s, pretrain 58 s, finetune 31 s.
-    return Config(
-        preset="small",
-        data=DataConfig(image_size=64),
-        collect=CollectConfig(
-            video_episodes_per_task=96,
-            hand_episodes_per_task=64,
-            play_episodes=128,
-            demo_episodes=100,
-            val_demo_episodes=20,
-            max_steps=60,
-            num_envs=512,
-        ),
-        latent=LatentConfig(
-            frames=8,
-            patch_size=8,
-            dim=256,
-            vit_depth=4,
-            vit_heads=8,
-            enc_depth=4,
-            dec_depth=4,
-            heads=8,
-            dim_head=32,
-            code_grid=2,
-            lr=3e-4,
-            warmup_steps=150,
-            batch_size=64,
-            steps=1_000,
-            flow_kickin_step=600,
-            flow_warmup_steps=200,
-            max_codebook_update_step=900,  # replacements through 90 % of the run (official: 120k of 300k)
-            log_every=50,
-            checkpoint_every=500,
-            label_batch=256,
-        ),
-        tokenizer=TokenizerConfig(
-            levels=(8, 8, 8),
-            channels=96,
-            res_blocks=1,
-            lpips_weight=0.1,
-            lr=1e-3,
-            warmup_steps=200,
-            batch_size=128,
-            steps=800,
-            log_every=100,
-            checkpoint_every=500,
-            token_batch=1024,
-        ),
-        pretrain=PretrainConfig(
-            width=512,
-            depth=8,
-            heads=8,
-            kv_heads=8,
-            mlp_dim=1536,
-            dtype="bfloat16",
-            text_len=24,
-            lr=3e-4,
-            warmup_steps=200,
-            weight_decay=0.01,
-            batch_size=64,
-            steps=1_200,
-            eval_windows=512,
-            log_every=100,
-            checkpoint_every=500,
-        ),
-        finetune=FinetuneConfig(
-            num_demos=100,
-            augment=True,
-            lr=1e-4,
-            warmup_steps=100,
-            batch_size=64,
-            steps=1_000,
-            eval_windows=256,
-            log_every=100,
-            checkpoint_every=500,
-        ),
-        eval=EvalConfig(
-            max_steps=0,
-            variants=("grid", "held_out"),
-            episodes=24,
-            seeds=10,
-            num_envs=960,
-            segment_steps=60,
-            record_per_batch=4,
-            montage_episodes=16,
-            smoothness_episodes=64,
-        ),
-    )
-
-
-def _cpu() -> Config:
-    # Between tiny and small: collect -> latent -> tokenizer -> pretrain -> ViPRA-FM and Scratch-FM -> both evals on
-    # a 2-core CPU, with MuJoCo C physics (`physics.backend native`), sized by estimate for <= 90 minutes from the
-    # measured native rates (benchmarks/RESULTS.md, "Native physics"): ~350 actionless episodes against 100 demos,
-    # 24 layouts x 4 seeds = 96 episodes per task on the grid and the held-out variant.
-    return Config(
-        preset="cpu",
-        data=DataConfig(image_size=64),
-        collect=CollectConfig(
-            video_episodes_per_task=48,
-            hand_episodes_per_task=24,
-            play_episodes=64,
-            demo_episodes=100,
-            val_demo_episodes=20,
-            max_steps=60,
-            num_envs=64,
-        ),
-        latent=LatentConfig(
-            frames=6,
-            dim=64,
-            vit_depth=2,
-            vit_heads=4,
-            enc_depth=2,
-            dec_depth=2,
-            heads=4,
-            dim_head=16,
-            lr=1e-3,
-            warmup_steps=50,
-            batch_size=16,
-            steps=600,
-            flow_kickin_step=400,
-            flow_warmup_steps=100,
-            max_codebook_update_step=540,
-            log_every=25,
-            checkpoint_every=200,
-            label_batch=64,
-        ),
-        tokenizer=TokenizerConfig(
-            levels=(8, 8, 8),
-            channels=48,
-            patch=2,  # 0.95 s/step instead of 6 s here, at the same PSNR and code usage over 160 steps
-            batch_size=32,
-            steps=600,
-            log_every=50,
-            checkpoint_every=200,
-            token_batch=128,
-        ),
-        pretrain=PretrainConfig(
-            width=128,
-            depth=4,
-            heads=4,
-            kv_heads=4,
-            mlp_dim=384,
-            lr=1e-3,
-            warmup_steps=50,
-            batch_size=32,
-            steps=800,
-            eval_windows=128,
-            log_every=50,
-            checkpoint_every=200,
-        ),
-        finetune=FinetuneConfig(
-            num_demos=100,
-            lr=3e-4,
-            warmup_steps=50,
-            batch_size=32,
-            steps=800,
-            eval_windows=128,
-            log_every=50,
-            checkpoint_every=200,
-        ),
-        eval=EvalConfig(
-            max_steps=0,
-            variants=("grid", "held_out"),
-            episodes=24,
-            seeds=4,
-            num_envs=64,
-            segment_steps=60,
-            record_per_batch=4,
-            montage_episodes=16,
-            smoothness_episodes=32,
-        ),
-        physics=SimConfig(backend="native"),
-    )
-
-
-def _paper() -> Config:
-    # docs/sources.md §1 (LAQ), §2 (policy); not trainable here, but must build, shard and step.
-    return Config(
-        preset="paper",
-        data=DataConfig(image_size=224),
-        collect=CollectConfig(
-            video_episodes_per_task=6_000,
-            hand_episodes_per_task=6_000,
-            play_episodes=6_000,
-            demo_episodes=100,  # SIMPLER: 100 multi-task trajectories (paper)
-            val_demo_episodes=20,
-            max_steps=60,
-            num_envs=4096,
-        ),
-        latent=LatentConfig(
-            frames=8,
-            patch_size=14,
-            dim=768,
-            vit_depth=12,
-            vit_heads=12,
-            vit_registers=4,
-            enc_depth=6,
-            dec_depth=8,
-            heads=16,
-            dim_head=64,
-            quant_dim=32,
-            codebook_size=8,
-            code_grid=4,
-            discard_threshold=0.015,
-            max_codebook_update_step=120_000,
-            lpips_weight=0.5,
-            lpips_net="vgg",
-            flow_weight=0.1,
-            flow_kickin_step=60_000,
-            flow_warmup_steps=10_000,
-            lr=1e-4,
-            weight_decay=0.0,
-            max_grad_norm=6.0,
-            batch_size=18,
-            steps=300_000,
-            log_every=100,
-            checkpoint_every=1_000,
-            label_batch=256,
-        ),
-        tokenizer=TokenizerConfig(
-            levels=(8, 8, 8, 4, 4),  # 8192 codes, as LWM's VQGAN
-            channels=128,
-            downsample=16,  # 14 x 14 tokens at 224 px (LWM: 16 x 16 at 256 px)
-            res_blocks=2,
-            lpips_weight=0.1,
-            lr=1e-4,
-            batch_size=64,
-            steps=100_000,
-            log_every=100,
-            checkpoint_every=1_000,
-            token_batch=1024,
-        ),
-        pretrain=PretrainConfig(
-            width=4096,
-            depth=32,
-            heads=32,
-            kv_heads=32,
-            mlp_dim=11008,
-            rope_theta=50_000_000.0,
-            dtype="bfloat16",
-            remat="full",
-            text_len=128,
-            latent_action_weight=0.48,
-            latent_state_weight=0.48,
-            text_weight=0.02,
-            lr=4e-5,
-            weight_decay=0.0,
-            batch_size=320,
-            steps=50_001,
-            fsdp=8,
-            log_every=100,
-            checkpoint_every=1_000,
-        ),
-        finetune=FinetuneConfig(  # steps: the paper's SIMPLER finetune (the LIBERO script runs 30k)
-            num_demos=100,
-            augment=True,
-            lr=4e-4,
-            batch_size=512,
-            steps=12_000,
-            log_every=100,
-            checkpoint_every=1_000,
-        ),
-        eval=EvalConfig(
-            max_steps=0,
-            variants=("grid", "random", "held_out"),
-            episodes=24,
-            seeds=10,
-            num_envs=240,
-            segment_steps=60,
-            record_per_batch=4,
-            montage_episodes=16,
-            smoothness_episodes=64,
-        ),
-    )
-
-
-PRESETS = {"tiny": _tiny, "cpu": _cpu, "small": _small, "paper": _paper}
-
-
 def preset(name: str) -> Config:
+    """The named preset (`vipra_jax.presets`)."""
+    from vipra_jax.presets import PRESETS  # noqa: PLC0415  (the presets are built from this module's classes)
+
     if name not in PRESETS:
         raise ConfigError(f"preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
     return PRESETS[name]()
 
 
-# ---------------------------------------------------------------- typed values
+# ---------------------------------------------------------------------------------------------- the schema
+
+
+def _is_part(tp: Any) -> bool:
+    """A nested config class (a section or a part of one), as opposed to a value type."""
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+@functools.cache
+def _fields(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+@functools.cache
+def leaf_keys(cls: type = Config) -> tuple[str, ...]:
+    """Every leaf key of `cls` as a dotted path (`latent.optim.lr`), in field order."""
+    out: list[str] = []
+    for name, tp in _fields(cls).items():
+        out += [f"{name}.{k}" for k in leaf_keys(tp)] if _is_part(tp) else [name]
+    return tuple(out)
+
+
+def _suggestion(key: str) -> str | None:
+    """The existing key closest to `key`, at any depth: the same leaf name in the same section first (`latent.lr`
+    -> latent.optim.lr), then a leaf it starts, then a similar leaf name, then a similar whole key."""
+    section, _, _ = key.partition(".")
+    leaf = key.rpartition(".")[2]
+    every = [k for k in leaf_keys() if "." in k]  # not `preset`
+    pool = [k for k in every if k.partition(".")[0] == section] or every
+    closeness = lambda k: difflib.SequenceMatcher(None, key, k).ratio()  # noqa: E731
+    leaf_of = lambda k: k.rpartition(".")[2]  # noqa: E731
+    for hits in (
+        [k for k in pool if leaf_of(k) == leaf],
+        [k for k in pool if leaf_of(k).startswith(leaf)],
+        [k for k in pool if leaf_of(k) in difflib.get_close_matches(leaf, {leaf_of(k) for k in pool}, n=1)],
+        difflib.get_close_matches(key, pool, n=1),
+    ):
+        if hits:
+            return max(hits, key=closeness)
+    return None
+
+
+def _unknown(key: str, level: str, cls: type) -> ConfigError:
+    best = _suggestion(key)
+    hint = f" (did you mean {best}?)" if best else ""
+    names = ", ".join(f"{n}.*" if _is_part(tp) else n for n, tp in _fields(cls).items() if n != "preset")
+    return ConfigError(f"{key}: unknown key{hint}; {level or 'the config'} has {names}")
+
+
+def key_type(key: str) -> Any:
+    """The annotated type at a dotted key (a leaf's value type, or a part's class); refuses unknown keys."""
+    cls, level = Config, ""
+    parts = key.split(".")
+    for i, name in enumerate(parts):
+        fields = _fields(cls)
+        if name not in fields or (not level and name == "preset"):
+            raise _unknown(key, level, cls)
+        tp, level = fields[name], f"{level}.{name}".lstrip(".")
+        if i < len(parts) - 1 and not _is_part(tp):
+            best = _suggestion(key)
+            hint = f" (did you mean {best}?)" if best else ""
+            raise ConfigError(f"{key}: unknown key{hint}; {level} is a value, not a part with fields")
+        cls = tp
+    return cls
+
+
+# ---------------------------------------------------------------------------------------------- typed values
 
 
 def _type_name(tp: Any) -> str:
@@ -639,58 +503,92 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
     raise ConfigError(f"{key}: unsupported field type {tp!r}")
 
 
-def _unknown(key: str, name: str, known: Sequence[str]) -> ConfigError:
-    close = [k for k in known if k.startswith(name)][:1] or difflib.get_close_matches(name, known, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return ConfigError(f"{key}: unknown key{hint}; expected one of {', '.join(known)}")
-
-
-def _section_fields(section_cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(section_cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(section_cls)}
+def _replace(obj: Any, updates: Mapping[str, Any]) -> Any:
+    """`obj` with `updates` applied: a name maps to a new value, or to a mapping of updates of that part."""
+    return dataclasses.replace(
+        obj, **{k: _replace(getattr(obj, k), v) if isinstance(v, dict) else v for k, v in updates.items()}
+    )
 
 
 def override(cfg: Config, overrides: Mapping[str, Any]) -> Config:
-    """Return `cfg` with dotted-key overrides applied (`{"latent.lr": "3e-4"}`); refuses unknown keys."""
-    updates: dict[str, dict[str, Any]] = {}
+    """Return `cfg` with dotted-key overrides applied at any depth (`{"latent.optim.lr": "3e-4"}`); refuses unknown
+    keys (naming the closest one) and keys of a whole part (`latent.model`)."""
+    updates: dict[str, Any] = {}
     for key, raw in overrides.items():
-        section, _, name = key.partition(".")
-        if section not in SECTIONS:
-            raise _unknown(key, section, SECTIONS)
-        if not name:
-            raise ConfigError(f"{key}: expected a dotted key like {section}.<field>")
-        fields = _section_fields(type(getattr(cfg, section)))
-        if name not in fields:
-            raise _unknown(key, name, list(fields))
-        updates.setdefault(section, {})[name] = _coerce(key, fields[name], raw)
-    return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv) for s, kv in updates.items()})
+        tp = key_type(key)
+        if _is_part(tp):
+            raise ConfigError(f"{key}: expected a dotted key like {key}.<field> (one of {', '.join(_fields(tp))})")
+        *path, name = key.split(".")
+        node = updates
+        for p in path:
+            node = node.setdefault(p, {})
+        node[name] = _coerce(key, tp, raw)
+    return _replace(cfg, updates)
 
 
-def to_dict(obj: Any) -> dict[str, Any]:
-    """A JSON-ready dict of a config or a section (tuples become lists)."""
+def to_dict(obj: Any, *, runtime: bool = True) -> dict[str, Any]:
+    """A JSON-ready dict of a config or a part of one (tuples become lists); `runtime=False` leaves out every
+    `Runtime` part."""
     out = {}
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
-        out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else list(v) if isinstance(v, tuple) else v
+        if isinstance(v, Runtime) and not runtime:
+            continue
+        out[f.name] = to_dict(v, runtime=runtime) if dataclasses.is_dataclass(v) else _json_value(v)
+    return out
+
+
+def _json_value(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+def hashed(cfg: Config, paths: Sequence[str], exclude: Sequence[str] = ()) -> dict[str, Any]:
+    """What an artifact id covers of `cfg`: the parts at `paths` (a section, or a dotted part or field of one) less
+    the keys in `exclude`, as nested dicts without their `runtime` parts. `hashed(cfg, ["data.horizon",
+    "latent.model.code_grid"])` is `{"data": {"horizon": 14}, "latent": {"model": {"code_grid": 2}}}`."""
+    out: dict[str, Any] = {}
+    for path in paths:
+        value: Any = cfg
+        for name in path.split("."):
+            value = getattr(value, name)
+        *parents, name = path.split(".")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[name] = to_dict(value, runtime=False) if dataclasses.is_dataclass(value) else _json_value(value)
+    for path in exclude:
+        *parents, name = path.split(".")
+        node = out
+        for p in parents:
+            node = node.get(p, {})
+        node.pop(name, None)
+    return out
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dicts of parts as dotted leaf keys, each key checked against the schema on the way."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        tp = key_type(key)
+        if _is_part(tp) and not isinstance(v, Mapping):
+            raise ConfigError(f"{key}: expected a mapping of fields, got {v!r}")
+        if isinstance(v, Mapping) and not _is_part(tp):
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {v!r}")
+        out.update(_flatten(v, f"{key}.") if isinstance(v, Mapping) else {key: v})
     return out
 
 
 def from_dict(d: Mapping[str, Any]) -> Config:
-    """Rebuild a Config from `to_dict` output (a manifest's config), refusing unknown or mistyped keys."""
+    """Rebuild a Config from `to_dict` or `hashed` output (a manifest's config), on its preset (default tiny): the
+    keys it holds are set, the others keep the preset's values; unknown or mistyped keys are refused."""
     d = dict(d)
     base = preset(d.pop("preset", "tiny"))
-    flat = {}
-    for section, values in d.items():
-        if section not in SECTIONS:
-            raise _unknown(section, section, SECTIONS)
-        if not isinstance(values, Mapping):
-            raise ConfigError(f"{section}: expected a mapping of fields, got {values!r}")
-        flat.update({f"{section}.{k}": v for k, v in values.items()})
-    return override(base, flat)
+    return override(base, _flatten(d))
 
 
 def parse_args(argv: Sequence[str], default_preset: str = "tiny") -> tuple[Config, list[str]]:
-    """Parse `--preset NAME` and `--section.key VALUE` / `--section.key=VALUE`; return (config, other args).
+    """Parse `--preset NAME` and `--section.key VALUE` / `--section.part.key=VALUE`; return (config, other args).
 
     The preset is applied first wherever it appears, then overrides in order. Arguments that are not config
     keys (no dot after `--`) are returned untouched for the caller's own parser.
