@@ -29,7 +29,7 @@ from vipra_jax.train.state import abstract_state, init_state
 from flax import nnx
 assert len(jax.devices()) == 8, jax.devices()
 cfg = PRESETS["paper"]()
-shape = video_shape(cfg, 0, 8192, 196, cfg.latent.codebook_size, cfg.latent.code_grid ** 2)
+shape = video_shape(cfg, 0, 8192, 196, cfg.latent.model.codebook_size, cfg.latent.model.code_grid ** 2)
 make = lambda: build_video_model(cfg, shape, 0)
 tx = build_optimizer(OptimConfig(lr=1e-4, weight_decay=0.01), nnx.state(nnx.eval_shape(make), nnx.Param))
 graphdef, abstract = abstract_state(make, tx, 0)
@@ -55,9 +55,9 @@ import json, sys, jax, numpy as np
 from flax import nnx
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
-from vipra_jax.train.optim import OptimConfig
+from vipra_jax.config import OptimConfig, RunConfig, TrainRuntime
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
-from vipra_jax.train.run import RunConfig, train_model
+from vipra_jax.train.run import train_model
 from vipra_jax.train.state import TrainState
 assert len(jax.devices()) == 8, jax.devices()
 shape = VideoModelShape(TransformerShape(width=64, depth=2, heads=4, kv_heads=2, mlp_dim=128), "bpe", 64, 8, 32, 16,
@@ -72,9 +72,10 @@ seen = []
 def record(k):
     seen.append(k)
     return batch(k)
-run = RunConfig(steps=6, batch_size=8, seed=0, fsdp=4, log_every=1, checkpoint_every=1, section="pretrain")
+run = RunConfig(steps=6, batch_size=8, fsdp=4, log_every=1)
 trained, last = train_model(lambda: VideoModel(shape, rngs=nnx.Rngs(0)), OptimConfig(lr=1e-3),
-                            make_loss_fn(PretrainWeights()), record, run, __import__("pathlib").Path(sys.argv[1]))
+                            make_loss_fn(PretrainWeights()), record, run, TrainRuntime(checkpoint_every=1),
+                            __import__("pathlib").Path(sys.argv[1]), seed=0, section="pretrain")
 rows = [json.loads(l) for l in open(sys.argv[1] + "/metrics.jsonl")]
 q = trained.transformer.layers.q_proj.kernel[...]
 print(json.dumps({"losses": [r["loss"] for r in rows], "steps": seen, "host": isinstance(q, np.ndarray) or
@@ -93,7 +94,7 @@ def run_on_8_devices(tmp_path, source: str, *args: str) -> dict:
 
 def test_abstract_state_allocates_nothing_and_the_sharded_build_equals_the_eager_one():
     shape = __import__("stages.tokenizer", fromlist=["x"]).tokenizer_shape(
-        __import__("vipra_jax.config", fromlist=["x"]).PRESETS["tiny"]()
+        __import__("vipra_jax.presets", fromlist=["x"]).PRESETS["tiny"]()
     )
     make = lambda: VQTokenizer(shape, rngs=nnx.Rngs(3))  # noqa: E731
     tx = optax.adamw(1e-3)

@@ -33,8 +33,8 @@ def test_optimizer_decays_only_weights_and_scales_prefixed_modules():
     m = _Two()
     params = nnx.state(m, nnx.Param)
     zeros = jax.tree.map(jnp.zeros_like, params)
-    cfg = OptimConfig(lr=0.1, weight_decay=0.5, max_grad_norm=0.0, lr_multipliers=(("enc", 0.1),))
-    tx = build_optimizer(cfg, params)
+    cfg = OptimConfig(lr=0.1, weight_decay=0.5, max_grad_norm=0.0)
+    tx = build_optimizer(cfg, params, lr_multipliers=(("enc", 0.1),))
     updates, _ = tx.update(zeros, tx.init(params), params)  # zero gradients: only weight decay moves anything
     flat = {"/".join(str(k) for k in path): v for path, v in nnx.to_flat_state(updates)}
     np.testing.assert_allclose(flat["head/kernel"], -0.1 * 0.5 * params["head"]["kernel"][...], rtol=1e-6)

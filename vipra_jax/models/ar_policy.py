@@ -38,7 +38,7 @@ class BinnedPolicy(PolicyModel):
         if bins is not None and (len(bins.values) != action.action_dim or bins.bins != action.bins):
             raise ValueError(
                 f"action bins: {len(bins.values)} dimensions x {bins.bins} bins, the head has "
-                f"{action.action_dim} x {action.bins} (finetune.bins)"
+                f"{action.action_dim} x {action.bins} (finetune.model.bins)"
             )
         super().__init__(video_shape, action, future_frame_weight=future_frame_weight, rngs=rngs)
         self.bins = bins

@@ -1,5 +1,6 @@
-"""Models from the config and from artifacts: each model's shape from its config section, its shape file, and the
-trained model of the artifact a stage wrote.
+"""Models from the config and from artifacts: each model's shape from its section's `model` part (field for field:
+an architecture field is declared once, in the config, and in the shape it sizes), its shape file, and the trained
+model of the artifact a stage wrote.
 
 - the video model (`pretrain`): `transformer_shape`, `video_shape`, `build_video_model` (random or HF LLaMA init),
   `model.json` (`video_shape_to_json` / `video_shape_from_json`), `load_pretrained`;
@@ -29,45 +30,41 @@ from vipra_jax.train.params_io import load_npz_into
 # ---------------------------------------------------------------------------------------------- the video model
 
 
+def _split_video_model(cfg: Config) -> tuple[dict, dict]:
+    """`pretrain.model` as (the TransformerShape fields, the VideoModelShape fields); `bpe_vocab` sizes the BPE that
+    is trained, not the model, whose text vocabulary is the trained BPE's."""
+    m = dataclasses.asdict(cfg.pretrain.model)
+    del m["bpe_vocab"]
+    names = {f.name for f in dataclasses.fields(TransformerShape)}
+    return {k: v for k, v in m.items() if k in names}, {k: v for k, v in m.items() if k not in names}
+
+
 def transformer_shape(cfg: Config) -> TransformerShape:
-    c = cfg.pretrain
     try:
-        return TransformerShape(
-            width=c.width,
-            depth=c.depth,
-            heads=c.heads,
-            kv_heads=c.kv_heads,
-            mlp_dim=c.mlp_dim,
-            rope_theta=c.rope_theta,
-            dtype=c.dtype,
-            scan_layers=c.scan_layers,
-            remat=c.remat,
-        )
+        return TransformerShape(**_split_video_model(cfg)[0])
     except ValueError as e:
-        raise ConfigError(f"pretrain: {e}") from None
+        raise ConfigError(f"pretrain.model: {e}") from None
 
 
 def video_shape(
     cfg: Config, text_vocab: int, image_codes: int, image_tokens: int, latent_codes: int, codes: int
 ) -> VideoModelShape:
-    """The `pretrain` section's video model over these vocabularies (BPE, image tokenizer, LAM codebook)."""
-    c = cfg.pretrain
-    if not 1 <= c.latent_chunk <= cfg.data.horizon:
-        raise ConfigError(f"pretrain.latent_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.latent_chunk}")
-    if c.text_len < 2:
-        raise ConfigError(f"pretrain.text_len: expected >= 2, got {c.text_len}")
+    """`pretrain.model`'s video model over these vocabularies (BPE, image tokenizer, LAM codebook)."""
+    m = cfg.pretrain.model
+    if not 1 <= m.latent_chunk <= cfg.data.horizon:
+        raise ConfigError(
+            f"pretrain.model.latent_chunk: expected 1..data.horizon={cfg.data.horizon}, got {m.latent_chunk}"
+        )
+    if m.text_len < 2:
+        raise ConfigError(f"pretrain.model.text_len: expected >= 2, got {m.text_len}")
     return VideoModelShape(
         transformer=transformer_shape(cfg),
-        text_encoder=c.text_encoder,
+        **_split_video_model(cfg)[1],
         text_vocab=text_vocab,
-        text_len=c.text_len,
         image_codes=image_codes,
         image_tokens=image_tokens,
         latent_codes=latent_codes,
         codes_per_transition=codes,
-        latent_chunk=c.latent_chunk,
-        future_frame=c.future_frame,
-        latent_actions=c.latent_actions,
     )
 
 
@@ -106,9 +103,8 @@ def load_pretrained(art: Artifact) -> tuple[VideoModel, BPETokenizer | None]:
 
 
 def tokenizer_shape(cfg: Config) -> TokenizerShape:
-    c = cfg.tokenizer
     try:
-        return TokenizerShape(cfg.data.image_size, c.channels, c.downsample, tuple(c.levels), c.res_blocks, c.patch)
+        return TokenizerShape(image_size=cfg.data.image_size, **dataclasses.asdict(cfg.tokenizer.model))
     except ValueError as e:
         raise ConfigError(str(e)) from None
 
@@ -133,23 +129,7 @@ def load_tokenizer(art: Artifact) -> VQTokenizer:
 
 
 def lam_shape(cfg: Config) -> LAMShape:
-    c = cfg.latent
-    return LAMShape(
-        image_size=cfg.data.image_size,
-        patch_size=c.patch_size,
-        dim=c.dim,
-        vit_depth=c.vit_depth,
-        vit_heads=c.vit_heads,
-        vit_registers=c.vit_registers,
-        enc_depth=c.enc_depth,
-        dec_depth=c.dec_depth,
-        heads=c.heads,
-        dim_head=c.dim_head,
-        quant_dim=c.quant_dim,
-        codebook_size=c.codebook_size,
-        code_grid=c.code_grid,
-        peg=c.peg,
-    )
+    return LAMShape(image_size=cfg.data.image_size, **dataclasses.asdict(cfg.latent.model))
 
 
 def build_lam(cfg: Config, seed: int) -> LatentActionModel:

@@ -39,7 +39,8 @@ RESTART_POOL_PER_CODE = 4  # latents kept per code for data-dependent restarts
 
 @dataclass(frozen=True)
 class LAMShape:
-    """The architecture fields of `config.LatentConfig` (plus the frame size), so models/ does not import config."""
+    """`config.LatentModelConfig`'s fields (the `latent.model` part) plus the frame size, field for field, so models/
+    does not import config."""
 
     image_size: int = 64
     patch_size: int = 8
@@ -66,11 +67,13 @@ class LAMShape:
 
     def __post_init__(self):
         if self.image_size % self.patch_size:
-            raise ValueError(f"latent: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+            raise ValueError(
+                f"latent.model.patch_size: data.image_size {self.image_size} is not a multiple of {self.patch_size}"
+            )
         ratio = self.grid / self.code_grid
         if ratio < 1 or ratio != 2 ** round(math.log2(ratio)):
             raise ValueError(
-                f"latent.code_grid: the patch grid ({self.grid}x{self.grid}) must be a power-of-two multiple of "
+                f"latent.model.code_grid: the patch grid ({self.grid}x{self.grid}) must be a power-of-two multiple of "
                 f"code_grid, got {self.code_grid}"
             )
 

@@ -35,7 +35,7 @@ from vipra_jax.train.pretrain_objective import cross_entropy
 @dataclass(frozen=True)
 class ActionShape:
     kind: Literal["fm", "ar"] = "fm"  # the head: flow matching or autoregressive bins
-    horizon: int = 14  # actions per chunk (`finetune.action_chunk`; 1 is the -AC ablation)
+    horizon: int = 14  # actions per chunk (`finetune.model.action_chunk`; 1 is the -AC ablation)
     action_dim: int = 7
     bins: int = 256  # AR only
     action_attention: Literal["causal", "bidirectional"] = "causal"  # FM only; AR decodes left to right

@@ -1,6 +1,6 @@
 """Policies from the config and from artifacts: the one place the action head's class is chosen.
 
-- `action_shape(cfg)`: the `finetune` section's head (its kind, chunk, bins, attention, +SP3, dropout);
+- `action_shape(cfg)`: the head `finetune.model` describes (its kind, chunk, bins, attention, +SP3, dropout);
 - `make_policy_model(video, action, ...)`: `FlowMatchingPolicy` or `BinnedPolicy` by `action.kind` (`HEADS`), with
   the section's training settings (`policy_model(cfg, video, ...)` reads them from a config); `fit_bins`: what the
   head fits on the training actions before it is built (AR's bins);
@@ -11,8 +11,8 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
-from dataclasses import asdict
 
 import numpy as np
 from flax import nnx
@@ -33,18 +33,13 @@ from vipra_jax.train.params_io import load_npz_into, state_to_npz
 
 
 def action_shape(cfg: Config) -> ActionShape:
-    c = cfg.finetune
-    if not 1 <= c.action_chunk <= cfg.data.horizon:
-        raise ConfigError(f"finetune.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {c.action_chunk}")
-    return ActionShape(
-        kind=c.head,
-        horizon=c.action_chunk,
-        action_dim=cfg.data.action_dim,
-        bins=c.bins,
-        action_attention=c.action_attention,
-        future_frame_loss=c.future_frame_loss,
-        dropout=c.dropout,
-    )
+    m = dataclasses.asdict(cfg.finetune.model)
+    if not 1 <= m["action_chunk"] <= cfg.data.horizon:
+        raise ConfigError(
+            f"finetune.model.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {m['action_chunk']}"
+        )
+    # the shape's names: its kind is the head, its horizon the chunk (`action.json` of every artifact keeps them)
+    return ActionShape(kind=m.pop("head"), horizon=m.pop("action_chunk"), action_dim=cfg.data.action_dim, **m)
 
 
 HEADS: dict[str, type[PolicyModel]] = {"fm": FlowMatchingPolicy, "ar": BinnedPolicy}
@@ -53,7 +48,7 @@ HEADS: dict[str, type[PolicyModel]] = {"fm": FlowMatchingPolicy, "ar": BinnedPol
 def head_class(action: ActionShape) -> type[PolicyModel]:
     """The class of the head `action.kind` names (the one place FM vs AR is decided)."""
     if action.kind not in HEADS:
-        raise ConfigError(f"finetune.head: expected one of {sorted(HEADS)}, got {action.kind!r}")
+        raise ConfigError(f"finetune.model.head: expected one of {sorted(HEADS)}, got {action.kind!r}")
     return HEADS[action.kind]
 
 
@@ -95,7 +90,7 @@ def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | Non
     files = {
         "params.npz": state_to_npz(nnx.state(model)),
         "model.json": video_shape_to_json(model.video.shape),
-        "action.json": json.dumps(asdict(model.action), indent=1, sort_keys=True).encode(),
+        "action.json": json.dumps(dataclasses.asdict(model.action), indent=1, sort_keys=True).encode(),
         "action_stats.json": stats.to_json(),
         **model.head_files(),
     }

@@ -5,8 +5,8 @@ random sample of the batch's continuous latents (the restart pool) and reports p
 `post_update` replaces dead codes on the (scaled) official schedule inside the jitted step and reports how many it
 replaced. `restart="copy"` is the official rule (a dead code becomes a copy of a used one); `restart="latent"` puts
 it at a latent of the current batch (docs/latent_collapse.md says why the project uses that). The loss weights,
-flow settings and optimiser come from the config's `latent` section (`loss_weights`, `flow_config`,
-`optimizer_config`), for the stage and the benchmark alike.
+flow settings and the encoder's learning-rate multiplier come from the config's `latent` section (`loss_weights`,
+`flow_config`, `lr_multipliers`; the optimiser is `latent.optim`), for the stage and the benchmark alike.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from vipra_jax.config import Config
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LatentActionModel, LossWeights, reconstruction_loss
 from vipra_jax.models.optical_flow import FlowConfig
-from vipra_jax.train.optim import OptimConfig
 
 # ------------------------------------------------------------ the `latent` section's settings
 
@@ -36,16 +35,10 @@ def flow_config(cfg: Config) -> FlowConfig:
     return FlowConfig(method=c.flow_method, levels=c.flow_levels, warps=c.flow_warps, iters=c.flow_iters)
 
 
-def optimizer_config(cfg: Config) -> OptimConfig:
+def lr_multipliers(cfg: Config) -> tuple[tuple[str, float], ...]:
+    """A pretrained encoder trains at `latent.pretrained_lr_mult` times the learning rate (official)."""
     c = cfg.latent
-    mults = (("encoder_vit", c.pretrained_lr_mult),) if c.pretrained_encoder else ()
-    return OptimConfig(
-        lr=c.lr,
-        weight_decay=c.weight_decay,
-        max_grad_norm=c.max_grad_norm,
-        warmup_steps=c.warmup_steps,
-        lr_multipliers=mults,
-    )
+    return (("encoder_vit", c.pretrained_lr_mult),) if c.pretrained_encoder else ()
 
 
 # ------------------------------------------------------------ the objective

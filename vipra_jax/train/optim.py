@@ -1,4 +1,5 @@
-"""AdamW with global-norm clipping, linear warm-up, per-module learning-rate multipliers and a no-decay mask.
+"""AdamW with global-norm clipping, linear warm-up, per-module learning-rate multipliers and a no-decay mask, as a
+section's `optim` part (`config.OptimConfig`) describes it.
 
 Biases, norms, codebooks, position embeddings and special tokens get no weight decay (as the official LAQ trainer).
 A multiplier applies to every parameter whose path (`encoder_vit/blocks/0/attn/qkv/kernel`) starts with its prefix:
@@ -7,23 +8,12 @@ the official code finetunes a pretrained DINOv2 encoder at 0.1x the learning rat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import jax
 import optax
 
+from vipra_jax.config import OptimConfig
+
 NO_DECAY_NAMES = ("bias", "scale", "codebook", "pos_embed", "dec_pos", "cls_token", "register_tokens", "ls1", "ls2")
-
-
-@dataclass(frozen=True)
-class OptimConfig:
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    warmup_steps: int = 0
-    b1: float = 0.9
-    b2: float = 0.999
-    lr_multipliers: tuple[tuple[str, float], ...] = ()  # (path prefix, multiplier)
 
 
 def path_str(path) -> str:
@@ -55,8 +45,11 @@ def _scale_by_tree(factors) -> optax.GradientTransformation:
     return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
-def build_optimizer(cfg: OptimConfig, params) -> optax.GradientTransformation:
-    """The optimiser for `params` (an nnx.State of nnx.Param values, or any pytree)."""
+def build_optimizer(
+    cfg: OptimConfig, params, lr_multipliers: tuple[tuple[str, float], ...] = ()
+) -> optax.GradientTransformation:
+    """The optimiser for `params` (an nnx.State of nnx.Param values, or any pytree); `lr_multipliers` are
+    (path prefix, multiplier) pairs."""
     paths = jax.tree_util.tree_map_with_path(lambda p, _: path_str(p), params)
     schedule = optax.linear_schedule(cfg.lr / max(cfg.warmup_steps, 1), cfg.lr, max(cfg.warmup_steps, 1))
     schedule = schedule if cfg.warmup_steps else optax.constant_schedule(cfg.lr)
@@ -64,6 +57,6 @@ def build_optimizer(cfg: OptimConfig, params) -> optax.GradientTransformation:
     parts.append(
         optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay, mask=jax.tree.map(decays, paths))
     )
-    if cfg.lr_multipliers:
-        parts.append(_scale_by_tree(jax.tree.map(lambda p: lr_multiplier(p, cfg.lr_multipliers), paths)))
+    if lr_multipliers:
+        parts.append(_scale_by_tree(jax.tree.map(lambda p: lr_multiplier(p, lr_multipliers), paths)))
     return optax.chain(*parts)
