@@ -58,7 +58,7 @@ TASKS = list(PARAPHRASES)
 
 
 def _text(cfg, texts: list[str], bpe) -> Text:
-    return text_rows(cfg.pretrain.text_encoder, cfg.pretrain.text_len, texts, bpe)
+    return text_rows(cfg.pretrain.model.text_encoder, cfg.pretrain.model.text_len, texts, bpe)
 
 
 def _windows_with(base: TokenWindows, texts: list[str], episode_text: list[str], cfg, bpe) -> TokenWindows:
@@ -89,7 +89,7 @@ def text_representation(model, text: Text) -> np.ndarray:
 def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
     art = store.find(f"pretrain/{pretrain_id}")
     saved = art.manifest["config"]
-    cfg = C.override(C.preset("tiny"), {f"{sec}.{k}": v for sec in ("data", "pretrain") for k, v in saved[sec].items()})
+    cfg = C.from_dict({sec: saved[sec] for sec in ("data", "pretrain")})  # the config the model was pretrained with
     roles = ("videos", "labels", "image_tokens")  # what load_token_corpus reads; each role is its stage's name
     inputs = {r: store.find(f"{r}/{art.manifest['inputs'][r]}") for r in roles}
     model, bpe = load_pretrained(art)
@@ -108,7 +108,7 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
         _text(cfg, texts, bpe),
     )
     ids = np.random.default_rng(0).permutation(len(base))[:windows_per_case]
-    b = cfg.pretrain.batch_size
+    b = cfg.pretrain.run.batch_size
     cases = {"own": _mean_terms(model, _windows_with(base, texts, own, cfg, bpe), ids, b)}
     for k in range(3):
         cases[f"paraphrase_{k}"] = _mean_terms(
@@ -123,7 +123,7 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
     hits = [int(np.argmax(task_rep @ rep[texts.index(p)]) == i) for i, t in enumerate(TASKS) for p in PARAPHRASES[t]]
     return {
         "pretrain": pretrain_id,
-        "text_encoder": cfg.pretrain.text_encoder,
+        "text_encoder": cfg.pretrain.model.text_encoder,
         "held_out_episodes": len(held),
         "windows": int(len(ids) - len(ids) % b),
         "ce": cases,

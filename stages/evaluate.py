@@ -57,7 +57,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     if not 1 <= c.execute_steps <= policy.action.horizon:
         raise ConfigError(
             f"eval.execute_steps: {c.execute_steps}, but {art.stage}/{art.id} returns chunks of "
-            f"{policy.action.horizon} actions (finetune.action_chunk); expected 1..{policy.action.horizon}"
+            f"{policy.action.horizon} actions (finetune.model.action_chunk); expected 1..{policy.action.horizon}"
         )
     specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
     env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
@@ -148,7 +148,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
 EVAL = Stage(
     "eval",
     SCHEMA_VERSION,
-    ("data", "eval", "physics"),
+    ("data.image_size", "eval", "physics"),
     {"policy": "finetune"},
     run_eval,
     "Closed-loop evaluation of a ViPRA policy on the four SIMPLER Bridge tasks (batched MJX, on device).",
@@ -156,7 +156,7 @@ EVAL = Stage(
 EVAL_SCRATCH = Stage(
     "eval_scratch",
     SCHEMA_VERSION,
-    ("data", "eval", "physics"),
+    ("data.image_size", "eval", "physics"),
     {"policy": "finetune_scratch"},
     run_eval,
     "Closed-loop evaluation of a Scratch policy on the four SIMPLER Bridge tasks.",

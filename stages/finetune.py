@@ -2,17 +2,18 @@
 
 Two stages share one run function:
 - `finetune` (inputs: `pretrain`, `demos`, `demo_image_tokens`, `tokenizer`): the pretrained video model plus a
-  fresh action head, `--finetune.head fm|ar`.
+  fresh action head, `--finetune.model.head fm|ar`.
 - `finetune_scratch` (inputs: `demos`, `demo_image_tokens`, `tokenizer`; `--finetune.init scratch`): the same
-  architecture, built from the `pretrain` config section, randomly initialised; it has no pretrain input, so it
-  cannot read pretrained weights.
+  architecture, built from `pretrain.model` (and the LAM codebook's `latent.model.codebook_size` and `code_grid`),
+  randomly initialised; it has no pretrain input, so it cannot read pretrained weights, and its id covers those
+  model parts only: `pretrain.optim` and the rest of `pretrain` are never read.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
 raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log
 and `eval.json`: on the demos artifact's validation demos (never trained on), the MSE of sampled chunks
 (normalised units) against the demonstrated ones, and the demo files of either split. Training uses exactly the
 first `finetune.num_demos` training demos.
 Usage:
-    python -m stages.finetune --preset tiny --seed 0 [--finetune.head ar] [--finetune.init scratch]
+    python -m stages.finetune --preset tiny --seed 0 [--finetune.model.head ar] [--finetune.init scratch]
 """
 
 from __future__ import annotations
@@ -44,8 +45,7 @@ from vipra_jax.policy.build import fit_bins, policy_files, policy_model
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import TextRows
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
-from vipra_jax.train.optim import OptimConfig
-from vipra_jax.train.run import RunConfig, train_model
+from vipra_jax.train.run import train_model
 
 # 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
 # AR bins.json holds per-bin decode values (the mean of each bin's training actions)
@@ -126,14 +126,15 @@ def _base_model(
         nnx.update(model.video, nnx.state(video))
         return model, bpe
     tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
-    bpe = BPETokenizer.train(instructions, cfg.pretrain.bpe_vocab) if cfg.pretrain.text_encoder == "bpe" else None
+    video, lam = cfg.pretrain.model, cfg.latent.model  # exactly what FINETUNE_SCRATCH reads of these sections
+    bpe = BPETokenizer.train(instructions, video.bpe_vocab) if video.text_encoder == "bpe" else None
     shape = video_shape(
         cfg,
         bpe.vocab_size if bpe else 0,
         tok_shape.codebook_size,
         tok_shape.tokens_per_frame,
-        cfg.latent.codebook_size,
-        cfg.latent.code_grid**2,
+        lam.codebook_size,
+        lam.code_grid**2,
     )
     return policy_model(cfg, shape, seed, bins), bpe
 
@@ -152,14 +153,14 @@ def chunk_batch(
 
 def evaluate(model: PolicyModel, windows, stats, cfg: Config, seed: int) -> dict[str, float]:
     """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
-    c = cfg.finetune
-    ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, c.batch_size)]
-    ids = np.resize(ids, max(c.batch_size, len(ids) - len(ids) % c.batch_size))
+    c, batch = cfg.finetune, cfg.finetune.run.batch_size
+    ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, batch)]
+    ids = np.resize(ids, max(batch, len(ids) - len(ids) % batch))
     fn = jax.jit(lambda m, obs, k: m.sample_actions(k, obs))
     errs, first = [], []
     key = jax.random.PRNGKey(seed)
-    for s in range(0, len(ids), c.batch_size):
-        obs, actions = chunk_batch(windows, ids[s : s + c.batch_size], stats, None, future=False)
+    for s in range(0, len(ids), batch):
+        obs, actions = chunk_batch(windows, ids[s : s + batch], stats, None, future=False)
         key, sub = jax.random.split(key)
         pred = np.asarray(fn(model, jax.tree.map(jnp.asarray, obs), sub))
         errs.append(np.mean((pred - actions.chunk) ** 2))
@@ -192,7 +193,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             text,
             [names[i] for i in ids],
             actions=[actions[i] for i in ids],
-            action_chunk=c.action_chunk,
+            action_chunk=c.model.action_chunk,
             images=[frames[i] for i in ids] if pixels else None,
         )
 
@@ -212,14 +213,12 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
 
     def train_batch(step: int) -> tuple[Observation, Actions]:
-        ids = step_indices(len(train), step, c.batch_size, seed)
-        return chunk_batch(train, ids, stats, bins, future=c.future_frame_loss)  # only +SP3 reads frame t+H
+        ids = step_indices(len(train), step, c.run.batch_size, seed)
+        return chunk_batch(train, ids, stats, bins, future=c.model.future_frame_loss)  # only +SP3 reads frame t+H
 
-    optim = OptimConfig(
-        lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
+    trained, last = train_model(
+        model, c.optim, loss_fn, train_batch, c.run, c.runtime, work_dir, seed=seed, section="finetune", frozen=frozen
     )
-    run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "finetune")
-    trained, last = train_model(model, optim, loss_fn, train_batch, run, work_dir, frozen=frozen)
     # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
     val = evaluate(trained, val_windows, stats, cfg, seed) if val_windows is not None else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
@@ -229,7 +228,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         "eval.json": json.dumps(report, indent=1).encode(),
     }
     metrics = {
-        "steps": c.steps,
+        "steps": c.run.steps,
         "demos": len(train_files),
         "val_demos": len(val_files),
         "windows": len(train),
@@ -248,7 +247,7 @@ _INPUTS = {"demos": "demos", "demo_image_tokens": "demo_image_tokens", "tokenize
 FINETUNE = Stage(
     "finetune",
     SCHEMA_VERSION,
-    ("data", "finetune"),
+    ("data.horizon", "data.action_dim", "finetune"),
     {"pretrain": "pretrain", **_INPUTS},
     run_finetune,
     "Finetune the pretrained video model into a policy (flow matching or action bins) on the demos.",
@@ -257,7 +256,15 @@ FINETUNE = Stage(
 FINETUNE_SCRATCH = Stage(
     "finetune_scratch",
     SCHEMA_VERSION,
-    ("data", "latent", "pretrain", "finetune"),  # the architecture comes from the config, not from an artifact
+    # the video model's architecture comes from the config, not from an artifact: its model parts, nothing else
+    (
+        "data.horizon",
+        "data.action_dim",
+        "latent.model.codebook_size",
+        "latent.model.code_grid",
+        "pretrain.model",
+        "finetune",
+    ),
     _INPUTS,
     run_finetune,
     "The Scratch baseline: the same policy architecture from random init, trained on the demos.",

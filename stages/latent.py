@@ -38,9 +38,9 @@ from vipra_jax.models.build import build_lam, lam_shape, load_lam
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vit import load_dinov2
-from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update, optimizer_config
+from vipra_jax.train.lam_objective import flow_config, loss_weights, lr_multipliers, make_loss_fn, make_post_update
 from vipra_jax.train.params_io import state_to_npz
-from vipra_jax.train.run import RunConfig, train_model
+from vipra_jax.train.run import train_model
 
 SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
 LABEL_SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
@@ -90,7 +90,7 @@ def corpus(
     for r in roles:
         paths = episode_paths(inputs[r].path / "episodes")
         train_ids, held_ids = holdout_split(len(paths), c.holdout_every)
-        if c.stream:  # clips decoded from the files on demand: memory holds the index and a few batches
+        if c.runtime.stream:  # clips decoded from the files on demand: memory holds the index and a few batches
             parts[r] = StreamingClips([paths[i] for i in train_ids], c.frames, c.frame_stride)
             if held_ids:
                 held[r] = StreamingClips([paths[i] for i in held_ids], c.frames, c.frame_stride)
@@ -150,14 +150,18 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         model = lambda: build_lam(cfg, seed)  # noqa: E731
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lpips_graphdef, lpips_state = nnx.split(lpips) if lpips is not None else (None, None)
-    run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "latent")
+    batch = c.run.batch_size
     trained, last = train_model(
         model,
-        optimizer_config(cfg),
+        c.optim,
         make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
-        Prefetcher(lambda step: {"frames": data.batch(step, c.batch_size, seed)}, depth=c.prefetch),
-        run,
+        Prefetcher(lambda step: {"frames": data.batch(step, batch, seed)}, depth=c.runtime.prefetch),
+        c.run,
+        c.runtime,
         work_dir,
+        seed=seed,
+        section="latent",
+        lr_multipliers=lr_multipliers(cfg),
         post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step, c.code_restart),
         frozen=lpips_state,
     )
@@ -180,13 +184,13 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "codes.json": json.dumps(stats, indent=1).encode(),
     }
     if isinstance(data, MixtureClips):
-        for row, n in zip(sources, data.counts(c.steps, c.batch_size, seed), strict=True):
+        for row, n in zip(sources, data.counts(c.run.steps, batch, seed), strict=True):
             row["samples"] = int(n)
     metrics = {
         "clips": len(data),
         "skipped_episodes": sum(getattr(d, "skipped", 0) for d in getattr(data, "sources", [data])),
         "sources": sources,
-        "steps": c.steps,
+        "steps": c.run.steps,
         **{k: float(np.asarray(last[k])) for k in ("loss", "l1", "lpips", "flow") if k in last},
         **{f"codes/{k}": stats[k] for k in ("perplexity", "unique_codes", "entropy_bits")},
         "codes/perplexity_per_position": stats["perplexity_per_position"],
@@ -245,6 +249,7 @@ def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int)
     length, no padding per episode); the device gathers each batch's windows from its frame span, and batch k+1
     is dispatched before batch k's codes are fetched, so transfer, compute and the host's decoding overlap.
     A window's codes do not depend on the other windows in its batch: this equals labelling episode by episode.
+    (Up to rounding: batched matmuls round differently at another `batch`, so `latent.label_batch` is in the id.)
     """
     lengths = []
 
@@ -284,7 +289,9 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
     del seed  # labelling is deterministic given the model
     model = load_lam(inputs["lam"])
     if model.shape.codebook_size > 256:
-        raise ConfigError(f"latent.codebook_size: labels are stored as uint8, got {model.shape.codebook_size} codes")
+        raise ConfigError(
+            f"latent.model.codebook_size: labels are stored as uint8, got {model.shape.codebook_size} codes"
+        )
     paths = episode_paths(inputs[role].path / "episodes")
     episodes = iter_episodes(paths)  # decoded ahead on threads; a few episodes in memory at a time
     labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
@@ -317,17 +324,18 @@ def run_demo_labels(cfg, inputs, seed):
 LATENT = Stage(
     "latent",
     SCHEMA_VERSION,
-    ("data", "latent"),
+    ("data.image_size", "latent"),
     {r: "videos" for r in SOURCES},
     run_latent,
     "Train the latent action model (ST-transformer IDM + NSVQ + causal FiLM decoder) on the videos.",
     resumable=True,
     optional=SOURCES[1:],  # --input videos_2=ID [--input videos_3=ID] with --latent.mix_weights W1,W2[,W3]
+    excludes=("latent.label_batch",),
 )
 LABELS = Stage(
     "labels",
     LABEL_SCHEMA_VERSION,
-    ("data", "latent"),
+    ("data.horizon", "latent.label_batch"),  # the model itself comes in as the `lam` input
     {"lam": "latent", "videos": "videos"},
     run_labels,
     "Latent action chunks (14 x codes per transition) for every step of the videos.",
@@ -335,7 +343,7 @@ LABELS = Stage(
 DEMO_LABELS = Stage(
     "demo_labels",
     LABEL_SCHEMA_VERSION,
-    ("data", "latent"),
+    ("data.horizon", "latent.label_batch"),
     {"lam": "latent", "demos": "demos"},
     run_demo_labels,
     "Latent action chunks for every step of the demos.",

@@ -14,7 +14,6 @@ touch (`make ablations` retrains only what each variant changes).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import subprocess
 import sys
 import tempfile
@@ -61,37 +60,35 @@ def build_chain(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> dic
     return a
 
 
-def variant(cfg: Config, **sections: Mapping[str, object]) -> Config:
-    """`cfg` with some fields of some sections replaced: variant(cfg, finetune={"head": "ar"})."""
-    return dataclasses.replace(
-        cfg, **{s: dataclasses.replace(getattr(cfg, s), **fields) for s, fields in sections.items()}
-    )
+def variant(cfg: Config, keys: Mapping[str, object]) -> Config:
+    """`cfg` with some dotted keys set: variant(cfg, {"finetune.model.head": "ar"})."""
+    return config_lib.override(cfg, keys)
 
 
 REPORT_VARIANTS = {
-    "vipra_fm": {"finetune": {"head": "fm", "init": "pretrained"}},
-    "vipra_ar": {"finetune": {"head": "ar", "init": "pretrained"}},
-    "scratch_fm": {"finetune": {"head": "fm", "init": "scratch"}},
-    "scratch_ar": {"finetune": {"head": "ar", "init": "scratch"}},
+    "vipra_fm": {"finetune.model.head": "fm", "finetune.init": "pretrained"},
+    "vipra_ar": {"finetune.model.head": "ar", "finetune.init": "pretrained"},
+    "scratch_fm": {"finetune.model.head": "fm", "finetune.init": "scratch"},
+    "scratch_ar": {"finetune.model.head": "ar", "finetune.init": "scratch"},
 }
 # As the paper's ablation table: -AC drops chunking in both stages (1 latent transition, 1-step actions, so the
 # policy replans every step); +SP3 moves future-frame prediction from pretraining into finetuning (pretrain "H-step
 # L", finetune "FS + H-step A"), where the actions attend to the generated frame.
 ABLATION_VARIANTS = {
     "vipra": {},
-    "no_ac": {"pretrain": {"latent_chunk": 1}, "finetune": {"action_chunk": 1}, "eval": {"execute_steps": 1}},
-    "no_sp2": {"pretrain": {"future_frame": False}},
-    "no_la": {"pretrain": {"latent_actions": False}},
-    "plus_sp3": {"pretrain": {"future_frame": False}, "finetune": {"future_frame_loss": True}},
-    "scratch": {"finetune": {"init": "scratch"}},
+    "no_ac": {"pretrain.model.latent_chunk": 1, "finetune.model.action_chunk": 1, "eval.execute_steps": 1},
+    "no_sp2": {"pretrain.model.future_frame": False},
+    "no_la": {"pretrain.model.latent_actions": False},
+    "plus_sp3": {"pretrain.model.future_frame": False, "finetune.model.future_frame_loss": True},
+    "scratch": {"finetune.init": "scratch"},
 }
 
 
 def _report(stage, variants: Mapping[str, dict], cfg: Config, seed: int, store: Store, log: Log) -> Artifact:
     evals = {}
-    for role, sections in variants.items():
+    for role, keys in variants.items():
         log(f"[pipeline] {stage.name}: {role}")
-        evals[role] = build_chain(variant(cfg, **sections), seed, store, log)["eval"]
+        evals[role] = build_chain(variant(cfg, keys), seed, store, log)["eval"]
     return build(stage, cfg, seed, store, evals, log=log)
 
 

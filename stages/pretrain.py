@@ -6,7 +6,8 @@ Inputs: `videos` (instructions, from the episodes' metadata), `labels` (latent a
 log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also in the manifest) and
 `predictions.png` (frame t, true and predicted frame t+H of held-out windows, decoded by the tokenizer).
 Usage:
-    python -m stages.pretrain --preset tiny --seed 0 [--pretrain.text_encoder bpe] [--pretrain.future_frame false]
+    python -m stages.pretrain --preset tiny --seed 0 [--pretrain.model.text_encoder bpe]
+        [--pretrain.model.future_frame false]
 """
 
 from __future__ import annotations
@@ -32,10 +33,9 @@ from vipra_jax.models.build import build_video_model, load_tokenizer, video_shap
 from vipra_jax.models.text import BPETokenizer, text_rows
 from vipra_jax.models.video_model import VideoModel
 from vipra_jax.models.vq_tokenizer import VQTokenizer
-from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn, pretrain_losses
-from vipra_jax.train.run import RunConfig, train_model
+from vipra_jax.train.run import train_model
 
 SCHEMA_VERSION = 1
 PICTURE_WINDOWS = 8
@@ -76,7 +76,7 @@ def prediction_picture(model: VideoModel, tok: VQTokenizer, batch: TokenBatch) -
 
 
 def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
-    c = cfg.pretrain
+    c, m = cfg.pretrain, cfg.pretrain.model
     suffixes = [x for x in SOURCES if f"videos{x}" in inputs]
     for x in suffixes[1:]:
         missing = [r + x for r in ("labels", "image_tokens") if r + x not in inputs]
@@ -93,8 +93,8 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         train_ids += members[tr].tolist()
         held_ids += members[he].tolist()
     table, rows = instruction_table(instructions)
-    bpe = BPETokenizer.train([instructions[i] for i in train_ids], c.bpe_vocab) if c.text_encoder == "bpe" else None
-    text = text_rows(c.text_encoder, c.text_len, table, bpe)
+    bpe = BPETokenizer.train([instructions[i] for i in train_ids], m.bpe_vocab) if m.text_encoder == "bpe" else None
+    text = text_rows(m.text_encoder, m.text_len, table, bpe)
     shape = video_shape(
         cfg,
         bpe.vocab_size if bpe else 0,
@@ -125,17 +125,22 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     held = windows(held_ids or train_ids)
     # fresh weights are built sharded inside train_model's jit; outside ones (init_from) eagerly, then loaded
     model = build_video_model(cfg, shape, seed) if c.init_from else (lambda: build_video_model(cfg, shape, seed))
-    optim = OptimConfig(
-        lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
-    )
-    run = RunConfig(c.steps, c.batch_size, seed, c.fsdp, c.log_every, c.checkpoint_every, c.max_to_keep, "pretrain")
     weights = PretrainWeights(c.latent_action_weight, c.latent_state_weight, c.text_weight)
+    batch = c.run.batch_size
     trained, last = train_model(
-        model, optim, make_loss_fn(weights), lambda step: train.batch(step, c.batch_size, seed), run, work_dir
+        model,
+        c.optim,
+        make_loss_fn(weights),
+        lambda step: train.batch(step, batch, seed),
+        c.run,
+        c.runtime,
+        work_dir,
+        seed=seed,
+        section="pretrain",
     )
-    val = evaluate(trained, held, c.eval_windows, c.batch_size, seed)
+    val = evaluate(trained, held, c.eval_windows, batch, seed)
     mixed = isinstance(train, MixtureWindows)
-    drawn = train.counts(c.steps, c.batch_size, seed) if mixed else None
+    drawn = train.counts(c.run.steps, batch, seed) if mixed else None
     sources = []
     for i, x in enumerate(suffixes):
         row = {"videos": inputs[f"videos{x}"].id, "episodes": int((source_of == i).sum())}
@@ -153,7 +158,7 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     if bpe is not None:
         files["text_tokenizer.json"] = bpe.spec.encode()
     metrics = {
-        "steps": c.steps,
+        "steps": c.run.steps,
         "windows": len(train),
         "sequence_length": shape.seq_len,
         "params": int(sum(x.size for x in jax.tree.leaves(nnx.state(trained, nnx.Param)))),
@@ -168,7 +173,7 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
 PRETRAIN = Stage(
     "pretrain",
     SCHEMA_VERSION,
-    ("data", "pretrain"),
+    ("data.horizon", "pretrain"),
     {
         "videos": "videos",
         "labels": "labels",

@@ -1,6 +1,6 @@
 """The shared stage runner: resolve inputs, build or reuse the artifact, report progress.
 
-A stage module defines `run(cfg, inputs, seed) -> Payload`, a pure function of its config sections, its input
+A stage module defines `run(cfg, inputs, seed) -> Payload`, a pure function of the config it reads, its input
 artifacts and the seed, and `STAGE = Stage(...)` naming those, plus `main = STAGE.main`. The runner does all the IO:
 it picks the input artifacts (the ids given, or else the latest of each producing stage that today's code built),
 asks the store for the artifact id, and only on a miss (or `--force`) calls `run` and writes its payload into the
@@ -43,7 +43,9 @@ class Payload:
 class Stage:
     name: str
     schema_version: int
-    sections: tuple[str, ...]  # the config sections this stage reads; only they enter the artifact id
+    # The config this stage reads, and only that enters its artifact id: sections (`data`), parts (`pretrain.model`)
+    # or keys (`latent.model.code_grid`); their `runtime` parts never do (config.hashed).
+    reads: tuple[str, ...]
     inputs: Mapping[str, str]  # role -> name of the producing stage
     run: Callable[..., Payload]  # run(cfg, inputs, seed) or, when resumable, run(cfg, inputs, seed, work_dir=...)
     doc: str = ""
@@ -56,18 +58,29 @@ class Stage:
     # The code `run` executes: its module and the package modules that module imports, hashed when the Stage is
     # made (at import, so an edit made while a pipeline runs is not mistaken for the code it runs).
     code: CodeVersion = field(init=False, repr=False, compare=False)
+    # Keys inside `reads` that `run` does not read (the LAM is trained without `latent.label_batch`).
+    excludes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "code", code_lib.of_module(self.run.__module__))
-        unknown = [s for s in self.sections if s not in config_lib.SECTIONS]
-        if unknown:
-            raise ConfigError(f"stage {self.name}: sections {unknown} are not config sections {config_lib.SECTIONS}")
+        for key in (*self.reads, *self.excludes):
+            parts = key.split(".")
+            try:
+                types = [config_lib.key_type(".".join(parts[: i + 1])) for i in range(len(parts))]
+            except ConfigError as e:
+                raise ConfigError(f"stage {self.name}: reads {e}") from None
+            if any(isinstance(t, type) and issubclass(t, config_lib.Runtime) for t in types):
+                raise ConfigError(f"stage {self.name}: reads {key}: a runtime part never enters an artifact id")
+        outside = [k for k in self.excludes if not any(k.startswith(f"{r}.") for r in self.reads)]
+        if outside:
+            raise ConfigError(f"stage {self.name}: excludes {outside} lie outside what it reads {list(self.reads)}")
         stray = [r for r in self.optional if r not in self.inputs]
         if stray:
             raise ConfigError(f"stage {self.name}: optional roles {stray} are not inputs {list(self.inputs)}")
 
     def config_of(self, cfg: Config) -> dict[str, Any]:
-        return {s: config_lib.to_dict(getattr(cfg, s)) for s in self.sections}
+        """The config this stage's artifact id covers (and its manifest keeps)."""
+        return config_lib.hashed(cfg, self.reads, self.excludes)
 
     def main(self, argv: Sequence[str] | None = None) -> int:
         return main([self], argv)
@@ -218,13 +231,13 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     names = ", ".join(s.name for s in stages)
-    sections = sorted({sec for s in stages for sec in s.sections})
+    reads = sorted({key for s in stages for key in s.reads})
     roles = sorted({r for s in stages for r in s.inputs})
     parser = argparse.ArgumentParser(
         prog=prog or f"python -m stages.{stages[0].name}",
         description=" ".join(s.doc for s in stages if s.doc) or f"Build the {names} artifact(s).",
-        epilog="Config: --preset {tiny,small,paper} and --SECTION.KEY VALUE overrides, e.g. --latent.lr 3e-4. "
-        f"Sections read: {', '.join(sections)}.",
+        epilog="Config: --preset {tiny,cpu,small,paper} and dotted overrides at any depth, e.g. --latent.optim.lr 3e-4 "
+        f"or --pretrain.model.depth 12. Config read: {', '.join(reads)}.",
     )
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (part of the artifact id); default 0")
     parser.add_argument(

@@ -37,9 +37,8 @@ from vipra_jax.models import nsvq
 from vipra_jax.models.build import load_tokenizer, tokenizer_shape, tokenizer_shape_dict
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vq_tokenizer import VQTokenizer, psnr
-from vipra_jax.train.optim import OptimConfig
 from vipra_jax.train.params_io import state_to_npz
-from vipra_jax.train.run import RunConfig, train_model
+from vipra_jax.train.run import train_model
 
 SCHEMA_VERSION = 1
 TOKENS_SCHEMA_VERSION = 1
@@ -75,7 +74,8 @@ def tokenize_episodes(model: VQTokenizer, frame_arrays, batch: int) -> list[np.n
 
     The frames of all arrays go through one compiled shape in `batch`-frame calls that span arrays (no padding
     per episode, no compile per call), and call k+1 is dispatched before call k's tokens are fetched, so host,
-    transfer and compute overlap. A frame's tokens do not depend on the rest of its batch.
+    transfer and compute overlap. A frame's tokens do not depend on the rest of its batch (up to rounding: convolutions
+    round differently at another `batch`, so `tokenizer.token_batch` is in the id).
     """
     graphdef, state = nnx.split(model)
     fn = _tokenize_batch(graphdef)
@@ -158,7 +158,7 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
     shape = tokenizer_shape(cfg)
     paths = episode_paths(inputs["videos"].path / "episodes")
     train_ids, held_ids = holdout_split(len(paths), c.holdout_every)
-    if c.stream:  # frames decoded from the files on demand: memory holds the index, never the corpus
+    if c.runtime.stream:  # frames decoded from the files on demand: memory holds the index, never the corpus
         data = StreamingClips([paths[i] for i in train_ids], frames=1)
         held = StreamingClips([paths[i] for i in held_ids or train_ids], frames=1)
     else:
@@ -170,17 +170,16 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
     model = lambda: VQTokenizer(shape, rngs=nnx.Rngs(seed))  # noqa: E731  (built sharded in train_model)
     lpips = LPIPS("alex") if c.lpips_weight > 0 else None
     lp_graphdef, lp_state = nnx.split(lpips) if lpips is not None else (None, None)
-    optim = OptimConfig(
-        lr=c.lr, weight_decay=c.weight_decay, max_grad_norm=c.max_grad_norm, warmup_steps=c.warmup_steps
-    )
-    run = RunConfig(c.steps, c.batch_size, seed, 1, c.log_every, c.checkpoint_every, c.max_to_keep, "tokenizer")
     trained, last = train_model(
         model,
-        optim,
+        c.optim,
         make_loss_fn(c.lpips_weight, lp_graphdef),
-        Prefetcher(lambda step: {"frames": data.batch(step, c.batch_size, seed)}, depth=c.prefetch),
-        run,
+        Prefetcher(lambda step: {"frames": data.batch(step, c.run.batch_size, seed)}, depth=c.runtime.prefetch),
+        c.run,
+        c.runtime,
         work_dir,
+        seed=seed,
+        section="tokenizer",
         frozen=lp_state,
     )
     # the evaluation frames: a fixed sample of the held-out episodes' frames (one clip of 1 frame = one frame)
@@ -196,7 +195,7 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
         "reconstructions.png": picture(pool[:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),
     }
     metrics = {
-        "steps": c.steps,
+        "steps": c.run.steps,
         "train_frames": len(data),
         **{f"train/{k}": float(np.asarray(last[k])) for k in ("loss", "l1", "psnr", "lpips") if k in last},
         **{f"eval/{k}": v for k, v in stats.items()},
@@ -244,7 +243,7 @@ def run_demo_image_tokens(cfg, inputs, seed):
 TOKENIZER = Stage(
     "tokenizer",
     SCHEMA_VERSION,
-    ("data", "tokenizer"),
+    ("data.image_size", "tokenizer"),
     {"videos": "videos"},
     run_tokenizer,
     "Train the image tokenizer (conv autoencoder + FSQ) on the video frames.",
@@ -253,7 +252,7 @@ TOKENIZER = Stage(
 IMAGE_TOKENS = Stage(
     "image_tokens",
     TOKENS_SCHEMA_VERSION,
-    ("data", "tokenizer"),
+    ("tokenizer.token_batch",),  # the model itself comes in as the `tokenizer` input
     {"tokenizer": "tokenizer", "videos": "videos"},
     run_image_tokens,
     "Image tokens of every frame of the videos.",
@@ -261,7 +260,7 @@ IMAGE_TOKENS = Stage(
 DEMO_IMAGE_TOKENS = Stage(
     "demo_image_tokens",
     TOKENS_SCHEMA_VERSION,
-    ("data", "tokenizer"),
+    ("tokenizer.token_batch",),
     {"tokenizer": "tokenizer", "demos": "demos"},
     run_demo_image_tokens,
     "Image tokens of every frame of the demos.",

@@ -77,7 +77,12 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
     store = Store(tmp_path / "store")
     cfg = C.override(
         C.preset("tiny"),
-        {"latent.steps": 6, "latent.batch_size": 4, "latent.mix_weights": "0.75,0.25", "latent.stream": True},
+        {
+            "latent.run.steps": 6,
+            "latent.run.batch_size": 4,
+            "latent.mix_weights": "0.75,0.25",
+            "latent.runtime.stream": True,
+        },
     )
     robot = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
     clips_dir, labels = write_ssv2(tmp_path / "ssv2")
@@ -147,16 +152,17 @@ def test_streamed_tokenizer_training_gives_the_in_memory_artifact(tmp_path):
     from stages import tokenizer
 
     store = Store(tmp_path / "store")
-    cfg = C.override(C.preset("tiny"), {"tokenizer.steps": 3, "tokenizer.holdout_every": 2})
+    cfg = C.override(C.preset("tiny"), {"tokenizer.run.steps": 3, "tokenizer.holdout_every": 2})
     videos = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
     mem = build(tokenizer.TOKENIZER, cfg, 0, store, {"videos": videos}, log=lambda s: None)
     disk = build(
         tokenizer.TOKENIZER,
-        C.override(cfg, {"tokenizer.stream": True}),
+        C.override(cfg, {"tokenizer.runtime.stream": True, "tokenizer.runtime.prefetch": 0}),
         0,
         store,
         {"videos": videos},
+        force=True,  # built again, streamed this time
         log=lambda s: None,
     )
-    assert disk.id != mem.id  # another config ...
-    assert disk.manifest["payload_digest"] == mem.manifest["payload_digest"]  # ... the same weights, bit for bit
+    # streaming is runtime: the same id, because it is the same payload, bit for bit
+    assert disk.id == mem.id and disk.manifest["payload_digest"] == mem.manifest["payload_digest"]

@@ -181,7 +181,7 @@ def test_comparison_table_has_the_paper_layout_and_bolds_the_best():
 
 @pytest.mark.slow
 def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
-    """-AC: `finetune.action_chunk 1` gives [B, 1, 7] chunks; the loop (execute 1) asks for a new one every step."""
+    """-AC: `finetune.model.action_chunk 1` gives [B, 1, 7] chunks; the loop (execute 1) replans each step."""
     from flax import nnx
 
     from evals.bridge import VipraPolicy

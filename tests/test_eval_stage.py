@@ -93,11 +93,11 @@ def test_the_ablation_variants_change_what_the_paper_changed():
     from vipra_jax.policy.build import action_shape
 
     cfg = C.preset("tiny")
-    v = {role: pipeline.variant(cfg, **sections) for role, sections in pipeline.ABLATION_VARIANTS.items()}
+    v = {role: pipeline.variant(cfg, keys) for role, keys in pipeline.ABLATION_VARIANTS.items()}
     for role, c in v.items():  # every variant's evaluation can run its policy's chunks
         assert 1 <= c.eval.execute_steps <= action_shape(c).horizon, role
     no_ac = v["no_ac"]  # -AC: 1-step latents in pretraining, 1-step actions in finetuning and at inference
-    assert (no_ac.pretrain.latent_chunk, action_shape(no_ac).horizon, no_ac.eval.execute_steps) == (1, 1, 1)
+    assert (no_ac.pretrain.model.latent_chunk, action_shape(no_ac).horizon, no_ac.eval.execute_steps) == (1, 1, 1)
     sp3 = v["plus_sp3"]  # +SP3: future-frame prediction in finetuning, not in pretraining
-    assert not sp3.pretrain.future_frame and action_shape(sp3).future_frame_loss
-    assert action_shape(v["vipra"]).horizon == 14 and v["vipra"].pretrain.future_frame
+    assert not sp3.pretrain.model.future_frame and action_shape(sp3).future_frame_loss
+    assert action_shape(v["vipra"]).horizon == 14 and v["vipra"].pretrain.model.future_frame

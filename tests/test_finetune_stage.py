@@ -32,7 +32,7 @@ def demo_frames(collected):
 @pytest.mark.parametrize("head", ["fm", "ar"])
 def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames, head):
     store, *_ = pretrained
-    assert finetune.main(["--preset", "tiny", "--store", str(store.root), "--finetune.head", head]) == 0
+    assert finetune.main(["--preset", "tiny", "--store", str(store.root), "--finetune.model.head", head]) == 0
     art = next(
         store.find(f"finetune/{p.name}")
         for p in sorted((store.root / "finetune").iterdir())
@@ -134,12 +134,12 @@ def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_va
     batches, scored = [], []
     real_train, real_eval = finetune.train_model, finetune.evaluate
 
-    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+    def spy_train(model, optim, loss_fn, batch_fn, *args, **kw):
         def recorded(step):
             batches.append(batch_fn(step))
             return batches[-1]
 
-        return real_train(model, optim, loss_fn, recorded, run, work_dir, **kw)
+        return real_train(model, optim, loss_fn, recorded, *args, **kw)
 
     def spy_eval(model, windows, *args):
         scored.append(windows)
@@ -147,7 +147,7 @@ def test_finetune_trains_on_the_first_num_demos_training_demos_and_scores_the_va
 
     monkeypatch.setattr(finetune, "train_model", spy_train)
     monkeypatch.setattr(finetune, "evaluate", spy_eval)
-    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 2, "finetune.steps": 6, "finetune.eval_windows": 8})
+    cfg = C.override(C.preset("tiny"), {"finetune.num_demos": 2, "finetune.run.steps": 6, "finetune.eval_windows": 8})
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     report = json.loads(art.file("eval.json").read_text())
@@ -179,14 +179,14 @@ def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "overrides, chunk", [({"finetune.action_chunk": 1}, 1), ({"finetune.future_frame_loss": True}, 14)]
+    "overrides, chunk", [({"finetune.model.action_chunk": 1}, 1), ({"finetune.model.future_frame_loss": True}, 14)]
 )
 def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, tmp_path, demo_frames, overrides, chunk):
     """-AC finetunes and acts in 1-action chunks; +SP3 generates the future frame before its actions."""
     _, _, pre = pretrained
     _, tok, _, demo_tokens = tokenized
     _, _, demos = collected
-    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, **overrides})
+    cfg = C.override(C.preset("tiny"), {"finetune.run.steps": 3, "finetune.eval_windows": 8, **overrides})
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     assert json.loads(art.file("action.json").read_text())["horizon"] == chunk
@@ -195,7 +195,7 @@ def test_the_ablation_policies_train_and_act(pretrained, tokenized, collected, t
     frames, instr = demo_frames
     a = policy.act(frames, instr)
     assert a.shape == (2, chunk, 7) and np.isfinite(a).all()
-    if "finetune.future_frame_loss" in overrides:
+    if "finetune.model.future_frame_loss" in overrides:
         assert "train/ce/future" in art.manifest["metrics"]
 
 
@@ -208,12 +208,12 @@ def test_augmented_finetuning_tokenises_pixels_in_the_step(pretrained, tokenized
     seen = {}
     real_train = finetune.train_model
 
-    def spy_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw):
+    def spy_train(model, optim, loss_fn, batch_fn, *args, **kw):
         seen["batch"], seen["frozen"] = batch_fn(0), kw.get("frozen")
-        return real_train(model, optim, loss_fn, batch_fn, run, work_dir, **kw)
+        return real_train(model, optim, loss_fn, batch_fn, *args, **kw)
 
     monkeypatch.setattr(finetune, "train_model", spy_train)
-    cfg = C.override(C.preset("tiny"), {"finetune.steps": 3, "finetune.eval_windows": 8, "finetune.augment": True})
+    cfg = C.override(C.preset("tiny"), {"finetune.run.steps": 3, "finetune.eval_windows": 8, "finetune.augment": True})
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     art = build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     b, _ = seen["batch"]

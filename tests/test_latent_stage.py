@@ -38,7 +38,7 @@ def test_tiny_latent_trains_and_reports_codes(trained):
 @pytest.mark.slow
 def test_labels_hold_14_transitions_of_codes_per_step(trained):
     _, videos, demos, lam, labels, demo_labels = trained
-    horizon, c = C.preset("tiny").data.horizon, C.preset("tiny").latent.code_grid ** 2
+    horizon, c = C.preset("tiny").data.horizon, C.preset("tiny").latent.model.code_grid ** 2
     for art, source in ((labels, videos), (demo_labels, demos)):
         with np.load(art.file("labels.npz")) as z:
             names = sorted(z.files)
@@ -46,7 +46,7 @@ def test_labels_hold_14_transitions_of_codes_per_step(trained):
             first = z[names[0]]
         ep = read_episode(source.path / names[0])
         assert first.shape == (ep.num_steps, horizon, c) and first.dtype == np.uint8
-        assert first.max() < C.preset("tiny").latent.codebook_size
+        assert first.max() < C.preset("tiny").latent.model.codebook_size
     # the labeller's windows: [t-1 .. t+14] clamped; transitions t -> t+1 .. t+13 -> t+14 are kept
     w = latent.label_windows(20, horizon)
     assert w.shape == (20, 16) and list(w[0, :3]) == [0, 0, 1] and list(w[3]) == list(range(2, 18))

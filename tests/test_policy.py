@@ -59,7 +59,7 @@ def test_the_factory_picks_the_head_and_both_share_the_interface():
     for model, term in ((fm, "fm"), (ar, "ce/actions")):
         loss, m = model.compute_loss(jax.random.key(0), obs.replace(future=None), actions)
         assert term in m and float(loss) == float(m["loss"]) and np.isfinite(float(loss))
-    with pytest.raises(Exception, match="finetune.head"):
+    with pytest.raises(Exception, match="finetune.model.head"):
         make_policy_model(VIDEO, ActionShape(kind="diffusion"), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="needs its action bins"):
         ar.sample_actions(jax.random.key(0), obs)

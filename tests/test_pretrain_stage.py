@@ -73,7 +73,7 @@ def test_pretrain_learns_and_reports_validation_losses(pretrained):
 def test_pretrain_bpe_without_future_frame(trained, tokenized, tmp_path):
     store, videos, _, _, labels, _ = trained
     _, tok, tokens, _ = tokenized
-    cfg = C.override(C.preset("tiny"), {"pretrain.text_encoder": "bpe", "pretrain.future_frame": False})
+    cfg = C.override(C.preset("tiny"), {"pretrain.model.text_encoder": "bpe", "pretrain.model.future_frame": False})
     inputs = {"videos": videos, "labels": labels, "image_tokens": tokens, "tokenizer": tok}
     art = build(pretrain.PRETRAIN, cfg, 0, Store(tmp_path), inputs)
     m = art.manifest["metrics"]
@@ -85,7 +85,7 @@ def test_pretrain_bpe_without_future_frame(trained, tokenized, tmp_path):
     # the loaded weights reproduce the artifact's validation numbers on its own windows
     names, tok, lab, instr, _, _ = load_token_corpus(inputs)
     table = sorted(set(instr))
-    text = text_rows("bpe", cfg.pretrain.text_len, table, bpe)
+    text = text_rows("bpe", cfg.pretrain.model.text_len, table, bpe)
     rows = np.array([table.index(s) for s in instr])
     w = TokenWindows(tok, lab, rows, 14, text, names)
     terms = jax.device_get(pretrain_losses(model, w.gather(np.arange(8))))
@@ -105,9 +105,9 @@ def test_pretrain_is_bitwise_reproducible(pretrained, trained, tokenized, tmp_pa
 @pytest.mark.slow
 def test_pretrain_refuses_a_chunk_longer_than_the_horizon(trained, tokenized, capsys):
     store, *_ = trained
-    rc = pretrain.main(["--preset", "tiny", "--store", str(store.root), "--pretrain.latent_chunk", "15"])
+    rc = pretrain.main(["--preset", "tiny", "--store", str(store.root), "--pretrain.model.latent_chunk", "15"])
     assert rc == 2
-    assert "pretrain.latent_chunk: expected 1..data.horizon=14, got 15" in capsys.readouterr().err
+    assert "pretrain.model.latent_chunk: expected 1..data.horizon=14, got 15" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -121,7 +121,7 @@ def test_pretraining_on_a_weighted_mix_of_sim_video_and_an_ingested_dataset(pret
     store = Store(tmp_path / "store")  # the new artifacts go here: the session store's "latest" stay as they are
     lam = trained[3]
     _, tok, image_tokens, _ = tokenized
-    cfg = C.override(C.preset("tiny"), {"pretrain.steps": 6, "pretrain.mix_weights": "0.5,0.5"})
+    cfg = C.override(C.preset("tiny"), {"pretrain.run.steps": 6, "pretrain.mix_weights": "0.5,0.5"})
     other = ingest_lerobot(write_v21(tmp_path / "lerobot"), "videos", cfg, store, log=lambda s: None)
     labels_2 = build(latent.LABELS, cfg, 0, store, {"lam": lam, "videos": other}, log=lambda s: None)
     tokens_2 = build(tokenizer.IMAGE_TOKENS, cfg, 0, store, {"tokenizer": tok, "videos": other}, log=lambda s: None)
@@ -138,7 +138,9 @@ def test_pretraining_on_a_weighted_mix_of_sim_video_and_an_ingested_dataset(pret
     sources = art.metrics["sources"]
     assert [s["videos"] for s in sources] == [videos.id, other.id] and sources[1]["episodes"] == 2
     assert [s["weight"] for s in sources] == [0.5, 0.5]
-    assert sum(s["samples"] for s in sources) == 6 * cfg.pretrain.batch_size and min(s["samples"] for s in sources) > 0
+    assert (
+        sum(s["samples"] for s in sources) == 6 * cfg.pretrain.run.batch_size and min(s["samples"] for s in sources) > 0
+    )
     assert np.isfinite(art.metrics["train/loss"]) and art.metrics["instructions"] > 4  # the dataset's tasks too
     del inputs["labels_2"]
     with pytest.raises(ConfigError, match="--input videos_2 needs --input labels_2=ID"):

@@ -36,7 +36,7 @@ def test_build_then_reuse_then_force(tmp_path):
 def test_id_covers_only_the_declared_sections(tmp_path):
     store = Store(tmp_path)
     base = build(VIDEOS, TINY, 0, store).id
-    assert build(VIDEOS, C.override(TINY, {"latent.lr": 0.5}), 0, store).id == base  # not a section it reads
+    assert build(VIDEOS, C.override(TINY, {"latent.optim.lr": 0.5}), 0, store).id == base  # not a section it reads
     assert build(VIDEOS, C.override(TINY, {"collect.video_episodes_per_task": 2}), 0, store).id != base
     assert build(VIDEOS, TINY, 1, store).id != base
 
@@ -78,9 +78,17 @@ def test_payload_paths_must_stay_inside_the_artifact(tmp_path):
     assert not (tmp_path / "escape.txt").exists() and Store(tmp_path / "store").list() == []
 
 
-def test_stage_refuses_unknown_sections():
-    with pytest.raises(ConfigError, match="sections \\['trainer'\\] are not config sections"):
+def test_stage_refuses_unknown_config_and_runtime_parts():
+    with pytest.raises(ConfigError, match="stage bad: reads trainer: unknown key"):
         Stage("bad", 1, ("trainer",), {}, lambda *a: None)
+    with pytest.raises(
+        ConfigError, match="stage bad: reads latent.lr: unknown key \\(did you mean latent.optim.lr\\?\\)"
+    ):
+        Stage("bad", 1, ("latent.lr",), {}, lambda *a: None)
+    with pytest.raises(ConfigError, match="reads latent.runtime.stream: a runtime part never enters an artifact id"):
+        Stage("bad", 1, ("latent.runtime.stream",), {}, lambda *a: None)
+    with pytest.raises(ConfigError, match="excludes \\['latent.label_batch'\\] lie outside what it reads"):
+        Stage("bad", 1, ("data",), {}, lambda *a: None, excludes=("latent.label_batch",))
 
 
 def test_main_builds_prints_path_and_refuses_bad_keys(tmp_path, capsys):
@@ -97,7 +105,9 @@ def test_main_builds_prints_path_and_refuses_bad_keys(tmp_path, capsys):
     assert STATS.main(["--store", store, "--input", f"videos={path[-16:]}"]) == 0
     assert json.loads((tmp_path / "toy_stats").glob("*/stats.json").__next__().read_text())["means"]
     assert VIDEOS.main(["--collect.video_episodes", "2", "--store", store]) == 2
-    assert "collect.video_episodes: unknown key (did you mean 'video_episodes_per_task'?)" in capsys.readouterr().err
+    assert (
+        "collect.video_episodes: unknown key (did you mean collect.video_episodes_per_task?)" in capsys.readouterr().err
+    )
     assert STATS.main(["--store", store, "--input", "videos"]) == 2
     assert "expected ROLE=ID" in capsys.readouterr().err
     assert VIDEOS.main(["--print-config", "--data.image_size", "32"]) == 0

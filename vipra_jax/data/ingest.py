@@ -4,7 +4,7 @@ A source (`lerobot.LeRobotDataset.episodes()`, `video_folder.clips()`) yields `S
 `IngestError` of an episode it could not read. Here each one is resampled to the target rate (LeRobot: to
 `data.fps`, actions summed or picked per `ingest.actions`; raw video: every `ingest.video_stride`-th frame),
 centre-cropped and resized to `data.image_size`, checked and written. A bounded prefetch queue decodes the next
-`ingest.prefetch` episodes on a thread while one is written, so memory holds a few episodes, never the dataset.
+`ingest.runtime.prefetch` episodes on a thread while one is written, so memory holds a few episodes, never the dataset.
 Bad episodes are skipped and listed in the manifest (`skipped`, `skipped_reasons`), or stop the ingest
 (`ingest.on_error refuse`); nothing is written to the store unless the whole ingest succeeds.
 """
@@ -23,7 +23,7 @@ import numpy as np
 
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.code_version import CodeVersion
-from vipra_jax.config import Config, to_dict
+from vipra_jax.config import Config, hashed
 from vipra_jax.data.episode import Episode, EpisodeError, EpisodeMeta
 from vipra_jax.data.lerobot import SourceEpisode
 from vipra_jax.data.mcap_io import encode_episode
@@ -146,12 +146,12 @@ def ingest(
     if kind == "demos" and not cfg.ingest.keep_actions:
         raise IngestError("ingest.keep_actions false: demos need their actions (ingest as videos instead)")
     fmt = str(source_info["format"])
-    config = {"data": to_dict(cfg.data), "ingest": to_dict(cfg.ingest), "source": dict(source_info)}
+    config = {**hashed(cfg, ("data", "ingest")), "source": dict(source_info)}  # ingest.runtime left out
 
     def produce(build_dir: Path) -> dict:
         (build_dir / "episodes").mkdir()
         index, skipped = [], []
-        for item in prefetch(source, cfg.ingest.prefetch):
+        for item in prefetch(source, cfg.ingest.runtime.prefetch):
             try:
                 if isinstance(item, IngestError):
                     raise item

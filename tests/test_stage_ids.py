@@ -1,0 +1,84 @@
+"""What each pipeline stage's artifact id covers of the config: exactly what the stage reads, never a runtime part."""
+
+import pytest
+
+from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
+from vipra_jax import config as C
+
+STAGES = (
+    collect.VIDEOS,
+    collect.DEMOS,
+    latent.LATENT,
+    latent.LABELS,
+    latent.DEMO_LABELS,
+    tokenizer.TOKENIZER,
+    tokenizer.IMAGE_TOKENS,
+    tokenizer.DEMO_IMAGE_TOKENS,
+    pretrain.PRETRAIN,
+    finetune.FINETUNE,
+    finetune.FINETUNE_SCRATCH,
+    evaluate.EVAL,
+    evaluate.EVAL_SCRATCH,
+    evaluate.REPORT,
+    evaluate.ABLATIONS,
+)
+TINY = C.preset("tiny")
+
+
+def _ids(cfg: C.Config) -> dict[str, dict]:
+    return {s.name: s.config_of(cfg) for s in STAGES}
+
+
+def _other(value):
+    return (not value) if isinstance(value, bool) else value + 1
+
+
+def test_no_runtime_key_reaches_any_id():
+    runtime = [k for k in C.leaf_keys() if ".runtime." in k]
+    assert {"latent.runtime.stream", "tokenizer.runtime.prefetch", "pretrain.runtime.checkpoint_every"} <= set(runtime)
+    assert {"finetune.runtime.max_to_keep", "ingest.runtime.prefetch"} <= set(runtime)
+    base = _ids(TINY)
+    for key in runtime:
+        section, _, rest = key.partition(".")
+        value = _other(C.to_dict(getattr(TINY, section))["runtime"][rest.partition(".")[2]])
+        changed = C.override(TINY, {key: value})
+        assert changed != TINY and _ids(changed) == base, key
+        assert C.hashed(changed, ("data", "ingest")) == C.hashed(TINY, ("data", "ingest")), key  # vipra ingest's
+
+
+@pytest.mark.parametrize(
+    "key, value, moves",
+    [
+        # Scratch builds pretrain's architecture, nothing else of that section (nor the LAM beyond its codebook)
+        ("pretrain.optim.lr", 0.5, {"pretrain"}),
+        ("pretrain.run.steps", 7, {"pretrain"}),
+        ("pretrain.eval_windows", 8, {"pretrain"}),
+        ("pretrain.model.depth", 3, {"pretrain", "finetune_scratch"}),
+        ("pretrain.model.text_encoder", "bpe", {"pretrain", "finetune_scratch"}),
+        ("latent.optim.lr", 0.5, {"latent"}),
+        ("latent.model.dim", 48, {"latent"}),
+        ("latent.model.codebook_size", 16, {"latent", "finetune_scratch"}),
+        # labelling reads its batch size; the LAM is trained without it
+        ("latent.label_batch", 8, {"labels", "demo_labels"}),
+        ("tokenizer.token_batch", 32, {"tokenizer", "image_tokens", "demo_image_tokens"}),
+        ("tokenizer.model.channels", 16, {"tokenizer"}),
+        # the data section reaches the stages that read the field
+        ("data.horizon", 12, {"videos", "demos", "labels", "demo_labels", "pretrain", "finetune", "finetune_scratch"}),
+        ("data.image_size", 32, {"videos", "demos", "latent", "tokenizer", "eval", "eval_scratch"}),
+        ("data.jpeg_quality", 80, {"videos", "demos"}),
+        ("finetune.optim.lr", 0.5, {"finetune", "finetune_scratch"}),
+        ("finetune.run.log_every", 2, {"finetune", "finetune_scratch"}),  # metrics.jsonl rows are payload
+        ("eval.episodes", 3, {"eval", "eval_scratch"}),
+    ],
+)
+def test_a_key_moves_exactly_the_ids_of_the_stages_that_read_it(key, value, moves):
+    base, changed = _ids(TINY), _ids(C.override(TINY, {key: value}))
+    assert {name for name in base if changed[name] != base[name]} == moves
+
+
+def test_the_scratch_id_holds_the_video_model_shape_and_not_pretrain_training():
+    got = finetune.FINETUNE_SCRATCH.config_of(TINY)
+    assert set(got["pretrain"]) == {"model"} and got["pretrain"]["model"] == C.to_dict(TINY.pretrain.model)
+    assert got["latent"] == {"model": {"codebook_size": 8, "code_grid": 2}}
+    assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f != "runtime"}
+    assert got["data"] == {"horizon": 14, "action_dim": 7}
