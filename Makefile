@@ -47,7 +47,7 @@ tokenizer: ## tokenizer: train the image tokenizer (FSQ autoencoder) on the vide
 pretrain: ## pretrain: the multimodal video model on image tokens + latent labels (needs make latent tokenizer)
 	$(PY) -m stages.pretrain --preset $(PRESET) --seed $(SEED) $(ARGS)
 
-finetune: ## finetune: the policy on the demos (ARGS="--finetune.head ar" for ViPRA-AR, "--finetune.init scratch" for Scratch)
+finetune: ## finetune: the policy on the demos (ARGS="--finetune.model.head ar" for ViPRA-AR, "--finetune.init scratch" for Scratch)
 	$(PY) -m stages.finetune --preset $(PRESET) --seed $(SEED) $(ARGS)
 
 eval: ## closed-loop Bridge evaluation of this config's policy (builds whatever it needs upstream)

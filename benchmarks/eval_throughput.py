@@ -33,22 +33,23 @@ from vipra_jax.models.vq_tokenizer import VQTokenizer
 from vipra_jax.policy.build import policy_model
 from vipra_jax.policy.normalize import ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
+from vipra_jax.presets import PRESETS
 
 STEPS = 60
 
 
 def random_policy(cfg: C.Config) -> Policy:
     instructions = [t.instruction for t in T.TASKS]
-    bpe = BPETokenizer.train(instructions, cfg.pretrain.bpe_vocab)
-    cfg = C.override(cfg, {"pretrain.text_encoder": "bpe", "finetune.head": "fm"})
+    bpe = BPETokenizer.train(instructions, cfg.pretrain.model.bpe_vocab)
+    cfg = C.override(cfg, {"pretrain.model.text_encoder": "bpe", "finetune.model.head": "fm"})
     tshape = tokenizer_shape(cfg)
     shape = video_shape(
         cfg,
         bpe.vocab_size,
         int(np.prod(tshape.levels)),
         (tshape.image_size // tshape.downsample) ** 2,
-        cfg.latent.codebook_size,
-        cfg.latent.code_grid**2,
+        cfg.latent.model.codebook_size,
+        cfg.latent.model.code_grid**2,
     )
     model = policy_model(cfg, shape, 0)
     tok = VQTokenizer(tshape, rngs=nnx.Rngs(1))
@@ -81,7 +82,7 @@ def time_loop(env, policy, n: int, execute: int, repeats: int) -> tuple[float, f
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, nargs="+", default=[64, 256, 1024])
-    ap.add_argument("--config", default="small", choices=sorted(C.PRESETS))
+    ap.add_argument("--config", default="small", choices=sorted(PRESETS))
     ap.add_argument("--execute", type=int, default=7)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default=None)

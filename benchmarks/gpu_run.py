@@ -47,7 +47,7 @@ FINISH = "finish"
 TIMEOUT_RC = 124
 
 # The small chain on one GPU; MiniLM's 88 MB of weights cannot travel with the 64 MiB tree, hence BPE text there.
-SMALL = "--preset small --pretrain.text_encoder bpe --store $STORE"
+SMALL = "--preset small --pretrain.model.text_encoder bpe --store $STORE"
 GPU_PLAN = {
     "env": {"STORE": "${STORE:-/tmp/vipra_store}"},
     "steps": [

@@ -22,7 +22,7 @@ from vipra_jax import config as C
 from vipra_jax.models.build import build_lam
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.train import sharding
-from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update, optimizer_config
+from vipra_jax.train.lam_objective import flow_config, loss_weights, lr_multipliers, make_loss_fn, make_post_update
 from vipra_jax.train.optim import build_optimizer
 from vipra_jax.train.state import init_state, make_train_step
 
@@ -42,7 +42,7 @@ def main() -> None:
     cfg = C.override(cfg, overrides)
     c = cfg.latent
     model = build_lam(cfg, 0)
-    tx = build_optimizer(optimizer_config(cfg), nnx.state(model, nnx.Param))
+    tx = build_optimizer(c.optim, nnx.state(model, nnx.Param), lr_multipliers(cfg))
     graphdef, state = init_state(model, tx, 0)
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lp_g, lp_s = nnx.split(lpips) if lpips is not None else (None, None)
@@ -52,12 +52,12 @@ def main() -> None:
         make_loss_fn(loss_weights(cfg), flow_config(cfg), lp_g),
         make_post_update(c.discard_threshold, c.max_codebook_update_step),
     )
-    mesh = sharding.make_mesh(fsdp=c.fsdp)
+    mesh = sharding.make_mesh(fsdp=c.run.fsdp)
     sh = sharding.tree_shardings(state, mesh)
     state = jax.device_put(state, sh)
     jitted = jax.jit(step, out_shardings=(sh, None))
     size = cfg.data.image_size
-    frames = np.random.default_rng(0).integers(0, 256, (c.batch_size, c.frames, size, size, 3), np.uint8)
+    frames = np.random.default_rng(0).integers(0, 256, (c.run.batch_size, c.frames, size, size, 3), np.uint8)
     batch = sharding.shard_batch({"frames": frames}, mesh)
     t0 = time.perf_counter()
     state, m = jitted(state, batch, lp_s)
@@ -79,14 +79,14 @@ def main() -> None:
         "devices": len(jax.devices()),
         "jax": jax.__version__,
         "params": int(params),
-        "batch": c.batch_size,
+        "batch": c.run.batch_size,
         "frames": c.frames,
         "image_size": size,
         "flow": not args.no_flow,
         "compile_s": round(compile_s, 2),
         "step_ms": round(1000 * med, 2),
         "steps_per_s": round(1 / med, 2),
-        "frames_per_s": round(c.batch_size * c.frames / med, 1),
+        "frames_per_s": round(c.run.batch_size * c.frames / med, 1),
         "loss": float(m["loss"]),
     }
     print(json.dumps(row), flush=True)

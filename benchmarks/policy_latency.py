@@ -29,25 +29,26 @@ from vipra_jax.data.batch import Observation
 from vipra_jax.models.build import transformer_shape
 from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.policy.build import action_shape, policy_model
+from vipra_jax.presets import PRESETS
 
 
 def build(config: str, dtype: str, image_tokens: int | None, text_len: int | None):
-    cfg = C.preset(config if config in C.PRESETS else "paper")
+    cfg = C.preset(config if config in PRESETS else "paper")
     t = transformer_shape(cfg)
     if config in CONFIGS:
         t = dataclasses.replace(t, **CONFIGS[config])
     t = dataclasses.replace(t, dtype=dtype, remat="none")
-    grid = cfg.data.image_size // cfg.tokenizer.downsample
+    grid = cfg.data.image_size // cfg.tokenizer.model.downsample
     shape = VideoModelShape(
         transformer=t,
         text_encoder="minilm",
         text_vocab=0,
-        text_len=text_len or cfg.pretrain.text_len,
-        image_codes=int(np.prod(cfg.tokenizer.levels)),
+        text_len=text_len or cfg.pretrain.model.text_len,
+        image_codes=int(np.prod(cfg.tokenizer.model.levels)),
         image_tokens=image_tokens or grid * grid,
-        latent_codes=cfg.latent.codebook_size,
-        codes_per_transition=cfg.latent.code_grid**2,
-        latent_chunk=cfg.pretrain.latent_chunk,
+        latent_codes=cfg.latent.model.codebook_size,
+        codes_per_transition=cfg.latent.model.code_grid**2,
+        latent_chunk=cfg.pretrain.model.latent_chunk,
     )
     return cfg, shape
 
@@ -90,7 +91,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len)
-    cfg = C.override(cfg, {"finetune.head": "fm"})  # the timed sampler is the flow-matching one
+    cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
     action = action_shape(cfg)
     model = policy_model(cfg, shape, 0)
     graphdef, state = nnx.split(model)

@@ -27,8 +27,9 @@ from vipra_jax.data.batch import TokenBatch
 from vipra_jax.models.build import transformer_shape
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.presets import PRESETS
 from vipra_jax.train import sharding
-from vipra_jax.train.optim import OptimConfig, build_optimizer
+from vipra_jax.train.optim import build_optimizer
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
 from vipra_jax.train.state import init_state, make_train_step
 
@@ -91,7 +92,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
-    cfg = C.preset(args.config if args.config in C.PRESETS else "small")
+    cfg = C.preset(args.config if args.config in PRESETS else "small")
     tshape = transformer_shape(cfg)
     if args.config in CONFIGS:
         tshape = dataclasses.replace(tshape, **CONFIGS[args.config])
@@ -100,25 +101,25 @@ def main() -> None:
         dtype=args.dtype,
         remat=args.remat or tshape.remat,
         scan_layers=not args.no_scan,
-        rope_theta=cfg.pretrain.rope_theta,
+        rope_theta=cfg.pretrain.model.rope_theta,
     )
-    grid = cfg.data.image_size // cfg.tokenizer.downsample
+    grid = cfg.data.image_size // cfg.tokenizer.model.downsample
     c = cfg.pretrain
     shape = VideoModelShape(
         transformer=TransformerShape(**dataclasses.asdict(tshape)),
         text_encoder="bpe",
-        text_vocab=c.bpe_vocab,
-        text_len=args.text_len or c.text_len,
+        text_vocab=c.model.bpe_vocab,
+        text_len=args.text_len or c.model.text_len,
         image_codes=args.image_codes,
         image_tokens=args.image_tokens or grid * grid,
-        latent_codes=cfg.latent.codebook_size,
-        codes_per_transition=cfg.latent.code_grid**2,
-        latent_chunk=c.latent_chunk,
+        latent_codes=cfg.latent.model.codebook_size,
+        codes_per_transition=cfg.latent.model.code_grid**2,
+        latent_chunk=c.model.latent_chunk,
     )
-    batch_size = args.batch or c.batch_size
+    batch_size = args.batch or c.run.batch_size
     model = VideoModel(shape, rngs=nnx.Rngs(0))
     n_params = int(sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
-    tx = build_optimizer(OptimConfig(lr=c.lr, weight_decay=c.weight_decay), nnx.state(model, nnx.Param))
+    tx = build_optimizer(C.OptimConfig(lr=c.optim.lr, weight_decay=c.optim.weight_decay), nnx.state(model, nnx.Param))
     graphdef, state = init_state(model, tx, 0)
     del model
     step = make_train_step(graphdef, tx, make_loss_fn(PretrainWeights()))
