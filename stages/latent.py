@@ -43,7 +43,9 @@ from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.run import train_model
 
 SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
-LABEL_SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
+# 2: held-out code statistics, restart pool, collapse gate; 3: the manifest's metrics name the codebook size (the
+# labels' alphabet), which pretraining reads now that labelling's id holds no LAM config
+LABEL_SCHEMA_VERSION = 3
 HISTORY = 1  # H_P: frames before t in a labelling window (official)
 EVAL_CLIPS = 64  # fixed clips whose hard codes give the artifact's code statistics
 
@@ -308,6 +310,7 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
             "steps": int(sum(len(x) for x in labels)),
             "horizon": cfg.data.horizon,
             "codes_per_transition": model.shape.codes_per_transition,
+            "codebook_size": model.shape.codebook_size,
             "perplexity": float(nsvq.perplexity(jnp.asarray(counts))),
         },
     )

@@ -21,18 +21,19 @@ pytestmark = pytest.mark.xdist_group("store")
 def test_tiny_latent_trains_and_reports_codes(trained):
     store, videos, _, lam, _, _ = trained
     cfg = C.preset("tiny").latent
+    m, run = cfg.model, cfg.run
     rows = [json.loads(line) for line in lam.file("metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == list(range(cfg.log_every, cfg.steps + 1, cfg.log_every))
+    assert [r["step"] for r in rows] == list(range(run.log_every, run.steps + 1, run.log_every))
     assert rows[-1]["l1"] < rows[0]["l1"]  # it learns
     assert rows[0]["flow_weight"] == 0 and rows[-1]["flow_weight"] > 0  # the flow term kicked in mid-run
     assert all(np.isfinite(r["loss"]) for r in rows)
     codes = json.loads(lam.file("codes.json").read_text())
-    assert sum(codes["counts"]) == codes["clips"] * (cfg.frames - 1) * cfg.code_grid**2
-    assert 1.0 <= codes["perplexity"] <= cfg.codebook_size
-    assert np.array(codes["counts_per_position"]).shape == (cfg.code_grid**2, cfg.codebook_size)
+    assert sum(codes["counts"]) == codes["clips"] * (cfg.frames - 1) * m.code_grid**2
+    assert 1.0 <= codes["perplexity"] <= m.codebook_size
+    assert np.array(codes["counts_per_position"]).shape == (m.code_grid**2, m.codebook_size)
     assert not (store.root / ".work" / "latent" / lam.id).exists()  # checkpoints removed once the artifact exists
     model = load_lam(lam)
-    assert model.shape.codebook_size == cfg.codebook_size
+    assert model.shape.codebook_size == m.codebook_size
 
 
 @pytest.mark.slow
@@ -46,7 +47,7 @@ def test_labels_hold_14_transitions_of_codes_per_step(trained):
             first = z[names[0]]
         ep = read_episode(source.path / names[0])
         assert first.shape == (ep.num_steps, horizon, c) and first.dtype == np.uint8
-        assert first.max() < C.preset("tiny").latent.model.codebook_size
+        assert first.max() < C.preset("tiny").latent.model.codebook_size == art.metrics["codebook_size"]
     # the labeller's windows: [t-1 .. t+14] clamped; transitions t -> t+1 .. t+13 -> t+14 are kept
     w = latent.label_windows(20, horizon)
     assert w.shape == (20, 16) and list(w[0, :3]) == [0, 0, 1] and list(w[3]) == list(range(2, 18))

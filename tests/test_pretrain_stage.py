@@ -57,7 +57,7 @@ def test_pretrain_learns_and_reports_validation_losses(pretrained):
     _, _, art = pretrained
     cfg = C.preset("tiny").pretrain
     rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == list(range(cfg.log_every, cfg.steps + 1, cfg.log_every))
+    assert [r["step"] for r in rows] == list(range(cfg.run.log_every, cfg.run.steps + 1, cfg.run.log_every))
     assert rows[-1]["loss"] < rows[0]["loss"]  # the loss falls on tiny
     m = art.manifest["metrics"]
     assert m["sequence_length"] == 16 + 3 * 65 + 14 * 5

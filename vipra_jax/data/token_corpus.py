@@ -60,5 +60,10 @@ def load_token_corpus(inputs: Mapping[str, Artifact], suffix: str = ""):
         tok.append(tokens[key])
         lab.append(labels[key])
         instructions.append(meta.instruction)
-    latent_codes = int(labels_art.manifest["config"]["latent"]["codebook_size"])
+    if "codebook_size" not in labels_art.metrics:
+        raise ConfigError(
+            f"--input {role('labels')}: {labels_art.id} does not name its codebook size (labels schema "
+            f"{labels_art.manifest['schema_version']} < 3); rebuild it with make latent"
+        )
+    latent_codes = int(labels_art.metrics["codebook_size"])
     return names, tok, lab, instructions, tok_shape, latent_codes
