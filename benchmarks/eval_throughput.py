@@ -27,7 +27,8 @@ from evals.bridge import ClosedLoop, VipraPolicy, hold_still, plan_episodes
 from vipra_jax import config as C
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
-from vipra_jax.models.build import tokenizer_shape, video_shape
+from vipra_jax.models.build_tokenizer import tokenizer_shape
+from vipra_jax.models.build_video import video_shape
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.vq_tokenizer import VQTokenizer
 from vipra_jax.policy.build import policy_model

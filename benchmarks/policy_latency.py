@@ -26,7 +26,7 @@ from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from vipra_jax import config as C
 from vipra_jax.data.batch import Observation
-from vipra_jax.models.build import transformer_shape
+from vipra_jax.models.build_video import transformer_shape
 from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.policy.build import action_shape, policy_model
 from vipra_jax.presets import PRESETS

@@ -29,7 +29,7 @@ from flax import nnx  # noqa: E402
 
 from vipra_jax.artifacts import Store  # noqa: E402
 from vipra_jax.data import episode_paths, read_episodes  # noqa: E402
-from vipra_jax.models.build import load_lam  # noqa: E402
+from vipra_jax.models.build_lam import load_lam  # noqa: E402
 from vipra_jax.models.lam import LatentActionModel  # noqa: E402
 from vipra_jax.store_env import default_store  # noqa: E402
 

@@ -26,7 +26,7 @@ from vipra_jax.data.batch import Text
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import TokenWindows
-from vipra_jax.models.build import load_pretrained
+from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.models.text import text_rows
 from vipra_jax.store_env import default_store
 from vipra_jax.train.pretrain_objective import pretrain_losses

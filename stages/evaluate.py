@@ -91,7 +91,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             "action_attention": policy.action.action_attention,
             "action_chunk": policy.action.horizon,
             "future_frame": policy.action.future_frame_loss,
-            "flow_steps": policy.flow_steps,
+            "flow_steps": policy.model.flow.steps if policy.action.kind == "fm" else None,
         },
         "execute_steps": c.execute_steps,
         "episodes": len(specs),

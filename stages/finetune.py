@@ -38,7 +38,8 @@ from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.clips import step_indices
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
-from vipra_jax.models.build import load_pretrained, load_tokenizer, video_shape
+from vipra_jax.models.build_tokenizer import load_tokenizer
+from vipra_jax.models.build_video import load_pretrained, video_shape
 from vipra_jax.models.policy_model import PolicyModel
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.policy.build import fit_bins, policy_files, policy_model

@@ -34,7 +34,7 @@ from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, Streamin
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
-from vipra_jax.models.build import build_lam, lam_shape, load_lam
+from vipra_jax.models.build_lam import build_lam, lam_shape, load_lam
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vit import load_dinov2

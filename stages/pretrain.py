@@ -29,7 +29,8 @@ from vipra_jax.data.batch import TokenBatch
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import MixtureWindows, TokenWindows, instruction_table
-from vipra_jax.models.build import build_video_model, load_tokenizer, video_shape, video_shape_to_json
+from vipra_jax.models.build_tokenizer import load_tokenizer
+from vipra_jax.models.build_video import build_video_model, video_shape, video_shape_to_json
 from vipra_jax.models.text import BPETokenizer, text_rows
 from vipra_jax.models.video_model import VideoModel
 from vipra_jax.models.vq_tokenizer import VQTokenizer

@@ -34,7 +34,7 @@ from vipra_jax.data.clips import ClipDataset, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
-from vipra_jax.models.build import load_tokenizer, tokenizer_shape, tokenizer_shape_dict
+from vipra_jax.models.build_tokenizer import load_tokenizer, tokenizer_shape, tokenizer_shape_dict
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vq_tokenizer import VQTokenizer, psnr
 from vipra_jax.train.params_io import state_to_npz

@@ -257,7 +257,9 @@ def test_keys_go_any_depth_and_runtime_parts_are_left_out_of_the_hashed_config()
 
 
 def test_a_shape_is_built_from_its_model_part_field_for_field():
-    from vipra_jax.models import build
+    from vipra_jax.models.build_lam import lam_shape
+    from vipra_jax.models.build_tokenizer import tokenizer_shape
+    from vipra_jax.models.build_video import video_shape
     from vipra_jax.models.lam import LAMShape
     from vipra_jax.models.transformer import TransformerShape
     from vipra_jax.models.video_model import VideoModelShape
@@ -266,12 +268,12 @@ def test_a_shape_is_built_from_its_model_part_field_for_field():
     names = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
     cfg = C.preset("paper")
     assert names(LAMShape) == names(C.LatentModelConfig) | {"image_size"}
-    assert build.lam_shape(cfg) == LAMShape(image_size=224, **dataclasses.asdict(cfg.latent.model))
+    assert lam_shape(cfg) == LAMShape(image_size=224, **dataclasses.asdict(cfg.latent.model))
     assert names(TokenizerShape) == names(C.TokenizerModelConfig) | {"image_size"}
-    assert build.tokenizer_shape(cfg).levels == (8, 8, 8, 4, 4) and build.tokenizer_shape(cfg).image_size == 224
+    assert tokenizer_shape(cfg).levels == (8, 8, 8, 4, 4) and tokenizer_shape(cfg).image_size == 224
     # every video-model field lands in the transformer's or the video model's shape (bpe_vocab sizes the BPE)
     video = names(TransformerShape) | names(VideoModelShape) | {"bpe_vocab"}
     assert names(C.VideoModelConfig) <= video and names(TransformerShape) <= names(C.VideoModelConfig)
-    shape = build.video_shape(cfg, 0, 8192, 196, 8, 16)
+    shape = video_shape(cfg, 0, 8192, 196, 8, 16)
     assert (shape.transformer.width, shape.transformer.depth, shape.transformer.rope_theta) == (4096, 32, 5e7)
     assert (shape.text_len, shape.latent_chunk, shape.latent_codes, shape.codes_per_transition) == (128, 14, 8, 16)

@@ -13,7 +13,8 @@ from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.models.ar_policy import BinnedPolicy
-from vipra_jax.models.build import load_pretrained, load_tokenizer
+from vipra_jax.models.build_tokenizer import load_tokenizer
+from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.models.fm_policy import FlowMatchingPolicy
 from vipra_jax.policy.build import load_policy
 

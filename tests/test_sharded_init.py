@@ -22,7 +22,7 @@ from vipra_jax.train.state import abstract_state, init_sharded_state, init_state
 PAPER_SCRIPT = r"""
 import json, math, jax, numpy as np
 from vipra_jax.config import PRESETS
-from vipra_jax.models.build import build_video_model, video_shape
+from vipra_jax.models.build_video import build_video_model, video_shape
 from vipra_jax.train import sharding
 from vipra_jax.train.optim import OptimConfig, build_optimizer
 from vipra_jax.train.state import abstract_state, init_state

@@ -134,7 +134,7 @@ def test_loss_falls_when_latents_follow_the_frames():
 
 def test_paper_preset_builds_a_llama_2_7b_shaped_decoder_abstractly():
     from vipra_jax import config as C
-    from vipra_jax.models.build import transformer_shape, video_shape
+    from vipra_jax.models.build_video import transformer_shape, video_shape
 
     cfg = C.preset("paper")
     t = transformer_shape(cfg)

@@ -3,8 +3,8 @@ typed dotted overrides at any depth. The presets (`tiny`, `cpu`, `small`, `paper
 
 A `Config` holds one section per stage (docs/stages.md, "Configs"). A training section (`latent`, `tokenizer`,
 `pretrain`, `finetune`) holds
-- `model`: the architecture, the fields its model's shape is built from (`vipra_jax.models.build`,
-  `vipra_jax.policy.build`), so an architecture field is declared once, here;
+- `model`: the architecture, the fields its model's shape is built from (`vipra_jax.models.build_lam`,
+  `build_tokenizer`, `build_video`, `vipra_jax.policy.build`), so an architecture field is declared once, here;
 - `optim`: the optimiser (one `OptimConfig` type for every section);
 - `run`: what the run computes besides them: steps, batch size, device layout, log rows;
 - `runtime`: how the run is carried out, never what it computes (checkpoint cadence, streaming, prefetch). It is left

@@ -11,7 +11,7 @@ import numpy as np
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
 from vipra_jax.data.mcap_io import episode_paths, read_episode_meta
-from vipra_jax.models.build import read_tokenizer_shape
+from vipra_jax.models.build_tokenizer import read_tokenizer_shape
 from vipra_jax.models.vq_tokenizer import TokenizerShape
 
 

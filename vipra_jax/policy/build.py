@@ -22,7 +22,8 @@ from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.models.ar_policy import BinnedPolicy
-from vipra_jax.models.build import load_tokenizer, video_shape_from_json, video_shape_to_json
+from vipra_jax.models.build_tokenizer import load_tokenizer
+from vipra_jax.models.build_video import video_shape_from_json, video_shape_to_json
 from vipra_jax.models.fm_policy import FlowMatching, FlowMatchingPolicy
 from vipra_jax.models.policy_model import ActionShape, PolicyModel
 from vipra_jax.models.text import BPETokenizer

@@ -1,33 +1,24 @@
-"""Models from the config and from artifacts: each model's shape from its section's `model` part (field for field:
-an architecture field is declared once, in the config, and in the shape it sizes), its shape file, and the trained
-model of the artifact a stage wrote.
-
-- the video model (`pretrain`): `transformer_shape`, `video_shape`, `build_video_model` (random or HF LLaMA init),
-  `model.json` (`video_shape_to_json` / `video_shape_from_json`), `load_pretrained`;
-- the image tokenizer (`tokenizer`): `tokenizer_shape`, `tokenizer.json`, `load_tokenizer`;
-- the latent action model (`latent`): `lam_shape`, `build_lam`, `load_lam`.
-Stages, evaluations and benchmarks all build and load through here, so a shape is read the same way everywhere.
+"""The video model (`pretrain`) from the config and from artifacts: `transformer_shape` and `video_shape` from
+`pretrain.model` (field for field: an architecture field is declared once, in the config, and in the shape it sizes),
+`build_video_model` (random or HF LLaMA init), `model.json` (`video_shape_to_json` / `video_shape_from_json`) and
+`load_pretrained`. Stages, evaluations and benchmarks all build and load the video model through here. The image
+tokenizer and the LAM have their own build modules, so that a stage's code version covers only the models it uses.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 from flax import nnx
 
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.models.hf_llama import load_hf_llama
-from vipra_jax.models.lam import LAMShape, LatentActionModel
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
-from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
 from vipra_jax.train.params_io import load_npz_into
-
-# ---------------------------------------------------------------------------------------------- the video model
 
 
 def _split_video_model(cfg: Config) -> tuple[dict, dict]:
@@ -97,51 +88,3 @@ def load_pretrained(art: Artifact) -> tuple[VideoModel, BPETokenizer | None]:
     load_npz_into(model, art.file("params.npz"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
     return model, bpe
-
-
-# ---------------------------------------------------------------------------------------------- the image tokenizer
-
-
-def tokenizer_shape(cfg: Config) -> TokenizerShape:
-    try:
-        return TokenizerShape(image_size=cfg.data.image_size, **dataclasses.asdict(cfg.tokenizer.model))
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
-def tokenizer_shape_dict(shape: TokenizerShape) -> dict:
-    return {**shape.__dict__, "levels": list(shape.levels)}
-
-
-def read_tokenizer_shape(path: Path) -> TokenizerShape:
-    d = json.loads(path.read_text())
-    return TokenizerShape(**{**d, "levels": tuple(d["levels"])})
-
-
-def load_tokenizer(art: Artifact) -> VQTokenizer:
-    """The trained tokenizer of a `tokenizer` artifact."""
-    model = VQTokenizer(read_tokenizer_shape(art.file("tokenizer.json")), rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
-
-
-# ---------------------------------------------------------------------------------------------- the latent action model
-
-
-def lam_shape(cfg: Config) -> LAMShape:
-    return LAMShape(image_size=cfg.data.image_size, **dataclasses.asdict(cfg.latent.model))
-
-
-def build_lam(cfg: Config, seed: int) -> LatentActionModel:
-    try:
-        return LatentActionModel(lam_shape(cfg), rngs=nnx.Rngs(seed))
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
-def load_lam(art: Artifact) -> LatentActionModel:
-    """The trained model of a `latent` artifact."""
-    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
-    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
