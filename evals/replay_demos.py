@@ -77,6 +77,16 @@ class DemoReplayLoop(ClosedLoop):
         states = jax.vmap(lambda k, t, v: self.env.reset(k, t, v, 0, 0))(keys, task, variant)
         return loop.replace(env=states, prev_image=states.obs.get("image"), carry=episode)
 
+    def _native_initial(self, keys, task, variant, episode):
+        # as `collect` resets under native physics: the world key itself, episode 0, the first embodiment
+        _, k_pol, k_run = self._keys(keys)
+        zeros = jnp.zeros_like(task)
+        start, inputs = jax.vmap(self._native(task.shape[0]).initial)(keys, task, variant, zeros, zeros)
+        return start, inputs, k_pol, k_run
+
+    def _native_reset(self, keys, task, variant, episode, text):
+        return super()._native_reset(keys, task, variant, episode, text).replace(carry=episode)
+
 
 class DemoReplayPolicy(ReplayPolicy):
     """`ReplayPolicy` with a table per demo: world b gets `tables[carry[b], t : t + horizon]` at step t."""
@@ -177,10 +187,13 @@ def replay_table(
 
 # ---------------------------------------------------------------------------------------------- replay
 @functools.cache
-def _replay_loop(image_size: int, num_envs: int, segment: int) -> tuple[BridgeEnv, DemoReplayLoop]:
+def _replay_loop(
+    image_size: int, num_envs: int, segment: int, backend: str = "mjx", threads: int = 0
+) -> tuple[BridgeEnv, DemoReplayLoop]:
     """One env and compiled loop per shape: replays of other tables (other demos, a broken convention) reuse it."""
     env = BridgeEnv(EnvConfig(image_size=image_size))  # as collect and the eval stage build it
-    return env, DemoReplayLoop(env, DemoReplayPolicy(np.zeros((1, 1, 7), np.float32), CHUNK), segment, num_envs)
+    policy = DemoReplayPolicy(np.zeros((1, 1, 7), np.float32), CHUNK)
+    return env, DemoReplayLoop(env, policy, segment, num_envs, backend, threads)
 
 
 def replay(
@@ -191,6 +204,7 @@ def replay(
     execute: int = 7,
     to_horizon: bool = False,
     convert: Callable[[np.ndarray], np.ndarray] | None = None,
+    backend: str | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """Replay the demos; {"demos": per-demo rows, "tasks": per-task summary (and "all"), ...} as JSON values."""
@@ -207,7 +221,9 @@ def replay(
     table = replay_table(demos, horizons, convert)
     num_envs = min(num_envs, len(demos))
     segment = min(max(horizons), 60)
-    env, closed_loop = _replay_loop(cfg.data.image_size, num_envs, segment)
+    # the physics the demos were recorded in (`physics.backend`; MJX before the native backend existed)
+    backend = demos_art.config.get("physics", {}).get("backend", "mjx") if backend is None else backend
+    env, closed_loop = _replay_loop(cfg.data.image_size, num_envs, segment, backend)
     specs = [
         DemoSpec(d.task, T.RANDOM, i, 0, h, reset_key=d.reset_key)
         for i, (d, h) in enumerate(zip(demos, horizons, strict=True))
@@ -218,7 +234,8 @@ def replay(
         specs,
         seed=0,
         num_envs=num_envs,
-        loop=LoopConfig(execute=execute, segment=segment, record=num_envs),  # every episode's frames come back
+        # every episode's frames come back
+        loop=LoopConfig(execute=execute, segment=segment, record=num_envs, backend=backend),
         closed_loop=closed_loop,
         log=log,
     )
@@ -256,6 +273,7 @@ def replay(
     return {
         "demos_artifact": f"demos/{demos_art.id}",
         "execute_steps": execute,
+        "backend": backend,
         "chunk": CHUNK,
         "to_horizon": to_horizon,
         "frame_format": fmt,
@@ -347,6 +365,9 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", type=int, default=8, help="demos simulated at once")
     ap.add_argument("--execute", type=int, default=7, help="actions executed per 14-action chunk (1..14)")
     ap.add_argument("--to-horizon", action="store_true", help="hold still after the demo up to SIMPLER's horizon")
+    ap.add_argument(
+        "--backend", choices=("mjx", "native"), default=None, help="physics (default: the one the demos were made in)"
+    )
     ap.add_argument("--out", default="", help="write the JSON summary here")
     args = ap.parse_args(argv)
     store = Store(args.store)
@@ -359,6 +380,7 @@ def main(argv=None) -> int:
             num_envs=args.num_envs,
             execute=args.execute,
             to_horizon=args.to_horizon,
+            backend=args.backend,
             log=lambda s: print(s, file=sys.stderr),
         )
     except (ArtifactError, ReplayError, ValueError) as e:
