@@ -1,0 +1,188 @@
+"""Offline diagnostics of a finetuned policy on its demos: where its chunks go wrong, and whether it reads its inputs.
+
+A closed-loop score near zero says little by itself. On the demos the policy was finetuned on (its first training
+demos) and on the validation demos (never trained on), this samples action chunks for fixed windows, with one
+fixed noise per window, and reports their squared error in normalised units:
+
+- per action dimension, per position in the chunk, and for the first action (the one executed first);
+- beside the data's own second moment per dimension: the error of always predicting the training mean (zero in
+  normalised units); a sample from a perfect posterior that knows nothing of the window scores twice the variance;
+- with each window's image tokens replaced by another window's (`shuffled_images`) and its instruction replaced
+  by another window's (`shuffled_text`): an input the policy ignores leaves the error where it was.
+
+Dimensions the demos never move (constant in the training split, normalised to zero) are left out of the
+"live" averages.
+
+    python -m evals.policy_offline --store artifacts [--policy finetune/ID ...] [--windows 256] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jaxtyping import Float
+
+from stages import finetune as F
+from vipra_jax import config as config_lib
+from vipra_jax.artifacts import Artifact, ArtifactError, Store
+from vipra_jax.data.token_windows import TokenWindows, instruction_table
+from vipra_jax.policy import sampling
+from vipra_jax.policy.normalize import ActionStats
+
+VARIANTS = ("true", "shuffled_images", "shuffled_text")
+TRAIN_DEMOS = 20  # training demos scored (the first ones): enough windows, a fraction of the run's time
+SHIFT = 7  # window i of a batch takes window i + SHIFT's images or text: another episode or phase, never itself
+
+
+def _inputs(store: Store, art: Artifact) -> dict[str, Artifact]:
+    return {role: store.find(f"{role}/{aid}") for role, aid in art.inputs.items()}
+
+
+def shuffled(batch: dict, keys: Sequence[str]) -> dict:
+    """The batch with `keys` rolled by SHIFT along the batch axis (every other field as it was)."""
+    return {k: (np.roll(v, SHIFT, axis=0) if k in keys else v) for k, v in batch.items()}
+
+
+def chunk_errors(
+    store: Store, art: Artifact, windows: int = 256, batch: int = 32, seed: int = 0
+) -> dict[str, dict[str, Float[np.ndarray, "N H A"]]]:
+    """{split: {variant: squared errors [N, H, A]} | {"actions": the normalised targets [N, H, A]}}."""
+    cfg = config_lib.from_dict(art.manifest["config"])
+    c = cfg.finetune
+    if c.head != "fm":
+        raise ValueError(f"{art.stage}/{art.id}: finetune.head {c.head!r}; the offline diagnostics sample FM chunks")
+    inputs = _inputs(store, art)
+    train_files, val_files = F.demo_files(inputs["demos"], c.num_demos)
+    names = train_files[:TRAIN_DEMOS] + val_files
+    tokens, actions, instructions, _ = F.load_demos(inputs, names)
+    policy = F.load_policy(store, art)
+    model = nnx.merge(*policy._model)
+    table, rows = instruction_table(instructions)
+    text = policy.text.rows(table)
+    stats = ActionStats.from_json(art.file("action_stats.json").read_text())
+    sample = jax.jit(lambda m, b, noise: sampling.sample_fm(m, b, noise, c.flow_steps))
+    n_train = min(TRAIN_DEMOS, len(train_files))
+    splits = {"train": range(n_train), "val": range(n_train, len(names))}
+    out = {}
+    for split, ids in splits.items():
+        ids = list(ids)
+        if not ids:
+            continue
+        w = TokenWindows(
+            [tokens[i] for i in ids],
+            None,
+            rows[ids],
+            cfg.data.horizon,
+            text,
+            [names[i] for i in ids],
+            actions=[actions[i] for i in ids],
+            action_chunk=c.action_chunk,
+        )
+        n = min(windows, len(w)) // batch * batch
+        if n == 0:
+            raise ValueError(f"{art.stage}/{art.id}: {len(w)} {split} windows, fewer than one batch of {batch}")
+        order = np.random.default_rng([seed, 23]).permutation(len(w))[:n]
+        errs = {v: [] for v in VARIANTS}
+        targets = []
+        key = jax.random.PRNGKey(seed)
+        for s in range(0, n, batch):
+            b = F.chunk_batch(w, order[s : s + batch], stats, None)
+            key, sub = jax.random.split(key)
+            noise = jax.random.normal(sub, b["actions"].shape)
+            image_keys = [k for k in b if k in ("frames", "images")]
+            text_keys = [k for k in b if k.startswith("text")]
+            for v, bb in zip(VARIANTS, (b, shuffled(b, image_keys), shuffled(b, text_keys)), strict=True):
+                pred = np.asarray(sample(model, {k: jnp.asarray(x) for k, x in bb.items()}, noise))
+                errs[v].append((pred - b["actions"]) ** 2)
+            targets.append(b["actions"])
+        out[split] = {v: np.concatenate(e) for v, e in errs.items()} | {"actions": np.concatenate(targets)}
+    return out
+
+
+def summarise(errors: dict[str, dict[str, np.ndarray]]) -> dict:
+    """Per split: each variant's MSE (live dims), first-action MSE, per dim, per position; the data's moments."""
+    train = errors["train"]["actions"].reshape(-1, errors["train"]["actions"].shape[-1])
+    live = [int(d) for d in np.flatnonzero(train.std(0) > 1e-6)]
+    out = {"live_dims": live}
+    for split, e in errors.items():
+        a = e["actions"]
+        flat = a.reshape(-1, a.shape[-1])
+        s = {
+            "windows": int(a.shape[0]),
+            "second_moment_per_dim": (flat**2).mean(0).round(4).tolist(),
+            "variance_per_dim": flat.var(0).round(4).tolist(),
+            "mean_predictor_mse": float((flat[:, live] ** 2).mean()),
+        }
+        for v in VARIANTS:
+            sq = e[v]
+            s[v] = {
+                "mse": float(sq[..., live].mean()),
+                "first_action_mse": float(sq[:, 0][:, live].mean()),
+                "mse_per_dim": sq.mean((0, 1)).round(4).tolist(),
+                "mse_per_position": sq[..., live].mean((0, 2)).round(4).tolist(),
+            }
+        out[split] = s
+    return out
+
+
+def table(name: str, summary: dict) -> str:
+    lines = [
+        f"### {name} (normalised units, live dims {summary['live_dims']})",
+        "",
+        "| split | windows | mean predictor | true | first action | shuffled images | shuffled text |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for split in ("train", "val"):
+        if split not in summary:
+            continue
+        s = summary[split]
+        lines.append(
+            f"| {split} | {s['windows']} | {s['mean_predictor_mse']:.3f} | {s['true']['mse']:.3f} | "
+            f"{s['true']['first_action_mse']:.3f} | {s['shuffled_images']['mse']:.3f} | "
+            f"{s['shuffled_text']['mse']:.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m evals.policy_offline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--store", default=os.environ.get("VIPRA_ARTIFACTS", "artifacts"))
+    ap.add_argument("--policy", nargs="*", default=None, help="finetune/ID ... (default: the latest of each stage)")
+    ap.add_argument("--windows", type=int, default=256, help="windows per split (whole batches of 32)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="", help="write the JSON summaries here")
+    args = ap.parse_args(argv)
+    store = Store(args.store)
+    result = {}
+    try:
+        if args.policy:
+            arts = [store.find(p) for p in args.policy]
+        else:
+            arts = [store.latest(s) for s in ("finetune", "finetune_scratch") if store.list(s)]
+        if not arts:
+            raise ValueError(f"{args.store}: no finetune or finetune_scratch artifact")
+        for art in arts:
+            name = f"{art.stage}/{art.id}"
+            result[name] = summarise(chunk_errors(store, art, args.windows, seed=args.seed))
+            print(table(name, result[name]))
+    except (ArtifactError, ValueError) as e:
+        print(f"policy_offline: {e}", file=sys.stderr)
+        return 2
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
