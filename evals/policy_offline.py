@@ -22,19 +22,18 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 from jaxtyping import Float
 
 from stages import finetune as F
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
+from vipra_jax.data.batch import Observation
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
-from vipra_jax.policy import sampling
+from vipra_jax.policy.build import load_policy
 from vipra_jax.policy.normalize import ActionStats
 
 VARIANTS = ("true", "shuffled_images", "shuffled_text")
@@ -46,9 +45,15 @@ def _inputs(store: Store, art: Artifact) -> dict[str, Artifact]:
     return {role: store.find(f"{role}/{aid}") for role, aid in art.inputs.items()}
 
 
-def shuffled(batch: dict, keys: Sequence[str]) -> dict:
-    """The batch with `keys` rolled by SHIFT along the batch axis (every other field as it was)."""
-    return {k: (np.roll(v, SHIFT, axis=0) if k in keys else v) for k, v in batch.items()}
+def shuffled(obs: Observation, part: str) -> Observation:
+    """The observation with its image tokens (`part` "images") or its instruction ("text") rolled by SHIFT along the
+    batch axis; everything else as it was."""
+    roll = lambda x: None if x is None else np.roll(x, SHIFT, axis=0)  # noqa: E731
+    if part == "images":
+        return obs.replace(frames=roll(obs.frames))
+    if part == "text":
+        return obs.replace(text=jax.tree.map(roll, obs.text))
+    raise ValueError(f"shuffled: part {part!r}; expected 'images' or 'text'")
 
 
 def chunk_errors(
@@ -57,18 +62,20 @@ def chunk_errors(
     """{split: {variant: squared errors [N, H, A]} | {"actions": the normalised targets [N, H, A]}}."""
     cfg = config_lib.from_dict(art.manifest["config"])
     c = cfg.finetune
-    if c.head != "fm":
-        raise ValueError(f"{art.stage}/{art.id}: finetune.head {c.head!r}; the offline diagnostics sample FM chunks")
+    if c.model.head != "fm":
+        raise ValueError(
+            f"{art.stage}/{art.id}: finetune.model.head {c.model.head!r}; the offline diagnostics sample FM chunks"
+        )
     inputs = _inputs(store, art)
     train_files, val_files = F.demo_files(inputs["demos"], c.num_demos)
     names = train_files[:TRAIN_DEMOS] + val_files
     tokens, actions, instructions, _ = F.load_demos(inputs, names)
-    policy = F.load_policy(store, art)
-    model = nnx.merge(*policy._model)
+    policy = load_policy(store, art)
+    model = policy.model
     table, rows = instruction_table(instructions)
     text = policy.text.rows(table)
     stats = ActionStats.from_json(art.file("action_stats.json").read_text())
-    sample = jax.jit(lambda m, b, noise: sampling.sample_fm(m, b, noise, c.flow_steps))
+    sample = jax.jit(lambda m, obs, key: m.sample_actions(key, obs))
     n_train = min(TRAIN_DEMOS, len(train_files))
     splits = {"train": range(n_train), "val": range(n_train, len(names))}
     out = {}
@@ -84,7 +91,7 @@ def chunk_errors(
             text,
             [names[i] for i in ids],
             actions=[actions[i] for i in ids],
-            action_chunk=c.action_chunk,
+            action_chunk=c.model.action_chunk,
         )
         n = min(windows, len(w)) // batch * batch
         if n == 0:
@@ -94,15 +101,12 @@ def chunk_errors(
         targets = []
         key = jax.random.PRNGKey(seed)
         for s in range(0, n, batch):
-            b = F.chunk_batch(w, order[s : s + batch], stats, None)
-            key, sub = jax.random.split(key)
-            noise = jax.random.normal(sub, b["actions"].shape)
-            image_keys = [k for k in b if k in ("frames", "images")]
-            text_keys = [k for k in b if k.startswith("text")]
-            for v, bb in zip(VARIANTS, (b, shuffled(b, image_keys), shuffled(b, text_keys)), strict=True):
-                pred = np.asarray(sample(model, {k: jnp.asarray(x) for k, x in bb.items()}, noise))
-                errs[v].append((pred - b["actions"]) ** 2)
-            targets.append(b["actions"])
+            obs, actions = F.chunk_batch(w, order[s : s + batch], stats, None, future=False)
+            key, sub = jax.random.split(key)  # one key for the three variants: the same noise
+            for v, o in zip(VARIANTS, (obs, shuffled(obs, "images"), shuffled(obs, "text")), strict=True):
+                pred = np.asarray(sample(model, jax.tree.map(jnp.asarray, o), sub))
+                errs[v].append((pred - actions.chunk) ** 2)
+            targets.append(actions.chunk)
         out[split] = {v: np.concatenate(e) for v, e in errs.items()} | {"actions": np.concatenate(targets)}
     return out
 

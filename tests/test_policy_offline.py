@@ -9,6 +9,7 @@ from evals import policy_offline as O
 from stages import finetune
 from vipra_jax import config as C
 from vipra_jax.artifacts import Artifact
+from vipra_jax.data.batch import Observation, Text
 
 pytestmark = pytest.mark.xdist_group("store")  # shares the session's artifact store
 
@@ -46,16 +47,21 @@ def test_offline_errors_per_dimension_position_and_shuffled_input(policy):
     assert "| val | 32 |" in O.table("x", s)
 
 
-def test_shuffling_rolls_only_the_named_fields():
-    b = {"frames": np.arange(40).reshape(40, 1), "text_ids": np.arange(40), "actions": np.arange(40)}
-    s = O.shuffled(b, ["frames"])
-    assert s["frames"][0, 0] == 40 - O.SHIFT and (s["frames"][:, 0] != b["frames"][:, 0]).all()
-    assert s["text_ids"] is b["text_ids"] and s["actions"] is b["actions"]
+def test_shuffling_rolls_only_the_named_part():
+    text = Text(valid=np.ones((40, 3), bool), ids=np.arange(120).reshape(40, 3))
+    obs = Observation(text, frames=np.arange(80).reshape(40, 2, 1))
+    s = O.shuffled(obs, "images")
+    assert s.frames[0, 0, 0] == 2 * (40 - O.SHIFT) and (s.frames != obs.frames).all()
+    assert s.text is obs.text
+    t = O.shuffled(obs, "text")
+    assert t.frames is obs.frames and t.text.ids[0, 0] == 3 * (40 - O.SHIFT) and t.text.valid.all()
+    with pytest.raises(ValueError, match="part 'actions'"):
+        O.shuffled(obs, "actions")
 
 
 def test_an_ar_policy_is_refused_with_its_name(tmp_path):
-    cfg = C.to_dict(C.override(C.preset("tiny"), {"finetune.head": "ar"}))
+    cfg = C.to_dict(C.override(C.preset("tiny"), {"finetune.model.head": "ar"}))
     art = Artifact(Path(tmp_path), {"id": "abc", "stage": "finetune", "config": cfg, "inputs": {}})
-    with pytest.raises(ValueError, match="finetune/abc: finetune.head 'ar'"):
+    with pytest.raises(ValueError, match="finetune/abc: finetune.model.head 'ar'"):
         O.chunk_errors(None, art)
     assert O.main(["--store", str(tmp_path)]) == 2  # an empty store: one line, no traceback
