@@ -28,12 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from stages import finetune as F
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
 from vipra_jax.data.batch import Observation
+from vipra_jax.data.demos import demo_files, load_demos
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
 from vipra_jax.policy.build import load_policy
+from vipra_jax.policy.chunks import chunk_batch
 from vipra_jax.policy.normalize import ActionStats
 
 VARIANTS = ("true", "shuffled_images", "shuffled_text")
@@ -67,9 +68,9 @@ def chunk_errors(
             f"{art.stage}/{art.id}: finetune.model.head {c.model.head!r}; the offline diagnostics sample FM chunks"
         )
     inputs = _inputs(store, art)
-    train_files, val_files = F.demo_files(inputs["demos"], c.num_demos)
+    train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files[:TRAIN_DEMOS] + val_files
-    tokens, actions, instructions, _ = F.load_demos(inputs, names)
+    tokens, actions, instructions, _ = load_demos(inputs, names)
     policy = load_policy(store, art)
     model = policy.model
     table, rows = instruction_table(instructions)
@@ -101,7 +102,7 @@ def chunk_errors(
         targets = []
         key = jax.random.PRNGKey(seed)
         for s in range(0, n, batch):
-            obs, actions = F.chunk_batch(w, order[s : s + batch], stats, None, future=False)
+            obs, actions = chunk_batch(w, order[s : s + batch], stats, None, future=False)
             key, sub = jax.random.split(key)  # one key for the three variants: the same noise
             for v, o in zip(VARIANTS, (obs, shuffled(obs, "images"), shuffled(obs, "text")), strict=True):
                 pred = np.asarray(sample(model, jax.tree.map(jnp.asarray, o), sub))

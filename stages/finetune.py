@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Collection, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
 import jax
@@ -33,9 +33,9 @@ from stages.runner import main as runner_main
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.clips import step_indices
+from vipra_jax.data.demos import demo_files, load_demos
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import TokenWindows, instruction_table
 from vipra_jax.models.build_tokenizer import load_tokenizer
@@ -43,6 +43,7 @@ from vipra_jax.models.build_video import load_pretrained, video_shape
 from vipra_jax.models.policy_model import PolicyModel
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.policy.build import fit_bins, policy_files, policy_model
+from vipra_jax.policy.chunks import chunk_batch
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import TextRows
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
@@ -51,26 +52,6 @@ from vipra_jax.train.run import train_model
 # 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
 # AR bins.json holds per-bin decode values (the mean of each bin's training actions)
 SCHEMA_VERSION = 4
-
-
-def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:
-    """(training, validation) episode files of a `demos` artifact, relative to it: the first `num_demos` training
-    demos (0: all of them) and every validation demo. A demo's split is its `index.json` row's `split`; rows
-    without one (ingested demos) are training demos."""
-    paths = [str(p.relative_to(demos.path)) for p in episode_paths(demos.path / "episodes")]
-    index = demos.path / "index.json"
-    split = {r["file"]: r.get("split", "train") for r in json.loads(index.read_text())} if index.exists() else {}
-    unknown = sorted({s for s in split.values()} - {"train", "val"})
-    if unknown:
-        raise ConfigError(f"{index}: split {unknown[0]!r}; expected 'train' or 'val'")
-    train = [p for p in paths if split.get(p, "train") == "train"]
-    val = [p for p in paths if split.get(p) == "val"]
-    if num_demos > len(train):
-        raise ConfigError(
-            f"finetune.num_demos: {num_demos} training demos asked, but demos/{demos.id} has {len(train)} "
-            "(collect more with --collect.demo_episodes, or lower finetune.num_demos)"
-        )
-    return (train[:num_demos] if num_demos else train), val
 
 
 def check_inputs(inputs: Mapping[str, Artifact]) -> None:
@@ -97,26 +78,6 @@ def check_inputs(inputs: Mapping[str, Artifact]) -> None:
             )
 
 
-def load_demos(inputs: Mapping[str, Artifact], files: list[str], with_frames: Collection[str] = ()):
-    """(image tokens [T, N], actions [T, A], instructions, frames uint8 [T, H, W, 3] or None) of these episode files
-    of the `demos` input; frames are kept only for the files in `with_frames`."""
-    demos = inputs["demos"]
-    _, tokens = load_tokens(inputs["demo_image_tokens"])
-    tok, act, instr, frames = [], [], [], []
-    for key in files:
-        path = demos.path / key
-        (ep,) = read_episodes([path])
-        if ep.actions is None:
-            raise ConfigError(f"{path}: a demo without actions; finetuning needs the demos artifact (make data)")
-        if key not in tokens:
-            raise ConfigError(f"{inputs['demo_image_tokens'].path}: no image tokens for {key}")
-        tok.append(tokens[key])
-        act.append(ep.actions)
-        instr.append(ep.meta.instruction)
-        frames.append(ep.frames if key in with_frames else None)
-    return tok, act, instr, frames
-
-
 def _base_model(
     cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str], bins: ActionBins | None = None
 ) -> tuple[PolicyModel, BPETokenizer | None]:
@@ -138,18 +99,6 @@ def _base_model(
         lam.code_grid**2,
     )
     return policy_model(cfg, shape, seed, bins), bpe
-
-
-def chunk_batch(
-    windows: TokenWindows, ids: np.ndarray, stats: ActionStats, bins: ActionBins | None, *, future: bool
-) -> tuple[Observation, Actions]:
-    """The windows `ids` as the policy reads them: normalised chunks, their bins where `bins` are given, and frame
-    t+H (tokens, and pixels where the windows carry them) only where `future` (+SP3 predicts it)."""
-    b = windows.gather(ids)
-    chunk = stats.normalize(b.actions).astype(np.float32)
-    tokens = None if bins is None else bins.encode(chunk).reshape(len(ids), -1).astype(np.int32)
-    obs = b.obs if future else b.obs.replace(future=None, future_images=None)
-    return obs, Actions(chunk, tokens)
 
 
 def evaluate(model: PolicyModel, windows, stats, cfg: Config, seed: int) -> dict[str, float]:

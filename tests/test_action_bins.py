@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stages.finetune import chunk_batch
 from vipra_jax.data.batch import Observation, Text, TokenBatch
+from vipra_jax.policy.chunks import chunk_batch
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 
 
