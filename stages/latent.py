@@ -42,7 +42,7 @@ from vipra_jax.train.lam_objective import flow_config, loss_weights, lr_multipli
 from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.run import train_model
 
-SCHEMA_VERSION = 2  # 2: held-out code statistics, restart pool, collapse gate
+SCHEMA_VERSION = 3  # 2: held-out code statistics, restart pool, collapse gate; 3: motion-blindness in the gate
 # 2: held-out code statistics, restart pool, collapse gate; 3: the manifest's metrics name the codebook size (the
 # labels' alphabet), which pretraining reads now that labelling's id holds no LAM config
 LABEL_SCHEMA_VERSION = 3
@@ -55,24 +55,39 @@ def load_videos(art: Artifact) -> list:
 
 
 def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
-    """Hard-code usage over fixed clips: perplexity, unique codes, entropy (bits), counts per token position."""
-    idx = np.asarray(jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))(model, jnp.asarray(clips)))
+    """Hard-code usage over fixed clips: perplexity, unique codes, entropy (bits), counts per token position; and
+    whether the codes see motion at all: the perplexity given the transition's index in the clip and the token
+    position (1.0: the codes are fixed by where a transition sits, whatever moves), and the share of codes equal to
+    those of the same clip held still (its first frame repeated; 1.0: the codes ignore the motion)."""
+    infer = jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))
+    idx = np.asarray(infer(model, jnp.asarray(clips)))  # [B, T-1, C]
+    still = np.asarray(infer(model, jnp.asarray(np.repeat(clips[:, :1], clips.shape[1], axis=1))))
     k = model.shape.codebook_size
     counts = np.bincount(idx.reshape(-1), minlength=k)
     p = counts / counts.sum()
     entropy = float(-(p[p > 0] * np.log2(p[p > 0])).sum())
     per_position = np.stack([np.bincount(idx[..., c].reshape(-1), minlength=k) for c in range(idx.shape[-1])])
-    pp = per_position / np.maximum(per_position.sum(1, keepdims=True), 1)
-    per_position_ppl = np.exp(-np.sum(np.where(pp > 0, pp * np.log(np.where(pp > 0, pp, 1.0)), 0.0), axis=1))
+    per_slot = np.stack(
+        [np.bincount(idx[:, j, c], minlength=k) for j in range(idx.shape[1]) for c in range(idx.shape[2])]
+    )
     return {
         "perplexity": float(2**entropy),
         "unique_codes": int((counts > 0).sum()),
         "entropy_bits": entropy,
         "counts": counts.tolist(),
         "counts_per_position": per_position.tolist(),
-        "perplexity_per_position": [round(float(x), 4) for x in per_position_ppl],
+        "perplexity_per_position": [round(float(x), 4) for x in _perplexities(per_position)],
+        # exp of the mean entropy over (transition index, token position): the code's spread where it sits
+        "perplexity_given_transition": round(float(np.exp(np.mean(np.log(_perplexities(per_slot))))), 4),
+        "static_agreement": round(float((idx == still).mean()), 4),
         "clips": len(clips),
     }
+
+
+def _perplexities(counts: np.ndarray) -> np.ndarray:
+    """exp(entropy) of each row of code counts."""
+    p = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    return np.exp(-np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), axis=1))
 
 
 SOURCES = ("videos", "videos_2", "videos_3")  # the corpus: one videos artifact, or a weighted mixture
@@ -131,14 +146,22 @@ def corpus(
     return data, heldout, info
 
 
-def collapse_findings(stats: dict, min_perplexity: float) -> list[str]:
-    """Why a codebook counts as collapsed (empty: it does not): perplexity under the floor, or codes never used."""
+def collapse_findings(stats: dict, min_perplexity: float, max_static_agreement: float = 1.0) -> list[str]:
+    """Why a codebook counts as collapsed (empty: it does not): perplexity under the floor, codes never used, or
+    codes that ignore the motion (as many equal to a motionless clip's as `max_static_agreement` or more)."""
     k = len(stats["counts"])
     out = []
     if stats["perplexity"] < min_perplexity:
         out.append(f"perplexity {stats['perplexity']:.2f} of {k} codes is below latent.min_perplexity {min_perplexity}")
     if stats["unique_codes"] < k:
         out.append(f"{k - stats['unique_codes']} of {k} codes are never used")
+    agreement = stats.get("static_agreement")
+    if agreement is not None and agreement >= max_static_agreement:
+        out.append(
+            f"{100 * agreement:.1f} % of the codes equal those of the same clips held still (latent."
+            f"max_static_agreement {max_static_agreement}): the codes do not see the motion (perplexity given the "
+            f"transition's place in the clip {stats['perplexity_given_transition']:.2f})"
+        )
     return out
 
 
@@ -171,7 +194,7 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
     eval_ids = np.random.default_rng([seed, 7]).permutation(len(stats_data))[: min(EVAL_CLIPS, len(stats_data))]
     stats = code_statistics(trained, np.stack([stats_data.clip(int(i)) for i in eval_ids]))
     stats["heldout"] = heldout is not None
-    findings = collapse_findings(stats, c.min_perplexity)
+    findings = collapse_findings(stats, c.min_perplexity, c.max_static_agreement)
     if findings:
         where = "held-out" if heldout is not None else "training"
         msg = f"latent: the codebook has collapsed on {len(eval_ids)} {where} clips: " + "; ".join(findings)
@@ -194,7 +217,10 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "sources": sources,
         "steps": c.run.steps,
         **{k: float(np.asarray(last[k])) for k in ("loss", "l1", "lpips", "flow") if k in last},
-        **{f"codes/{k}": stats[k] for k in ("perplexity", "unique_codes", "entropy_bits")},
+        **{
+            f"codes/{k}": stats[k]
+            for k in ("perplexity", "unique_codes", "entropy_bits", "perplexity_given_transition", "static_agreement")
+        },
         "codes/perplexity_per_position": stats["perplexity_per_position"],
         "codes/heldout": stats["heldout"],
         "codes/collapsed": bool(findings),

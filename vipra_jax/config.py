@@ -225,6 +225,9 @@ class LatentConfig:
     # Quality gate on the held-out code statistics: a codebook below this perplexity, or with a code unused, has
     # collapsed; on_collapse says whether the stage warns (the artifact is still built) or refuses.
     min_perplexity: float = 4.0
+    # ... or whose codes ignore the motion: this share or more of the held-out codes equal those of the same clips
+    # held still (the `cpu` LAM that fooled the perplexity gate: 0.987; a random-init LAM: 0.91)
+    max_static_agreement: float = 0.8
     on_collapse: Literal["warn", "refuse"] = "warn"
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
