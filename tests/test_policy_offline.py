@@ -7,6 +7,7 @@ import pytest
 
 from evals import policy_offline as O
 from stages import finetune
+from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Artifact
 
@@ -16,8 +17,8 @@ pytestmark = pytest.mark.xdist_group("store")  # shares the session's artifact s
 @pytest.fixture(scope="module")
 def policy(pretrained):
     store, _, _ = pretrained
-    assert finetune.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
-    return store, store.latest("finetune")
+    # the tiny FM policy itself (other tests of the session store build AR and other variants: never `latest`)
+    return store, build(finetune.FINETUNE, C.preset("tiny"), 0, store)
 
 
 @pytest.mark.slow
