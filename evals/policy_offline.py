@@ -31,8 +31,8 @@ from jaxtyping import Float
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
 from vipra_jax.data.batch import Observation
-from vipra_jax.data.demos import demo_files, load_demos
-from vipra_jax.data.token_windows import TokenWindows, instruction_table
+from vipra_jax.data.demos import demo_files, demo_windows, load_demos
+from vipra_jax.data.token_windows import instruction_table
 from vipra_jax.policy.build import load_policy
 from vipra_jax.policy.chunks import chunk_batch
 from vipra_jax.policy.normalize import ActionStats
@@ -70,10 +70,10 @@ def chunk_errors(
     inputs = _inputs(store, art)
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files[:TRAIN_DEMOS] + val_files
-    tokens, actions, instructions, _ = load_demos(inputs, names)
+    loaded = load_demos(inputs, names)
     policy = load_policy(store, art)
     model = policy.model
-    table, rows = instruction_table(instructions)
+    table, rows = instruction_table(loaded[2])
     text = policy.text.rows(table)
     stats = ActionStats.from_json(art.file("action_stats.json").read_text())
     sample = jax.jit(lambda m, obs, key: m.sample_actions(key, obs))
@@ -84,16 +84,7 @@ def chunk_errors(
         ids = list(ids)
         if not ids:
             continue
-        w = TokenWindows(
-            [tokens[i] for i in ids],
-            None,
-            rows[ids],
-            cfg.data.horizon,
-            text,
-            [names[i] for i in ids],
-            actions=[actions[i] for i in ids],
-            action_chunk=c.model.action_chunk,
-        )
+        w = demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk)
         n = min(windows, len(w)) // batch * batch
         if n == 0:
             raise ValueError(f"{art.stage}/{art.id}: {len(w)} {split} windows, fewer than one batch of {batch}")
@@ -102,12 +93,12 @@ def chunk_errors(
         targets = []
         key = jax.random.PRNGKey(seed)
         for s in range(0, n, batch):
-            obs, actions = chunk_batch(w, order[s : s + batch], stats, None, future=False)
+            obs, target = chunk_batch(w, order[s : s + batch], stats, None, future=False)
             key, sub = jax.random.split(key)  # one key for the three variants: the same noise
             for v, o in zip(VARIANTS, (obs, shuffled(obs, "images"), shuffled(obs, "text")), strict=True):
                 pred = np.asarray(sample(model, jax.tree.map(jnp.asarray, o), sub))
-                errs[v].append((pred - actions.chunk) ** 2)
-            targets.append(actions.chunk)
+                errs[v].append((pred - target.chunk) ** 2)
+            targets.append(target.chunk)
         out[split] = {v: np.concatenate(e) for v, e in errs.items()} | {"actions": np.concatenate(targets)}
     return out
 

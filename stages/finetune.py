@@ -35,9 +35,9 @@ from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.clips import step_indices
-from vipra_jax.data.demos import demo_files, load_demos
+from vipra_jax.data.demos import demo_files, demo_windows, load_demos
 from vipra_jax.data.token_corpus import load_tokens
-from vipra_jax.data.token_windows import TokenWindows, instruction_table
+from vipra_jax.data.token_windows import instruction_table
 from vipra_jax.models.build_tokenizer import load_tokenizer
 from vipra_jax.models.build_video import load_pretrained, video_shape
 from vipra_jax.models.policy_model import PolicyModel
@@ -134,18 +134,10 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     table, rows = instruction_table(instructions)
     text = TextRows(shape.text_encoder, shape.text_len, bpe).rows(table)
 
+    loaded = (tokens, actions, instructions, frames)
+
     def windows(ids, pixels: bool):
-        return TokenWindows(
-            [tokens[i] for i in ids],
-            None,
-            rows[ids],
-            cfg.data.horizon,
-            text,
-            [names[i] for i in ids],
-            actions=[actions[i] for i in ids],
-            action_chunk=c.model.action_chunk,
-            images=[frames[i] for i in ids] if pixels else None,
-        )
+        return demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk, pixels)
 
     # augmentation works on pixels, so the training windows carry frames; validation scores un-augmented tokens
     train = windows(train_ids, c.augment)

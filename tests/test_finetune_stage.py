@@ -37,7 +37,7 @@ def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames,
     art = next(
         store.find(f"finetune/{p.name}")
         for p in sorted((store.root / "finetune").iterdir())
-        if json.loads((p / "manifest.json").read_text())["config"]["finetune"]["head"] == head
+        if json.loads((p / "manifest.json").read_text())["config"]["finetune"]["model"]["head"] == head
     )
     assert art.manifest["inputs"]["pretrain"] == store.latest("pretrain").id
     rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]

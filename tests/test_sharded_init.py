@@ -21,7 +21,7 @@ from vipra_jax.train.state import abstract_state, init_sharded_state, init_state
 
 PAPER_SCRIPT = r"""
 import json, math, jax, numpy as np
-from vipra_jax.config import PRESETS
+from vipra_jax.presets import PRESETS
 from vipra_jax.models.build_video import build_video_model, video_shape
 from vipra_jax.train import sharding
 from vipra_jax.train.optim import OptimConfig, build_optimizer
@@ -56,6 +56,7 @@ from flax import nnx
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.config import OptimConfig, RunConfig, TrainRuntime
+from vipra_jax.data.batch import TokenBatch
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
 from vipra_jax.train.run import train_model
 from vipra_jax.train.state import TrainState
@@ -64,10 +65,11 @@ shape = VideoModelShape(TransformerShape(width=64, depth=2, heads=4, kv_heads=2,
                         8, 4, 14)
 def batch(k):
     r = np.random.default_rng(k)
-    return {"text_ids": r.integers(3, 64, (8, 8)).astype(np.int32), "text_valid": np.ones((8, 8), bool),
-            "frames": r.integers(0, 32, (8, 2, 16)).astype(np.int32),
-            "future": r.integers(0, 32, (8, 16)).astype(np.int32),
-            "latents": r.integers(0, 8, (8, 14, 4)).astype(np.int32)}
+    return TokenBatch.from_dict(
+        {"text_ids": r.integers(3, 64, (8, 8)).astype(np.int32), "text_valid": np.ones((8, 8), bool),
+         "frames": r.integers(0, 32, (8, 2, 16)).astype(np.int32),
+         "future": r.integers(0, 32, (8, 16)).astype(np.int32),
+         "latents": r.integers(0, 8, (8, 14, 4)).astype(np.int32)})
 seen = []
 def record(k):
     seen.append(k)

@@ -4,12 +4,16 @@ tokens (from the matching `demo_image_tokens`), actions, instructions and, where
 from __future__ import annotations
 
 import json
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
+
+import numpy as np
 
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episodes
+from vipra_jax.data.batch import Text
 from vipra_jax.data.token_corpus import load_tokens
+from vipra_jax.data.token_windows import TokenWindows
 
 
 def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:
@@ -50,3 +54,29 @@ def load_demos(inputs: Mapping[str, Artifact], files: list[str], with_frames: Co
         instr.append(ep.meta.instruction)
         frames.append(ep.frames if key in with_frames else None)
     return tok, act, instr, frames
+
+
+def demo_windows(
+    loaded: tuple[list, list, list, list],
+    names: Sequence[str],
+    ids: Sequence[int],
+    instruction_rows: np.ndarray,
+    text: Text,
+    horizon: int,
+    action_chunk: int,
+    pixels: bool = False,
+) -> TokenWindows:
+    """The finetuning windows of demos `ids` of `load_demos(inputs, names)`'s output (`loaded`): image tokens,
+    instruction rows, action chunks of `action_chunk`, and the frames too where `pixels` (augmentation)."""
+    tokens, actions, _, frames = loaded
+    return TokenWindows(
+        [tokens[i] for i in ids],
+        None,
+        instruction_rows[list(ids)],
+        horizon,
+        text,
+        [names[i] for i in ids],
+        actions=[actions[i] for i in ids],
+        action_chunk=action_chunk,
+        images=[frames[i] for i in ids] if pixels else None,
+    )
