@@ -54,3 +54,11 @@ def test_bpe_is_deterministic_and_round_trips_unseen_text():
     assert valid[1].sum() < len("put carrot on plate") // 2
     short, _ = a.encode(["stack the green block on the yellow block"], 4)
     assert short.shape == (1, 4)
+
+
+def test_tokenizers_1x_gets_one_line_naming_the_version(monkeypatch):
+    import tokenizers
+
+    monkeypatch.setattr(tokenizers, "__version__", "1.0.0")
+    with pytest.raises(TextEncoderError, match=r"tokenizers 1\.0\.0 is installed, vipra-jax needs 0\.x"):
+        BPETokenizer.train(["pick up the spoon"], 64)

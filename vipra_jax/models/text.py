@@ -34,6 +34,17 @@ class TextEncoderError(FileNotFoundError):
 # ---------------------------------------------------------------- BPE
 
 
+def _require_tokenizers_0x() -> None:
+    """tokenizers 1.0 replaced the 0.x Python API this module is written against (pyproject pins <1)."""
+    import tokenizers  # noqa: PLC0415
+
+    if int(tokenizers.__version__.split(".")[0]) >= 1:
+        raise TextEncoderError(
+            f"text encoder: tokenizers {tokenizers.__version__} is installed, vipra-jax needs 0.x "
+            "(pip install 'tokenizers>=0.23.3,<1')"
+        )
+
+
 @dataclass(frozen=True)
 class BPETokenizer:
     """A byte-level BPE over instructions; id 0 = <pad>, 1 = <bos>, 2 = <eos>."""
@@ -44,6 +55,7 @@ class BPETokenizer:
 
     @classmethod
     def train(cls, texts: Sequence[str], vocab_size: int) -> BPETokenizer:
+        _require_tokenizers_0x()
         from tokenizers import ByteLevelBPETokenizer  # noqa: PLC0415
 
         tok = ByteLevelBPETokenizer()
@@ -148,6 +160,7 @@ class MiniLM:
     """The frozen sentence encoder: token features for the prefix, and the pooled sentence embedding."""
 
     def __init__(self, directory: str | Path | None = None):
+        _require_tokenizers_0x()
         from tokenizers import Tokenizer  # noqa: PLC0415
 
         root = Path(directory or minilm_dir())
