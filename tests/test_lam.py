@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,23 @@ def test_decoder_is_causal_in_time_and_encoder_is_not():
     # the inverse-dynamics encoder sees the whole clip: a later frame changes the first transition's latent
     z0, z1 = m.encode(clips), m.encode(later)
     assert float(jnp.abs(z0[:, 0] - z1[:, 0]).max()) > 1e-4
+
+
+def test_a_previous_frame_decoder_reads_no_earlier_frame_and_no_other_transitions_codes():
+    """decoder_context "previous": frame t+1 comes from frame t and transition t's codes alone, while the clip
+    decoder carries earlier frames forward."""
+    clips = jnp.asarray(moving_squares(2, frames=6, seed=2)) / 255.0
+    noise = jax.random.uniform(jax.random.PRNGKey(3), clips[:, :2].shape)
+    for context, reads_history in (("previous", False), ("clip", True)):
+        m = LatentActionModel(dataclasses.replace(SHAPE, decoder_context=context), rngs=nnx.Rngs(0))
+        codes = m.codes_to_vectors(m.infer_codes(clips))
+        base = m.decode(clips[:, :-1], codes)
+        # frames 0 and 1 and transitions 0 and 1's codes replaced: predictions of frames 3.. (from frames 2..) only
+        # change if the decoder looks further back than the previous frame
+        changed = m.decode(clips[:, :-1].at[:, :2].set(noise), codes.at[:, :2].set(m.codebook[...][1]))
+        later = float(jnp.abs(changed[:, 2:] - base[:, 2:]).max())
+        assert (later > 1e-3) if reads_history else (later < 1e-5), (context, later)
+        assert float(jnp.abs(changed[:, :2] - base[:, :2]).max()) > 1e-3  # the replaced ones do change
 
 
 def test_flow_weight_is_zero_then_ramps_linearly():

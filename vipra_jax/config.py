@@ -109,6 +109,10 @@ class LatentModelConfig:
     quant_dim: int = 32
     codebook_size: int = 8
     code_grid: int = 2  # code_grid**2 codes per transition (paper: 4x4 = 16)
+    # What the decoder sees when it predicts frame t+1: "clip" (official) frames 0..t, causally, so it can carry the
+    # clip's motion forward without the codes; "previous" frame t alone, so the motion can only come from the codes
+    # (docs/latent_collapse.md).
+    decoder_context: Literal["clip", "previous"] = "clip"
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,7 @@ class LAMShape:
     codebook_size: int = 8
     code_grid: int = 2
     peg: bool = True
+    decoder_context: str = "clip"  # "clip": causal over frames 0..t; "previous": frame t alone
 
     @property
     def grid(self) -> int:
@@ -66,6 +67,8 @@ class LAMShape:
         return self.code_grid**2
 
     def __post_init__(self):
+        if self.decoder_context not in ("clip", "previous"):
+            raise ValueError(f"latent.model.decoder_context: 'clip' or 'previous', got {self.decoder_context!r}")
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"latent.model.patch_size: data.image_size {self.image_size} is not a multiple of {self.patch_size}"
@@ -149,7 +152,8 @@ class LatentActionModel(nnx.Module):
         return self.codebook[...][idx]
 
     def decode(self, context: Float[Array, "B T1 H W 3"], codes: Float[Array, "B T1 C Q"]) -> Array:
-        """Frames 1..T-1 from frames 0..T-2 and the transitions' code vectors (causal in time)."""
+        """Frames 1..T-1 from frames 0..T-2 and the transitions' code vectors: causal in time over the clip, or
+        (`decoder_context` "previous") each frame from its previous frame alone."""
         b, t1 = context.shape[:2]
         s = self.shape
         x = self.dec_patch(context.reshape(b * t1, *context.shape[2:]))
@@ -157,7 +161,11 @@ class LatentActionModel(nnx.Module):
         cond = self.code_to_cond(codes.reshape(b, t1, -1))
         cond = cond + self.cond_ff(cond)
         x = jnp.concatenate([x, cond[:, :, None]], axis=2)  # the codes as one extra spatial token per frame
-        x = self.decoder(x, cond)[:, :, : s.grid**2]
+        if s.decoder_context == "previous":  # every transition its own one-frame clip: no history to extrapolate
+            x = self.decoder(x.reshape(b * t1, 1, *x.shape[2:]), cond.reshape(b * t1, 1, -1))
+            x = x.reshape(b, t1, *x.shape[2:])[:, :, : s.grid**2]
+        else:
+            x = self.decoder(x, cond)[:, :, : s.grid**2]
         pixels = self.to_pixels(x).reshape(b * t1, s.grid**2, -1)
         return _unpatchify(pixels, s.grid, s.patch_size).reshape(b, t1, *context.shape[2:])
 
