@@ -192,7 +192,7 @@ def test_metrics_on_constructed_states(env, forward_metrics):
     assert hovering["success"] == 0  # above the target but not on it (dz rule)
 
     # Held: the cube between the pads at the TCP, fingers closed onto it (3 cm cube, pads 4 mm in from the joint).
-    data = mjx.forward(env.mjx_model, mjx.make_data(env.mjx_model).replace(qpos=base))
+    _, data = forward_metrics(base, layout)  # the compiled forward: eager MJX takes minutes here
     tcp_pos = np.asarray(data.site_xpos[env.tcp_site])
     held = _place(env, base, "green_cube", tuple(tcp_pos))
     held = held.at[env.finger_qpos].set(0.0235).at[env.finger_qpos + 1].set(-0.0235)
