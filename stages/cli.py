@@ -109,6 +109,19 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad or legacy else 0
 
 
+def _keep_arg(text: str) -> int:
+    """`gc --keep N`: N >= 1 (0 or less would remove every artifact of every stage)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count of artifacts per stage (>= 1), got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected a count of artifacts per stage (>= 1), got {n}: that would remove every artifact"
+        )
+    return n
+
+
 def _cmd_gc(args: argparse.Namespace) -> int:
     removed = _store(args).gc(keep=args.keep, legacy=args.legacy, work=args.work, dry_run=args.dry_run)
     verb = "would remove" if args.dry_run else "removed"
@@ -160,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("ids", nargs="*")
     p.set_defaults(fn=_cmd_verify)
     p = asub.add_parser("gc", help="remove dead builds; with --keep N also old unreferenced artifacts")
-    p.add_argument("--keep", type=int, default=None, help="keep the N newest per stage (and their inputs)")
+    p.add_argument("--keep", type=_keep_arg, default=None, help="keep the N >= 1 newest per stage (and their inputs)")
     p.add_argument("--legacy", action="store_true", help="also artifacts built before code versions entered ids")
     p.add_argument("--work", action="store_true", help="also the checkpoints of unfinished (killed) builds")
     p.add_argument("--dry-run", action="store_true")

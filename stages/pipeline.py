@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
-from stages.runner import build
+from stages.runner import build, seed_arg
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
 from vipra_jax.config import Config, ConfigError
@@ -183,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", choices=("eval", "report", "ablations", "demo", "repro"))
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_arg, default=0)
     parser.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
     parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
     try:

@@ -170,6 +170,20 @@ def _write_payload(payload: Payload, build_dir: Path) -> None:
             content(dest)
 
 
+SEED_MAX = 2**32 - 1  # a JAX PRNG key and numpy's generators take seeds of 32 bits
+
+
+def seed_arg(text: str) -> int:
+    """`--seed`: an integer from 0 to 2**32 - 1 (argparse turns the refusal into one line naming the flag)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to {SEED_MAX}, got {text!r}") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to {SEED_MAX}, got {value}")
+    return value
+
+
 def build(
     stage: Stage,
     cfg: Config,
@@ -239,7 +253,7 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
         epilog="Config: --preset {tiny,cpu,small,paper} and dotted overrides at any depth, e.g. --latent.optim.lr 3e-4 "
         f"or --pretrain.model.depth 12. Config read: {', '.join(reads)}.",
     )
-    parser.add_argument("--seed", type=int, default=0, help="PRNG seed (part of the artifact id); default 0")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="PRNG seed (part of the artifact id); default 0")
     parser.add_argument(
         "--store", default=None, help=f"artifact store root (default ${DEFAULT_STORE_ENV} or ./artifacts)"
     )

@@ -333,3 +333,24 @@ def test_cli_ls_show_verify_gc(tmp_path, capsys):
     assert "no artifact id starts with" in capsys.readouterr().err
     assert cli.main([*base, "gc", "--dry-run"]) == 0
     assert "would remove 0 paths" in capsys.readouterr().out
+
+
+def _tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("keep", ["-1", "0", "two"])
+def test_gc_refuses_an_impossible_keep_and_leaves_the_store_byte_for_byte(tmp_path, capsys, keep):
+    store = Store(tmp_path)
+    store.build("collect", 1, {"n": 1}, {}, 0, _produce, code=CODE)
+    store.build("latent", 1, {"n": 2}, {}, 0, _produce, code=CODE)
+    before = _tree_bytes(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["artifacts", "--store", str(tmp_path), "gc", "--keep", keep])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "argument --keep: expected a count of artifacts per stage (>= 1)" in err
+    assert _tree_bytes(tmp_path) == before
+    with pytest.raises(ArtifactError, match=r"gc: keep -1; expected a count of artifacts per stage \(>= 1\)"):
+        store.gc(keep=-1)
+    assert _tree_bytes(tmp_path) == before

@@ -278,3 +278,64 @@ def test_a_shape_is_built_from_its_model_part_field_for_field():
     shape = video_shape(cfg, 0, 8192, 196, 8, 16)
     assert (shape.transformer.width, shape.transformer.depth, shape.transformer.rope_theta) == (4096, 32, 5e7)
     assert (shape.text_len, shape.latent_chunk, shape.latent_codes, shape.codes_per_transition) == (128, 14, 8, 16)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("latent.run.batch_size", "-4", "latent.run.batch_size: -4; expected from 1 to 65536"),
+        ("latent.run.batch_size", "1000000000000", "latent.run.batch_size: 1000000000000; expected from 1 to 65536"),
+        ("latent.model.dim", "0", "latent.model.dim: 0; expected at least 1"),
+        ("latent.run.steps", "-5", "latent.run.steps: -5; expected at least 1"),
+        ("collect.num_envs", "0", "collect.num_envs: 0; expected from 1 to 65536"),
+        ("latent.runtime.checkpoint_every", "0", "latent.runtime.checkpoint_every: 0; expected at least 1"),
+        ("pretrain.run.log_every", "0", "pretrain.run.log_every: 0; expected at least 1"),
+        ("latent.optim.lr", "nan", "latent.optim.lr: nan; expected a finite number"),
+        ("latent.optim.lr", "inf", "latent.optim.lr: inf; expected a finite number"),
+        ("latent.optim.lr", "0", "latent.optim.lr: 0.0; expected greater than 0"),
+        ("finetune.model.dropout", "1", "finetune.model.dropout: 1.0; expected in [0, 1)"),
+        ("latent.mix_weights", "1,-0.5", "latent.mix_weights: -0.5; expected at least 0"),
+        ("latent.mix_weights", "0,0", "latent.mix_weights: [0.0, 0.0]; expected weights with a positive sum"),
+        ("eval.variants", "grid,bogus", "eval.variants: 'bogus'; expected some of grid, random, held_out"),
+        ("eval.tasks", "stack_cube,stack_cube", "eval.tasks: ['stack_cube', 'stack_cube'] names one twice"),
+        ("collect.tasks", "", "collect.tasks: an empty list; expected some of spoon_on_towel"),
+        ("tokenizer.model.levels", "8,1", "tokenizer.model.levels: [8, 1]; expected FSQ levels of at least 2"),
+        ("data.jpeg_quality", "101", "data.jpeg_quality: 101; expected from 1 to 100"),
+        ("latent.flow_kickin_step", "-1", "latent.flow_kickin_step: -1; expected from 0 to 2**31 - 1"),
+        ("finetune.sigma_min", "-0.1", "finetune.sigma_min: -0.1; expected in [0, 1)"),
+    ],
+)
+def test_values_out_of_range_are_refused_with_the_key_and_the_range(key, value, message):
+    with pytest.raises(C.ConfigError) as e:
+        C.override(C.preset("tiny"), {key: value})
+    assert str(e.value).startswith(message), str(e.value)
+
+
+def test_bounds_hold_for_every_preset_and_manifests_are_checked_too():
+    for name in presets.PRESETS:
+        C.preset(name)  # every value of every preset lies in its range (they are set through override)
+    d = C.to_dict(C.preset("tiny"))
+    d["latent"]["run"]["batch_size"] = 0
+    with pytest.raises(C.ConfigError, match=r"^latent\.run\.batch_size: 0; expected from 1 to 65536"):
+        C.from_dict(d)
+    # at the range's ends: accepted
+    C.override(C.preset("tiny"), {"latent.run.batch_size": "65536", "eval.max_steps": "0", "finetune.num_demos": "0"})
+
+
+def test_eval_variants_are_the_env_suites_variants():
+    from vipra_jax.envs.tasks import VARIANTS
+
+    assert set(C.EVAL_VARIANTS) == set(VARIANTS)
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**32), str(2**70), "x"])
+def test_a_seed_out_of_range_is_one_line_before_anything_runs(tmp_path, capsys, seed):
+    from stages import latent
+
+    with pytest.raises(SystemExit) as e:
+        latent.main(["--seed", seed, "--store", str(tmp_path / "store")])
+    assert e.value.code == 2
+    shown = repr(seed) if seed == "x" else seed  # a number is shown as parsed, a non-number quoted
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(f"argument --seed: expected an integer from 0 to 4294967295, got {shown}")
+    assert not (tmp_path / "store").exists()

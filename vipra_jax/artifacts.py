@@ -464,6 +464,8 @@ class Store:
         checkpoints of unfinished builds that no live process holds (by default only those of finished ones
         go). Returns the paths removed (or that would be, with `dry_run`).
         """
+        if keep is not None and (isinstance(keep, bool) or not isinstance(keep, int) or keep < 1):
+            raise ArtifactError(f"gc: keep {keep!r}; expected a count of artifacts per stage (>= 1)")
         doomed: list[Path] = []
         tmp_root = self.root / ".tmp"
         if tmp_root.is_dir():
@@ -475,7 +477,7 @@ class Store:
         if keep is not None:
             by_id = {a.id: a for a in arts}
             live: set[str] = set()
-            stack = [a.id for s in {a.stage for a in arts} for a in self.list(s)[-keep:]] if keep > 0 else []
+            stack = [a.id for s in {a.stage for a in arts} for a in self.list(s)[-keep:]]
             while stack:
                 i = stack.pop()
                 if i in live or i not in by_id:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 SIMPLER_TASKS = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
+EVAL_VARIANTS = ("grid", "random", "held_out")  # vipra_jax.envs.tasks.VARIANTS (tests/test_config.py checks)
 
 
 class ConfigError(ValueError):
@@ -510,6 +512,95 @@ def _coerce(key: str, tp: Any, value: Any) -> Any:
     raise ConfigError(f"{key}: unsupported field type {tp!r}")
 
 
+# ---------------------------------------------------------------------------------------------- bounds
+
+# Every value is range-checked as it is set (presets, overrides, manifests), so an impossible value is refused with
+# its key before any stage runs. By default an int lies in [0, 2**31) and a float is finite and >= 0; the tables
+# below narrow that per leaf name (any section) and per whole key (which wins). A bound is (low, high, what):
+# low <= value <= high; `_OPEN_LOW` and `_OPEN_HIGH` name the leaves whose end is open.
+INT_MAX = 2**31 - 1
+BATCH_MAX = 2**16  # examples per step or call: more is an allocation no machine here holds
+_AT_LEAST_1 = (1, INT_MAX, "at least 1")
+_BATCH = (1, BATCH_MAX, f"from 1 to {BATCH_MAX}")
+_LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
+    **dict.fromkeys(
+        (  # noqa: SIM905  (42 names: as a list literal, one per line)
+            "steps fsdp log_every checkpoint_every max_to_keep image_size horizon action_dim patch_size dim "
+            "vit_depth vit_heads enc_depth dec_depth heads dim_head quant_dim code_grid channels downsample width "
+            "depth kv_heads mlp_dim text_len latent_chunk action_chunk frame_stride holdout_every eval_windows "
+            "episodes seeds execute_steps segment_steps flow_levels flow_warps flow_iters video_stride min_steps "
+            "flow_steps res_blocks patch"
+        ).split(),
+        _AT_LEAST_1,
+    ),
+    **dict.fromkeys(("batch_size", "label_batch", "token_batch", "num_envs"), _BATCH),
+    "codebook_size": (2, INT_MAX, "at least 2"),
+    "bpe_vocab": (4, INT_MAX, "at least 4 (3 special tokens and one more)"),
+    "bins": (2, INT_MAX, "at least 2"),
+    "frames": (2, INT_MAX, "at least 2 (a clip has transitions)"),
+    "jpeg_quality": (1, 100, "from 1 to 100"),
+    "lr": (0.0, math.inf, "greater than 0"),
+    "b1": (0.0, 1.0, "in [0, 1)"),
+    "b2": (0.0, 1.0, "in [0, 1)"),
+    "dropout": (0.0, 1.0, "in [0, 1)"),
+    "sigma_min": (0.0, 1.0, "in [0, 1)"),
+    "discard_threshold": (0.0, 1.0, "in [0, 1]"),
+    "max_static_agreement": (0.0, 1.0, "in [0, 1]"),
+    "fps": (0.0, math.inf, "greater than 0"),
+    "rope_theta": (0.0, math.inf, "greater than 0"),
+    "norm_eps": (0.0, math.inf, "greater than 0"),
+    "time_beta_a": (0.0, math.inf, "greater than 0"),
+    "time_beta_b": (0.0, math.inf, "greater than 0"),
+}
+_KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "collect.max_steps": _AT_LEAST_1,  # eval.max_steps 0 means SIMPLER's lengths
+    "collect.demo_episodes": _AT_LEAST_1,
+}
+_OPEN_HIGH = {"b1", "b2", "dropout", "sigma_min"}  # high end excluded
+_OPEN_LOW = {"lr", "fps", "rope_theta", "norm_eps", "time_beta_a", "time_beta_b"}  # low end excluded
+_MEMBERS: dict[str, tuple[str, ...]] = {
+    "collect.tasks": SIMPLER_TASKS,
+    "eval.tasks": SIMPLER_TASKS,
+    "eval.variants": EVAL_VARIANTS,
+}
+
+
+def _bound(key: str) -> tuple[float, float, str] | None:
+    return _KEY_BOUNDS.get(key) or _LEAF_BOUNDS.get(key.rpartition(".")[2])
+
+
+def check_value(key: str, value: Any) -> None:
+    """Refuse a value outside its key's range (see the tables above), naming the key, the range and the value."""
+    leaf = key.rpartition(".")[2]
+    if key in _MEMBERS:
+        bad = [v for v in value if v not in _MEMBERS[key]]
+        if bad or not value:
+            what = f"{bad[0]!r}" if bad else "an empty list"
+            raise ConfigError(f"{key}: {what}; expected some of {', '.join(_MEMBERS[key])}")
+        if len(set(value)) != len(value):
+            raise ConfigError(f"{key}: {list(value)} names one twice")
+        return
+    if isinstance(value, tuple):
+        for v in value:
+            check_value(key, v)
+        if leaf == "mix_weights" and value and sum(value) <= 0:
+            raise ConfigError(f"{key}: {list(value)}; expected weights with a positive sum")
+        if leaf == "levels" and any(v < 2 for v in value):
+            raise ConfigError(f"{key}: {list(value)}; expected FSQ levels of at least 2")
+        return
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{key}: {value!r}; expected a finite number")
+    lo, hi, what = _bound(key) or (
+        (0, INT_MAX, "from 0 to 2**31 - 1") if isinstance(value, int) else (0.0, math.inf, "at least 0")
+    )
+    low_ok = value > lo if leaf in _OPEN_LOW else value >= lo
+    high_ok = value < hi if leaf in _OPEN_HIGH else value <= hi
+    if not (low_ok and high_ok):
+        raise ConfigError(f"{key}: {value!r}; expected {what}")
+
+
 def _replace(obj: Any, updates: Mapping[str, Any]) -> Any:
     """`obj` with `updates` applied: a name maps to a new value, or to a mapping of updates of that part."""
     return dataclasses.replace(
@@ -530,6 +621,7 @@ def override(cfg: Config, overrides: Mapping[str, Any]) -> Config:
         for p in path:
             node = node.setdefault(p, {})
         node[name] = _coerce(key, tp, raw)
+        check_value(key, node[name])
     return _replace(cfg, updates)
 
 
