@@ -135,9 +135,18 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from vipra_jax.data import EpisodeError, episode_paths, read_episode  # noqa: PLC0415 (cv2 import is slow)
 
     paths: list[Path] = []
+    ok = bad = 0
     for p in map(Path, args.paths):
-        paths += episode_paths(p) if p.is_dir() else [p]
-    bad = 0
+        try:
+            found = episode_paths(p) if p.is_dir() else [p]
+        except OSError as e:  # e.g. a name longer than the file system allows
+            bad += 1
+            print(f"INVALID  {p}: cannot be read ({e.strerror})")
+            continue
+        if not found:
+            bad += 1
+            print(f"INVALID  {p}: a directory with no episode files (*.mcap) in it")
+        paths += found
     for p in paths:
         try:
             ep = read_episode(p)
@@ -145,13 +154,18 @@ def _cmd_validate(args: argparse.Namespace) -> int:
             bad += 1
             print(f"INVALID  {e}")
             continue
+        except OSError as e:
+            bad += 1
+            print(f"INVALID  {p}: cannot be read ({e.strerror})")
+            continue
+        ok += 1
         h, w = ep.image_hw
         print(
             f"ok       {p}: {ep.num_steps} steps {w}x{h}, task={ep.meta.task!r}, embodiment={ep.meta.embodiment}, "
             f"actions={'yes' if ep.actions is not None else 'no'}, success={ep.meta.success}"
         )
-    print(f"{len(paths) - bad} ok, {bad} invalid")
-    return 1 if bad or not paths else 0
+    print(f"{ok} ok, {bad} invalid")
+    return 1 if bad or not ok else 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -265,6 +265,13 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
         metavar="ROLE=ID",
         help=f"input artifact by id (default: latest); roles: {', '.join(roles) or 'none'}",
     )
+    parser.add_argument(
+        "--lock-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="give up after S seconds waiting for another process's build of the same artifact (default: wait)",
+    )
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     parser.add_argument(
         "--print-code", action="store_true", help="print the code version and the modules it covers, and exit"
@@ -287,7 +294,7 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
 
             print(json.dumps({s.name: s.code.record() for s in stages}, indent=2))
             return 0
-        store = Store(args.store) if args.store else default_store()
+        store = Store(args.store or default_store().root, lock_timeout=args.lock_timeout)
         chosen = _parse_inputs(args.input)
         unknown = sorted(set(chosen) - set(roles))
         if unknown:

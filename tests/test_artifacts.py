@@ -1,6 +1,7 @@
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -354,3 +355,63 @@ def test_gc_refuses_an_impossible_keep_and_leaves_the_store_byte_for_byte(tmp_pa
     with pytest.raises(ArtifactError, match=r"gc: keep -1; expected a count of artifacts per stage \(>= 1\)"):
         store.gc(keep=-1)
     assert _tree_bytes(tmp_path) == before
+
+
+def test_a_waiter_is_told_who_builds_and_gives_up_after_its_timeout(tmp_path, capsys):
+    import threading
+
+    started, release = threading.Event(), threading.Event()
+
+    def slow(build_dir):
+        started.set()
+        release.wait(30)
+        return _produce(build_dir)
+
+    builder = threading.Thread(target=lambda: Store(tmp_path).build("latent", 1, {}, {}, 0, slow, code=CODE))
+    builder.start()
+    assert started.wait(30)
+    impatient = Store(tmp_path, lock_timeout=0.5)
+    with pytest.raises(ArtifactError, match=rf"^latent/\w+: still being built by pid {os.getpid()} on .* since "):
+        impatient.build("latent", 1, {}, {}, 0, _produce, code=CODE)
+    assert f"being built by pid {os.getpid()} on" in capsys.readouterr().err
+    release.set()
+    builder.join(30)
+    art, built = impatient.build("latent", 1, {}, {}, 0, _produce, code=CODE)  # now a hit, no wait
+    assert not built and art.file("weights.bin").read_bytes() == b"hello"
+
+
+def test_a_read_only_store_serves_cache_hits_ls_show_and_verify(tmp_path, monkeypatch, capsys):
+    import builtins
+
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {"lr": 0.1}, {}, 0, _produce, code=CODE)
+    shutil.rmtree(tmp_path / ".verified", ignore_errors=True)
+    before = _tree_bytes(tmp_path)
+    real_open, real_mkdir = builtins.open, Path.mkdir
+
+    def refuse_writes(file, mode="r", *a, **k):  # the tests run as root, where chmod does not stop a write
+        if any(c in mode for c in "wax+") and str(tmp_path) in str(file):
+            raise PermissionError(30, "Read-only file system", str(file))
+        return real_open(file, mode, *a, **k)
+
+    def refuse_mkdir(self, *a, **k):
+        if str(tmp_path) in str(self):
+            raise PermissionError(30, "Read-only file system", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", refuse_writes)
+    monkeypatch.setattr(Path, "mkdir", refuse_mkdir)
+    hit, built = Store(tmp_path).build("latent", 1, {"lr": 0.1}, {}, 0, _produce, code=CODE)
+    assert not built and hit.id == art.id
+    base = ["artifacts", "--store", str(tmp_path)]
+    assert cli.main([*base, "ls"]) == 0 and art.id in capsys.readouterr().out
+    assert cli.main([*base, "show", art.id]) == 0 and json.loads(capsys.readouterr().out)["id"] == art.id
+    assert cli.main([*base, "verify"]) == 0 and "1 ok, 0 corrupt" in capsys.readouterr().out
+    monkeypatch.undo()
+    assert _tree_bytes(tmp_path) == before
+
+
+def test_a_store_root_that_is_a_file_is_one_line(tmp_path):
+    (tmp_path / "store").write_text("not a store")
+    with pytest.raises(ArtifactError, match=r"store: the store root is a file, expected a directory"):
+        Store(tmp_path / "store")

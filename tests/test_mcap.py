@@ -273,3 +273,15 @@ def test_cli_validate_reports_each_file(tmp_path, capsys, episode, good_bytes):
     assert "ok       " in out and "a.mcap: 100 steps 64x64, task='stack_cube'" in out
     assert "INVALID  " in out and "b.mcap: truncated MCAP file" in out and "1 ok, 1 invalid" in out
     assert cli.main(["episodes", "validate", str(tmp_path / "a.mcap")]) == 0
+
+
+def test_cli_validate_names_unreadable_paths_and_empty_directories(tmp_path, capsys):
+    from stages import cli
+
+    long_name = tmp_path / ("x" * 300 + ".mcap")  # longer than a file name may be (255 bytes)
+    (tmp_path / "empty").mkdir()
+    assert cli.main(["episodes", "validate", str(long_name), str(tmp_path / "empty")]) == 1
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(f"INVALID  {long_name}: ") and "name too long" in lines[0].lower(), lines[0]
+    assert lines[1] == f"INVALID  {tmp_path / 'empty'}: a directory with no episode files (*.mcap) in it"
+    assert lines[-1] == "0 ok, 2 invalid"

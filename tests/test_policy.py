@@ -293,3 +293,19 @@ def test_policy_acts_on_frames_and_instructions():
     np.testing.assert_allclose(a, np.asarray(stats.denormalize(z)), atol=1e-5)
     with pytest.raises(ValueError, match=r"frames: expected uint8 \[B, 2, 24, 24, 3\]"):
         policy.act(frames[:, :1], instr)
+    for bad, fragment in (
+        (frames.astype(np.float32) / 255, "got dtype float32"),  # [0, 1] floats
+        (frames.astype(np.int32) + 100, "got dtype int32"),  # values of 300
+        (np.full(frames.shape, np.nan, np.float32), "got dtype float32"),
+        (frames > 128, "got dtype bool"),
+    ):
+        with pytest.raises(
+            ValueError, match=r"^policy: frames: expected uint8 .*\(pixel values 0\.\.255\), " + fragment
+        ):
+            policy.act(bad, instr)
+    with pytest.raises(ValueError, match=r"^policy: instructions: expected a sequence of B strings, got str$"):
+        policy.act(frames[:1], "put carrot on plate")
+    with pytest.raises(ValueError, match=r"^policy: instructions: .* got list with non-strings in it$"):
+        policy.act(frames[:1], [3])
+    with pytest.raises(ValueError, match=r"^policy: frames: an empty batch \(B = 0\)"):
+        policy.act(frames[:0], [])

@@ -70,7 +70,20 @@ def test_logger_writes_jsonl_and_tensorboard_events(tmp_path):
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
 
 
-def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path):
+def test_a_log_torn_by_a_kill_is_cut_at_the_tear_on_resume(tmp_path):
+    log = MetricLogger(tmp_path / "m.jsonl")
+    for s in (5, 10):
+        log.log(s, {"loss": 1.0})
+    with open(tmp_path / "m.jsonl", "a") as f:
+        f.write('{"step": 15, "lo')  # the kill landed mid-write
+    log.truncate_after(10)
+    rows = [json.loads(line) for line in (tmp_path / "m.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [5, 10]
+    log.log(15, {"loss": 0.5})  # and the resumed run appends cleanly
+    assert [json.loads(x)["step"] for x in (tmp_path / "m.jsonl").read_text().splitlines()] == [5, 10, 15]
+
+
+def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, capsys):
     data = moving_squares(32)
     batches = batch_fn(data, 4)
     _, state, step = setup()
@@ -88,8 +101,10 @@ def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         fit(state, step, dies_at_7, 8, checkpointer=ck)
     assert ck.latest_step() == 6
+    capsys.readouterr()
     _, fresh, _ = setup()  # a new process: fresh init, then the checkpoint
-    resumed, _ = fit(fresh, step, batches, 8, checkpointer=ck)
+    resumed, _ = fit(fresh, step, batches, 8, checkpointer=ck, desc="latent 0123abcd")
+    assert "resumed latent 0123abcd from step 6 of 8" in capsys.readouterr().err  # says so, and from where
     assert int(resumed.step) == 8
     assert params_close(resumed.params, full.params) and params_close(resumed.buffers, full.buffers)
     ck.close()

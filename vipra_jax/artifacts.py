@@ -192,11 +192,20 @@ class Artifact:
         return self.path / rel
 
 
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
 class Store:
     """An artifact store rooted at a directory (created on first build)."""
 
-    def __init__(self, root: str | os.PathLike[str]):
+    def __init__(self, root: str | os.PathLike[str], *, lock_timeout: float | None = None):
+        """`lock_timeout`: seconds to wait for another process's build of the same artifact before giving up
+        (None: wait as long as it takes)."""
         self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise ArtifactError(f"{self.root}: the store root is a file, expected a directory (or a path to create)")
+        self.lock_timeout = lock_timeout
 
     # ---------------------------------------------------------------- paths
     def path_of(self, stage: str, id_: str) -> Path:
@@ -224,11 +233,36 @@ class Store:
         path = self._lock_path(stage, id_)
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "a+") as f:
-            fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, also if the process dies
             try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes, also if the process dies
+            except BlockingIOError:
+                self._wait_for_lock(f, f"{stage}/{id_}", path)
+            try:
+                f.seek(0)
+                f.truncate()
+                f.write(f"pid {os.getpid()} on {platform.node()} since {_now()}\n")  # who holds it, for waiters
+                f.flush()
                 yield
             finally:
                 fcntl.flock(f, fcntl.LOCK_UN)
+
+    def _wait_for_lock(self, f, what: str, path: Path) -> None:
+        """Block on a held lock, saying who holds it and since when; give up after `lock_timeout` seconds."""
+        holder = Path(path).read_text().strip() or "another process"
+        limit = "" if self.lock_timeout is None else f" (giving up after {self.lock_timeout:g} s)"
+        print(f"waiting for {what}: being built by {holder}{limit}", file=sys.stderr)
+        t0 = time.monotonic()
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                if self.lock_timeout is not None and time.monotonic() - t0 >= self.lock_timeout:
+                    raise ArtifactError(
+                        f"{what}: still being built by {holder} after {self.lock_timeout:g} s of waiting "
+                        f"(lock {path}); try again later or raise the lock timeout"
+                    ) from None
+                time.sleep(0.2)
 
     # ---------------------------------------------------------------- reading
     def exists(self, stage: str, id_: str) -> bool:
@@ -314,11 +348,16 @@ class Store:
             return {}
 
     def _write_verified(self, stage: str, id_: str, records: Mapping[str, list[Any]]) -> None:
+        """Record a verification (a cache of hashes); a store this process cannot write keeps no record."""
         path = self._verified_path(stage, id_)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{uuid.uuid4().hex}.tmp")
-        tmp.write_text(json.dumps(records))
-        os.replace(tmp, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(records))
+            os.replace(tmp, path)
+        except OSError:  # read-only: the next load verifies again
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
 
     def _artifact_dirs(self, stage: str | None) -> Iterator[Path]:
         if not self.root.is_dir():
@@ -403,6 +442,8 @@ class Store:
         input_ids = {role: a.id for role, a in inputs.items()}
         id_ = artifact_id(stage, schema_version, config, input_ids, seed, code_version=code.version)
         final = self.path_of(stage, id_)
+        if self.exists(stage, id_) and not force:  # finished artifacts are immutable: a hit needs no lock
+            return self.load(stage, id_), False
         with self._lock(stage, id_):
             if self.exists(stage, id_) and not force:
                 return self.load(stage, id_), False

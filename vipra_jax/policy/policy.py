@@ -82,9 +82,17 @@ class Policy:
     ) -> Float[np.ndarray, "B H A"]:
         """Action chunks for frames (t-1, t) and instructions; `seed` (or a key) draws the FM noise."""
         frames = np.asarray(frames)
+        want = f"uint8 [B, 2, {self.image_size}, {self.image_size}, 3]"
         if frames.ndim != 5 or frames.shape[1] != 2 or frames.shape[2:] != (self.image_size, self.image_size, 3):
+            raise ValueError(f"policy: frames: expected {want}, got {frames.shape}")
+        if frames.dtype != np.uint8:  # floats in [0, 1], 0..255 floats, NaN or bools would all be read as pixels
+            raise ValueError(f"policy: frames: expected {want} (pixel values 0..255), got dtype {frames.dtype}")
+        if len(frames) == 0:
+            raise ValueError("policy: frames: an empty batch (B = 0); expected at least one frame pair")
+        if isinstance(instructions, str) or not all(isinstance(s, str) for s in instructions):
             raise ValueError(
-                f"policy: frames: expected uint8 [B, 2, {self.image_size}, {self.image_size}, 3], got {frames.shape}"
+                f"policy: instructions: expected a sequence of B strings, got {type(instructions).__name__}"
+                + ("" if isinstance(instructions, str) else " with non-strings in it")
             )
         if len(instructions) != len(frames):
             raise ValueError(f"policy: {len(instructions)} instructions for {len(frames)} frame pairs")

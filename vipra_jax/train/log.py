@@ -38,7 +38,14 @@ class MetricLogger:
         """Drop rows past `step` (a resumed run re-logs them, so the file reads as one uninterrupted run)."""
         if not self.jsonl.exists():
             return
-        rows = [line for line in self.jsonl.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+        rows = []
+        for line in self.jsonl.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:  # a write torn by a kill: it and anything after it are logged again
+                break
+            if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+                rows.append(line)
         self.jsonl.write_text("".join(r + "\n" for r in rows))
 
     def close(self) -> None:

@@ -6,6 +6,7 @@ so a run killed after checkpoint k and restarted reproduces the uninterrupted ru
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -34,6 +35,7 @@ def fit(
         restored = checkpointer.restore_latest(state)
         if restored is not None:
             state = restored
+            print(f"resumed {desc} from step {int(state.step)} of {steps}", file=sys.stderr)
     start = int(state.step)
     if logger is not None:
         logger.truncate_after(start)

@@ -86,7 +86,7 @@ def train_model(
             checkpointer=checkpointer,
             logger=logger,
             log_every=run.log_every,
-            desc=section,
+            desc=f"{section} {work_dir.name}",  # the build's id: `resumed latent 1a2b... from step N`
         )
     finally:
         checkpointer.close()
