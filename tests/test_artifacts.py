@@ -156,15 +156,19 @@ def test_flipping_one_byte_is_detected_and_names_the_file(tmp_path, deep):
         store.verify("latent", art.id, deep=deep)
 
 
-def test_deep_verify_catches_a_flip_that_kept_its_mtime(tmp_path):
+def test_a_flip_that_kept_its_mtime_is_caught_by_every_load(tmp_path):
     store = Store(tmp_path)
     art, _ = store.build("latent", 1, {}, {}, 0, lambda d: _produce(d, content=bytes(1000)), code=CODE)
+    store.load("latent", art.id)  # warms the record
     target = art.path / "weights.bin"
     st = target.stat()
+    time.sleep(0.05)  # past the file system's coarse clock tick
     target.write_bytes(b"\x01" + bytes(999))
-    os.utime(target, ns=(st.st_atime_ns, st.st_mtime_ns))
-    store.load("latent", art.id)  # the fast path trusts the unchanged size+mtime ...
-    with pytest.raises(ArtifactCorrupted, match="weights.bin"):  # ... a deep verify does not
+    os.utime(target, ns=(st.st_atime_ns, st.st_mtime_ns))  # size and mtime as recorded
+    assert (target.stat().st_size, target.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    with pytest.raises(ArtifactCorrupted, match=r"weights\.bin: sha256 .* does not match"):  # the ctime moved
+        store.load("latent", art.id)
+    with pytest.raises(ArtifactCorrupted, match="weights.bin"):
         store.verify("latent", art.id, deep=True)
 
 

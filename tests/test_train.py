@@ -58,6 +58,34 @@ def test_checkpointer_keeps_the_last_and_restores_exactly(tmp_path):
         Checkpointer(tmp_path / "x", every=0)
 
 
+def test_a_damaged_checkpoint_is_discarded_and_the_previous_good_one_restored(tmp_path, capsys):
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.int32(0)}
+    ck = Checkpointer(tmp_path / "ck", every=2, max_to_keep=2)
+    for step in range(1, 7):
+        ck.maybe_save(step, {"w": tree["w"] * step, "step": jnp.int32(step)})
+    ck.close()  # hashes the finished checkpoints
+
+    def flip(step):
+        biggest = max(
+            (p for p in (tmp_path / "ck" / str(step)).rglob("*") if p.is_file()), key=lambda p: p.stat().st_size
+        )
+        data = bytearray(biggest.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        biggest.write_bytes(bytes(data))
+
+    flip(6)
+    ck = Checkpointer(tmp_path / "ck", every=2, max_to_keep=2)
+    restored = ck.restore_latest(tree)
+    assert int(restored["step"]) == 4  # not the damaged step 6
+    np.testing.assert_array_equal(restored["w"], tree["w"] * 4)
+    err = capsys.readouterr().err
+    assert f"checkpoint {tmp_path / 'ck' / '6'}: its bytes changed since it was saved" in err and "discarding" in err
+    assert ck.manager.all_steps() == [4]
+    flip(4)
+    assert ck.restore_latest(tree) is None  # nothing good left: the run starts over
+    ck.close()
+
+
 def test_logger_writes_jsonl_and_tensorboard_events(tmp_path):
     log = MetricLogger(tmp_path / "m.jsonl", tmp_path / "tb")
     for s in (5, 10, 15):

@@ -303,7 +303,8 @@ class Store:
         return manifest
 
     def verify(self, stage: str, id_: str, *, deep: bool = True) -> Artifact:
-        """Check every payload file (hash each one if `deep`; else trust unchanged size+mtime records)."""
+        """Check every payload file (hash each one if `deep`; else trust records of an unchanged size, mtime, ctime
+        and inode, which a byte flipped with its mtime restored does not keep)."""
         path = self.path_of(stage, id_)
         manifest = self._read_manifest(path)
         files: Mapping[str, Mapping[str, Any]] = manifest["files"]
@@ -317,8 +318,11 @@ class Store:
                 raise ArtifactCorrupted(f"{fpath}: payload file is missing (listed in {MANIFEST})") from None
             if st.st_size != rec["bytes"]:
                 raise ArtifactCorrupted(f"{fpath}: {st.st_size} bytes, manifest says {rec['bytes']}")
+            # size, mtime, ctime and inode: an edit with its mtime restored still moves the ctime (which no
+            # unprivileged process can set) and a replaced file has another inode, so either rehashes
+            stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
             seen = cache.get(rel)
-            if seen == [st.st_size, st.st_mtime_ns, rec["sha256"]]:
+            if seen == [*stamp, rec["sha256"]]:
                 fresh[rel] = seen
                 continue
             digest = sha256_file(fpath)
@@ -326,7 +330,7 @@ class Store:
                 raise ArtifactCorrupted(
                     f"{fpath}: sha256 {digest[:16]}… does not match the manifest's {rec['sha256'][:16]}…"
                 )
-            fresh[rel] = [st.st_size, st.st_mtime_ns, digest]
+            fresh[rel] = [*stamp, digest]
         extra = sorted(set(_payload_files(path)) - set(files))
         if extra:
             raise ArtifactCorrupted(f"{path / extra[0]}: file not in {MANIFEST} ({len(extra)} unlisted)")
