@@ -103,9 +103,14 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         except ArtifactCorrupted as e:
             bad += 1
             print(f"CORRUPT  {a.stage}/{a.id}: {e}")
+    unreadable = [] if args.ids else store.unreadable()
+    for path, why in unreadable:
+        bad += 1
+        print(f"CORRUPT  {path.relative_to(store.root)}: {why}")
     for path in legacy:
         print(f"LEGACY   {path.parent.name}/{path.name}")
-    print(f"{len(targets) - bad} ok, {bad} corrupt" + (f", {len(legacy)} legacy ({LEGACY_NOTE})" if legacy else ""))
+    ok = len(targets) - (bad - len(unreadable))
+    print(f"{ok} ok, {bad} corrupt" + (f", {len(legacy)} legacy ({LEGACY_NOTE})" if legacy else ""))
     return 1 if bad or legacy else 0
 
 

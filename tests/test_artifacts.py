@@ -419,3 +419,35 @@ def test_a_store_root_that_is_a_file_is_one_line(tmp_path):
     (tmp_path / "store").write_text("not a store")
     with pytest.raises(ArtifactError, match=r"store: the store root is a file, expected a directory"):
         Store(tmp_path / "store")
+
+
+def test_verify_reports_every_unreadable_artifact_and_gc_removes_only_manifestless_debris(tmp_path, capsys):
+    store = Store(tmp_path)
+    good, _ = store.build("collect", 1, {"n": 1}, {}, 0, _produce, code=CODE)
+    gone, _ = store.build("latent", 1, {"n": 2}, {}, 0, _produce, code=CODE)
+    edited, _ = store.build("latent", 1, {"n": 3}, {}, 0, _produce, code=CODE)
+    digest, _ = store.build("latent", 1, {"n": 4}, {}, 0, _produce, code=CODE)
+    (gone.path / "manifest.json").unlink()  # a manifest deleted
+    m = json.loads((edited.path / "manifest.json").read_text())
+    m["config"] = {"n": 99}  # an edited config
+    (edited.path / "manifest.json").write_text(json.dumps(m))
+    m = json.loads((digest.path / "manifest.json").read_text())
+    m["payload_digest"] = "0" * 64  # an edited payload digest
+    (digest.path / "manifest.json").write_text(json.dumps(m))
+    (tmp_path / "latent" / "notes").mkdir()  # not named like an artifact: not the store's business
+    base = ["artifacts", "--store", str(tmp_path)]
+    assert cli.main([*base, "verify"]) == 1
+    out = capsys.readouterr().out
+    assert f"ok       collect/{good.id}" in out
+    assert f"CORRUPT  latent/{gone.id}: " in out and "no manifest.json" in out
+    assert f"CORRUPT  latent/{edited.id}: " in out and "recipe hashes to" in out
+    assert f"CORRUPT  latent/{digest.id}: " in out and "payload_digest 0000000000000000… is not the digest" in out
+    assert out.strip().splitlines()[-1] == "1 ok, 3 corrupt"
+    with pytest.raises(ArtifactCorrupted, match="payload_digest"):
+        store.load("latent", digest.id)
+    assert cli.main([*base, "gc", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert f"would remove {gone.path}\n" in out and "would remove 2 paths" in out and gone.path.exists()  # + its record
+    assert cli.main([*base, "gc"]) == 0
+    assert not gone.path.exists() and edited.path.exists() and digest.path.exists()  # damaged ones stay for a look
+    assert (tmp_path / "latent" / "notes").is_dir() and good.path.exists()

@@ -34,6 +34,7 @@ from vipra_jax.code_version import CodeVersion, CodeVersionError
 
 MANIFEST = "manifest.json"
 ID_LEN = 16
+_ID = re.compile(f"[0-9a-f]{{{ID_LEN}}}")
 _HASH_CHUNK = 1 << 20
 _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
@@ -300,6 +301,11 @@ class Store:
             raise ArtifactCorrupted(f"{mpath}: field 'code' or 'code_version': {e}") from None
         if recipe_id != manifest["id"]:
             raise ArtifactCorrupted(f"{mpath}: recipe hashes to {recipe_id}, not its id {manifest['id']}")
+        if "payload_digest" in manifest and payload_digest(manifest["files"]) != manifest["payload_digest"]:
+            raise ArtifactCorrupted(
+                f"{mpath}: payload_digest {str(manifest['payload_digest'])[:16]}… is not the digest of its files' "
+                f"hashes ({payload_digest(manifest['files'])[:16]}…)"
+            )
         return manifest
 
     def verify(self, stage: str, id_: str, *, deep: bool = True) -> Artifact:
@@ -383,6 +389,27 @@ class Store:
             with contextlib.suppress(ArtifactError):
                 out.append(Artifact(d, self._read_manifest(d)))
         return sorted(out, key=lambda a: (a.manifest["created"], a.stage, a.id))
+
+    def unreadable(self) -> list[tuple[Path, str]]:
+        """Directories where artifacts live that cannot be read as one, with why: no manifest, or a manifest that
+        is torn, edited or names another place (legacy artifacts are `legacy`'s)."""
+        out: list[tuple[Path, str]] = []
+        if not self.root.is_dir():
+            return out
+        for sdir in sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            for d in sorted(sdir.iterdir()):
+                if not _ID.fullmatch(d.name):  # only what is named like an artifact: other folders are not ours
+                    continue
+                if not d.is_dir():
+                    out.append((d, "not a directory (an artifact is a directory with a manifest.json)"))
+                    continue
+                try:
+                    self._read_manifest(d)
+                except LegacyArtifact:
+                    continue
+                except ArtifactError as e:
+                    out.append((d, str(e)))
+        return out
 
     def legacy(self, stage: str | None = None) -> list[Path]:
         """Artifacts built before code versions entered ids (never loaded or reused), by path."""
@@ -532,6 +559,9 @@ class Store:
             doomed += [a.path for a in arts if a.id not in live]
         if legacy:
             doomed += self.legacy()
+        # directories in a stage's folder without a manifest: a build never leaves one (it renames a finished
+        # directory into place), so they are debris and can never be loaded; damaged manifests stay for `verify`
+        doomed += [d for d, _ in self.unreadable() if d.is_dir() and not (d / MANIFEST).exists()]
         wroot = self.root / ".work"
         if wroot.is_dir():
             for d in sorted(wroot.glob("*/*")):
