@@ -80,6 +80,12 @@ def _cmd_ls(args: argparse.Namespace) -> int:
             f"{len(unfinished)} unfinished build(s) in {store.root / '.work'}: they resume only when the same recipe "
             "and code are built again; `vipra artifacts gc --work` removes them"
         )
+    unreadable = store.unreadable() if not args.stage else []
+    if unreadable:
+        print(
+            f"{len(unreadable)} director{'y' if len(unreadable) == 1 else 'ies'} named like artifacts cannot be read "
+            f"(first: {unreadable[0][0].relative_to(store.root)}); `vipra artifacts verify` says why"
+        )
     return 0
 
 

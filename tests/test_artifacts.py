@@ -443,6 +443,8 @@ def test_verify_reports_every_unreadable_artifact_and_gc_removes_only_manifestle
     assert f"CORRUPT  latent/{edited.id}: " in out and "recipe hashes to" in out
     assert f"CORRUPT  latent/{digest.id}: " in out and "payload_digest 0000000000000000… is not the digest" in out
     assert out.strip().splitlines()[-1] == "1 ok, 3 corrupt"
+    assert cli.main([*base, "ls"]) == 0
+    assert "3 directories named like artifacts cannot be read" in capsys.readouterr().out
     with pytest.raises(ArtifactCorrupted, match="payload_digest"):
         store.load("latent", digest.id)
     assert cli.main([*base, "gc", "--dry-run"]) == 0
