@@ -215,6 +215,7 @@ ADDED = {
     "pretrain.model.head_dim": 0,  # TransformerShape's defaults
     "pretrain.model.norm_eps": 1e-5,
     "tokenizer.run.fsdp": 1,  # the tokenizer stage passed fsdp=1
+    "latent.model.decoder_context": "clip",  # added after the move, its default the official decoder
     "latent.max_static_agreement": 0.8,  # added after the flat layout: the motion-blindness gate
 }
 
