@@ -27,7 +27,7 @@ import numpy as np
 
 from evals import report as R
 from evals import scoring
-from evals.bridge import LoopConfig, VipraPolicy, evaluate, plan_episodes
+from evals.bridge import ChunkPolicy, EpisodeSpec, LoopConfig, Rollouts, VipraPolicy, evaluate, plan_episodes
 from evals.video import write_montage
 from stages.runner import Payload, Stage
 from vipra_jax.artifacts import Artifact, Store
@@ -46,6 +46,32 @@ def _json(obj) -> bytes:
     return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False).encode()
 
 
+def closed_loop(cfg: Config, policy: ChunkPolicy, seed: int, log=None) -> tuple[list[EpisodeSpec], Rollouts]:
+    """Every episode of the config's plan (`eval.*`, `physics.*`) with `policy`, in the order of the plan; the same
+    episodes, keys and loop for any policy (in-process, or behind a server: `vipra eval-remote`)."""
+    c = cfg.eval
+    specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
+    env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
+    if cfg.physics.threads < 0:
+        raise ConfigError(f"physics.threads: expected >= 0 (0: every CPU core), got {cfg.physics.threads}")
+    loop = LoopConfig(
+        execute=c.execute_steps,
+        segment=c.segment_steps,
+        record=c.record_per_batch,
+        backend=cfg.physics.backend,
+        threads=cfg.physics.threads,
+    )
+    return specs, evaluate(env, policy, specs, seed=seed, num_envs=c.num_envs, loop=loop, log=log)
+
+
+def score(specs: list[EpisodeSpec], out: Rollouts) -> tuple[dict[str, np.ndarray], dict]:
+    """SIMPLER's episode metrics and the per-variant, per-task table (`summary.json`'s `table`)."""
+    m = scoring.episode_metrics(out.steps, out.horizon)
+    task = np.array([s.task for s in specs])
+    variant = np.array([s.variant for s in specs])
+    return m, scoring.aggregate(task, variant, m)
+
+
 def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     c = cfg.eval
     art = inputs["policy"]
@@ -59,30 +85,9 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             f"eval.execute_steps: {c.execute_steps}, but {art.stage}/{art.id} returns chunks of "
             f"{policy.action.horizon} actions (finetune.model.action_chunk); expected 1..{policy.action.horizon}"
         )
-    specs = plan_episodes(c.tasks, c.variants, c.episodes, c.seeds, c.max_steps)
-    env = BridgeEnv(EnvConfig(image_size=cfg.data.image_size))
-    if cfg.physics.threads < 0:
-        raise ConfigError(f"physics.threads: expected >= 0 (0: every CPU core), got {cfg.physics.threads}")
-    loop = LoopConfig(
-        execute=c.execute_steps,
-        segment=c.segment_steps,
-        record=c.record_per_batch,
-        backend=cfg.physics.backend,
-        threads=cfg.physics.threads,
-    )
-    out = evaluate(
-        env,
-        VipraPolicy(policy),
-        specs,
-        seed=seed,
-        num_envs=c.num_envs,
-        loop=loop,
-        log=lambda s: print(s, file=sys.stderr),
-    )
-    m = scoring.episode_metrics(out.steps, out.horizon)
+    specs, out = closed_loop(cfg, VipraPolicy(policy), seed, log=lambda s: print(s, file=sys.stderr))
+    m, table = score(specs, out)
     task = np.array([s.task for s in specs])
-    variant = np.array([s.variant for s in specs])
-    table = scoring.aggregate(task, variant, m)
     summary = {
         "policy": {
             "artifact": f"{art.stage}/{art.id}",
