@@ -13,7 +13,7 @@ PRESET ?= tiny
 SEED   ?= 0
 ARGS   ?=
 
-.PHONY: setup demo cpu-science test repro lint clean data latent latent-analysis tokenizer pretrain finetune eval report ablations bench
+.PHONY: setup demo cpu-science test repro lint clean data latent latent-analysis tokenizer pretrain finetune eval report ablations bench serve
 
 setup: ## create .venv and install the package with dev tools
 	$(PYTHON) -m venv $(VENV)
@@ -74,3 +74,7 @@ bench: ## simulation throughput on this machine (see benchmarks/RESULTS.md for G
 clean: ## remove the local artifact store's contents (keeps artifacts/README.md) and caches
 	find artifacts -mindepth 1 -not -name README.md -exec rm -rf {} + 2>/dev/null || true
 	rm -rf .pytest_cache .ruff_cache .hypothesis .xla_cache
+
+serve: ## serve a finetune artifact over openpi's websocket protocol: make serve POLICY=<id> [ARGS="--host 0.0.0.0"]
+	@test -n "$(POLICY)" || { echo "make serve: POLICY=<finetune id prefix> is required (vipra artifacts ls --stage finetune)" >&2; exit 2; }
+	$(VENV)/bin/vipra serve --policy $(POLICY) $(ARGS)

@@ -7,6 +7,8 @@ vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]
 vipra episodes validate PATH ...        read and check MCAP episode files (or directories of them)
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
+vipra serve --policy ID [--port 8000]     a finetune artifact behind openpi's websocket protocol (docs/serving.md)
+vipra eval-remote --server ws://H:P      the closed-loop Bridge evaluation through such a server
 """
 
 from __future__ import annotations
@@ -205,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_gc)
 
     sub.add_parser("ingest", help="bring outside data in (see `vipra ingest --help`)")
+    sub.add_parser("serve", help="serve a policy over websockets (see `vipra serve --help`)")
+    sub.add_parser("eval-remote", help="evaluate a served policy closed-loop (see `vipra eval-remote --help`)")
     eps = sub.add_parser("episodes", help="check MCAP episode files")
     esub = eps.add_subparsers(dest="cmd", required=True)
     p = esub.add_parser("validate", help="read and check episode files or directories")
@@ -219,6 +223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from stages import ingest  # noqa: PLC0415 (pyarrow and OpenCV load only for ingesting)
 
         return ingest.main(argv[1:])
+    if argv[:1] in (["serve"], ["eval-remote"]):
+        from stages import serve  # noqa: PLC0415 (JAX and websockets load only for these)
+
+        return (serve.serve_main if argv[0] == "serve" else serve.eval_remote_main)(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
