@@ -1,0 +1,200 @@
+"""Policy-server round trips over loopback: latency p50/p99 and chunks/s at 1, 8 and 64 concurrent clients.
+
+    python benchmarks/serve_latency.py --config tiny --clients 1 8 64 [--requests 50] [--out rows.jsonl]
+    python benchmarks/serve_latency.py --policy ID --store DIR ...       # a finetune artifact instead
+    python benchmarks/serve_latency.py --server ws://HOST:PORT ...       # a server that is already running
+
+The server (`vipra_jax.serving.PolicyServer`, the one `vipra serve` runs) starts in a child process, compiles its
+batch sizes, and answers `/healthz`; then each of N client threads (one websocket connection each, as N robots)
+sends `--requests` observations (frames t-1, t, an instruction, its own seed) one after the other. Per request:
+the round trip, the server's `infer_ms` (the batch's policy call) and `queue_ms` (waiting for the batch window and
+the batch before); transport = round trip - infer - queue (msgpack, websocket, loopback, Python). Without
+`--policy`, the policy has random weights of the preset's shapes (BPE text: no MiniLM weights needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+from rows import emit  # benchmarks/ is on sys.path when run as a script
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+INSTRUCTIONS = (
+    "put the spoon on the towel",
+    "put carrot on plate",
+    "stack the green block on the yellow block",
+    "put eggplant into yellow basket",
+)
+
+
+def random_policy(config: str):
+    """A `Policy` of the preset's shapes with random weights (BPE text over the four instructions)."""
+    from flax import nnx  # noqa: PLC0415
+
+    from vipra_jax import config as C  # noqa: PLC0415
+    from vipra_jax.models.build_tokenizer import tokenizer_shape  # noqa: PLC0415
+    from vipra_jax.models.build_video import transformer_shape  # noqa: PLC0415
+    from vipra_jax.models.text import BPETokenizer  # noqa: PLC0415
+    from vipra_jax.models.video_model import VideoModelShape  # noqa: PLC0415
+    from vipra_jax.models.vq_tokenizer import VQTokenizer  # noqa: PLC0415
+    from vipra_jax.policy.build import policy_model  # noqa: PLC0415
+    from vipra_jax.policy.normalize import ActionStats  # noqa: PLC0415
+    from vipra_jax.policy.policy import Policy, TextRows  # noqa: PLC0415
+
+    cfg = C.preset(config)
+    bpe = BPETokenizer.train(list(INSTRUCTIONS), 300)
+    tshape = tokenizer_shape(cfg)
+    grid = cfg.data.image_size // tshape.downsample
+    shape = VideoModelShape(
+        transformer=transformer_shape(cfg),
+        text_encoder="bpe",
+        text_vocab=bpe.vocab_size,
+        text_len=cfg.pretrain.model.text_len,
+        image_codes=int(np.prod(tshape.levels)),
+        image_tokens=grid * grid,
+        latent_codes=cfg.latent.model.codebook_size,
+        codes_per_transition=cfg.latent.model.code_grid**2,
+        latent_chunk=cfg.pretrain.model.latent_chunk,
+    )
+    model = policy_model(cfg, shape, seed=0)
+    tok = VQTokenizer(tshape, rngs=nnx.Rngs(0))
+    stats = ActionStats((0.0,) * 7, (0.01,) * 6 + (1.0,))
+    return Policy(model, tok, stats, TextRows("bpe", shape.text_len, bpe))
+
+
+def _serve(args) -> None:
+    """The child process: the server on `args.port` until killed."""
+    import asyncio  # noqa: PLC0415
+    import logging  # noqa: PLC0415
+
+    from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
+
+    logging.basicConfig(level=logging.WARNING)
+    if args.policy:
+        from vipra_jax.artifacts import Store  # noqa: PLC0415
+        from vipra_jax.policy.build import load_policy  # noqa: PLC0415
+
+        store = Store(args.store)
+        art = store.find(args.policy)
+        policy, name = load_policy(store, art), f"{art.stage}/{art.id}"
+    else:
+        policy, name = random_policy(args.config), f"random {args.config}"
+    server = PolicyServer(policy, {"artifact": name}, ServeConfig(batch_sizes=tuple(args.batch_sizes)))
+    server.warm_up()
+    asyncio.run(server.serve("127.0.0.1", args.port))
+
+
+def _wait_healthy(port: int, proc: subprocess.Popen, timeout: float = 900) -> None:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if proc.poll() is not None:
+            raise SystemExit(f"serve_latency: the server exited with {proc.returncode}")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.5)
+    raise SystemExit("serve_latency: the server did not become ready")
+
+
+def measure(uri: str, clients: int, requests: int, warmup: int = 3) -> dict:
+    from vipra_jax.serving.client import PolicyClient  # noqa: PLC0415
+
+    conns = [PolicyClient(uri) for _ in range(clients)]
+    s = conns[0].metadata["image_size"]
+    frames = np.random.default_rng(0).integers(0, 256, (2, s, s, 3), dtype=np.uint8)
+    rows: list[list[tuple[float, float, float, int]]] = [[] for _ in range(clients)]
+    start = threading.Barrier(clients + 1)
+
+    def robot(c: int) -> None:
+        for i in range(warmup):
+            conns[c].infer({"images": frames, "prompt": INSTRUCTIONS[c % 4], "seed": i})
+        start.wait()
+        for i in range(requests):
+            tic = time.perf_counter()
+            reply = conns[c].infer({"images": frames, "prompt": INSTRUCTIONS[c % 4], "seed": c * requests + i})
+            rtt = 1000 * (time.perf_counter() - tic)
+            t = reply["server_timing"]
+            rows[c].append((rtt, t["infer_ms"], t["queue_ms"], t["batch"]))
+
+    threads = [threading.Thread(target=robot, args=(c,)) for c in range(clients)]
+    for t in threads:
+        t.start()
+    start.wait()
+    tic = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - tic
+    meta = conns[0].metadata
+    for c in conns:
+        c.close()
+    a = np.array([r for rs in rows for r in rs])
+    rtt, infer, queue, batch = a.T
+    transport = rtt - infer - queue
+    pct = lambda v, q: float(np.percentile(v, q))  # noqa: E731
+    return {
+        "benchmark": "serve_latency",
+        "policy": meta.get("artifact"),
+        "device": meta.get("device"),
+        "clients": clients,
+        "requests": int(len(a)),
+        "rtt_ms_p50": pct(rtt, 50),
+        "rtt_ms_p99": pct(rtt, 99),
+        "infer_ms_p50": pct(infer, 50),
+        "queue_ms_p50": pct(queue, 50),
+        "transport_ms_p50": pct(transport, 50),
+        "transport_ms_p99": pct(transport, 99),
+        "mean_batch": float(batch.mean()),
+        "chunks_per_s": len(a) / wall,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="tiny", help="preset of the random-weight policy (tiny, cpu, small)")
+    p.add_argument("--policy", default=None, help="a finetune artifact instead (with --store)")
+    p.add_argument("--store", default="artifacts")
+    p.add_argument("--server", default=None, help="measure a running server instead of starting one")
+    p.add_argument("--clients", type=int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--requests", type=int, default=50, help="per client")
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64])
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--out", default=None)
+    p.add_argument("--_serve", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args._serve:
+        _serve(args)
+        return
+    proc = None
+    uri = args.server
+    if uri is None:
+        cmd = [sys.executable, __file__, "--_serve", "--config", args.config, "--store", args.store]
+        cmd += ["--port", str(args.port), "--batch-sizes", *map(str, args.batch_sizes)]
+        cmd += ["--policy", args.policy] if args.policy else []
+        proc = subprocess.Popen(cmd)
+        uri = f"ws://127.0.0.1:{args.port}"
+    try:
+        if proc is not None:
+            _wait_healthy(args.port, proc)
+        for n in args.clients:
+            row = measure(uri, n, args.requests)
+            row.update(date=dt.date.today().isoformat(), config=args.policy or args.config)
+            emit(row, args.out)
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+
+
+if __name__ == "__main__":
+    main()
