@@ -220,7 +220,8 @@ JPEG_DATA = base64.b64encode(cv2.imencode(".jpg", np.zeros((64, 64, 3), np.uint8
         (lambda b: rewrite(b, meta={"schema_version": "9"}), "schema_version 9, this reader knows 1"),
         (
             lambda b: rewrite(b, schema_names={"/camera/3rd_view": "sensor_msgs/Image"}),
-            "/camera/3rd_view: wrong schema: expected 'foxglove.CompressedImage'",
+            "/camera/3rd_view: wrong schema: expected one of foxglove.CompressedImage (jsonschema/json), "
+            "foxglove.CompressedImage (protobuf/protobuf), foxglove.RawImage (jsonschema/json)",
         ),
         (lambda b: rewrite(b, drop_topics=("/action",)), "/action: channel missing"),
         (lambda b: rewrite(b, edit=nan_action_at_10), "/action: step 10: non-finite value in 'action'"),
@@ -244,7 +245,7 @@ JPEG_DATA = base64.b64encode(cv2.imencode(".jpg", np.zeros((64, 64, 3), np.uint8
         ),
         (
             lambda b: rewrite(b, edit=lambda t, s, d: d[:-2] if t == "/proprio" else d),
-            "/proprio: message is not valid JSON",
+            "/proprio: step 0: message is not valid JSON",
         ),
     ],
 )

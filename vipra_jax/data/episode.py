@@ -18,6 +18,7 @@ METADATA_NAME = "vipra.episode"
 ACTION_TOPIC = "/action"
 PROPRIO_TOPIC = "/proprio"
 IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
+RAW_IMAGE_SCHEMA_NAME = "foxglove.RawImage"  # read too (the Foxglove SDK writes it), never written here
 ACTION_SCHEMA_NAME = "vipra.Action"
 PROPRIO_SCHEMA_NAME = "vipra.Proprio"
 # `CompressedImage.format` values this code writes and reads: png (lossless, the default) and jpeg.

@@ -35,6 +35,7 @@ from vipra_jax.data.episode import (
     PROPRIO_JSON_SCHEMA,
     PROPRIO_SCHEMA_NAME,
     PROPRIO_TOPIC,
+    RAW_IMAGE_SCHEMA_NAME,
     SCHEMA_VERSION,
     Episode,
     EpisodeError,
@@ -207,15 +208,103 @@ def _check_channel(path: Path, channels: dict[str, tuple[str, str, str]], topic:
         )
 
 
+# The image layouts a camera topic may hold: Foxglove's CompressedImage or RawImage, as JSON (jsonschema) or as
+# protobuf (the Foxglove SDK's native channels); (schema name, schema encoding, message encoding) -> layout.
+IMAGE_LAYOUTS = {
+    (IMAGE_SCHEMA_NAME, SchemaEncoding.JSONSchema, MessageEncoding.JSON): "compressed/json",
+    (IMAGE_SCHEMA_NAME, SchemaEncoding.Protobuf, MessageEncoding.Protobuf): "compressed/protobuf",
+    (RAW_IMAGE_SCHEMA_NAME, SchemaEncoding.JSONSchema, MessageEncoding.JSON): "raw/json",
+    (RAW_IMAGE_SCHEMA_NAME, SchemaEncoding.Protobuf, MessageEncoding.Protobuf): "raw/protobuf",
+}
+# RawImage encodings -> (channels, whether the channel order is BGR)
+RAW_ENCODINGS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True), "mono8": (1, False)}
+
+
+def _image_layout(path: Path, channels: dict[str, tuple[str, str, str]], topic: str) -> str:
+    if topic not in channels:
+        raise EpisodeError(f"{path}: {topic}: channel missing (have {sorted(channels) or 'none'})")
+    layout = IMAGE_LAYOUTS.get(channels[topic])
+    if layout is None:
+        known = ", ".join(f"{n} ({se}/{me})" for n, se, me in IMAGE_LAYOUTS)
+        got_schema, got_schema_enc, got_msg_enc = channels[topic]
+        raise EpisodeError(
+            f"{path}: {topic}: wrong schema: expected one of {known}, "
+            f"got {got_schema!r} ({got_schema_enc}/{got_msg_enc})"
+        )
+    return layout
+
+
+class _ImageDecoder:
+    """Message bytes of an image topic -> its fields (format/data, or width/height/encoding/step/data)."""
+
+    def __init__(self, path: Path, topic: str, layout: str, schema: Any):
+        self.path, self.topic, self.layout = path, topic, layout
+        self._proto = None
+        if layout.endswith("/protobuf"):
+            from mcap_protobuf.decoder import DecoderFactory  # noqa: PLC0415 (protobuf loads only when needed)
+
+            try:
+                self._proto = DecoderFactory().decoder_for(MessageEncoding.Protobuf, schema)
+            except Exception as e:
+                raise EpisodeError(f"{path}: {topic}: its protobuf schema cannot be loaded ({e})") from None
+
+    def fields(self, step: int, data: bytes) -> dict[str, Any]:
+        where = f"{self.path}: {self.topic}: step {step}"
+        if self._proto is None:
+            try:
+                payload = json.loads(data)
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise EpisodeError(f"{where}: message is not valid JSON ({e})") from None
+            if not isinstance(payload, dict):
+                raise EpisodeError(f"{where}: expected a JSON object, got {type(payload).__name__}")
+            try:
+                payload["data"] = base64.b64decode(payload["data"], validate=True)
+            except (KeyError, ValueError, TypeError):
+                raise EpisodeError(f"{where}: field 'data' is not base64 image data") from None
+            return payload
+        try:
+            msg = self._proto(data)
+        except Exception as e:
+            raise EpisodeError(f"{where}: not a protobuf {self.layout.split('/')[0]} image ({e})") from None
+        keys = (
+            ("format", "data")
+            if self.layout.startswith("compressed")
+            else ("width", "height", "encoding", "step", "data")
+        )
+        return {k: getattr(msg, k) for k in keys}
+
+    def frame(self, step: int, data: bytes, hw: tuple[int, int]) -> np.ndarray:
+        payload = self.fields(step, data)
+        if self.layout.startswith("raw"):
+            return _decode_raw(f"{self.path}: {self.topic}: step {step}", payload, hw)
+        return _decode_frame(self.path, self.topic, step, payload, hw)
+
+
+def _decode_raw(where: str, payload: dict[str, Any], hw: tuple[int, int]) -> np.ndarray:
+    enc = payload.get("encoding")
+    if enc not in RAW_ENCODINGS:
+        raise EpisodeError(f"{where}: field 'encoding': expected one of {list(RAW_ENCODINGS)}, got {enc!r}")
+    c, bgr = RAW_ENCODINGS[enc]
+    w, h, step, data = payload.get("width"), payload.get("height"), payload.get("step"), payload["data"]
+    if (h, w) != hw:
+        raise EpisodeError(f"{where}: wrong image size {w}x{h} (WxH), metadata says {hw[1]}x{hw[0]}")
+    if not isinstance(step, int) or step < w * c or len(data) != step * h:
+        raise EpisodeError(f"{where}: field 'step' {step!r} and {len(data)} data bytes do not hold {w}x{h} {enc}")
+    img = np.frombuffer(data, np.uint8).reshape(h, step)[:, : w * c].reshape(h, w, c)
+    if c == 1:
+        img = np.repeat(img, 3, axis=2)
+    img = img[..., :3]
+    return np.ascontiguousarray(img[..., ::-1] if bgr else img)
+
+
 def _decode_frame(path: Path, topic: str, step: int, payload: dict[str, Any], hw: tuple[int, int]) -> np.ndarray:
     where = f"{path}: {topic}: step {step}"
     fmt = payload.get("format")
+    if fmt == "jpg":  # Foxglove's docs name the format "jpeg"; some writers say "jpg"
+        fmt = "jpeg"
     if fmt not in FRAME_FORMATS:
         raise EpisodeError(f"{where}: field 'format': expected one of {list(FRAME_FORMATS)}, got {fmt!r}")
-    try:
-        data = base64.b64decode(payload["data"], validate=True)
-    except (KeyError, ValueError, TypeError):
-        raise EpisodeError(f"{where}: field 'data' is not base64 image data") from None
+    data = payload["data"]
     if not data.startswith(_FRAME_MAGIC[fmt]):
         raise EpisodeError(f"{where}: field 'format' says {fmt!r}, but 'data' is not {fmt} data")
     # IMREAD_COLOR reads both formats; a png must hold 8-bit RGB, which IMREAD_COLOR gives back unchanged.
@@ -292,40 +381,63 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
             for ch in summary.channels.values()
         }
         img_topic = image_topic(meta.camera)
+        layout = _image_layout(path, channels, img_topic)
+        image_schema = next(summary.schemas.get(c.schema_id) for c in summary.channels.values() if c.topic == img_topic)
+        decoder = _ImageDecoder(path, img_topic, layout, image_schema)
         wanted = {img_topic: IMAGE_SCHEMA_NAME}
         if sizes["action_dim"]:
             wanted[ACTION_TOPIC] = ACTION_SCHEMA_NAME
         if sizes["proprio_dim"]:
             wanted[PROPRIO_TOPIC] = PROPRIO_SCHEMA_NAME
         for topic, schema_name in wanted.items():
-            _check_channel(path, channels, topic, schema_name)
+            if topic != img_topic:
+                _check_channel(path, channels, topic, schema_name)
 
-        by_topic: dict[str, list[tuple[int, dict[str, Any]]]] = {t: [] for t in wanted}
+        # step t of a topic is its t-th message in log-time order (writers number sequences from 0 or 1, or not at
+        # all); (log time, sequence) breaks no tie, so two messages of one topic at one log time are refused
+        by_topic: dict[str, list[tuple[int, int, bytes]]] = {t: [] for t in wanted}
         topic = "?"
         try:
             for _schema, channel, message in reader.iter_messages(topics=list(wanted)):
                 topic = channel.topic
-                by_topic[topic].append((message.sequence, json.loads(message.data)))
-        except json.JSONDecodeError as e:
-            raise EpisodeError(f"{path}: {topic}: message is not valid JSON ({e})") from None
+                by_topic[topic].append((message.log_time, message.sequence, message.data))
         except Exception as e:
             raise EpisodeError(f"{path}: {topic}: damaged MCAP data ({type(e).__name__}: {e})") from None
 
     n = sizes["num_steps"]
     hw = (sizes["image_height"], sizes["image_width"])
+    ordered: dict[str, list[bytes]] = {}
     for topic, msgs in by_topic.items():
         if len(msgs) != n:
             raise EpisodeError(f"{path}: {topic}: {len(msgs)} messages, metadata says num_steps={n}")
-        msgs.sort(key=lambda sm: sm[0])
-        if [s for s, _ in msgs] != list(range(n)):
-            raise EpisodeError(f"{path}: {topic}: message sequence numbers are not 0..{n - 1}")
-    frames = np.stack([_decode_frame(path, img_topic, s, p, hw) for s, p in by_topic[img_topic]])
-    actions = _vectors(path, ACTION_TOPIC, "action", by_topic.get(ACTION_TOPIC), sizes["action_dim"])
-    proprio = _vectors(path, PROPRIO_TOPIC, "state", by_topic.get(PROPRIO_TOPIC), sizes["proprio_dim"])
+        msgs.sort(key=lambda m: (m[0], m[1]))
+        for a, b in zip(msgs, msgs[1:], strict=False):
+            if a[0] == b[0]:
+                raise EpisodeError(
+                    f"{path}: {topic}: two messages at log time {a[0]} ns: steps are ordered by log time, "
+                    "so each step needs its own"
+                )
+        ordered[topic] = [m[2] for m in msgs]
+    frames = np.stack([decoder.frame(t, d, hw) for t, d in enumerate(ordered[img_topic])])
+    vectors = {
+        t: [(i, _json_payload(path, t, i, d)) for i, d in enumerate(ordered[t])] for t in ordered if t != img_topic
+    }
+    actions = _vectors(path, ACTION_TOPIC, "action", vectors.get(ACTION_TOPIC), sizes["action_dim"])
+    proprio = _vectors(path, PROPRIO_TOPIC, "state", vectors.get(PROPRIO_TOPIC), sizes["proprio_dim"])
     try:
         return Episode(frames=frames, actions=actions, proprio=proprio, meta=meta)
     except EpisodeError as e:
         raise EpisodeError(f"{path}: {e}") from None
+
+
+def _json_payload(path: Path, topic: str, step: int, data: bytes) -> dict[str, Any]:
+    try:
+        payload = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise EpisodeError(f"{path}: {topic}: step {step}: message is not valid JSON ({e})") from None
+    if not isinstance(payload, dict):
+        raise EpisodeError(f"{path}: {topic}: step {step}: expected a JSON object, got {type(payload).__name__}")
+    return payload
 
 
 def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
@@ -339,10 +451,23 @@ def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
             raise EpisodeError(f"{path}: frames {want.min()}..{want.max()} asked for, the episode has {n} steps")
         needed, got = set(want.tolist()), {}
         topic = image_topic(meta.camera)
+        summary = reader.get_summary()
+        channels = {
+            ch.topic: (
+                summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
+                summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
+                ch.message_encoding,
+            )
+            for ch in summary.channels.values()
+        }
+        layout = _image_layout(path, channels, topic)
+        schema = next(summary.schemas.get(c.schema_id) for c in summary.channels.values() if c.topic == topic)
+        decoder = _ImageDecoder(path, topic, layout, schema)
         try:
-            for _schema, _channel, message in reader.iter_messages(topics=[topic]):
-                if message.sequence in needed:
-                    got[message.sequence] = _decode_frame(path, topic, message.sequence, json.loads(message.data), hw)
+            # log-time order, as read_episode (iter_messages yields log-time order by default)
+            for step, (_schema, _channel, message) in enumerate(reader.iter_messages(topics=[topic])):
+                if step in needed:
+                    got[step] = decoder.frame(step, message.data, hw)
                     if len(got) == len(needed):
                         break
         except EpisodeError:
@@ -360,6 +485,10 @@ def _vectors(path: Path, topic: str, field: str, msgs: list[tuple[int, dict]] | 
         return None
     rows = []
     for step, payload in msgs:
+        if "step" in payload and payload["step"] != step:  # optional; where present it must agree with log time
+            raise EpisodeError(
+                f"{path}: {topic}: the message at log-time position {step} says step {payload['step']!r}"
+            )
         vec = payload.get(field)
         if not isinstance(vec, list) or len(vec) != dim or not all(isinstance(x, int | float) for x in vec):
             raise EpisodeError(f"{path}: {topic}: step {step}: field {field!r}: expected {dim} numbers, got {vec!r}")
