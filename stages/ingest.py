@@ -6,7 +6,8 @@
 
 Frames are centre-cropped and resized to `data.image_size`; LeRobot episodes are resampled to `data.fps`; bad
 episodes are skipped (`ingest.on_error refuse` stops instead) and counted in the manifest. The artifact id covers
-the data and ingest config and the dataset's file listing, so re-running on the same dataset is a cache hit.
+the data and ingest config and the dataset's files (their content: `fingerprint`), so re-running on the same
+dataset is a cache hit and an edited one is not; `--force` rebuilds anyway.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def _stderr(s: str) -> None:
     print(s, file=sys.stderr)
 
 
-def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: Store, log=_stderr):
+def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: Store, log=_stderr, force: bool = False):
     c = cfg.ingest
     want_actions = kind == "demos" or c.keep_actions
     ds = LeRobotDataset(path, c.camera, c.action_key if want_actions else "", c.state_key)
@@ -48,10 +49,12 @@ def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: S
         "fps": ds.fps,
     }
     log(f"[ingest] LeRobot {ds.version} at {path}: {len(ds)} episodes, camera {ds.camera}, {ds.fps:g} fps")
-    return ingest(ds.episodes(), kind=kind, cfg=cfg, store=store, source_info=info, code=CODE, log=log)
+    return ingest(ds.episodes(), kind=kind, cfg=cfg, store=store, source_info=info, code=CODE, log=log, force=force)
 
 
-def ingest_videos(directory: str | Path, labels: str | Path, cfg: config_lib.Config, store: Store, log=_stderr):
+def ingest_videos(
+    directory: str | Path, labels: str | Path, cfg: config_lib.Config, store: Store, log=_stderr, force: bool = False
+):
     table = read_labels(labels, cfg.ingest.use_template)
     info = {
         "format": "videos",
@@ -61,7 +64,9 @@ def ingest_videos(directory: str | Path, labels: str | Path, cfg: config_lib.Con
         "labelled_clips": len(table),
     }
     log(f"[ingest] {len(table)} labelled clips in {directory}")
-    return ingest(clips(directory, table), kind="videos", cfg=cfg, store=store, source_info=info, code=CODE, log=log)
+    return ingest(
+        clips(directory, table), kind="videos", cfg=cfg, store=store, source_info=info, code=CODE, log=log, force=force
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -78,14 +83,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--labels", required=True, help="labels JSON: [{id, label, template}] or {id: label}")
     for p in sub.choices.values():
         p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+        p.add_argument("--force", action="store_true", help="rebuild even if the store holds this ingest")
     try:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
         store = Store(args.store) if args.store else default_store()
         if args.source == "lerobot":
-            art = ingest_lerobot(args.path, args.kind, cfg, store)
+            art = ingest_lerobot(args.path, args.kind, cfg, store, force=args.force)
         else:
-            art = ingest_videos(args.path, args.labels, cfg, store)
+            art = ingest_videos(args.path, args.labels, cfg, store, force=args.force)
     except (ConfigError, ArtifactError, EpisodeError, IngestError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

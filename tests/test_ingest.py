@@ -108,7 +108,7 @@ def test_lerobot_bad_input_is_named(tmp_path, capsys):
     art = ingest_lerobot(root, "demos", CFG, store, log=lambda s: None)
     assert art.metrics["episodes"] == 1 and art.metrics["skipped"] == 2
     reasons = art.metrics["skipped_reasons"]
-    assert "episode_000001.mp4: OpenCV cannot open this video" in reasons[0] or "could not be decoded" in reasons[0]
+    assert "episode_000001.mp4: OpenCV cannot open this video" in reasons[0] or "undecodable video" in reasons[0]
     assert "6 steps after resampling" in reasons[1] and "ingest.min_steps=10" in reasons[1]
     with pytest.raises(IngestError, match="episode_000001.mp4"):
         ingest_lerobot(root, "demos", C.override(CFG, {"ingest.on_error": "refuse"}), store, log=lambda s: None)
@@ -190,3 +190,66 @@ def test_prefetch_is_bounded_and_passes_errors_on():
 
     with pytest.raises(IngestError, match="boom"):
         list(prefetch(failing(), depth=2))
+
+
+def _damage_video_stream(path):
+    """Zero an mp4's media data: the container still opens (frame count and all) but no frame decodes, as an AV1
+    file does on an OpenCV without an AV1 decoder."""
+    b = bytearray(path.read_bytes())
+    i = b.find(b"mdat")
+    size = int.from_bytes(b[i - 4 : i], "big")
+    b[i + 4 : i - 4 + size] = bytes(size - 8)
+    path.write_bytes(bytes(b))
+
+
+def test_an_edited_dataset_misses_the_cache_and_force_rebuilds(tmp_path):
+    root = write_v21(tmp_path / "ds")
+    store = Store(tmp_path / "store")
+    art = ingest_lerobot(root, "demos", CFG, store, log=lambda s: None)
+    assert read_episode(episode_paths(art.path / "episodes")[0]).meta.instruction == TASKS[0]
+    # one task string edited in place, same length: the file's size (and listing) do not change
+    eps = root / "meta/episodes.jsonl"
+    before = eps.stat().st_size
+    edited = TASKS[0][:-1] + ("X" if TASKS[0][-1] != "X" else "Y")
+    eps.write_text(eps.read_text().replace(TASKS[0], edited))
+    assert eps.stat().st_size == before
+    again = ingest_lerobot(root, "demos", CFG, store, log=lambda s: None)
+    assert again.id != art.id
+    assert read_episode(episode_paths(again.path / "episodes")[0]).meta.instruction == edited
+    # --force rebuilds the same id (same content) and says so
+    lines = []
+    assert cli.main(["ingest", "lerobot", str(root), "--kind", "demos", "--store", str(store.root), "--force",
+                     "--ingest.min_steps", "10", "--data.image_size", "32"]) == 0  # fmt: skip
+    forced = store.latest("demos")
+    assert forced.id == again.id and forced.manifest["created"] >= again.manifest["created"]
+    assert ingest_lerobot(root, "demos", CFG, store, log=lines.append).id == again.id and "cache hit" in lines[-1]
+
+
+def test_ingested_episodes_carry_camera_robot_type_and_unknown_success(tmp_path):
+    root = write_v30(tmp_path / "ds")
+    art = ingest_lerobot(root, "demos", CFG, Store(tmp_path / "store"), log=lambda s: None)
+    e = read_episode(episode_paths(art.path / "episodes")[0])
+    assert e.meta.camera == "cam"  # observation.images.cam
+    assert e.meta.embodiment == "widowx"  # info.json's robot_type
+    assert e.meta.success is None  # LeRobot does not say
+    index = json.loads((art.path / "index.json").read_text())
+    assert {(r["camera"], r["embodiment"], r["success"]) for r in index} == {("cam", "widowx", None)}
+    over = C.override(CFG, {"ingest.embodiment": "bridge_widowx"})
+    art2 = ingest_lerobot(root, "demos", over, Store(tmp_path / "store"), log=lambda s: None)
+    assert read_episode(episode_paths(art2.path / "episodes")[1]).meta.embodiment == "bridge_widowx"
+
+
+def test_every_episode_of_an_undecodable_shared_video_is_named_undecodable(tmp_path):
+    root = write_v30(tmp_path / "ds")
+    _damage_video_stream(root / f"videos/{CAMERA}/chunk-000/file-000.mp4")
+    with pytest.raises(IngestError, match="no episode could be ingested") as e:
+        ingest_lerobot(root, "videos", CFG, Store(tmp_path / "s"), log=lambda s: None)
+    assert "3 skipped" in str(e.value)
+    reasons = []
+    with pytest.raises(IngestError):
+        ingest_lerobot(root, "videos", CFG, Store(tmp_path / "s"), log=reasons.append)
+    skipped = [r for r in reasons if r.startswith("[ingest] skipped")]
+    assert len(skipped) == 3  # all three episodes of the file, none "ends at frame 0"
+    for r in skipped:
+        assert "file-000.mp4: undecodable video (codec FMP4): not one frame decodes" in r, r  # mp4v reads as FMP4
+        assert "ends at frame" not in r

@@ -81,11 +81,15 @@ class EpisodeMeta:
     embodiment: str
     fps: float
     seed: int
-    success: bool
+    success: bool | None  # None: not known (ingested data that does not say); stored as `null`
     camera: str = "3rd_view"
 
 
-META_TYPES: dict[str, type] = typing.get_type_hints(EpisodeMeta)
+# each field's type; `NULLABLE_META` fields may also be None
+NULLABLE_META = frozenset({"success"})
+META_TYPES: dict[str, type] = {
+    k: bool if k in NULLABLE_META else t for k, t in typing.get_type_hints(EpisodeMeta).items()
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,6 +132,8 @@ def check_episode(ep: Episode, where: str) -> None:
         raise EpisodeError(f"{where}: meta: expected EpisodeMeta, got {type(ep.meta).__name__}")
     for name, tp in META_TYPES.items():
         v = getattr(ep.meta, name)
+        if v is None and name in NULLABLE_META:
+            continue
         ok = isinstance(v, tp) and not (tp is not bool and isinstance(v, bool))
         if tp is float:
             ok = isinstance(v, int | float) and not isinstance(v, bool)

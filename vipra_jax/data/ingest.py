@@ -72,12 +72,34 @@ def prefetch(items: Iterable, depth: int) -> Iterator:
         t.join(timeout=5)
 
 
+# Metadata and tables are hashed whole; a large video by its size and its first and last MiB (a re-encode or a
+# replaced file changes those; hashing every byte of a terabyte of video on each ingest would not be cheap).
+WHOLE_SUFFIXES = frozenset({".json", ".jsonl", ".parquet", ".csv", ".txt", ".yaml", ".yml", ".md"})
+WHOLE_BYTES = 8 << 20
+EDGE_BYTES = 1 << 20
+
+
+def _file_digest(p: Path, size: int) -> str:
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        if size <= WHOLE_BYTES or p.suffix.lower() in WHOLE_SUFFIXES:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        else:
+            h.update(f.read(EDGE_BYTES))
+            f.seek(size - EDGE_BYTES)
+            h.update(f.read(EDGE_BYTES))
+    return h.hexdigest()
+
+
 def fingerprint(root: str | Path) -> str:
-    """sha256 over the dataset's file listing (relative path, size): a changed dataset gets a new artifact id."""
+    """sha256 over the dataset's files: relative path, size and content (`_file_digest`), so an edited task string
+    of the same length, a replaced parquet or video gives a new artifact id, not a stale cache hit."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(x for x in root.rglob("*") if x.is_file()):
-        h.update(f"{p.relative_to(root).as_posix()}\0{p.stat().st_size}\n".encode())
+        size = p.stat().st_size
+        h.update(f"{p.relative_to(root).as_posix()}\0{size}\0{_file_digest(p, size)}\n".encode())
     return h.hexdigest()
 
 
@@ -110,15 +132,15 @@ def to_episode(src: SourceEpisode, cfg: Config, kind: str, source_format: str) -
             else a[idx]
         )
     proprio = src.state[idx].astype(np.float32) if src.state is not None else None
-    embodiment = c.embodiment or ("human" if source_format == "videos" else "lerobot")
+    embodiment = c.embodiment or src.embodiment or ("human" if source_format == "videos" else "lerobot")
     meta = EpisodeMeta(
         task=f"{source_format}:{src.name.split('/')[0]}",
         instruction=src.instruction,
         embodiment=embodiment,
         fps=float(fps),
         seed=0,
-        success=True,
-        camera="3rd_view",
+        success=src.success,
+        camera=src.camera,
     )
     try:
         return Episode(square_resize(src.frames[idx], cfg.data.image_size), actions, proprio, meta)
@@ -135,11 +157,12 @@ def ingest(
     source_info: Mapping[str, Any],
     code: CodeVersion,
     log: Callable[[str], None] = print,
+    force: bool = False,
 ) -> Artifact:
     """Write every usable episode of `source` into a `kind` ("videos" / "demos") artifact of `store`.
 
     `code` is the version of the code that reads the source and writes the episodes (the caller's module, which
-    imports the source readers), part of the artifact id.
+    imports the source readers), part of the artifact id. `force` rebuilds an artifact the store already holds.
     """
     if kind not in ("videos", "demos"):
         raise IngestError(f"kind: expected 'videos' or 'demos', got {kind!r}")
@@ -168,7 +191,17 @@ def ingest(
             (build_dir / name).write_bytes(
                 encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
             )
-            index.append({"file": name, "source": item.name, "instruction": ep.meta.instruction, "steps": ep.num_steps})
+            index.append(
+                {
+                    "file": name,
+                    "source": item.name,
+                    "instruction": ep.meta.instruction,
+                    "steps": ep.num_steps,
+                    "camera": ep.meta.camera,
+                    "embodiment": ep.meta.embodiment,
+                    "success": ep.meta.success,
+                }
+            )
         if not index:
             raise IngestError(
                 f"{source_info.get('path')}: no episode could be ingested ({len(skipped)} skipped"
@@ -184,7 +217,7 @@ def ingest(
             "instructions": len({r["instruction"] for r in index}),
         }
 
-    art, built = store.build(kind, SCHEMA_VERSION, config, {}, 0, produce, code=code)
+    art, built = store.build(kind, SCHEMA_VERSION, config, {}, 0, produce, code=code, force=force)
     log(
         f"[ingest] {'built' if built else 'cache hit'} {kind}/{art.id}: {art.metrics['episodes']} episodes, "
         f"{art.metrics['skipped']} skipped -> {art.path}"

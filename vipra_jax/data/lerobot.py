@@ -36,6 +36,15 @@ class SourceEpisode:
     state: Float32[np.ndarray, "T S"] | None
     instruction: str
     fps: float
+    camera: str = "3rd_view"  # the episode's camera name (no '/')
+    embodiment: str = ""  # what recorded it, where the source says (LeRobot: info.json's robot_type)
+    success: bool | None = None  # None: the source does not say
+
+
+def camera_name(key: str) -> str:
+    """An episode's camera name from a LeRobot feature key: `observation.images.wrist` -> `wrist`."""
+    name = key.rsplit(".", 1)[-1].replace("/", "_").strip()
+    return name or "3rd_view"
 
 
 def _pq():
@@ -91,6 +100,8 @@ class LeRobotDataset:
         if self.camera not in cameras:
             raise IngestError(f"{info_path}: camera {self.camera!r} is not a video/image feature; cameras: {cameras}")
         self.camera_dtype = features[self.camera]["dtype"]
+        robot = self.info.get("robot_type")
+        self.robot_type = robot if isinstance(robot, str) and robot.strip() and "\n" not in robot else ""
         for what, key in (("action", action_key), ("state", state_key)):
             if key and key not in features:
                 raise IngestError(f"{info_path}: {what} key {key!r} is not a feature; features: {sorted(features)}")
@@ -228,7 +239,14 @@ class LeRobotDataset:
         actions = _vectors(table, self.action_key, path) if self.action_key else None
         state = _vectors(table, self.state_key, path) if self.state_key else None
         return SourceEpisode(
-            f"{self.root.name}/episode_{ep:06d}", frames, actions, state, self._instruction(rec, table), self.fps
+            f"{self.root.name}/episode_{ep:06d}",
+            frames,
+            actions,
+            state,
+            self._instruction(rec, table),
+            self.fps,
+            camera=camera_name(self.camera),
+            embodiment=self.robot_type,
         )
 
     def _images(self, table, path: Path) -> np.ndarray:

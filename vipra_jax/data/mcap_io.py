@@ -32,6 +32,7 @@ from vipra_jax.data.episode import (
     IMAGE_SCHEMA_NAME,
     META_TYPES,
     METADATA_NAME,
+    NULLABLE_META,
     PROPRIO_JSON_SCHEMA,
     PROPRIO_SCHEMA_NAME,
     PROPRIO_TOPIC,
@@ -186,7 +187,9 @@ def _parse_meta(path: Path, record: dict[str, str]) -> tuple[EpisodeMeta, dict[s
             raise EpisodeError(f"{where}: missing field {key!r}")
         raw = record[key]
         try:
-            if tp is str:
+            if raw == "null" and key in NULLABLE_META:
+                values[key] = None
+            elif tp is str:
                 values[key] = raw
             elif tp is bool:
                 values[key] = {"true": True, "false": False}[raw]

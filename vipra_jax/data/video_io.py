@@ -23,6 +23,15 @@ def _fourcc(cap: cv2.VideoCapture) -> str:
     return "".join(chr((code >> 8 * i) & 0xFF) for i in range(4)).strip("\x00") or "?"
 
 
+def _undecodable(path: Path, fourcc: str) -> str:
+    hint = (
+        "AV1 needs an OpenCV whose FFmpeg has an AV1 decoder (opencv-python-headless >= 5.1 from PyPI has dav1d)"
+        if fourcc.lower().startswith("av01")
+        else "OpenCV's FFmpeg has no working decoder for this stream, or the stream is damaged"
+    )
+    return f"{path}: undecodable video (codec {fourcc}): not one frame decodes; {hint}"
+
+
 class VideoCursor:
     """Reads one video file front to back; `take(start, n)` returns frames start..start+n-1 (RGB uint8).
 
@@ -34,6 +43,7 @@ class VideoCursor:
         self.path = Path(path)
         if not self.path.is_file():
             raise IngestError(f"{self.path}: video file not found")
+        self.undecodable: str | None = None  # set once the first frame fails: every later take says the same
         self._open()
 
     def _open(self) -> None:
@@ -44,11 +54,16 @@ class VideoCursor:
         self.next = 0  # index of the frame the next read returns
 
     def take(self, start: int, n: int) -> UInt8[np.ndarray, "n H W 3"]:
+        if self.undecodable:
+            raise IngestError(self.undecodable)
         if start < self.next:
             self.cap.release()
             self._open()
         while self.next < start:
             if not self.cap.grab():
+                if self.next == 0:
+                    self.undecodable = _undecodable(self.path, _fourcc(self.cap))
+                    raise IngestError(self.undecodable)
                 raise IngestError(
                     f"{self.path}: ends at frame {self.next}, before frame {start} (codec {_fourcc(self.cap)})"
                 )
@@ -61,9 +76,12 @@ class VideoCursor:
             frames.append(bgr[..., ::-1])
             self.next += 1
         if len(frames) < n:
-            what = "could not be decoded" if self.next == 0 else f"ends at frame {self.next}"
+            if self.next == 0:
+                self.undecodable = _undecodable(self.path, _fourcc(self.cap))
+                raise IngestError(self.undecodable)
             raise IngestError(
-                f"{self.path}: {what}; frames {start}..{start + n - 1} were asked for (codec {_fourcc(self.cap)})"
+                f"{self.path}: ends at frame {self.next}; frames {start}..{start + n - 1} were asked for "
+                f"(codec {_fourcc(self.cap)})"
             )
         return np.ascontiguousarray(np.stack(frames))
 
@@ -76,7 +94,7 @@ class VideoCursor:
             frames.append(bgr[..., ::-1])
             self.next += 1
         if not frames:
-            raise IngestError(f"{self.path}: no frame could be decoded (codec {_fourcc(self.cap)})")
+            raise IngestError(_undecodable(self.path, _fourcc(self.cap)))
         return np.ascontiguousarray(np.stack(frames))
 
     def close(self) -> None:
