@@ -4,7 +4,7 @@ vipra artifacts ls [--stage S]          one line per artifact, oldest first, wit
 vipra artifacts show ID                 the manifest (ID may be a prefix or stage/prefix)
 vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
 vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]
-vipra episodes validate PATH ...        read and check MCAP episode files (or directories of them)
+vipra episodes validate PATH ... [--action-dim 7]   check MCAP episode files (or directories) against the format
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
 vipra serve --policy ID [--port 8000]     a finetune artifact behind openpi's websocket protocol (docs/serving.md)
@@ -145,7 +145,8 @@ def _cmd_gc(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from vipra_jax.data import EpisodeError, episode_paths, read_episode  # noqa: PLC0415 (cv2 import is slow)
+    from vipra_jax.data import EpisodeError, episode_paths  # noqa: PLC0415 (cv2 import is slow)
+    from vipra_jax.data.mcap_io import validate_episode  # noqa: PLC0415
 
     paths: list[Path] = []
     ok = bad = 0
@@ -162,7 +163,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         paths += found
     for p in paths:
         try:
-            ep = read_episode(p)
+            ep = validate_episode(p, action_dim=args.action_dim)
         except EpisodeError as e:
             bad += 1
             print(f"INVALID  {e}")
@@ -213,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     esub = eps.add_subparsers(dest="cmd", required=True)
     p = esub.add_parser("validate", help="read and check episode files or directories")
     p.add_argument("paths", nargs="+")
+    p.add_argument(
+        "--action-dim",
+        type=int,
+        default=7,
+        help="numbers per action an episode with actions must have (default 7: the project's; 0: any)",
+    )
     p.set_defaults(fn=_cmd_validate)
     return parser
 

@@ -253,3 +253,12 @@ def test_every_episode_of_an_undecodable_shared_video_is_named_undecodable(tmp_p
     for r in skipped:
         assert "file-000.mp4: undecodable video (codec FMP4): not one frame decodes" in r, r  # mp4v reads as FMP4
         assert "ends at frame" not in r
+
+
+def test_demo_actions_must_have_the_declared_dimension(tmp_path):
+    root = write_v21(tmp_path / "ds")
+    cfg = C.override(CFG, {"data.action_dim": 6, "ingest.on_error": "refuse"})
+    with pytest.raises(IngestError, match=r"episode_000000: actions \(action\) have \(7,\) dimensions per step, but "
+                       r"data.action_dim is 6"):  # fmt: skip
+        ingest_lerobot(root, "demos", cfg, Store(tmp_path / "s"), log=lambda s: None)
+    assert not Store(tmp_path / "s").list("demos")

@@ -126,6 +126,11 @@ def to_episode(src: SourceEpisode, cfg: Config, kind: str, source_format: str) -
         if src.actions is None:
             raise IngestError(f"{src.name}: a demo needs actions; set ingest.action_key")
         a = src.actions.astype(np.float32)
+        if a.ndim != 2 or a.shape[1] != cfg.data.action_dim:
+            raise IngestError(
+                f"{src.name}: actions ({c.action_key}) have {a.shape[1:] or 'no'} dimensions per step, but "
+                f"data.action_dim is {cfg.data.action_dim} (the policy's 7-D end-effector deltas and gripper)"
+            )
         actions = (
             resample_actions(a, idx, c.actions, gripper_last=a.shape[1] == cfg.data.action_dim == 7)
             if source_format == "lerobot"

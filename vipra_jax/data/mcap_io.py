@@ -502,9 +502,41 @@ def _vectors(path: Path, topic: str, field: str, msgs: list[tuple[int, dict]] | 
     return np.stack(rows)
 
 
-def validate_episode(path: str | os.PathLike[str]) -> EpisodeMeta:
-    """Fully read `path` (all frames decoded and checked); returns its metadata or raises EpisodeError."""
-    return read_episode(path).meta
+def validate_episode(path: str | os.PathLike[str], action_dim: int = 0) -> Episode:
+    """Check `path` as `vipra episodes validate` does: its metadata record and every JSON message against the
+    shipped JSON Schema (`episode_schema.py`), then everything `read_episode` checks; with `action_dim` > 0, an
+    episode with actions must have that many per step. Returns the episode or raises EpisodeError."""
+    from vipra_jax.data.episode_schema import check_against_schema  # noqa: PLC0415 (jsonschema loads only here)
+
+    path = Path(path)
+    if not path.exists():
+        raise EpisodeError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        reader, summary, meta, sizes = _open_episode(path, f)
+        record = next(dict(m.metadata) for m in reader.iter_metadata() if m.name == METADATA_NAME)
+        check_against_schema(f"{path}: metadata {METADATA_NAME!r}", "metadata", record)
+        parts = {image_topic(meta.camera): "image", ACTION_TOPIC: "action", PROPRIO_TOPIC: "proprio"}
+        json_topics = [
+            ch.topic for ch in summary.channels.values() if ch.topic in parts and ch.message_encoding == "json"
+        ]
+        try:
+            steps = dict.fromkeys(json_topics, 0)
+            for _schema, channel, message in reader.iter_messages(topics=json_topics):
+                t = channel.topic
+                where = f"{path}: {t}: message {steps[t]} in log-time order"
+                check_against_schema(where, parts[t], _json_payload(path, t, steps[t], message.data))
+                steps[t] += 1
+        except EpisodeError:
+            raise
+        except Exception as e:
+            raise EpisodeError(f"{path}: damaged MCAP data ({type(e).__name__}: {e})") from None
+    ep = read_episode(path)
+    if action_dim and ep.actions is not None and ep.actions.shape[1] != action_dim:
+        raise EpisodeError(
+            f"{path}: metadata {METADATA_NAME!r}: field 'action_dim': {ep.actions.shape[1]}, expected {action_dim} "
+            "(7-D end-effector deltas and gripper; --action-dim 0 accepts any)"
+        )
+    return ep
 
 
 def episode_paths(root: str | os.PathLike[str]) -> list[Path]:
