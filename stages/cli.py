@@ -7,6 +7,7 @@ vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]
 vipra episodes validate PATH ... [--action-dim 7]   check MCAP episode files (or directories) against the format
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
+vipra export lerobot ID OUT [--version v3.0|v2.1]   a videos/demos artifact as a LeRobot dataset
 vipra serve --policy ID [--port 8000]     a finetune artifact behind openpi's websocket protocol (docs/serving.md)
 vipra eval-remote --server ws://H:P      the closed-loop Bridge evaluation through such a server
 """
@@ -182,6 +183,20 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 1 if bad or not ok else 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from vipra_jax.data.lerobot_export import export_lerobot  # noqa: PLC0415 (cv2 and pyarrow load only here)
+    from vipra_jax.data.video_io import IngestError  # noqa: PLC0415
+
+    art = _store(args).find(args.id)
+    try:
+        export_lerobot(art, args.out, args.version, log=lambda s: print(s, file=sys.stderr))
+    except IngestError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vipra", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -208,6 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_gc)
 
     sub.add_parser("ingest", help="bring outside data in (see `vipra ingest --help`)")
+    exp = sub.add_parser("export", help="take artifacts out to other tools")
+    esub_x = exp.add_subparsers(dest="cmd", required=True)
+    p = esub_x.add_parser("lerobot", help="a videos or demos artifact as a LeRobot dataset")
+    p.add_argument("id", help="artifact id (prefix, or stage/prefix)")
+    p.add_argument("out", help="output directory (must not exist, or be empty)")
+    p.add_argument("--version", choices=("v3.0", "v2.1"), default="v3.0")
+    p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    p.set_defaults(fn=_cmd_export)
     sub.add_parser("serve", help="serve a policy over websockets (see `vipra serve --help`)")
     sub.add_parser("eval-remote", help="evaluate a served policy closed-loop (see `vipra eval-remote --help`)")
     eps = sub.add_parser("episodes", help="check MCAP episode files")
