@@ -136,6 +136,7 @@ def test_optional_inputs_are_taken_only_when_given(tmp_path):
 
 def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
     from stages.pipeline import compare_stores
+    from vipra_jax.artifacts import payload_digest
 
     a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
     for s in (a, b):
@@ -144,13 +145,15 @@ def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
     stats_b = b.latest("toy_stats")
     manifest = json.loads((stats_b.path / "manifest.json").read_text())
     manifest["files"]["stats.json"]["sha256"] = "0" * 64
+    manifest["payload_digest"] = payload_digest(manifest["files"])  # else the store refuses the edited manifest
     manifest["metrics"]["mean"] = -1.0
     manifest["metrics"]["time/run_seconds"] = 99.0  # timings are not compared
     (stats_b.path / "manifest.json").write_text(json.dumps(manifest))
     diffs = compare_stores(a, b)
-    assert len(diffs) == 2, diffs
+    assert len(diffs) == 3, diffs  # the file, the payload digest over the files' hashes, the metrics
     assert diffs[0].startswith(f"toy_stats/{stats_b.id}: file stats.json differs")
-    assert "field 'metrics' differs" in diffs[1]
+    assert sum("field 'payload_digest' differs" in d for d in diffs) == 1
+    assert sum("field 'metrics' differs" in d for d in diffs) == 1
     build(VIDEOS, C.override(TINY, {"collect.video_episodes_per_task": 2}), 0, a)
     assert any("only in" in d and d.startswith("toy_videos/") for d in compare_stores(a, b))
 
