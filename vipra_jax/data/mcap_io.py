@@ -237,6 +237,24 @@ def _image_layout(path: Path, channels: dict[str, tuple[str, str, str]], topic: 
     return layout
 
 
+def _channel_kinds(summary) -> dict[str, tuple[str, str, str]]:
+    """topic -> (schema name, schema encoding, message encoding) of every channel of a file's summary."""
+    return {
+        ch.topic: (
+            summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
+            summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
+            ch.message_encoding,
+        )
+        for ch in summary.channels.values()
+    }
+
+
+def _image_decoder(path: Path, summary, channels: dict[str, tuple[str, str, str]], topic: str) -> _ImageDecoder:
+    layout = _image_layout(path, channels, topic)
+    schema = next(summary.schemas.get(c.schema_id) for c in summary.channels.values() if c.topic == topic)
+    return _ImageDecoder(path, topic, layout, schema)
+
+
 class _ImageDecoder:
     """Message bytes of an image topic -> its fields (format/data, or width/height/encoding/step/data)."""
 
@@ -375,18 +393,9 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
         raise EpisodeError(f"{path}: no such file")
     with open(path, "rb") as f:
         reader, summary, meta, sizes = _open_episode(path, f)
-        channels = {
-            ch.topic: (
-                summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
-                summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
-                ch.message_encoding,
-            )
-            for ch in summary.channels.values()
-        }
+        channels = _channel_kinds(summary)
         img_topic = image_topic(meta.camera)
-        layout = _image_layout(path, channels, img_topic)
-        image_schema = next(summary.schemas.get(c.schema_id) for c in summary.channels.values() if c.topic == img_topic)
-        decoder = _ImageDecoder(path, img_topic, layout, image_schema)
+        decoder = _image_decoder(path, summary, channels, img_topic)
         wanted = {img_topic: IMAGE_SCHEMA_NAME}
         if sizes["action_dim"]:
             wanted[ACTION_TOPIC] = ACTION_SCHEMA_NAME
@@ -455,17 +464,7 @@ def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
         needed, got = set(want.tolist()), {}
         topic = image_topic(meta.camera)
         summary = reader.get_summary()
-        channels = {
-            ch.topic: (
-                summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "",
-                summary.schemas[ch.schema_id].encoding if ch.schema_id in summary.schemas else "",
-                ch.message_encoding,
-            )
-            for ch in summary.channels.values()
-        }
-        layout = _image_layout(path, channels, topic)
-        schema = next(summary.schemas.get(c.schema_id) for c in summary.channels.values() if c.topic == topic)
-        decoder = _ImageDecoder(path, topic, layout, schema)
+        decoder = _image_decoder(path, summary, _channel_kinds(summary), topic)
         try:
             # log-time order, as read_episode (iter_messages yields log-time order by default)
             for step, (_schema, _channel, message) in enumerate(reader.iter_messages(topics=[topic])):
