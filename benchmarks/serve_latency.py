@@ -20,7 +20,6 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -91,20 +90,6 @@ def _serve(args) -> None:
     server = PolicyServer(policy, {"artifact": name}, ServeConfig(batch_sizes=tuple(args.batch_sizes)))
     server.warm_up()
     asyncio.run(server.serve("127.0.0.1", args.port))
-
-
-def _wait_healthy(port: int, proc: subprocess.Popen, timeout: float = 900) -> None:
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if proc.poll() is not None:
-            raise SystemExit(f"serve_latency: the server exited with {proc.returncode}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.5)
-    raise SystemExit("serve_latency: the server did not become ready")
 
 
 def measure(uri: str, clients: int, requests: int, warmup: int = 3) -> dict:
@@ -185,7 +170,9 @@ def main() -> None:
         uri = f"ws://127.0.0.1:{args.port}"
     try:
         if proc is not None:
-            _wait_healthy(args.port, proc)
+            from vipra_jax.serving.client import wait_until_ready  # noqa: PLC0415
+
+            wait_until_ready("127.0.0.1", args.port, proc)
         for n in args.clients:
             row = measure(uri, n, args.requests)
             row.update(date=dt.date.today().isoformat(), config=args.policy or args.config)

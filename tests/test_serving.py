@@ -22,7 +22,7 @@ from vipra_jax.policy.build import make_policy_model
 from vipra_jax.policy.normalize import ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.serving import wire
-from vipra_jax.serving.client import PolicyClient, ServerError
+from vipra_jax.serving.client import PolicyClient, ServerError, wait_until_ready
 from vipra_jax.serving.request import RequestError, parse_request
 from vipra_jax.serving.server import PolicyServer, ServeConfig
 
@@ -325,14 +325,10 @@ def test_vipra_serve_and_eval_remote_reproduce_the_in_process_eval(pretrained, t
     with open(tmp_path / "serve.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy())
     try:
-        for _ in range(600):
-            assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-2000:]
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                time.sleep(0.5)
+        try:
+            wait_until_ready("127.0.0.1", port, proc, timeout=600)
+        except RuntimeError as e:
+            raise AssertionError(f"{e}: " + (tmp_path / "serve.log").read_text()[-2000:]) from None
         out = tmp_path / "remote"
         argv = ["--server", f"ws://127.0.0.1:{port}", "--like", f"eval/{ev.id}", "--store", str(store.root)]
         rc = serve.eval_remote_main([*argv, "--clients", "2", "--out", str(out)])

@@ -11,6 +11,9 @@ connection stays usable. openpi's client works against the server as it is (docs
 
 from __future__ import annotations
 
+import subprocess
+import time
+import urllib.request
 from typing import Any
 
 import websockets.sync.client as ws_client
@@ -53,3 +56,19 @@ class PolicyClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def wait_until_ready(host: str, port: int, proc: subprocess.Popen | None = None, timeout: float = 900) -> None:
+    """Poll the server's `/healthz` until it answers 200 (it does once every batch size is compiled); raise
+    `RuntimeError` if `proc` (the server's process) exits first or `timeout` seconds pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the server at {host}:{port} exited with {proc.returncode} before it was ready")
+        try:
+            with urllib.request.urlopen(f"http://{host}:{port}/healthz", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.5)
+    raise RuntimeError(f"the server at {host}:{port} was not ready after {timeout:.0f} s")
