@@ -65,6 +65,12 @@ GPU_PLAN = {
             "timeout": 240,
         },
         {
+            "name": "serve_small",
+            "cmd": "python benchmarks/serve_latency.py --config small --clients 1 8 64 "
+            "--out $RESULTS/serve_latency.jsonl",
+            "timeout": 300,
+        },
+        {
             "name": "mfu_small",
             "cmd": "python benchmarks/pretrain_mfu.py --config small --batch 64 --out $RESULTS/pretrain_mfu.jsonl",
             "timeout": 180,
@@ -125,6 +131,7 @@ GPU_SHORT_PLAN = {
         "tokenizer",
         "eval_throughput",
         "latency_small",
+        "serve_small",
         "mfu_small",
         "latency_7b",
         "mfu_1b",
