@@ -51,6 +51,7 @@ class RemotePolicy:
         return ()
 
     def _chunks(self, frames: np.ndarray, prompt_ids: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        frames, prompt_ids, keys = np.asarray(frames), np.asarray(prompt_ids), np.asarray(keys)  # jax arrays here
         n = len(frames)
         out = np.zeros((n, self.horizon, self.action_dim), np.float32)
 
