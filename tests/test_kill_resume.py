@@ -23,8 +23,13 @@ def _fresh_store(root, *artifacts):
     return root
 
 
+# the tokenizer stage alone (not the tokenising of videos and demos that `python -m stages.tokenizer` goes on to):
+# the training run is what a kill interrupts, and three builds of it are the test's whole cost
+BUILD_TOKENIZER = "import sys; from stages.tokenizer import TOKENIZER; sys.exit(TOKENIZER.main(sys.argv[1:]))"
+
+
 def _tokenizer_cmd(root):
-    return [sys.executable, "-m", "stages.tokenizer", *ARGS, "--store", str(root)]
+    return [sys.executable, "-c", BUILD_TOKENIZER, *ARGS, "--store", str(root)]
 
 
 def _env():
@@ -35,7 +40,7 @@ def _digests(root):
     return {
         p.parent.name: json.loads(p.read_text())["payload_digest"]
         for p in sorted(root.glob("*/*/manifest.json"))
-        if p.parent.parent.name in ("tokenizer", "image_tokens", "demo_image_tokens")
+        if p.parent.parent.name == "tokenizer"
     }
 
 
@@ -66,5 +71,5 @@ def test_a_stage_killed_after_a_checkpoint_resumes_to_the_uninterrupted_payload(
     clean = subprocess.run(_tokenizer_cmd(straight), env=_env(), capture_output=True, text=True, timeout=900)
     assert clean.returncode == 0, clean.stderr[-3000:]
     assert "resumed" not in clean.stderr
-    assert len(_digests(straight)) == 3
+    assert len(_digests(straight)) == 1
     assert _digests(killed) == _digests(straight), f"killed {delay:.2f} s after {ckpts[0]}"
