@@ -272,12 +272,7 @@ class _ImageDecoder:
     def fields(self, step: int, data: bytes) -> dict[str, Any]:
         where = f"{self.path}: {self.topic}: step {step}"
         if self._proto is None:
-            try:
-                payload = json.loads(data)
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise EpisodeError(f"{where}: message is not valid JSON ({e})") from None
-            if not isinstance(payload, dict):
-                raise EpisodeError(f"{where}: expected a JSON object, got {type(payload).__name__}")
+            payload = _json_payload(self.path, self.topic, step, data)
             try:
                 payload["data"] = base64.b64decode(payload["data"], validate=True)
             except (KeyError, ValueError, TypeError):
