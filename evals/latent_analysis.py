@@ -37,15 +37,21 @@ DIRECTIONS = {"up": (2, 1), "down": (2, -1), "left": (1, 1), "right": (1, -1)}  
 MOTION_THRESHOLD = 0.005  # m per step: smaller commanded motions count as still
 
 
+@jax.jit
+def _encode_pairs(model: LatentActionModel, pairs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    # One compiled program for every episode and every model of the same shape (the trained LAM, its random-init
+    # twin): a jit made per call traced and compiled again for each of the demos (minutes on a GPU).
+    return model.encode(pairs), model.infer_codes(pairs)
+
+
 def transition_latents(model: LatentActionModel, frames: np.ndarray, batch: int = 32):
     """(continuous latents [T-1, C*Q], hard codes [T-1, C]) of every transition t -> t+1 of one episode."""
     pairs = np.stack([frames[:-1], frames[1:]], axis=1)  # [T-1, 2, H, W, 3]
-    fn = jax.jit(lambda m, x: (m.encode(x), m.infer_codes(x)))
     zs, ids = [], []
     for s in range(0, len(pairs), batch):
         chunk = pairs[s : s + batch]
         pad = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
-        z, i = fn(model, jnp.asarray(pad, jnp.float32) / 255)
+        z, i = _encode_pairs(model, jnp.asarray(pad, jnp.float32) / 255)
         zs.append(np.asarray(z)[: len(chunk), 0].reshape(len(chunk), -1))
         ids.append(np.asarray(i)[: len(chunk), 0])
     return np.concatenate(zs), np.concatenate(ids)
@@ -125,13 +131,13 @@ def ridge_probe(x_train, y_train, x_test, y_test, l2: float = 1.0) -> float:
     return float((((xe @ w) - (y_test - my) / sy) ** 2).mean())
 
 
-def probe_mse(model: LatentActionModel, demos, test_fraction: float = 0.25) -> dict:
-    """Ridge probe on whole held-out episodes; the ridge weight is chosen on the last training episodes."""
-    feats, acts = [], []
-    for ep in demos:
-        z, _ = transition_latents(model, ep.frames)
-        feats.append(z)
-        acts.append(ep.actions[: len(z)])
+def probe_mse(model: LatentActionModel, demos, test_fraction: float = 0.25, feats: list | None = None) -> dict:
+    """Ridge probe on whole held-out episodes; the ridge weight is chosen on the last training episodes.
+
+    `feats`: the demos' transition latents under `model`, if already computed.
+    """
+    feats = feats if feats is not None else [transition_latents(model, ep.frames)[0] for ep in demos]
+    acts = [ep.actions[: len(z)] for ep, z in zip(demos, feats, strict=True)]
     n_test = max(1, int(round(test_fraction * len(demos))))
     n_val = max(1, int(round(test_fraction * (len(demos) - n_test))))
     cat = lambda xs: np.concatenate(xs).astype(np.float64)  # noqa: E731
@@ -152,7 +158,8 @@ def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: 
     out.mkdir(parents=True, exist_ok=True)
     model = load_lam(latent)
     demos = read_episodes(episode_paths(demos_art.path / "episodes"))
-    codes = [transition_latents(model, ep.frames)[1] for ep in demos]
+    latents = [transition_latents(model, ep.frames) for ep in demos]
+    codes = [ids for _, ids in latents]
     usage = code_usage_by_direction(codes, [ep.actions for ep in demos], model.shape.codebook_size)
     plot_usage(usage, out / "code_usage.png")
     videos = read_episodes(episode_paths(store.find(f"videos/{latent.inputs['videos']}").path / "episodes")[:2])
@@ -161,7 +168,7 @@ def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: 
     plot_transfer(clip_a, clip_b, transfer_rollout(model, clip_a, clip_b), out / "transfer.png")
     if len(demos) < 3:
         raise ValueError(f"demos/{demos_art.id}: the probe needs at least 3 episodes (train, val, test)")
-    probes = {latent.id: probe_mse(model, demos)}
+    probes = {latent.id: probe_mse(model, demos, feats=[z for z, _ in latents])}
     probes["random_init"] = probe_mse(LatentActionModel(model.shape, rngs=nnx.Rngs(12345)), demos)
     if compare:
         other = store.find(f"latent/{compare}")

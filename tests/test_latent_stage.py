@@ -73,3 +73,6 @@ def test_latent_analysis_writes_its_figures(trained, tmp_path):
     assert set(mse) == {lam.id, "random_init"} and all(np.isfinite(v) and v > 0 for v in mse.values())
     up = np.array(result["usage_by_direction"]["up"])
     assert up.shape == (4, 8) and (up.sum(1) == up.sum(1)[0]).all()  # every token position counts each step
+    # every demo and both models (trained, random-init) through one traced program per model structure, not one
+    # per episode: the per-call jit this replaced took longer than the GPU step's 300 s on the small demos
+    assert 1 <= latent_analysis._encode_pairs._cache_size() <= 2
