@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import time
 
@@ -88,12 +89,14 @@ def main() -> None:
     ap.add_argument("--text-len", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=100)
     ap.add_argument("--no-uncached", action="store_true", help="skip the uncached reference")
+    ap.add_argument("--unroll-euler", action="store_true", help="the Euler loop unrolled (FlowMatching.unroll)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len)
     cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
     action = action_shape(cfg)
     model = policy_model(cfg, shape, 0)
+    model.flow = dataclasses.replace(model.flow, unroll=args.unroll_euler)
     graphdef, state = nnx.split(model)
     del model
     state = jax.tree.map(
@@ -128,6 +131,8 @@ def main() -> None:
                 "prefix_tokens": prefix_len,
                 "action_tokens": action.horizon,
                 "euler_steps": steps,
+                "euler_unrolled": args.unroll_euler,
+                "xla_flags": os.environ.get("XLA_FLAGS", ""),
                 "batch": b,
                 "kv_cache": name == "cached",
                 "ms_per_chunk_call": dt * 1e3,

@@ -119,6 +119,11 @@ def test_cached_and_uncached_sampling_agree(attention):
     uncached = jax.jit(lambda m, o, n: m.integrate_uncached(o, n))(model, obs, noise)
     np.testing.assert_allclose(np.asarray(cached), np.asarray(uncached), atol=2e-5)
     assert float(jnp.abs(cached - noise).max()) > 1e-3  # the field moved the sample
+    # the unrolled Euler loop (FlowMatching.unroll, for launch-bound batch-1 latency) is the same integrator
+    model.flow = dataclasses.replace(model.flow, unroll=True)
+    unrolled = jax.jit(lambda m, o, k: m.sample_actions(k, o))(model, obs, key)
+    np.testing.assert_allclose(np.asarray(unrolled), np.asarray(cached), atol=1e-5)
+    model.flow = dataclasses.replace(model.flow, unroll=False)
     # one key per example: each example's noise, hence its sample, is its own whatever the batch around it
     keys = jax.random.split(key, 2)
     both = model.sample_actions(keys, obs)

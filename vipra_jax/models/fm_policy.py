@@ -32,6 +32,9 @@ class FlowMatching:
     beta_b: float = 1.0
     sigma_min: float = 0.001
     steps: int = 10  # Euler steps at inference (`finetune.flow_steps`)
+    # Unroll the Euler loop into straight-line code: same arithmetic, no device loop. At batch 1 on a GPU the loop's
+    # per-iteration condition and launches are most of a chunk's time (benchmarks/policy_latency.py --unroll-euler).
+    unroll: bool = False
 
 
 def sample_time(key, b: int, fm: FlowMatching):
@@ -106,7 +109,9 @@ class FlowMatchingPolicy(PolicyModel):
 
     def integrate(self, cache: KVCache, noise: Float[Array, "B H A"]) -> Float[Array, "B H A"]:
         """From x_0 = noise to the action chunk at t = 1; one suffix pass against the context cache per step."""
-        return sampling.euler_integrate(lambda x, t: self.velocity(cache, x, t), noise, self.flow.steps)
+        return sampling.euler_integrate(
+            lambda x, t: self.velocity(cache, x, t), noise, self.flow.steps, self.flow.unroll
+        )
 
     def integrate_uncached(self, obs: Observation, noise: Float[Array, "B H A"]) -> Float[Array, "B H A"]:
         """The same integrator recomputing the context at every step (the reference the cache must match); +SP3
@@ -117,7 +122,7 @@ class FlowMatchingPolicy(PolicyModel):
             h, _ = self.full_forward(obs, self.embed_noisy_actions(x, t), with_future=sp3)
             return self.action_out(h).astype(jnp.float32)
 
-        return sampling.euler_integrate(field, noise, self.flow.steps)
+        return sampling.euler_integrate(field, noise, self.flow.steps, self.flow.unroll)
 
     def compute_loss(self, rng: Array, obs: Observation, actions: Actions) -> tuple[Float[Array, ""], dict]:
         fm = self.flow

@@ -20,15 +20,18 @@ from vipra_jax.models.transformer import KVCache, Transformer, extend_cache
 from vipra_jax.models.video_model import VideoModel
 
 
-def euler_integrate(field: Callable[[Array, Array], Array], x0: Float[Array, "B ..."], steps: int) -> Array:
-    """x_{k+1} = x_k + dt * field(x_k, t_k), t_k = k dt, dt = 1 / steps, inside one `fori_loop`."""
+def euler_integrate(
+    field: Callable[[Array, Array], Array], x0: Float[Array, "B ..."], steps: int, unroll: bool = False
+) -> Array:
+    """x_{k+1} = x_k + dt * field(x_k, t_k), t_k = k dt, dt = 1 / steps, inside one `fori_loop` (fully unrolled
+    with `unroll`)."""
     dt = 1.0 / steps
     b = x0.shape[0]
 
     def body(i, x):
         return x + dt * field(x, jnp.full((b,), i * dt, jnp.float32))
 
-    return jax.lax.fori_loop(0, steps, body, x0)
+    return jax.lax.fori_loop(0, steps, body, x0, unroll=steps if unroll else 1)
 
 
 def greedy_decode(
