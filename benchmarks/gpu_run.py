@@ -1,6 +1,6 @@
 """The GPU programme as one unattended run: steps detached from the terminal, one log each, results packed.
 
-    python benchmarks/gpu_run.py start  RUN_DIR [--plan gpu|PLAN.json] [--only a,b] [--redo a,b]
+    python benchmarks/gpu_run.py start  RUN_DIR [--plan gpu|gpu-short|gpu-follow|PLAN.json] [--only a,b] [--redo a,b]
     python benchmarks/gpu_run.py wait   RUN_DIR --seconds N [--pack OUT]
     python benchmarks/gpu_run.py status RUN_DIR
     python benchmarks/gpu_run.py pack   RUN_DIR OUT [--store DIR] [--max-mib 16] [--max-files 8]
@@ -83,9 +83,10 @@ GPU_PLAN = {
         },
         {
             "name": "eval_throughput",
-            "cmd": "python benchmarks/eval_throughput.py --envs 64 256 1024 4096 --config small "
+            # largest first: 4096 and 1024 are the goal's rows, and each size compiles three loops (~75 s on the H200)
+            "cmd": "python benchmarks/eval_throughput.py --envs 4096 1024 256 64 --config small "
             "--out $RESULTS/eval_throughput.jsonl",
-            "timeout": 420,
+            "timeout": 600,
         },
         {
             "name": "latency_7b",
@@ -137,7 +138,55 @@ GPU_SHORT_PLAN = {
         "mfu_1b",
     ),
 }
-PLANS = {"gpu": GPU_PLAN, "gpu-short": GPU_SHORT_PLAN}
+# The follow-up to the first `small` result (2026-12-22, benchmarks/RESULTS.md): ViPRA-FM 6.1 % vs Scratch-FM 0.3 %
+# on the grid, every success on the one large object. The evidence (reconstructions, montages) points at the tokens
+# per frame: the demos replayed first (the loop and the action convention), then the chain again at 256 tokens a
+# frame (`tokenizer.model.downsample 4`; collect, latent and labels as before), its offline chunk errors, then the
+# numbers the first lease left unmeasured, quick ones first, and the batch-1 latency variants against a baseline
+# measured in the same run.
+DS4 = f"{SMALL} --tokenizer.model.downsample 4"
+XLA_NO_CMDBUF = "XLA_FLAGS=--xla_gpu_enable_command_buffer="
+LATENCY = (
+    "python benchmarks/policy_latency.py --config small --batch 1 1024 --no-uncached "
+    "--out $RESULTS/policy_latency.jsonl"
+)
+GPU_FOLLOW_PLAN = {
+    "env": GPU_PLAN["env"],
+    "steps": [
+        _steps("collect")[0],
+        {
+            "name": "replay_demos",
+            "cmd": "python -m evals.replay_demos --store $STORE --to-horizon --num-envs 120 "
+            "--out $RESULTS/replay_demos_small.json",
+            "timeout": 300,
+        },
+        {"name": "vipra_fm_ds4", "cmd": f"python -m stages.pipeline eval {DS4}", "timeout": 1500},
+        {
+            "name": "scratch_fm_ds4",
+            "cmd": f"python -m stages.pipeline eval {DS4} --finetune.init scratch",
+            "timeout": 900,
+        },
+        {"name": "report_ds4", "cmd": f"python -m stages.pipeline demo {DS4}", "timeout": 300},
+        {
+            "name": "offline_ds4",
+            "cmd": "python -m evals.policy_offline --store $STORE --out $RESULTS/policy_offline_ds4.json",
+            "timeout": 300,
+        },
+        {"name": "latency_base", "cmd": LATENCY, "timeout": 200},
+        {"name": "latency_unrolled", "cmd": f"{LATENCY} --unroll-euler", "timeout": 200},
+        {"name": "latency_unrolled_nocmdbuf", "cmd": f"{XLA_NO_CMDBUF} {LATENCY} --unroll-euler", "timeout": 200},
+        _steps("latent_analysis")[0],
+        _steps("eval_throughput")[0],
+        _steps("sim_throughput")[0],
+        {
+            "name": "mfu_1b_b32",
+            "cmd": "python benchmarks/pretrain_mfu.py --config 1b --batch 32 --image-tokens 256 --text-len 64 "
+            "--remat dots --out $RESULTS/pretrain_mfu.jsonl",
+            "timeout": 300,
+        },
+    ],
+}
+PLANS = {"gpu": GPU_PLAN, "gpu-short": GPU_SHORT_PLAN, "gpu-follow": GPU_FOLLOW_PLAN}
 
 
 class PlanError(ValueError):
