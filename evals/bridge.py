@@ -316,6 +316,7 @@ def evaluate(
     for start in range(0, n, num_envs):
         idx = order[start : start + num_envs]
         real = len(idx)
+        idx = [idx[j] for j in record_first(real, cl.record)]  # recorded worlds spread over the batch's tasks
         idx = idx + [idx[-1]] * (num_envs - real)  # pad the last batch with copies (results discarded)
         batch = [specs[i] for i in idx]
         keys = jnp.stack([s.key(seed) for s in batch])
@@ -350,6 +351,14 @@ def evaluate(
     if timing["run_seconds"] > 0:
         timing["env_steps_per_second"] = timing["env_steps"] / timing["run_seconds"]
     return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing)
+
+
+def record_first(n: int, record: int) -> list[int]:
+    """A batch's order with `record` evenly spaced positions first: the loop records the first `record` worlds,
+    and a batch runs its specs task by task, so the first positions alone would show one task's episodes."""
+    picks = sorted({(k * n) // record for k in range(min(record, n))}) if record else []
+    chosen = set(picks)
+    return picks + [j for j in range(n) if j not in chosen]
 
 
 # ---------------------------------------------------------------------------------------------- policies

@@ -13,6 +13,7 @@ from evals.bridge import (
     evaluate,
     hold_still,
     plan_episodes,
+    record_first,
 )
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
@@ -34,6 +35,15 @@ def test_plan_covers_every_task_variant_episode_and_seed():
     assert [s.horizon for s in capped] == [60, 90]
     with pytest.raises(ValueError, match="unknown task/variant.*'sideways'"):
         plan_episodes(["spoon_on_towel"], ["sideways"], 1, 1)
+
+
+def test_recorded_worlds_are_spread_over_the_tasks_of_a_batch():
+    tasks = ["spoon_on_towel", "carrot_on_plate", "stack_cube"]
+    specs = plan_episodes(tasks, ["grid"], episodes=8, repeats=1)  # a batch runs them task by task
+    order = record_first(len(specs), 3)
+    assert sorted(order) == list(range(len(specs)))  # a permutation: every episode still runs once
+    assert {specs[j].task for j in order[:3]} == {T.TASK_INDEX[t] for t in tasks}  # one recorded world per task
+    assert record_first(5, 0) == [0, 1, 2, 3, 4] and sorted(record_first(3, 8)) == [0, 1, 2]
 
 
 def test_scripted_expert_through_the_eval_loop_solves_the_grid_tasks(env):
