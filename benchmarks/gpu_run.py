@@ -175,6 +175,12 @@ GPU_FOLLOW_PLAN = {
         {"name": "latency_base", "cmd": LATENCY, "timeout": 200},
         {"name": "latency_unrolled", "cmd": f"{LATENCY} --unroll-euler", "timeout": 200},
         {"name": "latency_unrolled_nocmdbuf", "cmd": f"{XLA_NO_CMDBUF} {LATENCY} --unroll-euler", "timeout": 200},
+        {
+            # success against finetune steps (the loss was still falling at 1000): the same chain, 2000 steps
+            "name": "vipra_fm_ds4_ft2000",
+            "cmd": f"python -m stages.pipeline eval {DS4} --finetune.run.steps 2000",
+            "timeout": 400,
+        },
         _steps("latent_analysis")[0],
         _steps("eval_throughput")[0],
         _steps("sim_throughput")[0],
