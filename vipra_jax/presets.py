@@ -107,7 +107,7 @@ def small() -> Config:
             "eval.seeds": 10,
             "eval.num_envs": 960,
             "eval.segment_steps": 60,
-            "eval.record_per_batch": 4,
+            "eval.record_per_batch": 8,  # 2 batches of 960: 16 recorded, the montage's 16
             "eval.montage_episodes": 16,
             "eval.smoothness_episodes": 64,
         },
