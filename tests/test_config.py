@@ -220,6 +220,12 @@ ADDED = {
 }
 
 
+# Values changed on purpose since the flat layout was recorded: {preset: {key: value}}.
+CHANGED = {
+    "small": {"eval.record_per_batch": 8},  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
+}
+
+
 def _leaves(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -238,6 +244,7 @@ def test_every_preset_keeps_every_value_of_the_flat_layout(name):
     want = {"preset": flat.pop("preset"), **ADDED}
     for section, fields in flat.items():
         want.update({_new_key(section, k): v for k, v in fields.items()})
+    want.update(CHANGED.get(name, {}))
     got = _leaves(C.to_dict(C.preset(name)))
     assert sorted(got) == sorted(want)  # no key lost, none unaccounted for
     assert {k: v for k, v in got.items() if got[k] != want[k]} == {}
