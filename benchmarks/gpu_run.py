@@ -48,16 +48,22 @@ TIMEOUT_RC = 124
 
 # The small chain on one GPU; MiniLM's 88 MB of weights cannot travel with the 64 MiB tree, hence BPE text there.
 SMALL = "--preset small --pretrain.model.text_encoder bpe --store $STORE"
+
+
+def _chain(args: str, suffix: str = "") -> list[dict]:
+    """ViPRA-FM (the whole chain through its evaluation), Scratch-FM and the report, for one set of stage args."""
+    run = "python -m stages.pipeline"
+    return [
+        {"name": f"vipra_fm{suffix}", "cmd": f"{run} eval {args}", "timeout": 1500},
+        {"name": f"scratch_fm{suffix}", "cmd": f"{run} eval {args} --finetune.init scratch", "timeout": 900},
+        {"name": f"report{suffix}", "cmd": f"{run} demo {args}", "timeout": 300},
+    ]
+
+
 GPU_PLAN = {
     "env": {"STORE": "${STORE:-/tmp/vipra_store}"},
     "steps": [
-        {"name": "vipra_fm", "cmd": f"python -m stages.pipeline eval {SMALL}", "timeout": 1500},
-        {
-            "name": "scratch_fm",
-            "cmd": f"python -m stages.pipeline eval {SMALL} --finetune.init scratch",
-            "timeout": 900,
-        },
-        {"name": "report", "cmd": f"python -m stages.pipeline demo {SMALL}", "timeout": 300},
+        *_chain(SMALL),
         {
             "name": "latency_small",
             "cmd": "python benchmarks/policy_latency.py --config small --batch 1 1024 "
@@ -160,13 +166,7 @@ GPU_FOLLOW_PLAN = {
             "--out $RESULTS/replay_demos_small.json",
             "timeout": 300,
         },
-        {"name": "vipra_fm_ds4", "cmd": f"python -m stages.pipeline eval {DS4}", "timeout": 1500},
-        {
-            "name": "scratch_fm_ds4",
-            "cmd": f"python -m stages.pipeline eval {DS4} --finetune.init scratch",
-            "timeout": 900,
-        },
-        {"name": "report_ds4", "cmd": f"python -m stages.pipeline demo {DS4}", "timeout": 300},
+        *_chain(DS4, "_ds4"),
         {
             "name": "offline_ds4",
             "cmd": "python -m evals.policy_offline --store $STORE --out $RESULTS/policy_offline_ds4.json",
