@@ -6,6 +6,25 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_sched
 
 import pytest  # noqa: E402
 
+# Modules whose tests compile the same closed loop (tests/test_native.py uses tests/test_eval.py's expert shapes):
+# on one worker, one after the other, the second finds the program in the compile cache instead of compiling it
+# at the same time on the other worker.
+SHARED_GROUPS = {"test_eval.py": "expert_loop", "test_native.py": "expert_loop"}
+
+
+def module_group(filename: str) -> str:
+    """The pytest-xdist group of a test without its own `xdist_group` mark: its module's (or a shared one)."""
+    return SHARED_GROUPS.get(filename, filename)
+
+
+def pytest_collection_modifyitems(config, items):
+    # `--dist loadgroup` sends every unmarked test to whichever worker is free, so a module-scoped fixture (a
+    # compiled env, a built demos artifact) is built once per worker that runs one of its tests. Keep each
+    # module's unmarked tests together: the fixture is built once, as with `--dist loadfile`.
+    for item in items:
+        if not any(True for _ in item.iter_markers("xdist_group")):
+            item.add_marker(pytest.mark.xdist_group(module_group(item.path.name)))
+
 
 @pytest.fixture(scope="session")
 def collected(tmp_path_factory):
