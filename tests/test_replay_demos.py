@@ -131,20 +131,22 @@ def test_jpeg_frames_are_compared_as_stored():
 def test_demos_recorded_in_native_physics_replay_in_native_physics(tmp_path):
     """Demos collected with `physics.backend native` are replayed in MuJoCo C too (the backend they name), from the
     same resets: the recorded frames, actions and TCP path come back exactly, and so do the outcomes."""
-    cfg = C.override(C.preset("tiny"), {**DEMOS, "collect.demo_episodes": 2, "physics.backend": "native"})
+    # the module fixture's demo counts: 4 demos in 4 worlds, so the MJX replay below runs the fixture's loop (one
+    # compiled program, `replay_demos._replay_loop` keeps it) instead of compiling its own
+    cfg = C.override(C.preset("tiny"), {**DEMOS, "physics.backend": "native"})
     demos = build(collect.DEMOS, cfg, 0, Store(tmp_path / "store"))
-    result = R.replay(demos, num_envs=3)
+    result = R.replay(demos, num_envs=4)
     assert result["backend"] == "native"
     rows = result["demos"]
-    assert [r["task"] for r in rows] == ["stack_cube", "carrot_on_plate", "stack_cube"]
+    assert [r["task"] for r in rows] == ["stack_cube", "carrot_on_plate", "stack_cube", "stack_cube"]
     assert any(r["recorded_success"] for r in rows)
     for r in rows:
         assert r["reset_frame_equal"] and r["executed_equals_table"] and r["agree"], r
-        # the same C physics in another batch size (3 worlds, collect ran 2): the motion repeats to well under a
+        # the same C physics in another batch size (4 worlds, collect ran 2): the motion repeats to well under a
         # micrometre; the ray caster's batched matmuls may round one channel of an edge pixel by one level
         assert r["tcp_max_deviation_mm"] < 1e-3 and r["frame_max_diff"] <= 2, r
     assert R.verdict(result)[0]
     # the same demos in MJX: reset from the same layouts, the outcomes within the backends' stated tolerance
-    mjx = R.replay(demos, num_envs=3, backend="mjx")
+    mjx = R.replay(demos, num_envs=4, backend="mjx")
     assert mjx["backend"] == "mjx" and all(r["reset_frame_equal"] for r in mjx["demos"])
     assert max(r["tcp_max_deviation_mm"] for r in mjx["demos"]) < 5.0
