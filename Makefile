@@ -28,8 +28,8 @@ setup: ## create .venv and install the package with dev tools
 demo: ## the whole pipeline on the tiny preset (CPU, <= 10 min): collect -> ... -> eval, ViPRA-FM vs Scratch-FM table
 	$(PY) -m stages.pipeline demo --preset tiny --seed $(SEED) $(ARGS)
 
-test: ## the test suite (tiny configs, CPU; two pytest-xdist workers, the artifact-store chain on one of them)
-	$(PY) -m pytest -q -n 2 --dist loadgroup
+test: ## the test suite (tiny configs, CPU; two pytest-xdist workers, the artifact-store chain on one of them; the 20 slowest listed)
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=20
 
 lint: ## ruff
 	$(VENV)/bin/ruff check vipra_jax stages tests evals benchmarks
