@@ -22,7 +22,7 @@ def pytest_collection_modifyitems(config, items):
     # compiled env, a built demos artifact) is built once per worker that runs one of its tests. Keep each
     # module's unmarked tests together: the fixture is built once, as with `--dist loadfile`.
     for item in items:
-        if not any(True for _ in item.iter_markers("xdist_group")):
+        if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(module_group(item.path.name)))
 
 
