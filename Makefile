@@ -29,7 +29,7 @@ demo: ## the whole pipeline on the tiny preset (CPU, <= 10 min): collect -> ... 
 	$(PY) -m stages.pipeline demo --preset tiny --seed $(SEED) $(ARGS)
 
 test: ## the test suite (tiny configs, CPU; two pytest-xdist workers, the artifact-store chain on one of them; the 20 slowest listed)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=20
+	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=20
 
 lint: ## ruff
 	$(VENV)/bin/ruff check vipra_jax stages tests evals benchmarks

@@ -11,10 +11,30 @@ import pytest  # noqa: E402
 # at the same time on the other worker.
 SHARED_GROUPS = {"test_eval.py": "expert_loop", "test_native.py": "expert_loop"}
 
+# The groups handed out first (`--no-loadscope-reorder` keeps this order), longest first so that the two workers
+# finish together: the tiny chain's root (collect) and its longest reader (eval) lead, because every stage test
+# waits on them, then the MJX-heavy modules. Everything else follows in collection order. Seconds are a fresh
+# clone's (`--durations`), for the order only.
+FIRST = (
+    "test_collect.py",  # the session store's videos and demos (~100 s)
+    "test_envs.py",  # ~400 s of MJX programs
+    "test_eval_stage.py",  # the rest of the tiny chain, then its evaluation (~300 s)
+    "expert_loop",  # ~450 s
+    "test_replay_demos.py",  # ~300 s
+    "test_serving.py",  # the end-to-end test reads the chain's eval (~200 s)
+    "test_brax.py",  # ~190 s
+    "test_kill_resume.py",  # three tokenizer builds in subprocesses (~170 s)
+)
+
 
 def module_group(filename: str) -> str:
     """The pytest-xdist group of a test without its own `xdist_group` mark: its module's (or a shared one)."""
     return SHARED_GROUPS.get(filename, filename)
+
+
+def _group(item) -> str:
+    mark = item.get_closest_marker("xdist_group")
+    return mark.args[0] if mark.args else mark.kwargs.get("name", "")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -24,18 +44,50 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(module_group(item.path.name)))
+    rank = {g: i for i, g in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(_group(item), len(FIRST)))  # stable: collection order within a rank
+
+
+# ------------------------------------------------------------------ the tiny chain, one store for the whole run
+# Every stage test reads the same tiny chain. It is built once per run, not once per worker: the store lives in the
+# run's temporary directory, which the pytest-xdist workers share, and the store's per-artifact lock makes a second
+# worker that needs an artifact under construction wait for it and then reuse it. Fixtures name every input
+# explicitly (never "the latest"): tests on the other worker add variants (an AR policy) to the same store.
+
+TINY_SEED = 0
+
+
+def _tiny():
+    from vipra_jax import config as C
+
+    return C.preset("tiny")
+
+
+def _build(stage, store, **inputs):
+    from stages.runner import build
+
+    return build(stage, _tiny(), TINY_SEED, store, inputs)
 
 
 @pytest.fixture(scope="session")
-def collected(tmp_path_factory):
-    """The tiny preset's `videos` and `demos` artifacts, built once per test session (what `make data` runs)."""
-    from stages import collect
+def session_store(tmp_path_factory):
+    """The run's shared artifact store (one per pytest run; every xdist worker opens the same directory)."""
     from vipra_jax.artifacts import Store
 
-    store = tmp_path_factory.mktemp("store")
-    assert collect.main(["--preset", "tiny", "--seed", "0", "--store", str(store)]) == 0
-    s = Store(store)
-    return s, s.latest("videos"), s.latest("demos")
+    base = tmp_path_factory.getbasetemp()
+    # under xdist a worker's basetemp is <the run's basetemp>/popen-gwN: the run's is the shared parent
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "session-store"
+    root.mkdir(exist_ok=True)
+    return Store(root)
+
+
+@pytest.fixture(scope="session")
+def collected(session_store):
+    """The tiny preset's `videos` and `demos` artifacts (what `make data` builds): (store, videos, demos)."""
+    from stages import collect
+
+    store = session_store
+    return store, _build(collect.VIDEOS, store), _build(collect.DEMOS, store)
 
 
 @pytest.fixture(scope="session")
@@ -44,8 +96,9 @@ def trained(collected):
     from stages import latent
 
     store, videos, demos = collected
-    assert latent.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
-    return store, videos, demos, store.latest("latent"), store.latest("labels"), store.latest("demo_labels")
+    lam = _build(latent.LATENT, store, videos=videos)
+    labels = _build(latent.LABELS, store, lam=lam, videos=videos)
+    return store, videos, demos, lam, labels, _build(latent.DEMO_LABELS, store, lam=lam, demos=demos)
 
 
 @pytest.fixture(scope="session")
@@ -53,9 +106,10 @@ def tokenized(collected):
     """`make tokenizer` on the tiny store: (store, tokenizer, image_tokens, demo_image_tokens)."""
     from stages import tokenizer
 
-    store, _, _ = collected
-    assert tokenizer.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
-    return store, store.latest("tokenizer"), store.latest("image_tokens"), store.latest("demo_image_tokens")
+    store, videos, demos = collected
+    tok = _build(tokenizer.TOKENIZER, store, videos=videos)
+    image_tokens = _build(tokenizer.IMAGE_TOKENS, store, tokenizer=tok, videos=videos)
+    return store, tok, image_tokens, _build(tokenizer.DEMO_IMAGE_TOKENS, store, tokenizer=tok, demos=demos)
 
 
 @pytest.fixture(scope="session")
@@ -63,6 +117,28 @@ def pretrained(trained, tokenized):
     """`make pretrain` on the tiny store: (store, videos, pretrain)."""
     from stages import pretrain
 
-    store, videos, *_ = trained
-    assert pretrain.main(["--preset", "tiny", "--seed", "0", "--store", str(store.root)]) == 0
-    return store, videos, store.latest("pretrain")
+    store, videos, _, _, labels, _ = trained
+    _, tok, image_tokens, _ = tokenized
+    pre = _build(pretrain.PRETRAIN, store, videos=videos, labels=labels, image_tokens=image_tokens, tokenizer=tok)
+    return store, videos, pre
+
+
+@pytest.fixture(scope="session")
+def finetuned(pretrained, tokenized, collected):
+    """The tiny ViPRA-FM policy (`make finetune`): (store, finetune)."""
+    from stages import finetune
+
+    store, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    policy = _build(finetune.FINETUNE, store, pretrain=pre, demos=demos, demo_image_tokens=demo_tokens, tokenizer=tok)
+    return store, policy
+
+
+@pytest.fixture(scope="session")
+def evaluated(finetuned):
+    """`make eval` on the tiny store: (store, eval), the ViPRA-FM policy's closed-loop evaluation."""
+    from stages import evaluate
+
+    store, policy = finetuned
+    return store, _build(evaluate.EVAL, store, policy=policy)

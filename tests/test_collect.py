@@ -11,9 +11,6 @@ from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import WindowedDataset, read_episode
 
-# the tests that share the session's artifact store run on one pytest-xdist worker
-pytestmark = pytest.mark.xdist_group("store")
-
 
 @pytest.fixture(scope="module")
 def built(collected):

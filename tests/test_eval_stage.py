@@ -13,20 +13,13 @@ from vipra_jax import config as C
 from vipra_jax.config import ConfigError
 from vipra_jax.envs import tasks as T
 
-# the tests that share the session's artifact store run on one pytest-xdist worker
-pytestmark = pytest.mark.xdist_group("store")
-
-
-@pytest.fixture(scope="module")
-def evaluated(pretrained):
-    store, *_ = pretrained
-    assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
-    return store, store.latest("eval")
-
 
 @pytest.mark.slow
 def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
     store, art = evaluated
+    # `make eval` rebuilds nothing: the fixtures' explicit chain is the one `pipeline eval` resolves
+    assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
+    assert [a.id for a in store.list("eval")] == [art.id]
     cfg = C.preset("tiny").eval
     summary = json.loads(art.file("summary.json").read_text())
     rows = [json.loads(line) for line in art.file("episodes.jsonl").read_text().splitlines()]

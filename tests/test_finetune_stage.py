@@ -18,9 +18,6 @@ from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.models.fm_policy import FlowMatchingPolicy
 from vipra_jax.policy.build import load_policy
 
-# the tests that share the session's artifact store run on one pytest-xdist worker
-pytestmark = pytest.mark.xdist_group("store")
-
 
 @pytest.fixture(scope="module")
 def demo_frames(collected):

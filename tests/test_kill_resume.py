@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-pytestmark = [pytest.mark.xdist_group("store"), pytest.mark.slow]  # reads the session's collected artifacts
+pytestmark = pytest.mark.slow  # reads the session's collected artifacts
 
 ARGS = ["--preset", "tiny", "--seed", "0", "--tokenizer.run.steps", "60", "--tokenizer.runtime.checkpoint_every", "10"]
 

@@ -13,9 +13,6 @@ from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.models.build_lam import load_lam
 
-# the tests that share the session's artifact store run on one pytest-xdist worker
-pytestmark = pytest.mark.xdist_group("store")
-
 
 @pytest.mark.slow
 def test_tiny_latent_trains_and_reports_codes(trained):

@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 
 from evals import policy_offline as O
-from stages import finetune
-from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Artifact
 from vipra_jax.data.batch import Observation, Text
 
-pytestmark = pytest.mark.xdist_group("store")  # shares the session's artifact store
-
 
 @pytest.fixture(scope="module")
-def policy(pretrained):
-    store, _, _ = pretrained
-    # the tiny FM policy itself (other tests of the session store build AR and other variants: never `latest`)
-    return store, build(finetune.FINETUNE, C.preset("tiny"), 0, store)
+def policy(finetuned):
+    return finetuned  # the tiny FM policy itself (other tests add AR and other variants to the store)
 
 
 @pytest.mark.slow

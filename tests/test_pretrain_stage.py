@@ -20,9 +20,6 @@ from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.models.text import text_rows
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
-# the tests that share the session's artifact store run on one pytest-xdist worker
-pytestmark = pytest.mark.xdist_group("store")
-
 
 @pytest.mark.slow
 def test_tokenizer_artifact_reports_psnr_and_usage_and_tokenises_every_frame(collected, tokenized):

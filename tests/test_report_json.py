@@ -7,11 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from stages import evaluate, pipeline
+from stages import evaluate
 from stages.runner import build
 from vipra_jax import config as C
-
-pytestmark = pytest.mark.xdist_group("store")
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -24,10 +22,8 @@ def _script():
 
 
 @pytest.mark.slow
-def test_report_json_gathers_tables_policies_and_stage_times(pretrained, tmp_path, capsys):
-    store, *_ = pretrained
-    assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
-    ev = store.latest("eval")
+def test_report_json_gathers_tables_policies_and_stage_times(evaluated, tmp_path, capsys):
+    store, ev = evaluated
     rep = build(evaluate.REPORT, C.preset("tiny"), 0, store, {"vipra_fm": ev})
     mod = _script()
     out = tmp_path / "report.json"

@@ -306,19 +306,16 @@ def test_openpis_own_client_talks_to_the_server(server, policy, openpi_python, t
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("store")
-def test_vipra_serve_and_eval_remote_reproduce_the_in_process_eval(pretrained, tmp_path):
+def test_vipra_serve_and_eval_remote_reproduce_the_in_process_eval(evaluated, tmp_path):
     """`vipra serve` on the tiny finetune artifact; `vipra eval-remote --like` its `make eval` with 2 robots."""
     import json
     import os
     import subprocess
     import sys
 
-    from stages import pipeline, serve
+    from stages import serve
 
-    store, *_ = pretrained
-    assert pipeline.main(["eval", "--preset", "tiny", "--store", str(store.root)]) == 0
-    ev = store.latest("eval")
+    store, ev = evaluated
     port = _free_port()
     cmd = [sys.executable, "-m", "stages.cli", "serve", "--policy", f"finetune/{ev.inputs['policy']}"]
     cmd += ["--store", str(store.root), "--port", str(port), "--batch-sizes", "1,2,4", "--window-ms", "5"]
