@@ -25,7 +25,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def reset(env):
-    return jax.jit(env.reset_to, static_argnums=2)
+    return jax.jit(env.reset_to)  # the variant traced too: one program for the grid and the random layouts
 
 
 @pytest.fixture(scope="module")
@@ -270,7 +270,7 @@ def test_ik_solves_a_reachable_pose(ik_env):
 @pytest.mark.parametrize("controller", ["weld", "ik"])
 def test_control_moves_the_tcp_by_the_commanded_delta(controller, env, reset, step, ik_env):
     if controller == "ik":
-        env, reset, step = ik_env, jax.jit(ik_env.reset_to, static_argnums=2), jax.jit(ik_env.step)
+        env, reset, step = ik_env, jax.jit(ik_env.reset_to), jax.jit(ik_env.step)
     assert env.mj_model.nu == (1 + len(ARM_JOINTS) if controller == "ik" else 1)
     state = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
     start = np.asarray(state.data.site_xpos[env.tcp_site])
@@ -333,14 +333,12 @@ def test_scripted_expert_solves_each_task(env):
 def test_per_task_scene_matches_the_full_scene(env, reset, step):
     """A model holding only the cube task's objects places them and moves the arm as the full model does."""
     cube = T.TASK_INDEX["stack_cube"]
-    small = BridgeEnv(EnvConfig(image_size=SIZE, tasks=("stack_cube",)))
+    small = BridgeEnv(EnvConfig(image_size=SIZE, tasks=("stack_cube",), render=False))  # poses only: no pixels
     assert small.mj_model.nv == 6 + 2 + 2 * 6 and env.mj_model.nv == 6 + 2 + len(OBJECTS) * 6
     assert small.present.sum() == 2 and not small.present[OBJECT_INDEX["spoon"]]
     action = jnp.array([0.02, 0.01, -0.02, 0.0, 0.0, 0.1, -1.0])
     full_state = step(reset(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action)
-    small_state = jax.jit(small.step)(
-        jax.jit(small.reset_to, static_argnums=2)(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action
-    )
+    small_state = jax.jit(small.step)(jax.jit(small.reset_to)(jax.random.PRNGKey(3), cube, T.RANDOM, 0), action)
     for name in ("green_cube", "yellow_cube"):
         i = OBJECT_INDEX[name]
         np.testing.assert_allclose(
