@@ -28,7 +28,7 @@ setup: ## create .venv and install the package with dev tools
 demo: ## the whole pipeline on the tiny preset (CPU, <= 10 min): collect -> ... -> eval, ViPRA-FM vs Scratch-FM table
 	$(PY) -m stages.pipeline demo --preset tiny --seed $(SEED) $(ARGS)
 
-test: ## the test suite (tiny configs, CPU; two pytest-xdist workers, the artifact-store chain on one of them; the 20 slowest listed)
+test: ## the test suite (tiny configs, CPU; two pytest-xdist workers sharing one tiny chain, the heaviest groups first; the 20 slowest listed)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=20
 
 lint: ## ruff

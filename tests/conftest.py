@@ -13,17 +13,17 @@ SHARED_GROUPS = {"test_eval.py": "expert_loop", "test_native.py": "expert_loop"}
 
 # The groups handed out first (`--no-loadscope-reorder` keeps this order), longest first so that the two workers
 # finish together: the tiny chain's root (collect) and its longest reader (eval) lead, because every stage test
-# waits on them, then the MJX-heavy modules. Everything else follows in collection order. Seconds are a fresh
-# clone's (`--durations`), for the order only.
+# waits on them, then the MJX-heavy modules. Everything else follows in collection order. The seconds (2-core
+# machine, `--durations`) are for the order only.
 FIRST = (
-    "test_collect.py",  # the session store's videos and demos (~100 s)
-    "test_envs.py",  # ~400 s of MJX programs
-    "test_eval_stage.py",  # the rest of the tiny chain, then its evaluation (~300 s)
-    "expert_loop",  # ~450 s
-    "test_replay_demos.py",  # ~300 s
-    "test_serving.py",  # the end-to-end test reads the chain's eval (~200 s)
+    "test_collect.py",  # the session store's videos and demos (~180 s in a fresh clone)
+    "test_envs.py",  # MJX programs (~500 s)
+    "test_eval_stage.py",  # the rest of the tiny chain, then its evaluation (~380 s)
+    "expert_loop",  # the expert and replay loops, MJX and native (~600 s)
+    "test_replay_demos.py",  # ~390 s
+    "test_serving.py",  # the end-to-end test reads the chain's eval (~220 s)
     "test_brax.py",  # ~190 s
-    "test_kill_resume.py",  # three tokenizer builds in subprocesses (~170 s)
+    "test_kill_resume.py",  # three tokenizer builds in subprocesses (~155 s)
 )
 
 
@@ -86,8 +86,7 @@ def collected(session_store):
     """The tiny preset's `videos` and `demos` artifacts (what `make data` builds): (store, videos, demos)."""
     from stages import collect
 
-    store = session_store
-    return store, _build(collect.VIDEOS, store), _build(collect.DEMOS, store)
+    return session_store, _build(collect.VIDEOS, session_store), _build(collect.DEMOS, session_store)
 
 
 @pytest.fixture(scope="session")
