@@ -36,7 +36,7 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
 from vipra_jax.envs.native import NativeEnv, check_backend, host_scan
 
-STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong")
+STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong", "diverged")
 
 
 @struct.dataclass

@@ -104,7 +104,7 @@ class DemoReplayPolicy(ReplayPolicy):
 # ---------------------------------------------------------------------------------------------- the demos
 @dataclass(frozen=True)
 class Demo:
-    index: int  # plan index in the artifact (its file is episodes/demos_<index>.mcap)
+    index: int  # row in the artifact's index.json (its file is episodes/demos_<index>.mcap)
     file: str
     task: int
     split: str
@@ -126,7 +126,7 @@ def collect_config(demos: Artifact) -> config_lib.Config:
 
 
 def reset_keys(cfg: config_lib.Config, seed: int, n: int) -> Int[np.ndarray, "N 2"]:
-    """The reset keys of the first n demos, as `collect.record` drew them batch by batch."""
+    """The reset keys of the first n planned demos, as `collect.record` drew them batch by batch."""
     stream, m = collect_plan.stream_seed(seed, "demos"), cfg.collect.num_envs
     keys = []
     for start in range(0, n, m):
@@ -140,13 +140,19 @@ def load_demos(demos: Artifact, max_demos: int = 0) -> tuple[config_lib.Config, 
     where = f"demos/{demos.id}"
     index = json.loads(demos.file("index.json").read_text())
     plan = collect_plan.plan(cfg, "demos")
-    if len(index) != len(plan):
-        raise ReplayError(f"{where}: index.json has {len(index)} rows, its collect config plans {len(plan)} demos")
+    # each row's place in the plan (rows of dropped, diverged episodes are missing; older artifacts: in order)
+    at = [row.get("plan_index", i) for i, row in enumerate(index)]
+    if len(index) > len(plan) or any(not 0 <= a < len(plan) for a in at) or at != sorted(set(at)):
+        raise ReplayError(
+            f"{where}: index.json's {len(index)} rows do not map in order onto the {len(plan)} demos its collect "
+            "config plans (plan_index)"
+        )
     n = min(len(index), max_demos) if max_demos > 0 else len(index)
-    keys = reset_keys(cfg, demos.seed, n)
+    keys = reset_keys(cfg, demos.seed, at[n - 1] + 1) if n else np.zeros((0, 2), np.uint32)
     stream = collect_plan.stream_seed(demos.seed, "demos")
     out = []
-    for i, (row, p) in enumerate(zip(index[:n], plan[:n], strict=True)):
+    for i, row in enumerate(index[:n]):
+        p = plan[at[i]]
         ep = read_episode(demos.file(row["file"]))
         name = T.TASKS[p.task].name
         if row["task"] != name or ep.meta.task != name:
@@ -158,7 +164,7 @@ def load_demos(demos: Artifact, max_demos: int = 0) -> tuple[config_lib.Config, 
                 f"{row['file']}: metadata seed {ep.meta.seed} / embodiment {ep.meta.embodiment!r}, expected the "
                 f"demos stream seed {stream} and {collect_plan.EMBODIMENTS[0]!r}"
             )
-        out.append(Demo(i, row["file"], p.task, row.get("split", "train"), tuple(int(k) for k in keys[i]), ep))
+        out.append(Demo(i, row["file"], p.task, row.get("split", "train"), tuple(int(k) for k in keys[at[i]]), ep))
     return cfg, out
 
 

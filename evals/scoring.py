@@ -38,7 +38,12 @@ def longest_run(flags: Float[np.ndarray, "E T"]) -> Int[np.ndarray, " E"]:
 def episode_metrics(
     steps: Mapping[str, Float[np.ndarray, "E T"]], horizon: Int[np.ndarray, " E"]
 ) -> dict[str, np.ndarray]:
-    """Per-episode metrics (0/1 floats, plus `first_success_step`: -1 if never) from per-step records."""
+    """Per-episode metrics (0/1 floats, plus `first_success_step`: -1 if never) from per-step records.
+
+    With a `diverged` record (the MJX physics went non-finite and the world was held, `BridgeEnv.step`), such an
+    episode keeps what it did before, but its final-step results (success, moved_*) count as failures: a held world
+    is the simulator's fault, not a placement by the policy.
+    """
     horizon = np.asarray(horizon)
     e, t = steps["success"].shape
     if horizon.shape != (e,) or horizon.min() < 1 or horizon.max() > t:
@@ -46,7 +51,8 @@ def episode_metrics(
     live = np.arange(t)[None] < horizon[:, None]
     masked = {k: np.where(live, np.asarray(v), 0.0) for k, v in steps.items()}
     ever = lambda k: masked[k].max(axis=1)  # noqa: E731
-    final = lambda k: masked[k][np.arange(e), horizon - 1]  # noqa: E731
+    diverged = ever("diverged") if "diverged" in masked else np.zeros(e, np.float32)
+    final = lambda k: masked[k][np.arange(e), horizon - 1] * (1.0 - diverged)  # noqa: E731
     success_any = ever("success")
     return {
         "success": final("success"),
@@ -56,6 +62,7 @@ def episode_metrics(
         "consecutive_grasp": (longest_run(masked["grasp"]) >= CONSECUTIVE_GRASP).astype(np.float32),
         "moved_correct": final("moved_correct"),
         "moved_wrong": final("moved_wrong"),
+        "diverged": diverged,
     }
 
 

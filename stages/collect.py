@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 from collections.abc import Mapping
 
 import jax
@@ -36,6 +37,9 @@ from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
 # demos: 2 added validation demos after the training ones, each index row with its split; 3: png frames
 DEMOS_SCHEMA_VERSION = 3
+# Episodes whose MJX physics went non-finite are dropped (a rare contact blow-up on a GPU); more than this fraction
+# means the physics settings are unstable and the stage fails instead.
+MAX_DIVERGED = 0.02
 
 
 @functools.cache
@@ -80,7 +84,11 @@ def _native_rollout_fn(env: BridgeEnv, num_envs: int, num_steps: int, noise: flo
 
 
 def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str):
-    """Run the plan in batches of `collect.num_envs`; yields (plan, Episode) in plan order."""
+    """Run the plan in batches of `collect.num_envs`; yields (plan, Episode, diverged) in plan order.
+
+    `diverged`: the MJX physics of that world went non-finite and was held (`BridgeEnv.step`); its recording is not
+    a physical episode.
+    """
     c, d = cfg.collect, cfg.data
     rollout = _rollout_fn(d.image_size, c.num_envs, c.max_steps, c.noise, cfg.physics.backend, cfg.physics.threads)
     for start in tqdm(range(0, len(episodes), c.num_envs), desc=desc, unit="batch", disable=None):
@@ -94,6 +102,7 @@ def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bo
         )
         images, actions = np.asarray(traj.image), np.asarray(traj.action)
         proprio, success = np.asarray(traj.proprio), np.asarray(traj.final.reward)
+        diverged = np.asarray(traj.final.info["diverged"])
         for i, p in enumerate(chunk):
             spec = T.TASKS[p.task]
             meta = EpisodeMeta(
@@ -113,6 +122,7 @@ def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bo
                     proprio=proprio[i] if with_actions else None,
                     meta=meta,
                 ),
+                bool(diverged[i]),
             )
 
 
@@ -128,12 +138,17 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
     files, index = {}, []
     per_task: dict[str, list[bool]] = {}
     stream = stream_seed(seed, kind)
-    for n, (p, ep) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
-        name = f"episodes/{kind}_{n:06d}.mcap"
+    dropped = []
+    for n, (p, ep, diverged) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
+        if diverged:
+            dropped.append(f"{n} ({ep.meta.task})")
+            continue
+        name = f"episodes/{kind}_{len(index):06d}.mcap"
         files[name] = encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
         index.append(
             {
                 "file": name,
+                "plan_index": n,  # where its reset key comes from (`evals.replay_demos`); dropped ones leave gaps
                 "task": ep.meta.task,
                 "embodiment": ep.meta.embodiment,
                 "steps": ep.num_steps,
@@ -143,10 +158,21 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
         )
         if not p.play:
             per_task.setdefault(f"{ep.meta.embodiment}/{ep.meta.task}", []).append(ep.meta.success)
+    if dropped:
+        print(
+            f"warning: collect {kind}: dropped {len(dropped)} episode(s) whose physics diverged: "
+            f"plan index {', '.join(dropped)}",
+            file=sys.stderr,
+        )
+    if len(dropped) > MAX_DIVERGED * len(episodes):
+        raise RuntimeError(
+            f"collect {kind}: the physics diverged in {len(dropped)} of {len(episodes)} episodes (more than "
+            f"{MAX_DIVERGED:.0%}): the simulation is unstable at these settings (physics.*), not a rare contact"
+        )
     files["index.json"] = json.dumps(index, indent=1).encode()
-    metrics = {"episodes": len(episodes), "steps": sum(e["steps"] for e in index)}
+    metrics = {"episodes": len(index), "diverged": len(dropped), "steps": sum(e["steps"] for e in index)}
     if kind == "demos":
-        metrics["val_episodes"] = sum(p.split == "val" for p in episodes)
+        metrics["val_episodes"] = sum(row["split"] == "val" for row in index)
     metrics.update({f"success/{k}": float(np.mean(v)) for k, v in sorted(per_task.items())})
     return Payload(files=files, metrics=metrics)
 

@@ -101,6 +101,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
         "execute_steps": c.execute_steps,
         "episodes": len(specs),
         "policy_calls": int(out.policy_calls.sum()),
+        "diverged_episodes": int(m["diverged"].sum()),
         "table": table,
         "jerk": scoring.mean_jerk(out.actions, out.horizon).tolist(),
     }

@@ -9,7 +9,7 @@ from stages import collect
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
-from vipra_jax.data import WindowedDataset, read_episode
+from vipra_jax.data import Episode, EpisodeMeta, WindowedDataset, read_episode
 
 
 @pytest.fixture(scope="module")
@@ -59,3 +59,34 @@ def test_collect_is_a_cache_hit_and_reproducible(built, tmp_path):
     assert sorted(no_val.manifest["files"]) == sorted([*train, "index.json"])
     for f in train:
         assert no_val.manifest["files"][f]["sha256"] == demos.manifest["files"][f]["sha256"]
+
+
+def _fake_record(diverged: set[int]):
+    """`collect.record` without physics: tiny finite episodes in plan order, the given plan indices diverged."""
+
+    def record(cfg, episodes, seed, with_actions, desc):
+        for n, p in enumerate(episodes):
+            meta = EpisodeMeta("stack_cube", "put the green block on the yellow block", "widowx250s", 5.0, seed, False)
+            steps = cfg.collect.max_steps
+            frames = np.full((steps, 8, 8, 3), n % 251, np.uint8)
+            actions = np.zeros((steps, 7), np.float32) if with_actions else None
+            proprio = np.zeros((steps, 8), np.float32) if with_actions else None
+            yield p, Episode(frames=frames, actions=actions, proprio=proprio, meta=meta), n in diverged
+
+    return record
+
+
+def test_diverged_episodes_are_left_out_with_their_plan_index(monkeypatch):
+    """A world whose physics diverged is dropped; the kept rows name their plan index; too many fail the stage."""
+    cfg = C.override(C.preset("tiny"), {"collect.demo_episodes": 100, "collect.val_demo_episodes": 10})
+    monkeypatch.setattr(collect, "record", _fake_record({3, 105}))
+    payload = collect.run_demos(cfg, {}, 0)
+    index = json.loads(payload.files["index.json"])
+    assert [r["plan_index"] for r in index] == [n for n in range(110) if n not in (3, 105)]
+    assert [r["file"] for r in index[:4]] == [f"episodes/demos_{i:06d}.mcap" for i in range(4)]
+    assert sorted(payload.files) == sorted([r["file"] for r in index] + ["index.json"])
+    assert payload.metrics["episodes"] == 108 and payload.metrics["diverged"] == 2
+    assert payload.metrics["val_episodes"] == 9 and sum(r["split"] == "train" for r in index) == 99
+    monkeypatch.setattr(collect, "record", _fake_record({1, 2, 3}))  # 3 of 110 > 2 %: the physics is unstable
+    with pytest.raises(RuntimeError, match=r"collect demos: the physics diverged in 3 of 110 episodes"):
+        collect.run_demos(cfg, {}, 0)

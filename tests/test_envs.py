@@ -330,6 +330,24 @@ def test_scripted_expert_solves_each_task(env):
     assert np.abs(traj.action[..., :3]).max() <= 0.05 and set(np.unique(traj.action[..., 6])) <= {-1.0, 1.0}
 
 
+def test_a_diverged_world_is_held_flagged_and_done():
+    """Physics that turns non-finite (an MJX contact blow-up) leaves the last finite state, flagged, done, NaN-free."""
+    small = BridgeEnv(EnvConfig(image_size=SIZE, tasks=("stack_cube",), render=False))
+    blow_up = lambda d: d.replace(qpos=d.qpos.at[-1].set(jnp.nan), qvel=d.qvel * jnp.inf)  # noqa: E731
+    small._physics = blow_up  # the substeps' result, faked: no physics program to compile
+    state = jax.jit(small.reset_to)(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.RANDOM, 0)
+    assert not state.info["diverged"] and state.metrics["diverged"] == 0
+    held = jax.jit(small.step)(state, jnp.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    np.testing.assert_array_equal(held.data.qpos, state.data.qpos)
+    np.testing.assert_array_equal(held.data.qvel, state.data.qvel)
+    assert held.info["diverged"] and held.metrics["diverged"] == 1 and held.done == 1 and held.info["step"] == 1
+    assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves((held.obs, held.reward, held.metrics)))
+    small._physics = lambda d: d  # finite again: the flag stays for the rest of the episode
+    again = jax.jit(small.step)(held, jnp.zeros(7).at[6].set(1.0))
+    assert again.info["diverged"] and again.done == 1
+    np.testing.assert_array_equal(again.data.qpos, state.data.qpos)
+
+
 def test_per_task_scene_matches_the_full_scene(env, reset, step):
     """A model holding only the cube task's objects places them and moves the arm as the full model does."""
     cube = T.TASK_INDEX["stack_cube"]

@@ -125,8 +125,17 @@ def test_episode_metrics_from_known_step_records():
     assert m["consecutive_grasp"].tolist() == [1, 0, 0]
     assert m["moved_correct"].tolist() == [0, 1, 0]
     assert m["moved_wrong"].tolist() == [0, 0, 1]
+    assert m["diverged"].tolist() == [0, 0, 0]  # no record: none diverged
     with pytest.raises(ValueError, match="horizon"):
         scoring.episode_metrics(steps, np.array([9, 1, 1]))
+    # episode 1's physics diverged at step 2 and its world was held on the target: what it did before counts, its
+    # final-step results do not
+    steps["diverged"] = np.zeros((3, t), np.float32)
+    steps["diverged"][1, 2:] = 1
+    m = scoring.episode_metrics(steps, np.array([8, 6, 4]))
+    assert m["diverged"].tolist() == [0, 1, 0]
+    assert m["success"].tolist() == [0, 0, 0] and m["moved_correct"].tolist() == [0, 0, 0]
+    assert m["first_success"].tolist() == [1, 1, 0] and m["grasp"].tolist() == [1, 1, 0]
 
 
 def test_wilson_interval_matches_known_values():

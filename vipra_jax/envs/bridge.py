@@ -248,6 +248,13 @@ class BridgeEnv:
         """One 5 Hz control step: move the TCP target by the action (weld or IK), run the physics substeps, observe."""
         info, command = self.command(state, action)
         data = self._physics(state.data.replace(**command))
+        # MJX has no counterpart of MuJoCo C's reset of an unstable simulation (`mj_checkAcc`): a world whose
+        # contacts blow up turns non-finite for good (seen on GPUs, where reductions are not ordered). Such a world
+        # keeps its last finite physics state and its episode is flagged `diverged` and done, so NaN never reaches
+        # observations, rewards or recorded actions.
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, state.data)
+        info["diverged"] = info["diverged"] | ~finite
         return self.advance(state, info, data)
 
     # The pieces of `reset_to` and `step` around the physics, so that another engine (`native.py`: MuJoCo C) can run
@@ -308,10 +315,12 @@ class BridgeEnv:
             "settled_pos": settled,
             "grasp_run": jnp.int32(0),
             "first_success": jnp.int32(-1),
+            "diverged": jnp.bool_(False),  # the physics went non-finite (`step`); MuJoCo C resets such a world itself
             "rng": start.rng,
         }
         metrics = step_metrics(self.tables, data, layout, settled, jnp.int32(0))
         del metrics["grasp_run"]  # a counter, kept in info: every metric is a float brax can sum over an episode
+        metrics["diverged"] = jnp.float32(0.0)
         # SIMPLER keeps only the grasp stats ever-true; moved_correct/-wrong are read at the final step
         info["ever"] = {k: metrics[k] for k in ("grasp", "consecutive_grasp")}
         zero = jnp.float32(0.0)
@@ -337,6 +346,7 @@ class BridgeEnv:
         layout = info["layout"]
         metrics = step_metrics(self.tables, data, layout, info["settled_pos"], info["grasp_run"])
         grasp_run = metrics.pop("grasp_run")
+        metrics["diverged"] = info["diverged"].astype(jnp.float32)
         success = metrics["success"]
         info.update(
             step=step,
@@ -344,7 +354,7 @@ class BridgeEnv:
             first_success=jnp.where((info["first_success"] < 0) & (success > 0), step, info["first_success"]),
             ever={k: jnp.maximum(v, metrics[k]) for k, v in info["ever"].items()},
         )
-        done = (step >= jnp.asarray(T.TASK_MAX_STEPS)[layout.task]).astype(jnp.float32)
+        done = ((step >= jnp.asarray(T.TASK_MAX_STEPS)[layout.task]) | info["diverged"]).astype(jnp.float32)
         return state.replace(
             data=data,
             obs=self._observe(data, layout),
