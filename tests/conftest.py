@@ -48,6 +48,32 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(_group(item), len(FIRST)))  # stable: collection order within a rank
 
 
+# ------------------------------------------------------------------ the scripted expert through the eval loop
+# One compiled MJX run of the expert's grid episodes (no pixels) serves the loop's scoring (tests/test_eval.py), the
+# expert's per-task behaviour and the MuJoCo C backend's comparison (tests/test_native.py): both modules share the
+# `expert_loop` group, so the run happens once. Spoon grid layout 1, not 0: under these keys 0 is one of the marginal
+# spoon grasps that MuJoCo C loses and MJX keeps (benchmarks/RESULTS.md, "Native physics").
+EXPERT_EPISODES = ((0, 1), (1, 7), (2, 13), (3, 13))  # (task, grid episode), 60 steps each
+
+
+@pytest.fixture(scope="session")
+def expert_env():
+    from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+
+    return BridgeEnv(EnvConfig(image_size=32, render=False))
+
+
+@pytest.fixture(scope="session")
+def expert_episodes(expert_env):
+    """(specs, Rollouts) of the scripted expert, one step per policy call, on MJX."""
+    from evals.bridge import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate
+    from vipra_jax.envs import tasks as T
+
+    specs = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in EXPERT_EPISODES]
+    loop = LoopConfig(execute=1, segment=60)
+    return specs, evaluate(expert_env, ExpertPolicy(expert_env), specs, seed=0, num_envs=len(specs), loop=loop)
+
+
 # ------------------------------------------------------------------ the tiny chain, one store for the whole run
 # Every stage test reads the same tiny chain. It is built once per run, not once per worker: the store lives in the
 # run's temporary directory, which the pytest-xdist workers share, and the store's per-artifact lock makes a second

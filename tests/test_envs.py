@@ -12,7 +12,6 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig, check_action
 from vipra_jax.envs.control import euler_to_mat, mat_to_quat, rotation_error, top_down
 from vipra_jax.envs.metrics import finger_forces, step_metrics
 from vipra_jax.envs.render import Camera, look_at
-from vipra_jax.envs.rollout import expert_rollout
 from vipra_jax.envs.scene import ARM_JOINTS, OBJECT_INDEX, OBJECTS, PhysicsConfig
 
 SIZE = 32
@@ -306,28 +305,6 @@ def test_non_finite_action_holds_still_inside_the_jit(env, reset, step):
     s2 = step(s, jnp.full(7, jnp.nan))
     assert np.isfinite(np.asarray(s2.data.qpos)).all()
     np.testing.assert_allclose(np.asarray(s2.info["target_pos"]), np.asarray(s.info["target_pos"]))
-
-
-@pytest.mark.slow
-def test_scripted_expert_solves_each_task(env):
-    """One grid episode per task at 32x32; the >= 90 % table over full grids is a benchmark (RESULTS.md)."""
-    tasks = jnp.arange(4)
-    episodes = jnp.array([2, 5, 9, 13])
-    traj = jax.jit(lambda k: expert_rollout(env, k, tasks, episodes, 60, T.GRID))(jax.random.PRNGKey(0))
-    success = np.asarray(traj.final.reward)
-    assert success.tolist() == [1.0, 1.0, 1.0, 1.0], success
-    ever = {k: np.asarray(v) for k, v in traj.final.info["ever"].items()}
-    assert ever["grasp"].all() and ever["consecutive_grasp"].all()
-    assert np.asarray(traj.final.metrics["moved_correct"]).all()  # SIMPLER's episode value: the final step's
-    # Grasp follows the expert's gripper: false before it first closes (approach, no contact), true for the whole
-    # hold (close .. the last closed step, lift and carry), false again once it has opened over the target.
-    grasp, closed = np.asarray(traj.metrics["grasp"]), np.asarray(traj.action[..., 6]) < 0
-    for i in range(4):
-        first, last = np.flatnonzero(closed[i])[[0, -1]]
-        assert not grasp[i, :first].any() and grasp[i, first + 1 : last + 1].all(), (i, grasp[i])
-        assert not grasp[i, last + 2 :].any(), (i, grasp[i])
-    assert traj.image.shape == (4, 60, SIZE, SIZE, 3) and traj.action.shape == (4, 60, 7)
-    assert np.abs(traj.action[..., :3]).max() <= 0.05 and set(np.unique(traj.action[..., 6])) <= {-1.0, 1.0}
 
 
 def test_a_diverged_world_is_held_flagged_and_done():

@@ -20,8 +20,8 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 
 
 @pytest.fixture(scope="module")
-def env():
-    return BridgeEnv(EnvConfig(image_size=32, render=False))
+def env(expert_env):
+    return expert_env  # BridgeEnv(EnvConfig(image_size=32, render=False)), shared with tests/test_native.py
 
 
 def test_plan_covers_every_task_variant_episode_and_seed():
@@ -46,24 +46,38 @@ def test_recorded_worlds_are_spread_over_the_tasks_of_a_batch():
     assert record_first(5, 0) == [0, 1, 2, 3, 4] and sorted(record_first(3, 8)) == [0, 1, 2]
 
 
-def test_scripted_expert_through_the_eval_loop_solves_the_grid_tasks(env):
-    # the three 60-step tasks (the eggplant's 120 steps double the cost; its horizon is covered by the replays)
-    specs = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in ((0, 0), (1, 7), (2, 13))]
-    out = evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=3, loop=LoopConfig(execute=1, segment=60))
+def test_scripted_expert_through_the_eval_loop_solves_each_task(env, expert_episodes):
+    specs, out = expert_episodes
     m = scoring.episode_metrics(out.steps, out.horizon)
-    # the expert's known rate on the grid is 24/24 per task (benchmarks/RESULTS.md "Scripted expert")
-    assert m["success"].tolist() == [1.0] * 3
-    assert m["grasp"].tolist() == [1.0] * 3 and m["moved_correct"].tolist() == [1.0] * 3
-    assert m["moved_wrong"].tolist() == [0.0] * 3
+    # the expert's known rate on the grid is >= 90 % per task (benchmarks/RESULTS.md "Scripted expert"); these four
+    # layouts it solves within 60 steps, the eggplant included
+    assert [s.task for s in specs] == [0, 1, 2, 3]
+    assert m["success"].tolist() == [1.0] * 4
+    assert m["grasp"].tolist() == [1.0] * 4 and m["consecutive_grasp"].tolist() == [1.0] * 4
+    assert m["moved_correct"].tolist() == [1.0] * 4 and m["moved_wrong"].tolist() == [0.0] * 4
     assert (m["first_success_step"] > 0).all() and (m["first_success_step"] <= out.horizon).all()
-    assert out.policy_calls.tolist() == out.horizon.tolist() == [60, 60, 60]  # execute 1: a call per step
+    assert m["diverged"].tolist() == [0.0] * 4
+    assert out.policy_calls.tolist() == out.horizon.tolist() == [60] * 4  # execute 1: a call per step
+    # Grasp follows the expert's gripper: false before it first closes (approach, no contact), true for the whole
+    # hold (close .. the last closed step, lift and carry), false again once it has opened over the target.
+    grasp, closed = out.steps["grasp"] > 0, out.actions[..., 6] < 0
+    for i in range(4):
+        first, last = np.flatnonzero(closed[i])[[0, -1]]
+        assert not grasp[i, :first].any() and grasp[i, first + 1 : last + 1].all(), (i, grasp[i])
+        assert not grasp[i, last + 2 :].any(), (i, grasp[i])
+    assert out.actions.shape == (4, 60, 7) and np.abs(out.actions[..., :3]).max() <= 0.05
+    assert set(np.unique(out.actions[..., 6])) <= {-1.0, 1.0}
     with pytest.raises(ValueError, match="execute_steps: 7 is not in 1..1"):
-        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=3, loop=LoopConfig(execute=7))
+        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=7))
 
 
 @pytest.fixture(scope="module")
-def replays(env):
-    """No-op and a fixed action sequence, with execute 7 and 14, through one compiled loop."""
+def replays():
+    """No-op and a fixed action sequence, with execute 7 and 14, through one compiled loop.
+
+    A model of only the two tasks' objects: a smaller MJX program than the full scene's, the same loop.
+    """
+    env = BridgeEnv(EnvConfig(image_size=32, render=False, tasks=("stack_cube", "eggplant_in_basket")))
     specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 3, 0, 30), EpisodeSpec(3, T.GRID, 5, 0, 45)]
     rng = np.random.default_rng(0)
     table = np.zeros((60, 7), np.float32)
@@ -232,7 +246,7 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
     policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe))
     frames = np.random.default_rng(0).integers(0, 256, (2, 2, 16, 16, 3), dtype=np.uint8)
     assert policy.act(frames, [T.TASKS[0].instruction] * 2).shape == (2, 1, 7)
-    env = BridgeEnv(EnvConfig(image_size=16))
+    env = BridgeEnv(EnvConfig(image_size=16, tasks=("stack_cube",)))  # one task's objects: a smaller program
     specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 0, 0, 6)]
     out = evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=1, segment=6))
     assert out.policy_calls.tolist() == [6]  # a new 1-action chunk at every control step

@@ -19,30 +19,30 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 from vipra_jax.envs.native import NativeEnv, NativePhysics, native_model
 from vipra_jax.envs.scene import PhysicsConfig
 
-# The shapes of tests/test_eval.py's expert episodes (3 worlds, 60 steps), so the MJX loop's compiled program is
-# shared with it. Spoon grid layout 1, not 0: under these keys 0 is one of the marginal spoon grasps that MuJoCo C
-# loses and MJX keeps (benchmarks/RESULTS.md, "Native physics").
-SPECS = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in ((0, 1), (1, 7), (2, 13))]
+# Two of the expert's grid episodes, 12 steps (the thread-count check needs no whole episode).
+SHORT = [EpisodeSpec(t, T.GRID, e, 0, 12) for t, e in ((0, 1), (1, 7))]
 
 
 @pytest.fixture(scope="module")
-def env():
-    return BridgeEnv(EnvConfig(image_size=32, render=False))
+def env(expert_env):
+    return expert_env  # BridgeEnv(EnvConfig(image_size=32, render=False))
 
 
-def _expert(env, backend, specs=SPECS, threads=0, segment=60):
+def _expert(env, backend, specs, threads=0, segment=60):
     loop = LoopConfig(execute=1, segment=segment, backend=backend, threads=threads)
     return evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=len(specs), loop=loop)
 
 
 @pytest.mark.slow
-def test_the_backend_switch_gives_the_same_expert_episodes(env):
-    mjx_out, native_out = _expert(env, "mjx"), _expert(env, "native")
+def test_the_backend_switch_gives_the_same_expert_episodes(env, expert_episodes):
+    """The expert's episodes of tests/conftest.py (their MJX run shared with tests/test_eval.py), on MuJoCo C."""
+    specs, mjx_out = expert_episodes
+    native_out = _expert(env, "native", specs)
     m_mjx = scoring.episode_metrics(mjx_out.steps, mjx_out.horizon)
     m_nat = scoring.episode_metrics(native_out.steps, native_out.horizon)
     for k in ("success", "grasp", "consecutive_grasp", "moved_correct", "moved_wrong"):
         assert m_nat[k].tolist() == m_mjx[k].tolist(), k
-    assert m_nat["success"].tolist() == [1.0, 1.0, 1.0]
+    assert m_nat["success"].tolist() == [1.0] * 4
     # float64 C vs float32 MJX and their colliders: the same phases, a step or so apart
     assert np.abs(m_nat["first_success_step"] - m_mjx["first_success_step"]).max() <= 3
     # the approach (first 10 steps) reads object poses that neither engine has moved yet: translations and gripper
@@ -55,8 +55,7 @@ def test_the_backend_switch_gives_the_same_expert_episodes(env):
 
 
 def test_native_is_deterministic_at_any_thread_count(env):
-    specs = [EpisodeSpec(s.task, s.variant, s.episode, 0, 12) for s in SPECS[:2]]
-    runs = [_expert(env, "native", specs, threads=n, segment=12) for n in (1, 2, 2)]
+    runs = [_expert(env, "native", SHORT, threads=n, segment=12) for n in (1, 2, 2)]
     for r in runs[1:]:
         for k in runs[0].steps:
             np.testing.assert_array_equal(r.steps[k], runs[0].steps[k])
