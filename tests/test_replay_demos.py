@@ -108,6 +108,25 @@ def test_replay_table_holds_still_after_the_demo(demos):
     np.testing.assert_array_equal(table[0, :45], loaded[0].episode.actions)
 
 
+@pytest.mark.slow
+def test_a_dropped_demo_leaves_the_others_their_own_resets(demos, tmp_path):
+    """`collect` leaves a diverged episode out: the rows after it keep their plan's task and reset key."""
+    index = json.loads(demos.file("index.json").read_text())
+    assert [r["plan_index"] for r in index] == [0, 1, 2, 3]
+    for f in demos.files:
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_bytes(demos.file(f).read_bytes())
+    (tmp_path / "index.json").write_text(json.dumps([index[0], *index[2:]]))  # plan index 1 dropped
+    _, loaded = R.load_demos(Artifact(tmp_path, demos.manifest))
+    keys = R.reset_keys(C.override(C.preset("tiny"), DEMOS), demos.seed, 4)
+    assert [d.file for d in loaded] == [index[i]["file"] for i in (0, 2, 3)]
+    assert [d.reset_key for d in loaded] == [tuple(int(k) for k in keys[i]) for i in (0, 2, 3)]
+    assert [d.task for d in loaded] == [2, 2, 2]  # stack_cube: the plan's tasks at 0, 2 and 3
+    (tmp_path / "index.json").write_text(json.dumps([index[2], index[0]]))  # out of plan order
+    with pytest.raises(R.ReplayError, match="do not map in order onto the 4 demos"):
+        R.load_demos(Artifact(tmp_path, demos.manifest))
+
+
 def test_only_collected_demos_can_be_replayed(tmp_path):
     ingested = Artifact(Path(tmp_path), {"id": "abc", "stage": "demos", "config": {"data": {}, "ingest": {}}})
     with pytest.raises(R.ReplayError, match="demos/abc: config has no 'collect' section"):
