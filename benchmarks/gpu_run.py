@@ -182,7 +182,13 @@ GPU_FOLLOW_PLAN = {
             "timeout": 400,
         },
         _steps("latent_analysis")[0],
-        _steps("eval_throughput")[0],
+        {
+            # 4096 worlds asked an H100 for 82 GiB buffers and ran out the step's time (2026-12-22): 1024 and 2048
+            "name": "eval_throughput",
+            "cmd": "python benchmarks/eval_throughput.py --envs 1024 2048 --config small "
+            "--out $RESULTS/eval_throughput.jsonl",
+            "timeout": 600,
+        },
         _steps("sim_throughput")[0],
         {
             "name": "mfu_1b_b32",
