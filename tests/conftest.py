@@ -6,9 +6,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_sched
 
 import pytest  # noqa: E402
 
-# Modules whose tests compile the same closed loop (tests/test_native.py uses tests/test_eval.py's expert shapes):
-# on one worker, one after the other, the second finds the program in the compile cache instead of compiling it
-# at the same time on the other worker.
+# Modules that read the same session fixture (`expert_episodes`, below): on one worker, it runs once.
 SHARED_GROUPS = {"test_eval.py": "expert_loop", "test_native.py": "expert_loop"}
 
 # The groups handed out first (`--no-loadscope-reorder` keeps this order), longest first so that the two workers

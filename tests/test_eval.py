@@ -19,11 +19,6 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 
 
-@pytest.fixture(scope="module")
-def env(expert_env):
-    return expert_env  # BridgeEnv(EnvConfig(image_size=32, render=False)), shared with tests/test_native.py
-
-
 def test_plan_covers_every_task_variant_episode_and_seed():
     specs = plan_episodes(["spoon_on_towel", "eggplant_in_basket"], ["grid", "held_out"], episodes=3, repeats=2)
     assert len(specs) == 2 * 2 * 3 * 2 and len(set(specs)) == len(specs)
@@ -46,7 +41,7 @@ def test_recorded_worlds_are_spread_over_the_tasks_of_a_batch():
     assert record_first(5, 0) == [0, 1, 2, 3, 4] and sorted(record_first(3, 8)) == [0, 1, 2]
 
 
-def test_scripted_expert_through_the_eval_loop_solves_each_task(env, expert_episodes):
+def test_scripted_expert_through_the_eval_loop_solves_each_task(expert_env, expert_episodes):
     specs, out = expert_episodes
     m = scoring.episode_metrics(out.steps, out.horizon)
     # the expert's known rate on the grid is >= 90 % per task (benchmarks/RESULTS.md "Scripted expert"); these four
@@ -68,7 +63,7 @@ def test_scripted_expert_through_the_eval_loop_solves_each_task(env, expert_epis
     assert out.actions.shape == (4, 60, 7) and np.abs(out.actions[..., :3]).max() <= 0.05
     assert set(np.unique(out.actions[..., 6])) <= {-1.0, 1.0}
     with pytest.raises(ValueError, match="execute_steps: 7 is not in 1..1"):
-        evaluate(env, ExpertPolicy(env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=7))
+        evaluate(expert_env, ExpertPolicy(expert_env), specs, seed=0, num_envs=4, loop=LoopConfig(execute=7))
 
 
 @pytest.fixture(scope="module")
