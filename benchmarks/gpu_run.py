@@ -172,6 +172,12 @@ GPU_FOLLOW_PLAN = {
             "cmd": "python -m evals.policy_offline --store $STORE --out $RESULTS/policy_offline_ds4.json",
             "timeout": 300,
         },
+        {
+            # issue 19's learning curve: brax PPO on stack_cube's dense reach-and-grasp reward, 5M env steps
+            "name": "ppo_reach",
+            "cmd": "python benchmarks/ppo_reach.py --out $RESULTS/ppo_reach.jsonl",
+            "timeout": 480,
+        },
         {"name": "latency_base", "cmd": LATENCY, "timeout": 200},
         {"name": "latency_unrolled", "cmd": f"{LATENCY} --unroll-euler", "timeout": 200},
         {"name": "latency_unrolled_nocmdbuf", "cmd": f"{XLA_NO_CMDBUF} {LATENCY} --unroll-euler", "timeout": 200},
