@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from brax.envs.wrappers import training as brax_training
 
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.brax_wrappers import FIRST, RNG, ScaledActions, action_scale, wrap_for_brax_training
@@ -150,6 +151,17 @@ def test_reset_draws_from_the_config_and_observes_the_state(env):
     # the same key, the same episode; another key, another layout
     np.testing.assert_array_equal(reset(jax.random.PRNGKey(3)).data.qpos, d.qpos)
     assert not np.array_equal(reset(jax.random.PRNGKey(4)).info["layout"].source_pose, s.info["layout"].source_pose)
+
+
+def test_brax_evaluators_wrapper_traces_over_the_env(env):
+    """brax's evaluator wraps the training chain in `EvalWrapper`, which adds `metrics["reward"]` outside the
+    episode wrapper's scan: the env's step keeps the metric keys it is given, so the scan's carry keeps its
+    structure (a PPO run with evaluations failed here on an H100, 2026-12-22). Traced, not compiled."""
+    eval_env = brax_training.EvalWrapper(wrap_for_brax_training(env, episode_length=4))
+    state = jax.eval_shape(eval_env.reset, jax.ShapeDtypeStruct((2, 2), jnp.uint32))
+    out = jax.eval_shape(eval_env.step, state, jax.ShapeDtypeStruct((2, env.action_size), jnp.float32))
+    assert "reward" in state.metrics and set(out.metrics) == set(state.metrics)
+    assert out.metrics["reward"].shape == (2,) and out.info["eval_metrics"].episode_steps.shape == (2,)
 
 
 # ------------------------------------------------------------------ brax's PPO drives it

@@ -363,7 +363,8 @@ class BridgeEnv:
             obs=self._observe(data, layout),
             reward=self.step_reward(data, layout, metrics),
             done=done,
-            metrics=metrics,
+            # keys a wrapper added (brax's EvalWrapper: "reward") keep their place: a scan's carry keeps its structure
+            metrics={**state.metrics, **metrics},
             info=info,
         )
 
