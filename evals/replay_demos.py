@@ -139,13 +139,15 @@ def load_demos(demos: Artifact, max_demos: int = 0) -> tuple[config_lib.Config, 
     cfg = collect_config(demos)
     where = f"demos/{demos.id}"
     index = json.loads(demos.file("index.json").read_text())
-    plan = collect_plan.plan(cfg, "demos")
-    # each row's place in the plan (rows of dropped, diverged episodes are missing; older artifacts: in order)
+    plan = collect_plan.demo_plan_at(cfg)
+    # each row's place in the plan (rows of dropped, diverged episodes are missing, spares stand in after the plan's
+    # end; older artifacts: in order)
     at = [row.get("plan_index", i) for i, row in enumerate(index)]
-    if len(index) > len(plan) or any(not 0 <= a < len(plan) for a in at) or at != sorted(set(at)):
+    if any(a not in plan for a in at) or at != sorted(set(at)):
+        planned = len(collect_plan.plan(cfg, "demos"))
         raise ReplayError(
-            f"{where}: index.json's {len(index)} rows do not map in order onto the {len(plan)} demos its collect "
-            "config plans (plan_index)"
+            f"{where}: index.json's {len(index)} rows do not map in order onto the {planned} demos (and spares) its "
+            "collect config plans (plan_index)"
         )
     n = min(len(index), max_demos) if max_demos > 0 else len(index)
     keys = reset_keys(cfg, demos.seed, at[n - 1] + 1) if n else np.zeros((0, 2), np.uint32)

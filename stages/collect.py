@@ -6,6 +6,10 @@
   `collect.demo_episodes` for training, then `collect.val_demo_episodes` more for validation only (finetuning
   scores its held-out chunk MSE on them). `index.json` gives every demo's `split` ("train" or "val").
 
+An episode whose MJX physics diverged (`BridgeEnv.step` holds and flags it) is left out. Videos lose it (more than
+`MAX_DIVERGED` of them fail the stage); demos replace it with its split's next spare (`collect_plan.demo_spares`,
+recorded only when needed), so each split keeps exactly its count and finetuning gets the demos it asks for.
+
 All episodes use the randomised variant (the held-out variant is kept for evaluation). Usage:
     python -m stages.collect --preset tiny --seed 0
 """
@@ -27,7 +31,16 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import Episode, EpisodeMeta, encode_episode
-from vipra_jax.data.collect_plan import EMBODIMENTS, EpisodePlan, batch_key, plan, stream_seed, world_keys
+from vipra_jax.data.collect_plan import (
+    EMBODIMENTS,
+    MAX_DIVERGED,
+    EpisodePlan,
+    batch_key,
+    demo_spares,
+    plan,
+    stream_seed,
+    world_keys,
+)
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
@@ -37,9 +50,6 @@ from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
 # demos: 2 added validation demos after the training ones, each index row with its split; 3: png frames
 DEMOS_SCHEMA_VERSION = 3
-# Episodes whose MJX physics went non-finite are dropped (a rare contact blow-up on a GPU); more than this fraction
-# means the physics settings are unstable and the stage fails instead.
-MAX_DIVERGED = 0.02
 
 
 @functools.cache
@@ -83,9 +93,10 @@ def _native_rollout_fn(env: BridgeEnv, num_envs: int, num_steps: int, noise: flo
     return rollout
 
 
-def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str):
+def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bool, desc: str, first: int = 0):
     """Run the plan in batches of `collect.num_envs`; yields (plan, Episode, diverged) in plan order.
 
+    `first`: the plan index of `episodes[0]` (a multiple of `collect.num_envs`: the demos' spares start at one).
     `diverged`: the MJX physics of that world went non-finite and was held (`BridgeEnv.step`); its recording is not
     a physical episode.
     """
@@ -95,7 +106,7 @@ def record(cfg: Config, episodes: list[EpisodePlan], seed: int, with_actions: bo
         chunk = episodes[start : start + c.num_envs]
         padded = chunk + [chunk[-1]] * (c.num_envs - len(chunk))  # fixed shapes: one compile
         traj = rollout(
-            batch_key(seed, start),
+            batch_key(seed, first + start),
             jnp.array([p.task for p in padded], jnp.int32),
             jnp.array([p.embodiment for p in padded], jnp.int32),
             jnp.array([p.play for p in padded]),
@@ -139,10 +150,12 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
     per_task: dict[str, list[bool]] = {}
     stream = stream_seed(seed, kind)
     dropped = []
-    for n, (p, ep, diverged) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
-        if diverged:
-            dropped.append(f"{n} ({ep.meta.task})")
-            continue
+    # demos: each split keeps exactly its count; a diverged demo is replaced by its split's next spare
+    wanted = {"train": cfg.collect.demo_episodes, "val": cfg.collect.val_demo_episodes}
+    kept = dict.fromkeys(wanted, 0)
+
+    def keep(n: int, p: EpisodePlan, ep: Episode) -> None:
+        kept[p.split] += 1
         name = f"episodes/{kind}_{len(index):06d}.mcap"
         files[name] = encode_episode(ep, frame_format=cfg.data.frame_format, jpeg_quality=cfg.data.jpeg_quality)
         index.append(
@@ -158,13 +171,33 @@ def _run(kind: str, cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> P
         )
         if not p.play:
             per_task.setdefault(f"{ep.meta.embodiment}/{ep.meta.task}", []).append(ep.meta.success)
+
+    for n, (p, ep, diverged) in enumerate(record(cfg, episodes, stream, kind == "demos", f"collect {kind}")):
+        if diverged:
+            dropped.append(f"{n} ({ep.meta.task})")
+        else:
+            keep(n, p, ep)
+    if kind == "demos" and dropped:
+        first, spares = demo_spares(cfg)
+        for j, (p, ep, diverged) in enumerate(record(cfg, spares, stream, True, "collect demo spares", first)):
+            if diverged:
+                dropped.append(f"{first + j} ({ep.meta.task}, a spare)")
+            elif kept[p.split] < wanted[p.split]:
+                keep(first + j, p, ep)
+        short = {s: wanted[s] - kept[s] for s in wanted if kept[s] < wanted[s]}
+        if short:
+            raise RuntimeError(
+                f"collect demos: the physics diverged in {len(dropped)} episodes, more than the "
+                f"{len(spares)} spares ({MAX_DIVERGED:.0%} of each split) replace, {short} demos short: the "
+                "simulation is unstable at these settings (physics.*), not a rare contact"
+            )
     if dropped:
         print(
             f"warning: collect {kind}: dropped {len(dropped)} episode(s) whose physics diverged: "
-            f"plan index {', '.join(dropped)}",
+            f"plan index {', '.join(dropped)}" + (" (replaced by spares)" if kind == "demos" else ""),
             file=sys.stderr,
         )
-    if len(dropped) > MAX_DIVERGED * len(episodes):
+    if kind == "videos" and len(dropped) > MAX_DIVERGED * len(episodes):
         raise RuntimeError(
             f"collect {kind}: the physics diverged in {len(dropped)} of {len(episodes)} episodes (more than "
             f"{MAX_DIVERGED:.0%}): the simulation is unstable at these settings (physics.*), not a rare contact"

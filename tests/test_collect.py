@@ -9,7 +9,7 @@ from stages import collect
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
-from vipra_jax.data import Episode, EpisodeMeta, WindowedDataset, read_episode
+from vipra_jax.data import Episode, EpisodeMeta, WindowedDataset, collect_plan, read_episode
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +64,8 @@ def test_collect_is_a_cache_hit_and_reproducible(built, tmp_path):
 def _fake_record(diverged: set[int]):
     """`collect.record` without physics: tiny finite episodes in plan order, the given plan indices diverged."""
 
-    def record(cfg, episodes, seed, with_actions, desc):
-        for n, p in enumerate(episodes):
+    def record(cfg, episodes, seed, with_actions, desc, first=0):
+        for n, p in enumerate(episodes, first):
             meta = EpisodeMeta("stack_cube", "put the green block on the yellow block", "widowx250s", 5.0, seed, False)
             steps = cfg.collect.max_steps
             frames = np.full((steps, 8, 8, 3), n % 251, np.uint8)
@@ -76,17 +76,44 @@ def _fake_record(diverged: set[int]):
     return record
 
 
-def test_diverged_episodes_are_left_out_with_their_plan_index(monkeypatch):
-    """A world whose physics diverged is dropped; the kept rows name their plan index; too many fail the stage."""
+def test_demo_spares_are_keyed_as_a_batch_after_the_plan():
+    """Spares start at the batch after the plan's last, so a replay rebuilds their resets as any other batch's."""
+    from evals import replay_demos
+
+    cfg = C.override(C.preset("tiny"), {"collect.demo_episodes": 5, "collect.val_demo_episodes": 2})
+    first, spares = collect_plan.demo_spares(cfg)
+    assert first == 8 and [(p.split, p.task) for p in spares] == [("train", 1), ("val", 2)]  # tasks go on in turn
+    at = collect_plan.demo_plan_at(cfg)
+    assert sorted(at) == [0, 1, 2, 3, 4, 5, 6, 8, 9] and at[9] == spares[1]
+    resets, _ = collect_plan.world_keys(collect_plan.batch_key(collect_plan.stream_seed(0, "demos"), 8), 8)
+    keys = replay_demos.reset_keys(cfg, 0, 10)
+    np.testing.assert_array_equal(keys[8:10], np.asarray(resets)[:2])
+    assert not np.array_equal(keys[0], keys[8])
+
+
+def test_diverged_demos_are_replaced_by_spares_and_keep_their_plan_index(monkeypatch):
+    """A demo whose physics diverged is dropped and its split's next spare stands in, so each split keeps its count
+    (finetuning asks for exactly `collect.demo_episodes`); the kept rows name their plan index; too many fail."""
     cfg = C.override(C.preset("tiny"), {"collect.demo_episodes": 100, "collect.val_demo_episodes": 10})
-    monkeypatch.setattr(collect, "record", _fake_record({3, 105}))
+    first, spares = collect_plan.demo_spares(cfg)
+    assert first == 112 and [p.split for p in spares] == ["train", "train", "val"]  # 2 % of 100, of 10: 2 and 1
+    monkeypatch.setattr(collect, "record", _fake_record({3, 105}))  # a training demo and a validation demo
     payload = collect.run_demos(cfg, {}, 0)
     index = json.loads(payload.files["index.json"])
-    assert [r["plan_index"] for r in index] == [n for n in range(110) if n not in (3, 105)]
+    assert [r["plan_index"] for r in index] == [n for n in range(110) if n not in (3, 105)] + [112, 114]
     assert [r["file"] for r in index[:4]] == [f"episodes/demos_{i:06d}.mcap" for i in range(4)]
     assert sorted(payload.files) == sorted([r["file"] for r in index] + ["index.json"])
-    assert payload.metrics["episodes"] == 108 and payload.metrics["diverged"] == 2
-    assert payload.metrics["val_episodes"] == 9 and sum(r["split"] == "train" for r in index) == 99
-    monkeypatch.setattr(collect, "record", _fake_record({1, 2, 3}))  # 3 of 110 > 2 %: the physics is unstable
-    with pytest.raises(RuntimeError, match=r"collect demos: the physics diverged in 3 of 110 episodes"):
+    assert payload.metrics["episodes"] == 110 and payload.metrics["diverged"] == 2
+    assert payload.metrics["val_episodes"] == 10 and sum(r["split"] == "train" for r in index) == 100
+    # the recorded content is the spare's own episode (its frames carry its plan index)
+    assert payload.files[index[-1]["file"]] != payload.files[index[-2]["file"]]
+    monkeypatch.setattr(collect, "record", _fake_record({3, 112}))  # the first spare diverges too: the second serves
+    index = json.loads(collect.run_demos(cfg, {}, 0).files["index.json"])
+    assert [r["plan_index"] for r in index][-1:] == [113] and sum(r["split"] == "train" for r in index) == 100
+    monkeypatch.setattr(collect, "record", _fake_record({1, 2, 3}))  # 3 of 100 > 2 spares: the physics is unstable
+    with pytest.raises(RuntimeError, match=r"collect demos: the physics diverged in 3 episodes.*\{'train': 1\}"):
         collect.run_demos(cfg, {}, 0)
+    monkeypatch.setattr(collect, "record", _fake_record({0}))  # videos are not replaced: above 2 % fails
+    n = len(collect_plan.plan(cfg, "videos"))
+    with pytest.raises(RuntimeError, match=rf"collect videos: the physics diverged in 1 of {n} episodes"):
+        collect.run_videos(cfg, {}, 0)

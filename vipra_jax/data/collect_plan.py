@@ -7,6 +7,7 @@ be replayed as it was recorded.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax
@@ -16,6 +17,9 @@ from vipra_jax.config import Config, ConfigError
 from vipra_jax.envs import tasks as T
 
 EMBODIMENTS = ("widowx250s", "floating_hand")
+# Episodes whose MJX physics went non-finite are dropped (a rare contact blow-up on a GPU); more than this fraction
+# means the physics settings are unstable and the stage fails instead. Demos get this many spares per split.
+MAX_DIVERGED = 0.02
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,30 @@ def plan(cfg: Config, kind: str) -> list[EpisodePlan]:
         + [EpisodePlan(t, 1, False) for t in tasks for _ in range(c.hand_episodes_per_task)]
         + [EpisodePlan(tasks[i % len(tasks)], 0, True) for i in range(c.play_episodes)]
     )
+
+
+def demo_spares(cfg: Config) -> tuple[int, list[EpisodePlan]]:
+    """The demos recorded only to stand in for diverged ones: (the first one's plan index, their plans).
+
+    Each split gets ceil(MAX_DIVERGED x its count) spares, its tasks continuing in turn. They start at the first
+    batch after the plan's last (`collect.num_envs` worlds a batch), so `batch_key` / `world_keys` key them as any
+    other batch, and the plan itself stays what it is whether or not they are ever recorded.
+    """
+    c = cfg.collect
+    tasks = [T.TASK_INDEX[t] for t in c.tasks]
+    planned = c.demo_episodes + c.val_demo_episodes
+    first = -(-planned // c.num_envs) * c.num_envs
+    out = []
+    for split, count in (("train", c.demo_episodes), ("val", c.val_demo_episodes)):
+        spare = math.ceil(MAX_DIVERGED * count) if count else 0
+        out += [EpisodePlan(tasks[(count + i) % len(tasks)], 0, False, split) for i in range(spare)]
+    return first, out
+
+
+def demo_plan_at(cfg: Config) -> dict[int, EpisodePlan]:
+    """Every plan index a demo can have, the spares' included, and its plan."""
+    first, spares = demo_spares(cfg)
+    return {**dict(enumerate(plan(cfg, "demos"))), **{first + j: p for j, p in enumerate(spares)}}
 
 
 def stream_seed(seed: int, kind: str) -> int:
