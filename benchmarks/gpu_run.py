@@ -173,9 +173,10 @@ GPU_FOLLOW_PLAN = {
             "timeout": 300,
         },
         {
-            # issue 19's learning curve: brax PPO on stack_cube's dense reach-and-grasp reward, 5M env steps
+            # issue 19's learning curve: brax PPO on stack_cube's dense reach-and-grasp reward; 2M env steps fit the
+            # step's limit (7.2k env steps/s at 2048 worlds on an H100, plus ~85 s of compile)
             "name": "ppo_reach",
-            "cmd": "python benchmarks/ppo_reach.py --out $RESULTS/ppo_reach.jsonl",
+            "cmd": "python benchmarks/ppo_reach.py --timesteps 2000000 --out $RESULTS/ppo_reach.jsonl",
             "timeout": 480,
         },
         {"name": "latency_base", "cmd": LATENCY, "timeout": 200},
