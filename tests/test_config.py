@@ -222,6 +222,7 @@ ADDED = {
 
 # Values changed on purpose since the flat layout was recorded: {preset: {key: value}}.
 CHANGED = {
+    "tiny": {"physics.backend": "native"},  # MuJoCo C on the CPU: MJX's compiles were most of the tiny chain's time
     "small": {"eval.record_per_batch": 8},  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
 }
 

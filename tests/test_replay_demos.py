@@ -16,6 +16,7 @@ from vipra_jax.data import collect_plan
 # 4 demos, 2 worlds a batch (demos 2 and 3 come from the second batch's key); 45 steps let the expert stack the
 # cube (its first success comes at about step 40), the carrot needs longer: recorded failures must replay too
 DEMOS = {
+    "physics.backend": "mjx",  # the MJX programs' replay (the tiny preset's own physics is MuJoCo C: the last test)
     "collect.tasks": "stack_cube,carrot_on_plate",
     "collect.demo_episodes": 3,
     "collect.val_demo_episodes": 1,

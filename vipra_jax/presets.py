@@ -18,10 +18,13 @@ def _preset(name: str, keys: Mapping[str, Any]) -> Config:
 
 
 def tiny() -> Config:
-    # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss
+    # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss; MuJoCo C physics, as on
+    # any CPU: MJX's step compiles for ~30 s per program shape on 2 cores, longer than tiny's whole collect takes
+    # natively (the MJX programs have their own tests: tests/test_envs.py, the expert loop, tests/test_replay_demos.py)
     return _preset(
         "tiny",
         {
+            "physics.backend": "native",
             "latent.flow_kickin_step": 15,
             "latent.flow_warmup_steps": 10,
             "latent.flow_levels": 2,
