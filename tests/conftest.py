@@ -14,14 +14,14 @@ SHARED_GROUPS = {"test_eval.py": "expert_loop", "test_native.py": "expert_loop"}
 # waits on them, then the MJX-heavy modules. Everything else follows in collection order. The seconds (2-core
 # machine, `--durations`) are for the order only.
 FIRST = (
-    "test_collect.py",  # the session store's videos and demos (~160 s in a fresh clone)
+    "test_collect.py",  # the session store's videos and demos (~25 s with the tiny preset's MuJoCo C physics)
     "test_envs.py",  # MJX programs (~350 s)
-    "test_eval_stage.py",  # the rest of the tiny chain, then its evaluation (~320 s)
-    "expert_loop",  # the shared expert run, the replay and one-step loops, MJX and native (~350 s)
-    "test_replay_demos.py",  # ~300 s
-    "test_serving.py",  # the end-to-end test reads the chain's eval (~140 s)
-    "test_brax.py",  # ~115 s
-    "test_kill_resume.py",  # three tokenizer builds in subprocesses (~150 s)
+    "test_eval_stage.py",  # the rest of the tiny chain, then its evaluation (~135 s)
+    "test_replay_demos.py",  # MJX collect and replay, then the native pair (~360 s)
+    "expert_loop",  # the shared MJX expert run, the native replay and one-step loops, test_native (~260 s)
+    "test_kill_resume.py",  # three tokenizer builds in subprocesses (~140 s)
+    "test_brax.py",  # ~140 s
+    "test_serving.py",  # the end-to-end test reads the chain's eval (~60 s)
 )
 
 

@@ -70,7 +70,8 @@ def test_scripted_expert_through_the_eval_loop_solves_each_task(expert_env, expe
 def replays():
     """No-op and a fixed action sequence, with execute 7 and 14, through one compiled loop.
 
-    A model of only the two tasks' objects: a smaller MJX program than the full scene's, the same loop.
+    A model of only the two tasks' objects, in MuJoCo C: the loop's chunking and replanning are what is tested (the
+    MJX loop is the expert's, above), and MJX's step would compile for minutes on a 2-core CPU.
     """
     env = BridgeEnv(EnvConfig(image_size=32, render=False, tasks=("stack_cube", "eggplant_in_basket")))
     specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 3, 0, 30), EpisodeSpec(3, T.GRID, 5, 0, 45)]
@@ -78,9 +79,16 @@ def replays():
     table = np.zeros((60, 7), np.float32)
     table[:, :3] = np.cumsum(rng.normal(0, 0.004, (60, 3)), 0).clip(-0.02, 0.02)  # a smooth wander
     table[:, 6] = np.where(np.arange(60) % 20 < 10, 1.0, -1.0)  # open, close, open, ...
-    loop = ClosedLoop(env, ReplayPolicy(table, 14), segment=30, record=0)  # the 45-step episode takes 2 segments
+    # the 45-step episode takes 2 segments
+    loop = ClosedLoop(env, ReplayPolicy(table, 14), segment=30, record=0, backend="native")
     run = lambda policy, execute: evaluate(  # noqa: E731
-        env, policy, specs, seed=0, num_envs=2, loop=LoopConfig(execute=execute, segment=30), closed_loop=loop
+        env,
+        policy,
+        specs,
+        seed=0,
+        num_envs=2,
+        loop=LoopConfig(execute=execute, segment=30, backend="native"),
+        closed_loop=loop,
     )
     return table, run(hold_still(14, 60), 14), run(ReplayPolicy(table, 14), 7), run(ReplayPolicy(table, 14), 14)
 
@@ -243,7 +251,9 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
     assert policy.act(frames, [T.TASKS[0].instruction] * 2).shape == (2, 1, 7)
     env = BridgeEnv(EnvConfig(image_size=16, tasks=("stack_cube",)))  # one task's objects: a smaller program
     specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 0, 0, 6)]
-    out = evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=1, segment=6))
+    # MuJoCo C physics: the loop's chunking is what is tested, and MJX's step would compile for minutes here
+    loop = LoopConfig(execute=1, segment=6, backend="native")
+    out = evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=loop)
     assert out.policy_calls.tolist() == [6]  # a new 1-action chunk at every control step
     assert np.abs(np.diff(out.actions[0, :, :6], axis=0)).max() > 0  # each step's action is a fresh sample
     with pytest.raises(ValueError, match="execute_steps: 2 is not in 1..1"):
