@@ -244,7 +244,8 @@ def test_eggplant_in_basket(env, forward_metrics):
 
 @pytest.fixture(scope="module")
 def ik_env():
-    return BridgeEnv(EnvConfig(render=False, physics=PhysicsConfig(controller="ik")))
+    # the cube task's objects only: the IK controller is what is tested, and a smaller model compiles faster
+    return BridgeEnv(EnvConfig(render=False, tasks=("stack_cube",), physics=PhysicsConfig(controller="ik")))
 
 
 def test_ik_solves_a_reachable_pose(ik_env):
@@ -256,13 +257,14 @@ def test_ik_solves_a_reachable_pose(ik_env):
     d_true = fk(q_true)
     pos, rot = d_true.site_xpos[arm.tcp_site], d_true.site_xmat[arm.tcp_site].reshape(3, 3)
     q0 = jnp.asarray(ik_env.home_qpos)[arm.qpos]
-    q = jax.jit(lambda q0: ik.solve(m, data, arm, q0, pos, rot, iterations=20))(q0)
+    solve = jax.jit(lambda q0, n: ik.solve(m, data, arm, q0, pos, rot, iterations=n))  # n traced: one program
+    q = solve(q0, 20)
     d = fk(q)
     assert float(jnp.linalg.norm(d.site_xpos[arm.tcp_site] - pos)) < 1e-3
     assert float(rotation_error(d.site_xmat[arm.tcp_site].reshape(3, 3), rot)) < 0.01
     assert np.all(np.asarray(q) >= arm.low) and np.all(np.asarray(q) <= arm.high)
     # one iteration from far away does not get there: the test would catch a solver that returns its input
-    q1 = ik.solve(m, data, arm, q0, pos, rot, iterations=1)
+    q1 = solve(q0, 1)
     assert float(jnp.linalg.norm(fk(q1).site_xpos[arm.tcp_site] - pos)) > 1e-3
 
 
@@ -302,7 +304,7 @@ def test_same_seed_same_states_and_pixels(env, reset, step):
 
 def test_non_finite_action_holds_still_inside_the_jit(env, reset, step):
     s = reset(jax.random.PRNGKey(0), T.TASK_INDEX["stack_cube"], T.GRID, 0)
-    s2 = step(s, jnp.full(7, jnp.nan))
+    s2 = step(s, jnp.full(7, jnp.nan, jnp.float32))  # not weakly typed: the compiled step, not a second program
     assert np.isfinite(np.asarray(s2.data.qpos)).all()
     np.testing.assert_allclose(np.asarray(s2.info["target_pos"]), np.asarray(s.info["target_pos"]))
 

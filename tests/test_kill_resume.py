@@ -14,7 +14,9 @@ import pytest
 
 pytestmark = pytest.mark.slow  # reads the session's collected artifacts
 
-ARGS = ["--preset", "tiny", "--seed", "0", "--tokenizer.run.steps", "60", "--tokenizer.runtime.checkpoint_every", "10"]
+# batches of 2 (tiny's are 16): the steps cost an eighth, and 100 of them outlast the 1.5 s after a checkpoint
+ARGS = ["--preset", "tiny", "--seed", "0", "--tokenizer.run.batch_size", "2", "--tokenizer.run.steps", "100"]
+ARGS += ["--tokenizer.runtime.checkpoint_every", "10"]
 
 
 def _fresh_store(root, *artifacts):
