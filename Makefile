@@ -6,8 +6,11 @@ PY     := $(VENV)/bin/python
 export XLA_FLAGS ?= --xla_cpu_enable_concurrency_optimized_scheduler=false
 # JAX's persistent compilation cache: the MJX step and the models compile once per shape across processes (tests,
 # stages, the two repro builds). Compiled code is the same either way (the tiny collect gives the same payload
-# digests with and without the cache); `make clean` empties it.
+# digests with and without the cache); `make clean` empties it. Every program is kept, however quickly it compiled
+# (JAX's default keeps those over 1 s): eager ops and parameter initialisers, compiled by each process on its own
+# otherwise, come from the cache in the other test worker, the subprocess tests and repro's second build.
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.xla_cache
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0
 
 PRESET ?= tiny
 SEED   ?= 0

@@ -16,9 +16,10 @@ def _model(seed=0):
 
 def test_lam_shapes_and_hard_codes():
     m = _model()
-    clips = jnp.asarray(moving_squares(3, frames=5)) / 255.0
+    # clips of the other tests' shape (2 x 6 frames): the eager ops they run are compiled once for all three
+    clips = jnp.asarray(moving_squares(2, frames=6)) / 255.0
     recon, idx, z = m(clips, jax.random.PRNGKey(0))
-    assert recon.shape == (3, 4, 32, 32, 3) and idx.shape == (3, 4, 4) and z.shape == (3, 4, 4, 32)
+    assert recon.shape == (2, 5, 32, 32, 3) and idx.shape == (2, 5, 4) and z.shape == (2, 5, 4, 32)
     assert int(idx.max()) < SHAPE.codebook_size
     hard = m.infer_codes(clips)
     np.testing.assert_array_equal(hard, idx)  # the noise changes the output, never the chosen codes
