@@ -173,11 +173,11 @@ GPU_FOLLOW_PLAN = {
             "timeout": 300,
         },
         {
-            # issue 19's learning curve: brax PPO on stack_cube's dense reach-and-grasp reward; 2M env steps fit the
-            # step's limit (7.2k env steps/s at 2048 worlds on an H100, plus ~85 s of compile)
+            # issue 19's learning curve: brax PPO on stack_cube's dense reach-and-grasp reward; 5M env steps took
+            # 682 s on an H200 (18k env steps/s once warm; the curve flattens after ~4M, RESULTS.md)
             "name": "ppo_reach",
-            "cmd": "python benchmarks/ppo_reach.py --timesteps 2000000 --out $RESULTS/ppo_reach.jsonl",
-            "timeout": 480,
+            "cmd": "python benchmarks/ppo_reach.py --timesteps 5000000 --evals 11 --out $RESULTS/ppo_reach.jsonl",
+            "timeout": 900,
         },
         {"name": "latency_base", "cmd": LATENCY, "timeout": 200},
         {"name": "latency_unrolled", "cmd": f"{LATENCY} --unroll-euler", "timeout": 200},

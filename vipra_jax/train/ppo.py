@@ -29,7 +29,7 @@ class PPOConfig:
     task: str = "stack_cube"
     variant: str = "random"
     rotate: tuple[bool, bool, bool] = (False, False, True)  # roll, pitch, yaw under the policy's control
-    # 5M env steps: about 12 minutes on one H100 (brax PPO at 2048 worlds trained at 7.2k env steps/s, RESULTS.md)
+    # 5M env steps: 11 minutes on one H200, compile included (18k env steps/s at 2048 worlds once warm, RESULTS.md)
     num_timesteps: int = 5_000_000
     num_envs: int = 2048
     episode_length: int = 40  # control steps (8 s at 5 Hz); below every task's own limit
