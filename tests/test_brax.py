@@ -181,8 +181,7 @@ def test_brax_ppo_trains_a_state_policy_on_the_dense_reward():
         num_updates_per_batch=1,
         hidden=(16, 16),
         num_evals=1,
-        num_eval_envs=4,
-        run_evals=False,  # the evaluator's unroll would compile the physics twice more
+        run_evals=False,  # the evaluator's unroll would compile the physics twice more (and its reset gets 0 worlds)
         log_training_metrics=True,
         training_metrics_steps=16,
         full_reset=False,

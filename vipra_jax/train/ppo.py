@@ -114,7 +114,9 @@ def train(
         normalize_observations=True,
         network_factory=networks,
         num_evals=cfg.num_evals,
-        num_eval_envs=cfg.num_eval_envs,
+        # brax builds its Evaluator, and compiles the eval env's reset for `num_eval_envs` worlds, even with evaluations
+        # off; over zero worlds XLA folds that program away (~3 s to compile instead of ~16 s on a 2-core CPU)
+        num_eval_envs=cfg.num_eval_envs if cfg.run_evals else 0,
         run_evals=cfg.run_evals,
         log_training_metrics=cfg.log_training_metrics,
         training_metrics_steps=cfg.training_metrics_steps,
