@@ -12,7 +12,7 @@ from flax import nnx
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.models.lam import LAMShape, LatentActionModel
-from vipra_jax.train.params_io import load_npz_into
+from vipra_jax.train.params_io import load_npz_model
 
 
 def lam_shape(cfg: Config) -> LAMShape:
@@ -29,6 +29,4 @@ def build_lam(cfg: Config, seed: int) -> LatentActionModel:
 def load_lam(art: Artifact) -> LatentActionModel:
     """The trained model of a `latent` artifact."""
     shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
-    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
+    return load_npz_model(lambda: LatentActionModel(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))

@@ -14,7 +14,7 @@ from flax import nnx
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
-from vipra_jax.train.params_io import load_npz_into
+from vipra_jax.train.params_io import load_npz_model
 
 
 def tokenizer_shape(cfg: Config) -> TokenizerShape:
@@ -35,6 +35,5 @@ def read_tokenizer_shape(path: Path) -> TokenizerShape:
 
 def load_tokenizer(art: Artifact) -> VQTokenizer:
     """The trained tokenizer of a `tokenizer` artifact."""
-    model = VQTokenizer(read_tokenizer_shape(art.file("tokenizer.json")), rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
-    return model
+    shape = read_tokenizer_shape(art.file("tokenizer.json"))
+    return load_npz_model(lambda: VQTokenizer(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))

@@ -18,7 +18,7 @@ from vipra_jax.models.hf_llama import load_hf_llama
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
-from vipra_jax.train.params_io import load_npz_into
+from vipra_jax.train.params_io import load_npz_model
 
 
 def _split_video_model(cfg: Config) -> tuple[dict, dict]:
@@ -84,7 +84,6 @@ def build_video_model(cfg: Config, shape: VideoModelShape, seed: int) -> VideoMo
 def load_pretrained(art: Artifact) -> tuple[VideoModel, BPETokenizer | None]:
     """The trained model of a `pretrain` artifact and its BPE text tokenizer (None with MiniLM)."""
     shape = video_shape_from_json(art.file("model.json").read_text())
-    model = VideoModel(shape, rngs=nnx.Rngs(0))
-    load_npz_into(model, art.file("params.npz"))
+    model = load_npz_model(lambda: VideoModel(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
     return model, bpe

@@ -30,7 +30,7 @@ from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
-from vipra_jax.train.params_io import load_npz_into, state_to_npz
+from vipra_jax.train.params_io import load_npz_model, state_to_npz
 
 
 def action_shape(cfg: Config) -> ActionShape:
@@ -106,8 +106,9 @@ def load_policy(store: Store, art: Artifact) -> Policy:
     action = ActionShape(**json.loads(art.file("action.json").read_text()))
     bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None
     settings = training_settings(config_lib.from_dict(art.manifest["config"]))
-    model = make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings)
-    load_npz_into(model, art.file("params.npz"))
+    model = load_npz_model(
+        lambda: make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings), art.file("params.npz")
+    )
     tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
     stats = ActionStats.from_json(art.file("action_stats.json").read_text())

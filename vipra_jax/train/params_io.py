@@ -3,20 +3,29 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import jax
 import numpy as np
 from flax import nnx
 
+M = TypeVar("M", bound=nnx.Module)
 
-def _flatten(tree, prefix=""):
+
+def _leaves(tree, prefix=""):
     for k, v in tree.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
-            yield from _flatten(v, key + "/")
+            yield from _leaves(v, key + "/")
         else:
-            yield key, np.asarray(jax.device_get(v))
+            yield key, v
+
+
+def _flatten(tree):
+    for key, v in _leaves(tree):
+        yield key, np.asarray(jax.device_get(v))
 
 
 def state_to_npz(state: nnx.State) -> bytes:
@@ -33,7 +42,7 @@ def load_npz_into(model: nnx.Module, path: str | Path, filter_=...) -> None:
     pure = nnx.to_pure_dict(state)
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
-    expected = dict(_flatten(pure))
+    expected = dict(_leaves(pure))  # arrays, or shapes of an abstract model
     missing = sorted(set(expected) - set(arrays))
     if missing:
         raise ValueError(f"{path}: lacks {len(missing)} arrays the model needs, e.g. {missing[0]!r}")
@@ -49,3 +58,11 @@ def load_npz_into(model: nnx.Module, path: str | Path, filter_=...) -> None:
 
     nnx.replace_by_pure_dict(state, fill(pure))
     nnx.update(model, state)
+
+
+def load_npz_model(make: Callable[[], M], path: str | Path) -> M:
+    """The module `make()` builds, holding the .npz's arrays: shaped with `nnx.eval_shape`, so nothing is initialised
+    at random first (no initialiser runs or compiles, no second copy of the weights in memory), then filled."""
+    model = nnx.eval_shape(make)
+    load_npz_into(model, path)
+    return model
