@@ -77,9 +77,7 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
     store = Store(tmp_path / "store")
     cfg = C.override(
         C.preset("tiny"),
-        {
-            "latent.run.steps": 6,
-            "latent.run.batch_size": 4,
+        {  # tiny's own steps and batch: the train step is the tiny chain's program (the compile cache has it)
             "latent.mix_weights": "0.75,0.25",
             "latent.runtime.stream": True,
         },
@@ -92,7 +90,7 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
     sources = art.metrics["sources"]
     assert [s["artifact"] for s in sources] == [robot.id, human.id]
     assert [s["weight"] for s in sources] == [0.75, 0.25] and [s["episodes"] for s in sources] == [2, 2]
-    assert sum(s["samples"] for s in sources) == 6 * 4 and sources[0]["samples"] > sources[1]["samples"]
+    assert sum(s["samples"] for s in sources) == 30 * 8 and sources[0]["samples"] > sources[1]["samples"]
     rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
     assert rows and all(np.isfinite(r["loss"]) for r in rows)
     with pytest.raises(ConfigError, match="latent.mix_weights: 3 weights for the inputs \\['videos', 'videos_2'\\]"):
