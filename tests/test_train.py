@@ -114,11 +114,14 @@ def test_a_log_torn_by_a_kill_is_cut_at_the_tear_on_resume(tmp_path):
 def test_resume_after_a_kill_reproduces_the_uninterrupted_run(tmp_path, capsys):
     data = moving_squares(32)
     batches = batch_fn(data, 4)
+    # committed to the device as the restored state will be: one program serves the first run and the resumed one
+    on_device = lambda state: jax.device_put(state, jax.devices()[0])  # noqa: E731
     _, state, step = setup()
     step = jax.jit(step)
-    full, _ = fit(state, step, batches, 8)
+    full, _ = fit(on_device(state), step, batches, 8)
 
     _, state, _ = setup()
+    state = on_device(state)
     ck = Checkpointer(tmp_path / "ck", every=3)
 
     def dies_at_7(k):
