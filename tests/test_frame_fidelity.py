@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow  # compiles the MJX scene's reset and renderer
 def renders():
     """uint8 [4, SIZE, SIZE, 3]: the first frame of four tasks' scenes, as the closed loop sees them."""
     env = BridgeEnv(EnvConfig(image_size=SIZE))
-    reset = jax.jit(env.reset_to, static_argnums=2)
+    reset = jax.jit(env.reset_to)  # tests/test_envs.py's program (variant traced): the compile cache holds it
     render = jax.jit(lambda d, lay: env.render(d, lay)[0])
     frames = []
     for i, task in enumerate(("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")):
