@@ -35,10 +35,10 @@ def state_to_npz(state: nnx.State) -> bytes:
     return buf.getvalue()
 
 
-def load_npz_into(model: nnx.Module, path: str | Path, filter_=...) -> None:
-    """Overwrite `model`'s variables (those matching `filter_`) from an .npz written by `state_to_npz`."""
+def _load_npz_into(model: nnx.Module, path: str | Path) -> None:
+    """Overwrite every variable of `model` from an .npz written by `state_to_npz`."""
     path = Path(path)
-    state = nnx.state(model, filter_)
+    state = nnx.state(model)
     pure = nnx.to_pure_dict(state)
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
@@ -64,5 +64,5 @@ def load_npz_model(make: Callable[[], M], path: str | Path) -> M:
     """The module `make()` builds, holding the .npz's arrays: shaped with `nnx.eval_shape`, so nothing is initialised
     at random first (no initialiser runs or compiles, no second copy of the weights in memory), then filled."""
     model = nnx.eval_shape(make)
-    load_npz_into(model, path)
+    _load_npz_into(model, path)
     return model
