@@ -4,15 +4,11 @@ The `paper` shape (7B parameters, ~84 GB of f32 weights and AdamW moments) is on
 memory analysis gives what each device would hold. The small shape is trained for real through `train_model`.
 """
 
-import json
-import os
-import subprocess
-import sys
-
 import jax
 import numpy as np
 import optax
 import pytest
+from eight_devices import run_on_8_devices
 from flax import nnx
 
 from vipra_jax.models.vq_tokenizer import VQTokenizer
@@ -85,15 +81,6 @@ print(json.dumps({"losses": [r["loss"] for r in rows], "steps": seen, "host": is
 """
 
 
-def run_on_8_devices(tmp_path, source: str, *args: str) -> dict:
-    script = tmp_path / "script.py"
-    script.write_text(source)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8", "PYTHONPATH": os.getcwd()}
-    res = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True, text=True, timeout=900)
-    assert res.returncode == 0, res.stderr[-3000:]
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def test_abstract_state_allocates_nothing_and_the_sharded_build_equals_the_eager_one():
     shape = __import__("stages.tokenizer", fromlist=["x"]).tokenizer_shape(
         __import__("vipra_jax.presets", fromlist=["x"]).PRESETS["tiny"]()
@@ -134,3 +121,14 @@ def test_train_model_builds_sharded_donates_and_resumes_on_8_devices(tmp_path):
     # the finished run again: restored from its last checkpoint (written from donated, sharded states), no step redone
     again = run_on_8_devices(tmp_path, TRAIN_SCRIPT, str(work))
     assert again["steps"] == [] and again["losses"] == first["losses"]
+
+
+def test_the_8_device_processes_keep_the_suites_xla_flags(tmp_path, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+    script = "import json, os, jax; print(json.dumps({'n': len(jax.devices()), 'flags': os.environ['XLA_FLAGS']}))"
+    out = run_on_8_devices(tmp_path, script)
+    assert out["n"] == 8
+    assert out["flags"].split() == [
+        "--xla_cpu_enable_concurrency_optimized_scheduler=false",
+        "--xla_force_host_platform_device_count=8",
+    ]

@@ -1,13 +1,11 @@
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from eight_devices import run_on_8_devices
 from flax import nnx
 from lam_helpers import batch_fn, moving_squares, params_close, setup
 
@@ -164,16 +162,6 @@ for name, mesh in (("one", sharding.make_mesh(devices=jax.devices()[:1])), ("eig
         assert len(kernel.sharding.device_set) == 8 and kernel.addressable_shards[0].data.shape != kernel.shape
 print(json.dumps(out))
 """
-
-
-def run_on_8_devices(tmp_path, source: str, arg: str) -> dict:
-    """Run `source` in a fresh process that sees 8 fake CPU devices; its last stdout line is JSON."""
-    script = tmp_path / "script.py"
-    script.write_text(source)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
-    res = subprocess.run([sys.executable, str(script), arg], env=env, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.slow
