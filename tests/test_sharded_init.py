@@ -4,6 +4,8 @@ The `paper` shape (7B parameters, ~84 GB of f32 weights and AdamW moments) is on
 memory analysis gives what each device would hold. The small shape is trained for real through `train_model`.
 """
 
+import os
+
 import jax
 import numpy as np
 import optax
@@ -123,12 +125,16 @@ def test_train_model_builds_sharded_donates_and_resumes_on_8_devices(tmp_path):
     assert again["steps"] == [] and again["losses"] == first["losses"]
 
 
-def test_the_8_device_processes_keep_the_suites_xla_flags(tmp_path, monkeypatch):
+def test_the_8_device_processes_keep_the_suites_xla_flags_and_path(tmp_path, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
-    script = "import json, os, jax; print(json.dumps({'n': len(jax.devices()), 'flags': os.environ['XLA_FLAGS']}))"
-    out = run_on_8_devices(tmp_path, script)
-    assert out["n"] == 8
-    assert out["flags"].split() == [
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path / "extra"))
+    script = (
+        "import json, os, jax; e = os.environ; print(json.dumps([len(jax.devices()), e['XLA_FLAGS'], e['PYTHONPATH']]))"
+    )
+    n, flags, path = run_on_8_devices(tmp_path, script)
+    assert n == 8
+    assert flags.split() == [
         "--xla_cpu_enable_concurrency_optimized_scheduler=false",
         "--xla_force_host_platform_device_count=8",
     ]
+    assert path.split(os.pathsep) == [os.getcwd(), str(tmp_path / "extra")]
