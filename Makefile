@@ -75,7 +75,7 @@ bench: ## simulation throughput on this machine (see benchmarks/RESULTS.md for G
 	$(PY) benchmarks/sim_throughput.py --physics-worlds 1 8 --render-worlds 8 --env-worlds 8 --sizes 64 --repeats 2 $(ARGS)
 
 clean: ## remove the local artifact store's contents (keeps artifacts/README.md) and caches
-	find artifacts -mindepth 1 -not -name README.md -exec rm -rf {} + 2>/dev/null || true
+	find artifacts -mindepth 1 -not -name README.md -not -name .vipra-store -exec rm -rf {} + 2>/dev/null || true
 	rm -rf .pytest_cache .ruff_cache .hypothesis .xla_cache
 
 serve: ## serve a finetune artifact over openpi's websocket protocol: make serve POLICY=<id> [ARGS="--host 0.0.0.0"]

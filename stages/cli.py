@@ -3,10 +3,12 @@
 vipra artifacts ls [--stage S]          one line per artifact, oldest first, with its code version
 vipra artifacts show ID                 the manifest (ID may be a prefix or stage/prefix)
 vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
-vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]
+vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]   only in a marked store (docs/artifacts.md)
+vipra artifacts adopt                   mark an existing store made by an older version (and seal its manifests)
 vipra episodes validate PATH ... [--action-dim 7]   check MCAP episode files (or directories) against the format
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
+vipra ingest mcap DIR [--kind K]         a folder of MCAP episode files -> a `videos` or `demos` artifact
 vipra export lerobot ID OUT [--version v3.0|v2.1]   a videos/demos artifact as a LeRobot dataset
 vipra serve --policy ID [--port 8000]     a finetune artifact behind openpi's websocket protocol (docs/serving.md)
 vipra eval-remote --server ws://H:P      the closed-loop Bridge evaluation through such a server
@@ -20,10 +22,18 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from stages.runner import DEFAULT_STORE_ENV, default_store
 from vipra_jax import code_version as code_lib
-from vipra_jax.artifacts import Artifact, ArtifactCorrupted, ArtifactError, Store
+from vipra_jax.artifacts import (
+    MANIFEST_DIGEST,
+    STORE_MARKER,
+    Artifact,
+    ArtifactCorrupted,
+    ArtifactError,
+    GcFailed,
+    Store,
+)
 from vipra_jax.code_version import CodeVersion
+from vipra_jax.store_env import DEFAULT_STORE_ENV, store_from_arg
 
 LEGACY_NOTE = (
     "built before code versions entered artifact ids: the code that built them is unknown, so no build uses them; "
@@ -32,7 +42,10 @@ LEGACY_NOTE = (
 
 
 def _store(args: argparse.Namespace) -> Store:
-    return Store(args.store) if args.store else default_store()
+    """The store a command names; it must exist (a mistyped --store is an error, not an empty store)."""
+    store = store_from_arg(args.store)
+    store.require_root()
+    return store
 
 
 class _Today:
@@ -102,12 +115,15 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     store = _store(args)
     targets = [store.find(i, verify=False) for i in args.ids] if args.ids else store.list()
     legacy = [] if args.ids else store.legacy()
-    bad, today = 0, _Today()
+    bad, unsealed, today = 0, 0, _Today()
     for a in targets:
         try:
             store.verify(a.stage, a.id, deep=True)
             other = {"*": ", built by other code than this checkout's", "?": ", its module is not in this checkout"}
             note = other.get(today.mark(a), "")
+            if not store.sealed(a):
+                unsealed += 1
+                note += f", no {MANIFEST_DIGEST}: its manifest predates manifest digests"
             print(f"ok       {a.stage}/{a.id} ({len(a.files)} files, code {a.code.version}{note})")
         except ArtifactCorrupted as e:
             bad += 1
@@ -120,6 +136,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         print(f"LEGACY   {path.parent.name}/{path.name}")
     ok = len(targets) - (bad - len(unreadable))
     print(f"{ok} ok, {bad} corrupt" + (f", {len(legacy)} legacy ({LEGACY_NOTE})" if legacy else ""))
+    if unsealed:
+        print(f"{unsealed} manifest(s) without a digest: `vipra artifacts adopt` writes them")
     return 1 if bad or legacy else 0
 
 
@@ -137,12 +155,54 @@ def _keep_arg(text: str) -> int:
 
 
 def _cmd_gc(args: argparse.Namespace) -> int:
-    removed = _store(args).gc(keep=args.keep, legacy=args.legacy, work=args.work, dry_run=args.dry_run)
+    store = _store(args)
+    failed: list[str] = []
+    try:
+        result = store.gc(keep=args.keep, legacy=args.legacy, work=args.work, dry_run=args.dry_run)
+    except GcFailed as e:
+        result, failed = e.result, e.result.failed
     verb = "would remove" if args.dry_run else "removed"
-    for p in removed:
+    moved = "would move" if args.dry_run else "moved"
+    for p in result.removed:
         print(f"{verb} {p}")
-    print(f"{verb} {len(removed)} paths")
+    for src, dest in result.quarantined:
+        print(f"{moved} {src} -> {dest} (files but no manifest: quarantined, not deleted)")
+    print(
+        f"{verb} {len(result.removed)} paths"
+        + (f", {moved} {len(result.quarantined)} to quarantine" if result.quarantined else "")
+    )
+    for line in failed:
+        print(f"error: {line}", file=sys.stderr)
+    if failed:
+        print(f"error: gc: {len(failed)} removal(s) failed; the store is as listed above", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _cmd_adopt(args: argparse.Namespace) -> int:
+    store = _store(args)
+    was = store.is_marked()
+    sealed = store.adopt()
+    for d in sealed:
+        print(f"sealed {d.relative_to(store.root)} (wrote {MANIFEST_DIGEST})")
+    print(
+        f"{store.root}: {'already' if was else 'now'} marked as a store ({STORE_MARKER}); "
+        f"{len(sealed)} manifest(s) sealed"
+    )
     return 0
+
+
+MAX_ACTION_DIM = 64  # a robot's action vector; the project's is 7 (docs/data_format.md)
+
+
+def _action_dim_arg(text: str) -> int:
+    """`--action-dim N`: 0 (any) or 1..MAX_ACTION_DIM."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number 0..{MAX_ACTION_DIM}, got {text!r}") from None
+    if not 0 <= n <= MAX_ACTION_DIM:
+        raise argparse.ArgumentTypeError(f"expected 0 (any) or 1..{MAX_ACTION_DIM} numbers per action, got {n}")
+    return n
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
@@ -221,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--work", action="store_true", help="also the checkpoints of unfinished (killed) builds")
     p.add_argument("--dry-run", action="store_true")
     p.set_defaults(fn=_cmd_gc)
+    p = asub.add_parser("adopt", help=f"mark an existing store made by an older version ({STORE_MARKER})")
+    p.set_defaults(fn=_cmd_adopt)
 
     sub.add_parser("ingest", help="bring outside data in (see `vipra ingest --help`)")
     exp = sub.add_parser("export", help="take artifacts out to other tools")
@@ -239,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+")
     p.add_argument(
         "--action-dim",
-        type=int,
+        type=_action_dim_arg,
         default=7,
         help="numbers per action an episode with actions must have (default 7: the project's; 0: any)",
     )

@@ -17,7 +17,6 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from stages.runner import DEFAULT_STORE_ENV, default_store
 from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import ArtifactError, Store
@@ -27,6 +26,7 @@ from vipra_jax.data.ingest import fingerprint, ingest
 from vipra_jax.data.lerobot import LeRobotDataset
 from vipra_jax.data.video_folder import clips, read_labels
 from vipra_jax.data.video_io import IngestError
+from vipra_jax.store_env import DEFAULT_STORE_ENV, store_from_arg
 
 # The code an ingested artifact is built by: this module and everything it imports (the source readers included).
 CODE = code_lib.of_module(__name__)
@@ -87,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
-        store = Store(args.store) if args.store else default_store()
+        store = store_from_arg(args.store)
         if args.source == "lerobot":
             art = ingest_lerobot(args.path, args.kind, cfg, store, force=args.force)
         else:

@@ -11,7 +11,6 @@ module is imported, and is part of every id it builds.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -25,8 +24,7 @@ from vipra_jax.artifacts import MAKE_TARGET, MANIFEST, Artifact, ArtifactError, 
 from vipra_jax.code_version import CodeVersion
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
-
-DEFAULT_STORE_ENV = "VIPRA_ARTIFACTS"
+from vipra_jax.store_env import DEFAULT_STORE_ENV, default_store, store_from_arg  # noqa: F401 (stages' CLIs use them)
 
 FileContent = bytes | Callable[[Path], None]
 
@@ -84,10 +82,6 @@ class Stage:
 
     def main(self, argv: Sequence[str] | None = None) -> int:
         return main([self], argv)
-
-
-def default_store() -> Store:
-    return Store(os.environ.get(DEFAULT_STORE_ENV, "artifacts"))
 
 
 def latest_built_by_this_code(
@@ -294,7 +288,7 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
 
             print(json.dumps({s.name: s.code.record() for s in stages}, indent=2))
             return 0
-        store = Store(args.store or default_store().root, lock_timeout=args.lock_timeout)
+        store = store_from_arg(args.store, lock_timeout=args.lock_timeout)
         chosen = _parse_inputs(args.input)
         unknown = sorted(set(chosen) - set(roles))
         if unknown:

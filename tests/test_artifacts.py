@@ -240,7 +240,7 @@ def test_an_old_store_is_reported_and_never_reused(tmp_path, capsys):
     assert f"LEGACY   collect/{old.name}" in out and "1 ok, 0 corrupt, 1 legacy" in out
     assert cli.main([*base, "show", old.name[:6]]) == 2
     assert "never reused" in capsys.readouterr().err
-    assert store.gc() == [] and old.exists()  # only on request
+    assert store.gc().removed == [] and old.exists()  # only on request
     assert cli.main([*base, "gc", "--legacy"]) == 0
     assert f"removed {old}" in capsys.readouterr().out and not old.exists() and new.path.exists()
     assert cli.main([*base, "verify"]) == 0
@@ -257,10 +257,10 @@ def test_gc_removes_finished_builds_work_and_unfinished_ones_only_when_asked(tmp
     assert store.unfinished() == [killed]
     assert cli.main(["artifacts", "--store", str(tmp_path), "ls"]) == 0
     assert "1 unfinished build(s)" in capsys.readouterr().out
-    assert store.gc() == [done] and killed.exists()
+    assert store.gc().removed == [done] and killed.exists()
     with store._lock("latent", "f" * 16):  # a live builder holds it
-        assert store.gc(work=True) == []
-    assert store.gc(work=True) == [killed] and not killed.exists() and art.path.exists()
+        assert store.gc(work=True).removed == []
+    assert store.gc(work=True).removed == [killed] and not killed.exists() and art.path.exists()
 
 
 def _start_worker(tmp_path: Path, calls: Path, delay: float) -> subprocess.Popen:
@@ -295,8 +295,8 @@ def test_a_builder_killed_midway_leaves_no_artifact_and_gc_cleans_up(tmp_path):
     store = Store(tmp_path / "store")
     assert store.list() == []
     (orphan,) = (tmp_path / "store" / ".tmp").iterdir()
-    assert store.gc(dry_run=True) == [orphan] and orphan.exists()
-    assert store.gc() == [orphan] and not orphan.exists()
+    assert store.gc(dry_run=True).removed == [orphan] and orphan.exists()
+    assert store.gc().removed == [orphan] and not orphan.exists()
     t0 = time.monotonic()
     proc = _start_worker(tmp_path, calls, 0.0)  # the dead process's lock does not block a new build
     out = proc.communicate(timeout=120)[0]
@@ -309,10 +309,10 @@ def test_gc_keep_prunes_old_unreferenced_artifacts_but_keeps_inputs(tmp_path):
     old_src, _ = store.build("collect", 1, {"n": 1}, {}, 0, _produce, code=CODE)
     new_src, _ = store.build("collect", 1, {"n": 2}, {}, 0, _produce, code=CODE)
     user, _ = store.build("latent", 1, {}, {"videos": old_src}, 0, _produce, code=CODE)
-    removed = store.gc(keep=1)
+    removed = store.gc(keep=1).removed
     assert new_src.path not in removed and user.path not in removed and old_src.path not in removed
     orphan, _ = store.build("latent", 1, {"lr": 2}, {"videos": new_src}, 0, _produce, code=CODE)
-    removed = store.gc(keep=1)  # the orphan is the newest latent now, so `user` and then old_src go
+    removed = store.gc(keep=1).removed  # the orphan is the newest latent now, so `user` and then old_src go
     assert user.path in removed and old_src.path in removed
     assert {a.id for a in store.list()} == {new_src.id, orphan.id}
 
@@ -449,7 +449,11 @@ def test_verify_reports_every_unreadable_artifact_and_gc_removes_only_manifestle
         store.load("latent", digest.id)
     assert cli.main([*base, "gc", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert f"would remove {gone.path}\n" in out and "would remove 2 paths" in out and gone.path.exists()  # + its record
+    assert f"would move {gone.path} -> {tmp_path / '.quarantine'}" in out and gone.path.exists()
+    assert "would remove 1 paths, would move 1 to quarantine" in out  # the removed one: its .verified record
+    payload = _tree_bytes(gone.path)
     assert cli.main([*base, "gc"]) == 0
-    assert not gone.path.exists() and edited.path.exists() and digest.path.exists()  # damaged ones stay for a look
+    (moved,) = (tmp_path / ".quarantine").iterdir()  # a payload without a manifest is kept, out of the way
+    assert not gone.path.exists() and _tree_bytes(moved) == payload and moved.name.startswith(f"latent-{gone.id}-")
+    assert edited.path.exists() and digest.path.exists()  # damaged ones stay for a look
     assert (tmp_path / "latent" / "notes").is_dir() and good.path.exists()

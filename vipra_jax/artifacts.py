@@ -8,12 +8,19 @@ A build runs in `<root>/.tmp/`, is hashed, fsynced and renamed into place; a per
 concurrent builder wait and then reuse the first one's result. Loading checks every payload file against the
 manifest (size + sha256; the hash is skipped when a file's size and mtime match a record made when it was last
 hashed).
+
+A store is a directory marked by a `.vipra-store` file, written when the first build creates it; only a marked
+store is ever pruned (`gc`), and `gc` deletes nothing but the store's own bookkeeping and artifacts it can read:
+a folder named like an artifact that holds files but no manifest is moved into `.quarantine/`, never deleted.
+Beside each manifest lies `manifest.sha256`, the digest of the manifest's bytes, so an edit of the manifest alone
+(a metric changed by hand or by a tool) is caught as corruption.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import errno
 import fcntl
 import hashlib
 import json
@@ -32,11 +39,29 @@ from typing import Any
 
 from vipra_jax.code_version import CodeVersion, CodeVersionError
 
+_STORE_ENV = "VIPRA_ARTIFACTS"  # named in messages; store_env.py reads it
+
 MANIFEST = "manifest.json"
+# sha256 of the manifest's bytes, in `sha256sum` format; a manifest with `store_format` >= 2 must have one
+MANIFEST_DIGEST = "manifest.sha256"
+STORE_FORMAT = 2
+# The file that marks a directory as a store (its text says what it is, for whoever finds it)
+STORE_MARKER = ".vipra-store"
+MARKER_TEXT = (
+    "vipra-jax artifact store (docs/artifacts.md). This file marks the directory as one: `vipra artifacts gc` acts\n"
+    "only where it is present. Do not copy it into a directory that is not a store.\n"
+)
+QUARANTINE = ".quarantine"
+# Hidden folders the store writes; finding one (or a `<stage>/<16 hex>` folder) means a directory was used as a store
+BOOKKEEPING = (".tmp", ".locks", ".verified", ".work", QUARANTINE)
+# Errors of the file system rather than the code: reported as one line naming the path, never a traceback
+DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG, errno.EIO}
 ID_LEN = 16
 _ID = re.compile(f"[0-9a-f]{{{ID_LEN}}}")
 _HASH_CHUNK = 1 << 20
 _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
+# `.tmp/` entries the store makes: a build `<stage>-<id>-<8 hex>`, or an old copy `replaced-<stage>-<id>-<8 hex>`
+_TMP_ENTRY = re.compile(rf"(replaced-)?([a-z][a-z0-9_]*)-([0-9a-f]{{{ID_LEN}}})-[0-9a-f]{{8}}")
 
 
 # The make target that builds each stage's artifacts, for error messages.
@@ -53,6 +78,18 @@ class ArtifactCorrupted(ArtifactError):
 
 class LegacyArtifact(ArtifactError):
     """An artifact built before code versions entered ids: whatever code built it is unknown, so it is never used."""
+
+
+def disk_error_message(e: OSError, doing: str) -> str:
+    """One line for a file-system failure (disk full, read-only store, ...), naming the path and what to do."""
+    where = e.filename or "?"
+    what = {
+        errno.ENOSPC: "no space left on the device; free some space (or use a store on another disk) and run it again",
+        errno.EDQUOT: "disk quota exceeded; free some space and run it again",
+        errno.EROFS: "the file system is read-only; use a writable store (--store DIR or VIPRA_ARTIFACTS=DIR)",
+        errno.EFBIG: "the file is larger than the file system allows",
+    }.get(e.errno, f"{e.strerror or e}; check the permissions and the disk")
+    return f"{where}: {doing} failed: {what}"
 
 
 def legacy_message(path: Path, stage: str) -> str:
@@ -102,7 +139,16 @@ def sha256_file(path: Path) -> str:
 
 
 def _payload_files(root: Path) -> list[str]:
-    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST)
+    return sorted(
+        p.relative_to(root).as_posix()
+        for p in root.rglob("*")
+        if p.is_file() and p.name != MANIFEST and not (p.parent == root and p.name == MANIFEST_DIGEST)
+    )
+
+
+def manifest_digest_line(manifest_bytes: bytes) -> str:
+    """The text of `manifest.sha256`: what `sha256sum manifest.json` prints, so `sha256sum -c` checks it too."""
+    return f"{hashlib.sha256(manifest_bytes).hexdigest()}  {MANIFEST}\n"
 
 
 def payload_digest(files: Mapping[str, Mapping[str, Any]]) -> str:
@@ -197,16 +243,150 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
+@dataclass
+class GcResult:
+    """What `Store.gc` removed and moved into quarantine (or would, with `dry_run`), and what it failed to."""
+
+    removed: list[Path]
+    quarantined: list[tuple[Path, Path]]  # (where it was, where it went; with dry_run the quarantine folder)
+    failed: list[str]  # one line per removal or move that did not happen
+
+
+class GcFailed(ArtifactError):
+    """Some of gc's removals failed (a read-only store, a permission); `.result` says what did happen."""
+
+    def __init__(self, result: GcResult):
+        n = len(result.failed)
+        super().__init__(f"gc: {n} removal(s) failed (first: {result.failed[0]}); nothing else was touched")
+        self.result = result
+
+
+_PURPOSE = {
+    ".tmp": "builds in progress",
+    ".locks": "lock files",
+    ".verified": "verification records",
+    ".work": "checkpoints of training builds",
+    QUARANTINE: "quarantined folders",
+}
+
+
 class Store:
-    """An artifact store rooted at a directory (created on first build)."""
+    """An artifact store rooted at a directory (created and marked by the first build)."""
 
     def __init__(self, root: str | os.PathLike[str], *, lock_timeout: float | None = None):
         """`lock_timeout`: seconds to wait for another process's build of the same artifact before giving up
         (None: wait as long as it takes)."""
+        if not str(root).strip():  # Path("") is the current directory: never guess a store from an empty name
+            raise ArtifactError("store root: an empty path; name the store's directory (--store DIR)")
         self.root = Path(root)
         if self.root.exists() and not self.root.is_dir():
             raise ArtifactError(f"{self.root}: the store root is a file, expected a directory (or a path to create)")
         self.lock_timeout = lock_timeout
+
+    # ---------------------------------------------------------------- the marker
+    def is_marked(self) -> bool:
+        """Whether the root carries the marker a store gets when it is created (or adopted)."""
+        return (self.root / STORE_MARKER).is_file()
+
+    def _used_as_store(self) -> list[str]:
+        """A few things in the root that only a store makes: its hidden folders, `<stage>/<16 hex>` folders."""
+        if not self.root.is_dir():
+            return []
+        found = [n for n in BOOKKEEPING if (self.root / n).exists()]
+        for sdir in sorted(self.root.iterdir()):
+            if len(found) >= 3:
+                break
+            if _STAGE_NAME.fullmatch(sdir.name) and sdir.is_dir():
+                with contextlib.suppress(OSError):
+                    found += [f"{sdir.name}/{d.name}/" for d in sorted(sdir.iterdir()) if _ID.fullmatch(d.name)][:1]
+        return found[:3]
+
+    def require_root(self) -> None:
+        """A command that reads the store needs it to exist (a mistyped --store is not an empty store)."""
+        if not self.root.is_dir():
+            raise ArtifactError(
+                f"{self.root}: no such store (the directory does not exist); check --store or ${_STORE_ENV}"
+            )
+
+    def require_marked(self, doing: str) -> None:
+        """A command that deletes acts only inside a marked store."""
+        self.require_root()
+        if not self.is_marked():
+            raise ArtifactError(
+                f"{self.root}: not marked as an artifact store (no {STORE_MARKER} file), so `{doing}` does nothing "
+                f"there; if it is a store made by an older version, mark it: vipra artifacts --store {self.root} adopt"
+            )
+
+    def ensure_marked(self) -> None:
+        """Make the root a store before a build writes into it: create and mark a missing directory or one that
+        was never used as a store; refuse an unmarked one that was (only `adopt` marks an existing store)."""
+        if self.is_marked():
+            return
+        used = self._used_as_store()
+        if used:
+            raise ArtifactError(
+                f"{self.root}: has {', '.join(used)} as a store does, but no {STORE_MARKER} file: if it is a store "
+                f"made by an older version, mark it (vipra artifacts --store {self.root} adopt); otherwise build into "
+                "another directory (--store DIR)"
+            )
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._write_marker()
+        except OSError as e:
+            raise ArtifactError(disk_error_message(e, "creating the store")) from None
+
+    def _write_marker(self) -> None:
+        try:
+            fd = os.open(self.root / STORE_MARKER, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:  # another process marked it first
+            return
+        with os.fdopen(fd, "w") as f:
+            f.write(MARKER_TEXT)
+
+    def adopt(self) -> list[Path]:
+        """Mark an existing directory as a store and write the manifest digest of each readable artifact that has
+        none (built before manifests had one); returns those artifacts. Damaged and legacy ones are left as they
+        are, for `verify` and `gc --legacy`."""
+        self.require_root()
+        sealed = []
+        try:
+            for d in self._artifact_dirs(None):
+                if (d / MANIFEST_DIGEST).exists():
+                    continue
+                try:
+                    self._read_manifest(d)
+                except ArtifactError:
+                    continue
+                _write_bytes_synced(d / MANIFEST_DIGEST, manifest_digest_line((d / MANIFEST).read_bytes()).encode())
+                sealed.append(d)
+            self._write_marker()
+        except OSError as e:
+            raise ArtifactError(disk_error_message(e, "adopting the store")) from None
+        return sealed
+
+    def _bookkeeping_dir(self, name: str) -> Path:
+        """One of the store's hidden folders, created if missing; a file in its place is one clear line."""
+        d = self.root / name
+        if (d.exists() or d.is_symlink()) and not d.is_dir():
+            raise ArtifactError(
+                f"{d}: a file where the store keeps its {_PURPOSE[name]} (a directory); move it out of the way "
+                "and run again"
+            )
+        if d.is_dir():
+            return d
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ArtifactError(disk_error_message(e, f"creating the store's {_PURPOSE[name]} folder")) from None
+        return d
+
+    def _quarantine(self, path: Path) -> Path:
+        """Move a folder the store cannot account for into `.quarantine/`, where nothing ever deletes it."""
+        qdir = self._bookkeeping_dir(QUARANTINE)
+        rel = "-".join(path.relative_to(self.root).parts)
+        dest = qdir / f"{rel}-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:4]}"
+        os.rename(path, dest)
+        return dest
 
     # ---------------------------------------------------------------- paths
     def path_of(self, stage: str, id_: str) -> Path:
@@ -220,7 +400,27 @@ class Store:
 
     def work_path(self, stage: str, id_: str) -> Path:
         """Where a resumable build keeps its checkpoints; keyed by the id, so only the same recipe and code resume."""
-        return self.root / ".work" / stage / id_
+        wroot = self.root / ".work"
+        if wroot.exists() and not wroot.is_dir():
+            raise ArtifactError(
+                f"{wroot}: a file where the store keeps its {_PURPOSE['.work']} (a directory); move it out of the way"
+            )
+        return wroot / stage / id_
+
+    def _tidy_work(self, stage: str, id_: str) -> None:
+        """After a failed build: drop the half-written checkpoints (Orbax writes into `*.orbax-checkpoint-tmp*`
+        and renames when done) and the work directory itself if nothing else is in it; finished checkpoints stay,
+        so the next build resumes from them."""
+        wdir = self.root / ".work" / stage / id_
+        if not wdir.is_dir():
+            return
+        with contextlib.suppress(OSError):
+            for p in sorted(wdir.rglob("*.orbax-checkpoint-tmp*"), reverse=True):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            for p in sorted((q for q in wdir.rglob("*") if q.is_dir()), reverse=True):
+                with contextlib.suppress(OSError):
+                    p.rmdir()  # only succeeds when empty
+            wdir.rmdir()
 
     def unfinished(self) -> list[Path]:
         """Work directories of builds that stopped before their artifact was made (they resume when rebuilt)."""
@@ -231,9 +431,12 @@ class Store:
 
     @contextlib.contextmanager
     def _lock(self, stage: str, id_: str) -> Iterator[None]:
-        path = self._lock_path(stage, id_)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "a+") as f:
+        path = self._bookkeeping_dir(".locks") / f"{stage}-{id_}.lock"
+        try:
+            f = open(path, "a+")  # noqa: SIM115 (closed by the with below; the open itself is what can fail)
+        except OSError as e:
+            raise ArtifactError(disk_error_message(e, "taking the build lock")) from None
+        with f:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes, also if the process dies
             except BlockingIOError:
@@ -274,13 +477,27 @@ class Store:
         if not mpath.is_file():
             raise ArtifactError(f"{path}: no {MANIFEST}; not an artifact (or an unfinished build)")
         try:
-            manifest = json.loads(mpath.read_text())
-        except json.JSONDecodeError as e:
+            raw = mpath.read_bytes()
+        except OSError as e:
+            raise ArtifactCorrupted(f"{mpath}: cannot be read ({e.strerror})") from None
+        try:
+            manifest = json.loads(raw)
+        except ValueError as e:  # torn JSON, or bytes that are not UTF-8
             raise ArtifactCorrupted(f"{mpath}: not valid JSON ({e})") from None
+        if not isinstance(manifest, dict):
+            raise ArtifactCorrupted(f"{mpath}: expected a JSON object, got {type(manifest).__name__}")
         required = ("stage", "id", "schema_version", "config", "inputs", "seed", "files", "metrics", "created")
         for key in required:
             if key not in manifest:
                 raise ArtifactCorrupted(f"{mpath}: missing field {key!r}")
+        files = manifest["files"]
+        if not isinstance(files, dict) or not all(
+            isinstance(r, dict) and isinstance(r.get("sha256"), str) and type(r.get("bytes")) is int
+            for r in files.values()
+        ):
+            raise ArtifactCorrupted(f"{mpath}: field 'files': expected {{path: {{sha256, bytes}}}}")
+        if not isinstance(manifest["metrics"], dict) or not isinstance(manifest["inputs"], dict):
+            raise ArtifactCorrupted(f"{mpath}: fields 'metrics' and 'inputs': expected JSON objects")
         if manifest["id"] != path.name or manifest["stage"] != path.parent.name:
             raise ArtifactCorrupted(f"{mpath}: names {manifest['stage']}/{manifest['id']} but lies at {path}")
         if "code_version" not in manifest and "code" not in manifest:
@@ -306,7 +523,35 @@ class Store:
                 f"{mpath}: payload_digest {str(manifest['payload_digest'])[:16]}… is not the digest of its files' "
                 f"hashes ({payload_digest(manifest['files'])[:16]}…)"
             )
+        self._check_manifest_digest(path, raw, manifest)
         return manifest
+
+    def _check_manifest_digest(self, path: Path, raw: bytes, manifest: Mapping[str, Any]) -> None:
+        """The manifest's bytes against `manifest.sha256`: an edit of the manifest alone (a metric, a host, the
+        commit; the recipe and file hashes are checked above anyway) does not match. Both files rewritten together
+        are not caught: this guards against accidents and careless tools, not against someone forging a store."""
+        dpath = path / MANIFEST_DIGEST
+        fmt = manifest.get("store_format", 1)
+        if type(fmt) is not int:
+            raise ArtifactCorrupted(f"{path / MANIFEST}: field 'store_format': expected an int, got {fmt!r}")
+        try:
+            recorded = dpath.read_text().split()[0] if dpath.is_file() else None
+        except (OSError, UnicodeDecodeError, IndexError):
+            raise ArtifactCorrupted(f"{dpath}: cannot be read as `<sha256>  {MANIFEST}`") from None
+        if recorded is None:
+            if fmt >= 2:
+                raise ArtifactCorrupted(f"{dpath}: missing (the digest of {MANIFEST}, written by every build)")
+            return  # an older manifest, from before manifests had a digest: `adopt` writes one
+        actual = hashlib.sha256(raw).hexdigest()
+        if recorded != actual:
+            raise ArtifactCorrupted(
+                f"{path / MANIFEST}: sha256 {actual[:16]}… does not match {MANIFEST_DIGEST} ({recorded[:16]}…): "
+                "the manifest was edited after its build"
+            )
+
+    def sealed(self, art: Artifact) -> bool:
+        """Whether the artifact's manifest has its digest (every build since manifests had one writes it)."""
+        return (art.path / MANIFEST_DIGEST).is_file()
 
     def verify(self, stage: str, id_: str, *, deep: bool = True) -> Artifact:
         """Check every payload file (hash each one if `deep`; else trust records of an unchanged size, mtime, ctime
@@ -433,6 +678,13 @@ class Store:
                 if old
                 else ""
             )
+            damaged = [(d, why) for d, why in self.unreadable() if d.parent.name == stage]
+            if damaged:
+                d, why = damaged[-1]
+                raise ArtifactError(
+                    f"{stage}: no usable artifact in {self.root}, {len(damaged)} damaged (last: {why}); rebuild it "
+                    f"(make {target}): a build of the same recipe first moves the damaged copy into {QUARANTINE}/"
+                )
             raise ArtifactError(f"{stage}: no artifact in {self.root}{note}; build it first (make {target})")
         return self.load(stage, found[-1].id)
 
@@ -474,14 +726,25 @@ class Store:
         id_ = artifact_id(stage, schema_version, config, input_ids, seed, code_version=code.version)
         final = self.path_of(stage, id_)
         if self.exists(stage, id_) and not force:  # finished artifacts are immutable: a hit needs no lock
-            return self.load(stage, id_), False
-        with self._lock(stage, id_):
-            if self.exists(stage, id_) and not force:
+            with contextlib.suppress(ArtifactCorrupted):  # a damaged one is set aside and rebuilt below
                 return self.load(stage, id_), False
-            tmp_root = self.root / ".tmp"
-            tmp_root.mkdir(parents=True, exist_ok=True)
+        self.ensure_marked()
+        with self._lock(stage, id_):
+            if (final.exists() or final.is_symlink()) and not force:
+                try:
+                    return self.load(stage, id_), False
+                except ArtifactError as e:  # damaged, or a folder without a manifest: kept, but out of the way
+                    try:
+                        moved = self._quarantine(final)
+                    except OSError as oe:
+                        raise ArtifactError(disk_error_message(oe, f"moving the damaged {final} aside")) from None
+                    print(f"{final}: {e}; moved it to {moved} and building it again", file=sys.stderr)
+            tmp_root = self._bookkeeping_dir(".tmp")
             build_dir = tmp_root / f"{stage}-{id_}-{uuid.uuid4().hex[:8]}"
-            build_dir.mkdir()
+            try:
+                build_dir.mkdir()
+            except OSError as e:
+                raise ArtifactError(disk_error_message(e, f"building {stage}/{id_}")) from None
             try:
                 t0 = time.perf_counter()
                 metrics = dict(produce(build_dir) or {})
@@ -508,8 +771,11 @@ class Store:
                     "payload_digest": payload_digest(files),
                     "metrics": metrics,
                     "host": host_info(),
+                    "store_format": STORE_FORMAT,
                 }
-                (build_dir / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False))
+                raw = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False).encode()
+                (build_dir / MANIFEST).write_bytes(raw)
+                (build_dir / MANIFEST_DIGEST).write_text(manifest_digest_line(raw))
                 _fsync_tree(build_dir)
                 final.parent.mkdir(parents=True, exist_ok=True)
                 if final.exists():  # --force: move the old one aside, then swap in the new one
@@ -519,8 +785,11 @@ class Store:
                     shutil.rmtree(trash, ignore_errors=True)
                 else:
                     os.rename(build_dir, final)
-            except BaseException:
+            except BaseException as e:
                 shutil.rmtree(build_dir, ignore_errors=True)
+                self._tidy_work(stage, id_)
+                if isinstance(e, OSError) and e.errno in DISK_ERRNOS:  # disk full, read-only: one line, no traceback
+                    raise ArtifactError(disk_error_message(e, f"building {stage}/{id_}")) from e
                 raise
             self._verified_path(stage, id_).unlink(missing_ok=True)
             return self.verify(stage, id_, deep=True), True
@@ -528,22 +797,26 @@ class Store:
     # ---------------------------------------------------------------- maintenance
     def gc(
         self, *, keep: int | None = None, legacy: bool = False, work: bool = False, dry_run: bool = False
-    ) -> list[Path]:
+    ) -> GcResult:
         """Remove leftovers of dead builds, stale records and, if asked, old artifacts and unfinished builds.
 
-        With `keep=N`, each stage keeps its N newest artifacts and everything they (transitively) use as
-        inputs; the rest goes. `legacy` removes artifacts built before code versions entered ids; `work` the
-        checkpoints of unfinished builds that no live process holds (by default only those of finished ones
-        go). Returns the paths removed (or that would be, with `dry_run`).
+        Only in a marked store, and only what the store itself names: `.tmp/`, `.work/` and `.verified/` entries
+        named as the store names them, and artifacts whose manifest it can read. With `keep=N`, each stage keeps
+        its N newest artifacts and everything they (transitively) use as inputs; the rest goes. `legacy` removes
+        artifacts built before code versions entered ids; `work` the checkpoints of unfinished builds that no live
+        process holds (by default only those of finished ones go). A folder named like an artifact that holds
+        files but no manifest is moved into `.quarantine/`, never deleted. Every removal is checked: if any fails
+        (a read-only store), GcFailed says which after the rest were done.
         """
         if keep is not None and (isinstance(keep, bool) or not isinstance(keep, int) or keep < 1):
             raise ArtifactError(f"gc: keep {keep!r}; expected a count of artifacts per stage (>= 1)")
+        self.require_marked("gc")
         doomed: list[Path] = []
         tmp_root = self.root / ".tmp"
         if tmp_root.is_dir():
             for d in sorted(tmp_root.iterdir()):
-                parts = d.name.split("-")
-                if d.name.startswith("replaced-") or len(parts) < 3 or self._lock_free(parts[0], parts[1]):
+                m = _TMP_ENTRY.fullmatch(d.name)
+                if m and (m.group(1) or self._lock_free(m.group(2), m.group(3))):  # others are not the store's
                     doomed.append(d)
         arts = self.list()
         if keep is not None:
@@ -559,36 +832,78 @@ class Store:
             doomed += [a.path for a in arts if a.id not in live]
         if legacy:
             doomed += self.legacy()
-        # directories in a stage's folder without a manifest: a build never leaves one (it renames a finished
-        # directory into place), so they are debris and can never be loaded; damaged manifests stay for `verify`
-        doomed += [d for d, _ in self.unreadable() if d.is_dir() and not (d / MANIFEST).exists()]
+        # folders in a stage's folder without a manifest: a build never leaves one (it renames a finished directory
+        # into place), so they cannot be loaded; one with files goes to quarantine (it may be someone's data), an
+        # empty tree is removed; damaged manifests stay for `verify`
+        stray = [d for d, _ in self.unreadable() if d.is_dir() and not d.is_symlink() and not (d / MANIFEST).exists()]
+        move = [d for d in stray if any(p.is_symlink() or not p.is_dir() for p in d.rglob("*"))]
+        doomed += [d for d in stray if d not in move]
         wroot = self.root / ".work"
         if wroot.is_dir():
             for d in sorted(wroot.glob("*/*")):
+                if not (_STAGE_NAME.fullmatch(d.parent.name) and _ID.fullmatch(d.name)):
+                    continue
                 finished = self.exists(d.parent.name, d.name)
                 if d.is_dir() and (work or finished) and self._lock_free(d.parent.name, d.name):
                     doomed.append(d)
         vroot = self.root / ".verified"
         if vroot.is_dir():
-            for rec in sorted(vroot.rglob("*.json")):
+            for rec in sorted(vroot.glob("*/*.json")):
+                if not (_STAGE_NAME.fullmatch(rec.parent.name) and _ID.fullmatch(rec.stem)):
+                    continue
                 if not self.exists(rec.parent.name, rec.stem) or self.path_of(rec.parent.name, rec.stem) in doomed:
                     doomed.append(rec)
-        if not dry_run:
-            for p in doomed:
-                if p.is_dir():
-                    shutil.rmtree(p, ignore_errors=True)
+        if dry_run:
+            return GcResult(doomed, [(d, self.root / QUARANTINE) for d in move], [])
+        result = GcResult([], [], [])
+        for p in doomed:
+            try:
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
                 else:
-                    p.unlink(missing_ok=True)
-        return doomed
+                    p.unlink()
+            except FileNotFoundError:  # gone meanwhile (another gc): what was asked holds
+                result.removed.append(p)
+            except OSError as e:
+                result.failed.append(disk_error_message(e, "removing it"))
+            else:
+                result.removed.append(p)
+        for d in move:
+            try:
+                result.quarantined.append((d, self._quarantine(d)))
+            except OSError as e:
+                result.failed.append(disk_error_message(e, f"moving {d} into quarantine"))
+            except ArtifactError as e:
+                result.failed.append(str(e))
+        if result.failed:
+            raise GcFailed(result)
+        return result
 
     def _lock_free(self, stage: str, id_: str) -> bool:
+        """Whether no live process holds the build lock (a lock that cannot be opened counts as held)."""
         path = self._lock_path(stage, id_)
         if not path.exists():
             return True
-        with open(path, "a+") as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                return False
-            fcntl.flock(f, fcntl.LOCK_UN)
-            return True
+        try:
+            fd = os.open(path, os.O_RDONLY)  # read-only: works on a read-only store too
+        except OSError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        finally:
+            os.close(fd)  # closing releases the lock
+        return True
+
+
+def _write_bytes_synced(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
