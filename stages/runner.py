@@ -20,7 +20,7 @@ from typing import Any
 
 from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
-from vipra_jax.artifacts import MAKE_TARGET, MANIFEST, Artifact, ArtifactError, Store, artifact_id
+from vipra_jax.artifacts import MAKE_TARGET, MANIFEST, MANIFEST_DIGEST, Artifact, ArtifactError, Store, artifact_id
 from vipra_jax.code_version import CodeVersion
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
@@ -154,7 +154,7 @@ def _write_payload(payload: Payload, build_dir: Path) -> None:
         raise ArtifactError(f"run returned {type(payload).__name__}, expected a Payload")
     for rel, content in payload.files.items():
         pure = PurePosixPath(rel)
-        if pure.is_absolute() or ".." in pure.parts or not pure.parts or rel == MANIFEST:
+        if pure.is_absolute() or ".." in pure.parts or not pure.parts or rel in (MANIFEST, MANIFEST_DIGEST):
             raise ArtifactError(f"payload file {rel!r}: expected a relative path inside the artifact")
         dest = build_dir / pure
         dest.parent.mkdir(parents=True, exist_ok=True)

@@ -553,7 +553,7 @@ _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
     "time_beta_b": (0.0, math.inf, "greater than 0"),
 }
 _KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
-    "collect.max_steps": _AT_LEAST_1,  # eval.max_steps 0 means SIMPLER's lengths
+    "collect.max_steps": (1, INT_MAX, "from 1 to 2**31 - 1"),  # eval.max_steps 0 means SIMPLER's lengths
     "collect.demo_episodes": _AT_LEAST_1,
 }
 _OPEN_HIGH = {"b1", "b2", "dropout", "sigma_min"}  # high end excluded

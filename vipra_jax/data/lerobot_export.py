@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vipra_jax.artifacts import Artifact
+from vipra_jax.artifacts import DISK_ERRNOS, Artifact, disk_error_message
 from vipra_jax.data.episode import Episode
 from vipra_jax.data.mcap_io import episode_paths, iter_episodes
 from vipra_jax.data.video_io import IngestError
@@ -148,14 +148,16 @@ def export_lerobot(
     if not paths:
         raise IngestError(f"{art.stage}/{art.id}: no episodes")
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.mkdir(parents=True)
     try:
+        tmp.mkdir(parents=True)
         _write(paths, tmp, version, art, pa, pq)
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError) and e.errno in DISK_ERRNOS:  # disk full, read-only: one line, nothing left
+            raise IngestError(disk_error_message(e, f"exporting to {out}")) from e
         raise
     log(f"[export] {art.stage}/{art.id}: {len(paths)} episodes -> LeRobot {version} at {out}")
     return out

@@ -51,6 +51,19 @@ DEFAULT_CHUNK_BYTES = 1 << 20
 _FRAME_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}  # leading bytes of each FRAME_FORMATS entry
 
 
+# How far apart the log times of one step's camera, action and proprio messages may be, as a fraction of the step
+# period 1/fps: half a step, the most that still pairs each message with its nearest step
+STEP_TIME_TOLERANCE = 0.5
+
+
+def _require_regular(path: Path) -> None:
+    """Refuse at once what is not a regular file: reading a device (/dev/zero) or a FIFO would never end."""
+    if not path.exists():
+        raise EpisodeError(f"{path}: no such file")
+    if not path.is_file():
+        raise EpisodeError(f"{path}: not a regular file (a directory, device or FIFO); an episode is an .mcap file")
+
+
 def _stamp(step: int, fps: float) -> int:
     return round(step * 1e9 / fps)
 
@@ -365,8 +378,7 @@ def _open_episode(path: Path, f) -> tuple[Any, Any, EpisodeMeta, dict[str, int]]
 def read_episode_meta(path: str | os.PathLike[str]) -> tuple[EpisodeMeta, int]:
     """An episode file's metadata and number of steps, without reading its messages."""
     path = Path(path)
-    if not path.exists():
-        raise EpisodeError(f"{path}: no such file")
+    _require_regular(path)
     with open(path, "rb") as f:
         _, _, meta, sizes = _open_episode(path, f)
     return meta, sizes["num_steps"]
@@ -375,17 +387,21 @@ def read_episode_meta(path: str | os.PathLike[str]) -> tuple[EpisodeMeta, int]:
 def read_episode_sizes(path: str | os.PathLike[str]) -> dict[str, int]:
     """num_steps, image_height, image_width, action_dim, proprio_dim of an episode file, from its metadata."""
     path = Path(path)
-    if not path.exists():
-        raise EpisodeError(f"{path}: no such file")
+    _require_regular(path)
     with open(path, "rb") as f:
         return dict(_open_episode(path, f)[3])
 
 
-def read_episode(path: str | os.PathLike[str]) -> Episode:
-    """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem."""
+def read_episode(path: str | os.PathLike[str], *, time_tolerance: float | None = None) -> Episode:
+    """Read and validate one episode file; raises EpisodeError naming the file and topic on any problem.
+
+    With `time_tolerance` (a fraction of the step period 1/fps), step t's messages on every topic must carry log
+    times within that of each other, message sequence numbers (where a writer set them) must rise with log time,
+    and an image's own `timestamp` (where it has one) must be its log time: channels that disagree in time (a
+    camera step out of order, actions stamped late) are refused rather than paired with the wrong frame.
+    """
     path = Path(path)
-    if not path.exists():
-        raise EpisodeError(f"{path}: no such file")
+    _require_regular(path)
     with open(path, "rb") as f:
         reader, summary, meta, sizes = _open_episode(path, f)
         channels = _channel_kinds(summary)
@@ -425,6 +441,8 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
                     "so each step needs its own"
                 )
         ordered[topic] = [m[2] for m in msgs]
+    if time_tolerance is not None:
+        _check_times(path, by_topic, img_topic, meta.fps, time_tolerance, decoder)
     frames = np.stack([decoder.frame(t, d, hw) for t, d in enumerate(ordered[img_topic])])
     vectors = {
         t: [(i, _json_payload(path, t, i, d)) for i, d in enumerate(ordered[t])] for t in ordered if t != img_topic
@@ -435,6 +453,46 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
         return Episode(frames=frames, actions=actions, proprio=proprio, meta=meta)
     except EpisodeError as e:
         raise EpisodeError(f"{path}: {e}") from None
+
+
+def _check_times(
+    path: Path,
+    by_topic: dict[str, list[tuple[int, int, bytes]]],
+    img_topic: str,
+    fps: float,
+    tolerance: float,
+    decoder: _ImageDecoder,
+) -> None:
+    """Every topic's step t at one log time (within `tolerance` of a step period), sequences in log-time order."""
+    limit_ns = tolerance * 1e9 / fps
+    cam = [m[0] for m in by_topic[img_topic]]
+    for topic, msgs in by_topic.items():
+        seqs = [m[1] for m in msgs]
+        if any(seqs) and any(b <= a for a, b in zip(seqs, seqs[1:], strict=False)):
+            i = next(i for i, (a, b) in enumerate(zip(seqs, seqs[1:], strict=False)) if b <= a)
+            raise EpisodeError(
+                f"{path}: {topic}: steps {i} and {i + 1} in log-time order have sequence numbers {seqs[i]} and "
+                f"{seqs[i + 1]}: the messages' log times are out of order"
+            )
+        if topic == img_topic:
+            continue
+        for t, (stamp, _, _) in enumerate(msgs):
+            if abs(stamp - cam[t]) > limit_ns:
+                raise EpisodeError(
+                    f"{path}: {topic}: step {t} is logged at {stamp / 1e9:.6f} s, its camera frame at "
+                    f"{cam[t] / 1e9:.6f} s: more than {tolerance:g} of a step (1/{fps:g} s) apart; every channel "
+                    "needs one log time per step"
+                )
+    if not decoder.layout.endswith("/protobuf"):  # JSON images: their own timestamp, where written, is the log time
+        for t, (stamp, _, data) in enumerate(by_topic[img_topic]):
+            ts = _json_payload(path, img_topic, t, data).get("timestamp")
+            if isinstance(ts, dict) and isinstance(ts.get("sec"), int) and isinstance(ts.get("nsec"), int):
+                own = ts["sec"] * 10**9 + ts["nsec"]
+                if abs(own - stamp) > limit_ns:
+                    raise EpisodeError(
+                        f"{path}: {img_topic}: step {t}: the image's timestamp {own / 1e9:.6f} s is not its log time "
+                        f"{stamp / 1e9:.6f} s (within {tolerance:g} of a step): frames are out of order"
+                    )
 
 
 def _json_payload(path: Path, topic: str, step: int, data: bytes) -> dict[str, Any]:
@@ -451,6 +509,7 @@ def read_frames(path: str | os.PathLike[str], steps) -> np.ndarray:
     """Frames `steps` (step indices, any order, repeats allowed) of an episode file, decoding only those images."""
     path = Path(path)
     want = np.asarray(steps, np.int64)
+    _require_regular(path)
     with open(path, "rb") as f:
         reader, _, meta, sizes = _open_episode(path, f)
         n, hw = sizes["num_steps"], (sizes["image_height"], sizes["image_width"])
@@ -498,13 +557,13 @@ def _vectors(path: Path, topic: str, field: str, msgs: list[tuple[int, dict]] | 
 
 def validate_episode(path: str | os.PathLike[str], action_dim: int = 0) -> Episode:
     """Check `path` as `vipra episodes validate` does: its metadata record and every JSON message against the
-    shipped JSON Schema (`episode_schema.py`), then everything `read_episode` checks; with `action_dim` > 0, an
+    shipped JSON Schema (`episode_schema.py`), then everything `read_episode` checks, with the channels agreeing in
+    time (`STEP_TIME_TOLERANCE`), and square frames (the format's, docs/data_format.md); with `action_dim` > 0, an
     episode with actions must have that many per step. Returns the episode or raises EpisodeError."""
     from vipra_jax.data.episode_schema import check_against_schema  # noqa: PLC0415 (jsonschema loads only here)
 
     path = Path(path)
-    if not path.exists():
-        raise EpisodeError(f"{path}: no such file")
+    _require_regular(path)
     with open(path, "rb") as f:
         reader, summary, meta, sizes = _open_episode(path, f)
         record = next(dict(m.metadata) for m in reader.iter_metadata() if m.name == METADATA_NAME)
@@ -524,7 +583,12 @@ def validate_episode(path: str | os.PathLike[str], action_dim: int = 0) -> Episo
             raise
         except Exception as e:
             raise EpisodeError(f"{path}: damaged MCAP data ({type(e).__name__}: {e})") from None
-    ep = read_episode(path)
+    if sizes["image_height"] != sizes["image_width"]:
+        raise EpisodeError(
+            f"{path}: metadata {METADATA_NAME!r}: frames are {sizes['image_width']}x{sizes['image_height']} (WxH); "
+            "the format's frames are square (crop them, as `vipra ingest lerobot` does)"
+        )
+    ep = read_episode(path, time_tolerance=STEP_TIME_TOLERANCE)
     if action_dim and ep.actions is not None and ep.actions.shape[1] != action_dim:
         raise EpisodeError(
             f"{path}: metadata {METADATA_NAME!r}: field 'action_dim': {ep.actions.shape[1]}, expected {action_dim} "
