@@ -3,6 +3,7 @@
     vipra ingest lerobot PATH [--kind videos|demos] [--preset P] [--ingest.camera KEY] [--ingest.action_key K]
                               [--ingest.state_key K] [--ingest.actions delta|absolute] [--ingest.keep_actions false]
     vipra ingest videos DIR --labels FILE [--ingest.video_stride 2] [--ingest.use_template true]
+    vipra ingest mcap DIR [--kind videos|demos]   episode files in the project's format (docs/data_format.md)
 
 Frames are centre-cropped and resized to `data.image_size`; LeRobot episodes are resampled to `data.fps`; bad
 episodes are skipped (`ingest.on_error refuse` stops instead) and counted in the manifest. The artifact id covers
@@ -24,6 +25,7 @@ from vipra_jax.config import ConfigError
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.ingest import fingerprint, ingest
 from vipra_jax.data.lerobot import LeRobotDataset
+from vipra_jax.data.mcap_folder import mcap_episodes, mcap_files
 from vipra_jax.data.video_folder import clips, read_labels
 from vipra_jax.data.video_io import IngestError
 from vipra_jax.store_env import DEFAULT_STORE_ENV, store_from_arg
@@ -69,6 +71,22 @@ def ingest_videos(
     )
 
 
+def ingest_mcap(path: str | Path, kind: str, cfg: config_lib.Config, store: Store, log=_stderr, force: bool = False):
+    """A folder of MCAP episodes: each file validated (demos: `data.action_dim` numbers per action), then resampled
+    to `data.fps` and resized to `data.image_size` like any other source (a no-op where they already match)."""
+    paths = mcap_files(path)
+    info = {
+        "format": "mcap",
+        "path": str(Path(path).resolve()),
+        "fingerprint": fingerprint(path),
+        "files": len(paths),
+    }
+    log(f"[ingest] {len(paths)} MCAP episode files in {path}")
+    action_dim = cfg.data.action_dim if kind == "demos" else 0
+    source = mcap_episodes(path, paths, action_dim)
+    return ingest(source, kind=kind, cfg=cfg, store=store, source_info=info, code=CODE, log=log, force=force)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
@@ -81,6 +99,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("videos", help="a folder of video clips with an SSv2-style labels JSON")
     p.add_argument("path")
     p.add_argument("--labels", required=True, help="labels JSON: [{id, label, template}] or {id: label}")
+    p = sub.add_parser("mcap", help="a folder of MCAP episode files (the project's format)")
+    p.add_argument("path")
+    p.add_argument("--kind", choices=("videos", "demos"), default="videos")
     for p in sub.choices.values():
         p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
         p.add_argument("--force", action="store_true", help="rebuild even if the store holds this ingest")
@@ -90,6 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         store = store_from_arg(args.store)
         if args.source == "lerobot":
             art = ingest_lerobot(args.path, args.kind, cfg, store, force=args.force)
+        elif args.source == "mcap":
+            art = ingest_mcap(args.path, args.kind, cfg, store, force=args.force)
         else:
             art = ingest_videos(args.path, args.labels, cfg, store, force=args.force)
     except (ConfigError, ArtifactError, EpisodeError, IngestError) as e:

@@ -139,7 +139,7 @@ def to_episode(src: SourceEpisode, cfg: Config, kind: str, source_format: str) -
     proprio = src.state[idx].astype(np.float32) if src.state is not None else None
     embodiment = c.embodiment or src.embodiment or ("human" if source_format == "videos" else "lerobot")
     meta = EpisodeMeta(
-        task=f"{source_format}:{src.name.split('/')[0]}",
+        task=src.task or f"{source_format}:{src.name.split('/')[0]}",
         instruction=src.instruction,
         embodiment=embodiment,
         fps=float(fps),

@@ -39,6 +39,7 @@ class SourceEpisode:
     camera: str = "3rd_view"  # the episode's camera name (no '/')
     embodiment: str = ""  # what recorded it, where the source says (LeRobot: info.json's robot_type)
     success: bool | None = None  # None: the source does not say
+    task: str = ""  # the source's own task name, where it has one (MCAP episodes); else one is made from `name`
 
 
 def camera_name(key: str) -> str:
@@ -71,6 +72,19 @@ def _vectors(table, key: str, path: Path) -> np.ndarray:
     except ValueError:
         raise IngestError(f"{path}: column {key!r} is not a fixed-length numeric vector per row") from None
     return arr.reshape(len(rows), -1)
+
+
+def _sorted_records(rows: list, path: Path, layout: str) -> list[dict]:
+    """The episodes index in episode order; an empty one, or a row without an integer episode_index, is named."""
+    if not rows:
+        raise IngestError(f"{path}: lists no episodes (empty); expected {layout}, each with its episode_index")
+    for n, r in enumerate(rows):
+        idx = r.get("episode_index") if isinstance(r, dict) else None
+        if isinstance(idx, bool) or not isinstance(idx, int) or idx < 0:
+            raise IngestError(
+                f"{path}: entry {n + 1}: expected an object with an integer episode_index >= 0, got {r!r:.80}"
+            )
+    return sorted(rows, key=lambda r: r["episode_index"])
 
 
 class LeRobotDataset:
@@ -147,14 +161,14 @@ class LeRobotDataset:
                         rows.append(json.loads(line))
                     except json.JSONDecodeError as e:
                         raise IngestError(f"{path}: line {n + 1} is not JSON ({e})") from None
-            return sorted(rows, key=lambda r: int(r["episode_index"]))
+            return _sorted_records(rows, path, "one JSON object per line")
         files = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise IngestError(f"{meta / 'episodes'}: no chunk-*/file-*.parquet (v3.0 episodes index)")
         rows = []
         for f in files:
             rows += _read_table(f).to_pylist()
-        return sorted(rows, key=lambda r: int(r["episode_index"]))
+        return _sorted_records(rows, files[0] if len(files) == 1 else meta / "episodes", "one row per episode")
 
     def __len__(self) -> int:
         return len(self.records)
