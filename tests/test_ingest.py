@@ -262,3 +262,22 @@ def test_demo_actions_must_have_the_declared_dimension(tmp_path):
                        r"data.action_dim is 6"):  # fmt: skip
         ingest_lerobot(root, "demos", cfg, Store(tmp_path / "s"), log=lambda s: None)
     assert not Store(tmp_path / "s").list("demos")
+
+
+def test_an_empty_or_malformed_episodes_index_names_the_file(tmp_path, capsys):
+    root = write_v21(tmp_path / "ds")
+    index = root / "meta/episodes.jsonl"
+    index.write_text("")
+    assert cli.main(["ingest", "lerobot", str(root), "--store", str(tmp_path / "s")]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"error: {index}: lists no episodes (empty); expected one JSON object per line, each with its episode_index"
+    )
+    index.write_text('{"tasks": ["x"], "length": 4}\n')
+    with pytest.raises(IngestError, match=r"episodes\.jsonl: entry 1: expected an object with an integer episode_in"):
+        ingest_lerobot(root, "videos", CFG, Store(tmp_path / "s"), log=lambda s: None)
+    v30 = write_v30(tmp_path / "v30")
+    (table,) = (v30 / "meta/episodes").glob("chunk-*/file-*.parquet")
+    t = pq.read_table(table)
+    pq.write_table(t.slice(0, 0), table)
+    with pytest.raises(IngestError, match=rf"{table}: lists no episodes \(empty\); expected one row per episode"):
+        ingest_lerobot(v30, "videos", CFG, Store(tmp_path / "s"), log=lambda s: None)

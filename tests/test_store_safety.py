@@ -318,3 +318,99 @@ def test_disk_full_during_a_build_is_one_line_and_leaves_no_partial_state(tmp_pa
     with pytest.raises(ArtifactError, match="no space left"):
         store.build("latent", 1, {}, {}, 0, keeps_a_checkpoint, code=CODE)
     assert (tmp_path / ".work" / "latent" / art_id / "checkpoints" / "2" / "state").read_bytes() == b"done"
+
+
+# ---------------------------------------------------------------- disk full in the commands that write
+def _enospc_under(root: Path, monkeypatch, suffixes=(".mcap",)):
+    """Path.write_bytes fails with ENOSPC for files under `root` ending in `suffixes`, as a full disk does."""
+    real = Path.write_bytes
+
+    def full(self, data):
+        if str(self).startswith(str(root)) and self.suffix in suffixes:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+
+
+def test_disk_full_while_a_stage_writes_its_episodes_is_one_line(tmp_path, monkeypatch, capsys):
+    """The runner writes every stage's payload (collect's episodes too) through Store.build."""
+    import toy_stages
+
+    store = tmp_path / "store"
+    _enospc_under(store, monkeypatch)
+    argv = ["--preset", "tiny", "--collect.video_episodes_per_task", "1", "--store", str(store)]
+    assert toy_stages.VIDEOS.main(argv) == 2
+    *progress, line = capsys.readouterr().err.strip().splitlines()
+    assert all(p.startswith("[toy_videos] ") for p in progress)  # the progress log, then one error line
+    assert (
+        line.startswith(f"error: {store / '.tmp'}/toy_videos-") and "episode_000000.mcap: building toy_videos/" in line
+    )
+    assert line.endswith(
+        "failed: no space left on the device; free some space (or use a store on another disk) and run it again"
+    )
+    assert list((store / ".tmp").iterdir()) == [] and Store(store).list() == []
+    monkeypatch.undo()
+    assert toy_stages.VIDEOS.main(argv) == 0  # with space again it builds
+
+
+def test_a_stage_with_an_empty_store_variable_is_one_line(tmp_path, monkeypatch, capsys):
+    import toy_stages
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("VIPRA_ARTIFACTS", "")
+    assert toy_stages.VIDEOS.main(["--preset", "tiny"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "error: $VIPRA_ARTIFACTS is set but empty; unset it (the store is then ./artifacts) or set it to the store's "
+        "directory"
+    ]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_collect_max_steps_names_the_real_limit():
+    from vipra_jax import config as C
+
+    with pytest.raises(C.ConfigError, match=r"^collect\.max_steps: 1000000000000; expected from 1 to 2\*\*31 - 1$"):
+        C.override(C.preset("tiny"), {"collect.max_steps": 10**12})
+    with pytest.raises(C.ConfigError, match=r"collect\.max_steps: 0; expected from 1 to 2\*\*31 - 1"):
+        C.override(C.preset("tiny"), {"collect.max_steps": 0})
+    assert C.override(C.preset("tiny"), {"collect.max_steps": 2**31 - 1}).collect.max_steps == 2**31 - 1
+
+
+def test_disk_full_during_an_ingest_is_one_line(tmp_path, monkeypatch, capsys):
+    from lerobot_fixtures import write_v30
+
+    root = write_v30(tmp_path / "ds")
+    store = tmp_path / "store"
+    _enospc_under(store, monkeypatch)
+    assert cli.main(["ingest", "lerobot", str(root), "--store", str(store), "--preset", "tiny"]) == 2
+    *progress, line = capsys.readouterr().err.strip().splitlines()
+    assert all(p.startswith("[ingest] ") for p in progress)  # the progress log, then one error line
+    assert "videos_000000.mcap: building videos/" in line and "no space left on the device" in line
+    assert list((store / ".tmp").iterdir()) == [] and Store(store).list() == []
+
+
+def test_disk_full_during_an_export_is_one_line_and_leaves_no_temp_sibling(tmp_path, monkeypatch, capsys):
+    from episodes import make_episode
+
+    from vipra_jax.data import encode_episode
+
+    store = Store(tmp_path / "store")
+
+    def produce(d):
+        (d / "episodes").mkdir()
+        (d / "episodes" / "videos_000000.mcap").write_bytes(encode_episode(make_episode(6, 16, actions=False)))
+        return {}
+
+    art, _ = store.build("videos", 1, {}, {}, 0, produce, code=CODE)
+    out = tmp_path / "exported"
+    import pyarrow.parquet as pq
+
+    def full(table, where, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(where))
+
+    monkeypatch.setattr(pq, "write_table", full)
+    assert cli.main(["export", "lerobot", art.id, str(out), "--store", str(store.root)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: ") and f"exporting to {out} failed: no space left on the device" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]  # no OUT, no .exported.<hex>.tmp
