@@ -12,6 +12,8 @@ import time
 import numpy as np
 import pytest
 
+from vipra_jax.artifacts import Store
+
 pytestmark = pytest.mark.slow  # reads the session's collected artifacts
 
 # batches of 2 (tiny's are 16): the steps cost an eighth, and 100 of them outlast the 1.5 s after a checkpoint
@@ -22,6 +24,7 @@ ARGS += ["--tokenizer.runtime.checkpoint_every", "10"]
 def _fresh_store(root, *artifacts):
     for a in artifacts:
         shutil.copytree(a.path, root / a.stage / a.id)
+    Store(root).adopt()  # artifacts copied into a new folder: marked as a store only on request
     return root
 
 

@@ -136,7 +136,7 @@ def test_optional_inputs_are_taken_only_when_given(tmp_path):
 
 def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
     from stages.pipeline import compare_stores
-    from vipra_jax.artifacts import payload_digest
+    from vipra_jax.artifacts import MANIFEST_DIGEST, manifest_digest_line, payload_digest
 
     a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
     for s in (a, b):
@@ -149,6 +149,7 @@ def test_compare_stores_names_the_artifact_and_file_that_differ(tmp_path):
     manifest["metrics"]["mean"] = -1.0
     manifest["metrics"]["time/run_seconds"] = 99.0  # timings are not compared
     (stats_b.path / "manifest.json").write_text(json.dumps(manifest))
+    (stats_b.path / MANIFEST_DIGEST).write_text(manifest_digest_line((stats_b.path / "manifest.json").read_bytes()))
     diffs = compare_stores(a, b)
     assert len(diffs) == 3, diffs  # the file, the payload digest over the files' hashes, the metrics
     assert diffs[0].startswith(f"toy_stats/{stats_b.id}: file stats.json differs")
