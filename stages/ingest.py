@@ -41,7 +41,13 @@ def _stderr(s: str) -> None:
 def ingest_lerobot(path: str | Path, kind: str, cfg: config_lib.Config, store: Store, log=_stderr, force: bool = False):
     c = cfg.ingest
     want_actions = kind == "demos" or c.keep_actions
-    ds = LeRobotDataset(path, c.camera, c.action_key if want_actions else "", c.state_key)
+    # the default keys adapt to the dataset: an actionless one (our own `videos` export) ingests as videos with no
+    # flag, one without state has no proprio; a key set by hand, or the actions of demos, must be there
+    defaults = config_lib.IngestConfig()
+    optional = {"state"} if c.state_key == defaults.state_key else set()
+    if kind == "videos" and c.action_key == defaults.action_key:
+        optional.add("action")
+    ds = LeRobotDataset(path, c.camera, c.action_key if want_actions else "", c.state_key, optional=optional, log=log)
     info = {
         "format": "lerobot",
         "version": ds.version,

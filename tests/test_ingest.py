@@ -4,12 +4,13 @@ import json
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from lerobot_fixtures import CAMERA, LABELS, TASKS, action, level, write_ssv2, write_v21, write_v30, write_video
 
 from stages import cli
-from stages.ingest import ingest_lerobot, ingest_videos
+from stages.ingest import CODE, ingest_lerobot, ingest_videos
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
@@ -207,8 +208,9 @@ def test_an_edited_dataset_misses_the_cache_and_force_rebuilds(tmp_path):
     store = Store(tmp_path / "store")
     art = ingest_lerobot(root, "demos", CFG, store, log=lambda s: None)
     assert read_episode(episode_paths(art.path / "episodes")[0]).meta.instruction == TASKS[0]
-    # one task string edited in place, same length: the file's size (and listing) do not change
-    eps = root / "meta/episodes.jsonl"
+    # one task string edited in place, same length: the file's size (and listing) do not change (tasks.jsonl: the
+    # episode's task as lerobot reads it, through task_index)
+    eps = root / "meta/tasks.jsonl"
     before = eps.stat().st_size
     edited = TASKS[0][:-1] + ("X" if TASKS[0][-1] != "X" else "Y")
     eps.write_text(eps.read_text().replace(TASKS[0], edited))
@@ -281,3 +283,63 @@ def test_an_empty_or_malformed_episodes_index_names_the_file(tmp_path, capsys):
     pq.write_table(t.slice(0, 0), table)
     with pytest.raises(IngestError, match=rf"{table}: lists no episodes \(empty\); expected one row per episode"):
         ingest_lerobot(v30, "videos", CFG, Store(tmp_path / "s"), log=lambda s: None)
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_the_tasks_table_is_the_source_of_truth_and_a_disagreement_is_said(tmp_path, version):
+    """lerobot reads an episode's task through the data's task_index in tasks.parquet / tasks.jsonl; so do we."""
+    root = (write_v30 if version == "v3.0" else write_v21)(tmp_path / "ds")
+    edited = ["put the eggplant in the basket", TASKS[1]]
+    if version == "v3.0":
+        pq.write_table(pa.table({"task_index": [0, 1], "__index_level_0__": edited}), root / "meta/tasks.parquet")
+    else:
+        (root / "meta/tasks.jsonl").write_text(
+            "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(edited))
+        )
+    said = []
+    art = ingest_lerobot(root, "demos", CFG, Store(tmp_path / "s"), log=said.append)
+    got = [read_episode(p).meta.instruction for p in episode_paths(art.path / "episodes")]
+    assert got[0] == edited[0] and got[1] == TASKS[1]
+    table = "tasks.parquet" if version == "v3.0" else "tasks.jsonl"
+    notes = [s for s in said if "says" in s]
+    assert len(notes) == len(got[::2]) and notes[0] == (
+        f"[ingest] {root}: episode 0: meta/{table} says {edited[0]!r} (task_index 0), the episodes index says "
+        f"{TASKS[0]!r}; using meta/{table}, as lerobot does"
+    )
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_our_own_videos_export_ingests_back_with_no_flags(tmp_path, capsys, version):
+    from episodes import make_episode
+
+    from vipra_jax.data import encode_episode
+
+    store = Store(tmp_path / "store")
+    eps = [make_episode(12, 32, seed=i, actions=False, proprio_dim=0) for i in range(2)]
+
+    def produce(d):
+        (d / "episodes").mkdir()
+        for i, e in enumerate(eps):
+            (d / f"episodes/videos_{i:06d}.mcap").write_bytes(encode_episode(e))
+        return {}
+
+    art, _ = store.build("videos", 1, {"test": "reingest"}, {}, 0, produce, code=CODE)
+    out = tmp_path / "exported"
+    assert cli.main(["export", "lerobot", art.id, str(out), "--version", version, "--store", str(store.root)]) == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    assert "source" not in info  # lerobot 0.6.1 warned `Unknown fields in DatasetInfo: ['source']`
+    provenance = json.loads((out / "meta/vipra_source.json").read_text())
+    assert provenance == {"source": f"vipra-jax videos/{art.id}", "payload_digest": art.manifest["payload_digest"]}
+    capsys.readouterr()
+    argv = ["ingest", "lerobot", str(out), "--store", str(tmp_path / "s2"), "--preset", "tiny"]
+    assert cli.main([*argv, "--data.image_size", "32", "--ingest.min_steps", "10"]) == 0
+    err = capsys.readouterr().err
+    assert "no action feature 'action': the episodes are read without actions" in err
+    assert "no state feature 'observation.state': the episodes are read without states" in err
+    back = [read_episode(p) for p in episode_paths(Store(tmp_path / "s2").latest("videos").path / "episodes")]
+    assert [b.num_steps for b in back] == [12, 12] and all(b.actions is None and b.proprio is None for b in back)
+    # demos still need their actions, and a key set by hand must be there
+    assert cli.main([*argv, "--kind", "demos"]) == 2
+    assert "action key 'action' is not a feature" in capsys.readouterr().err
+    assert cli.main([*argv, "--ingest.state_key", "observation.joints"]) == 2
+    assert "state key 'observation.joints' is not a feature" in capsys.readouterr().err

@@ -12,8 +12,9 @@ Nothing is loaded whole: `episodes()` yields one `SourceEpisode` at a time.
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,8 +89,20 @@ def _sorted_records(rows: list, path: Path, layout: str) -> list[dict]:
 
 
 class LeRobotDataset:
-    def __init__(self, root: str | Path, camera: str = "", action_key: str = "action", state_key: str = ""):
+    def __init__(
+        self,
+        root: str | Path,
+        camera: str = "",
+        action_key: str = "action",
+        state_key: str = "",
+        *,
+        optional: Collection[str] = (),
+        log: Callable[[str], None] = lambda s: None,
+    ):
+        """`optional`: which of "action" and "state" may be missing from the dataset (then read as absent, and
+        said so through `log`) instead of refused; `log` also hears where the task tables disagree."""
         self.root = Path(root)
+        self.log = log
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
             raise IngestError(f"{info_path}: not found; expected a LeRobot dataset (meta/info.json)")
@@ -116,10 +129,14 @@ class LeRobotDataset:
         self.camera_dtype = features[self.camera]["dtype"]
         robot = self.info.get("robot_type")
         self.robot_type = robot if isinstance(robot, str) and robot.strip() and "\n" not in robot else ""
-        for what, key in (("action", action_key), ("state", state_key)):
+        keys = {"action": action_key, "state": state_key}
+        for what, key in keys.items():
             if key and key not in features:
-                raise IngestError(f"{info_path}: {what} key {key!r} is not a feature; features: {sorted(features)}")
-        self.action_key, self.state_key = action_key or None, state_key or None
+                if what not in optional:
+                    raise IngestError(f"{info_path}: {what} key {key!r} is not a feature; features: {sorted(features)}")
+                log(f"[ingest] {info_path}: no {what} feature {key!r}: the episodes are read without {what}s")
+                keys[what] = ""
+        self.action_key, self.state_key = keys["action"] or None, keys["state"] or None
         if self.camera_dtype == "video" and "video_path" not in self.info:
             raise IngestError(f"{info_path}: missing field 'video_path' for video feature {self.camera!r}")
         self.tasks = self._tasks()
@@ -175,12 +192,26 @@ class LeRobotDataset:
 
     # ------------------------------------------------------------------ episodes
     def _instruction(self, rec: dict, table) -> str:
-        tasks = rec.get("tasks")
-        if isinstance(tasks, list) and tasks:
-            return str(tasks[0])
+        """The episode's task as lerobot reads it: the data's `task_index` looked up in the tasks table
+        (`tasks.parquet` / `tasks.jsonl`); the episodes index's own `tasks` list only where that cannot be done.
+        Where both exist and differ, the tasks table wins and the log says so."""
+        listed = rec.get("tasks")
+        listed = str(listed[0]) if isinstance(listed, list) and listed else None
+        index = None
         if "task_index" in table.column_names and table.num_rows:
-            return self.tasks.get(int(table.column("task_index")[0].as_py()), "")
-        return ""
+            with contextlib.suppress(TypeError, ValueError):
+                index = int(table.column("task_index")[0].as_py())
+        if index is not None and index in self.tasks:
+            task = self.tasks[index]
+            if listed is not None and listed != task:
+                table_file = "tasks.jsonl" if self.version == "v2.1" else "tasks.parquet"
+                self.log(
+                    f"[ingest] {self.root}: episode {rec['episode_index']}: meta/{table_file} says {task!r} "
+                    f"(task_index {index}), the episodes index says {listed!r}; using meta/{table_file}, as "
+                    "lerobot does"
+                )
+            return task
+        return listed or ""
 
     def _data_path(self, rec: dict) -> Path:
         ep = int(rec["episode_index"])

@@ -251,8 +251,10 @@ def _write(paths: Sequence[Path], root: Path, version: str, art: Artifact, pa, p
         "data_path": V21_DATA if version == "v2.1" else V30_DATA,
         "video_path": V21_VIDEO if version == "v2.1" else V30_VIDEO,
         "features": features,
-        "source": f"vipra-jax {art.stage}/{art.id}",
     }
+    # where it came from, beside info.json rather than in it: lerobot's DatasetInfo warns about fields it lacks
+    provenance = {"source": f"vipra-jax {art.stage}/{art.id}", "payload_digest": art.manifest.get("payload_digest")}
+    (meta_dir / "vipra_source.json").write_text(json.dumps(provenance, indent=1))
     if version == "v2.1":
         info.update(
             total_chunks=(len(records) - 1) // CHUNKS_SIZE + 1,
