@@ -87,7 +87,8 @@ def parse_request(msg: Any, image_size: int) -> Request:
             or state.shape != (STATE_DIM,)
             or not np.isfinite(state).all()
         ):
-            bad = " with non-finite values" if isinstance(state, np.ndarray) and state.dtype.kind == "f" else ""
+            finite_shaped = isinstance(state, np.ndarray) and state.dtype.kind == "f" and state.shape == (STATE_DIM,)
+            bad = " with non-finite values" if finite_shaped and not np.isfinite(state).all() else ""
             raise RequestError(
                 f"observation.state: expected finite float [{STATE_DIM}] (TCP xyz, quaternion wxyz, gripper), "
                 f"got {_describe(state)}{bad}"
