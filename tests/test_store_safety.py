@@ -414,3 +414,37 @@ def test_disk_full_during_an_export_is_one_line_and_leaves_no_temp_sibling(tmp_p
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("error: ") and f"exporting to {out} failed: no space left on the device" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]  # no OUT, no .exported.<hex>.tmp
+
+
+def test_the_leftover_of_a_killed_export_is_removed_by_the_next_and_nothing_else(tmp_path, capsys):
+    import platform
+    import subprocess as sp
+
+    from episodes import make_episode
+
+    from vipra_jax.data import encode_episode
+    from vipra_jax.data.lerobot_export import OWNER
+
+    store = Store(tmp_path / "store")
+
+    def produce(d):
+        (d / "episodes").mkdir()
+        (d / "episodes" / "videos_000000.mcap").write_bytes(encode_episode(make_episode(6, 16, actions=False)))
+        return {}
+
+    art, _ = store.build("videos", 1, {}, {}, 0, produce, code=CODE)
+    gone = sp.Popen(["true"])
+    gone.wait()  # a process that has exited: its pid names no one now
+    host = platform.node()
+    dead = tmp_path / ".out.0123abcd.tmp"  # what a killed export leaves (its owner record inside)
+    live = tmp_path / ".out.89abcdef.tmp"  # an export still running (this process)
+    foreign = tmp_path / ".out.deadbeef.tmp"  # no owner record: not known to be ours
+    for d, owner in ((dead, f"{gone.pid} {host}"), (live, f"{os.getpid()} {host}"), (foreign, None)):
+        d.mkdir()
+        (d / "part.parquet").write_bytes(b"x")
+        if owner:
+            (d / OWNER).write_text(owner + "\n")
+    assert cli.main(["export", "lerobot", art.id, str(tmp_path / "out"), "--store", str(store.root)]) == 0
+    assert "the leftover of an export that was killed" in capsys.readouterr().err
+    assert not dead.exists() and live.exists() and foreign.exists()
+    assert not (tmp_path / "out" / OWNER).exists() and (tmp_path / "out" / "meta" / "info.json").is_file()

@@ -15,13 +15,18 @@ The layout is LeRobot's own (docs/data_format.md, "Taking episodes to LeRobot"):
   for v2.1, `stats.json` for v3.0: min, max, mean, std, count per feature; images per channel in [0, 1]).
 
 Nothing is overwritten: the output directory must not exist or be empty, and is written under a temporary name
-and renamed when complete.
+(`.OUT.<8 hex>.tmp` beside it, holding a record of the writing process until the rename) and renamed when complete.
+The temporary directory of an export that was killed is removed by the next export to the same OUT, once its
+record says its process is gone (same host, no such pid); a live one, or one without a record, is left alone.
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import platform
+import re
 import shutil
 import uuid
 from collections.abc import Callable, Sequence
@@ -37,6 +42,7 @@ from vipra_jax.data.mcap_io import episode_paths, iter_episodes
 from vipra_jax.data.video_io import IngestError
 
 VERSIONS = ("v3.0", "v2.1")
+OWNER = ".vipra-export-owner"  # inside the temporary directory: "<pid> <host>" of the process writing it
 CHUNKS_SIZE = 1000
 V21_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
@@ -147,10 +153,13 @@ def export_lerobot(
     paths = episode_paths(art.path / "episodes")
     if not paths:
         raise IngestError(f"{art.stage}/{art.id}: no episodes")
+    _remove_dead_exports(out, log)
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         tmp.mkdir(parents=True)
+        (tmp / OWNER).write_text(f"{os.getpid()} {platform.node()}\n")
         _write(paths, tmp, version, art, pa, pq)
+        (tmp / OWNER).unlink()
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)
@@ -161,6 +170,33 @@ def export_lerobot(
         raise
     log(f"[export] {art.stage}/{art.id}: {len(paths)} episodes -> LeRobot {version} at {out}")
     return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
+
+
+def _remove_dead_exports(out: Path, log: Callable[[str], None]) -> None:
+    """Remove the temporary directories of killed exports to `out`: named as this module names them, with an owner
+    record of this host whose process no longer exists. Anything else beside `out` is not touched."""
+    pattern = re.compile(rf"\.{re.escape(out.name)}\.[0-9a-f]{{8}}\.tmp")
+    for sib in sorted(out.parent.glob(f".{glob.escape(out.name)}.*.tmp")) if out.parent.is_dir() else []:
+        if not (pattern.fullmatch(sib.name) and sib.is_dir() and not sib.is_symlink()):
+            continue
+        try:
+            pid_text, host = (sib / OWNER).read_text().split()
+            pid = int(pid_text)
+        except (OSError, ValueError):
+            continue  # no record (or not ours): left alone
+        if host == platform.node() and pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(sib, ignore_errors=True)
+            log(f"[export] removed {sib}: the leftover of an export that was killed (process {pid} is gone)")
 
 
 def _write(paths: Sequence[Path], root: Path, version: str, art: Artifact, pa, pq) -> None:
