@@ -448,3 +448,50 @@ def test_the_leftover_of_a_killed_export_is_removed_by_the_next_and_nothing_else
     assert "the leftover of an export that was killed" in capsys.readouterr().err
     assert not dead.exists() and live.exists() and foreign.exists()
     assert not (tmp_path / "out" / OWNER).exists() and (tmp_path / "out" / "meta" / "info.json").is_file()
+
+
+# TensorStore's text for a checkpoint write that found the disk full (as Orbax raised it on a 512 KiB tmpfs)
+TENSORSTORE_FULL = (
+    'RESOURCE_EXHAUSTED: Error writing "w/0.0" in OCDBT database at local file "{d}/1.orbax-checkpoint-tmp/default.'
+    'orbax-checkpoint-tmp/ocdbt.process_0/": Failed writing: "{d}/x": Failed to write 465526 bytes to file 4: No '
+    "space left on device [os_error_code='28']"
+)
+
+
+def test_a_checkpoint_write_on_a_full_disk_is_one_line_and_its_partial_checkpoint_goes(tmp_path):
+    store = Store(tmp_path)
+
+    def orbax_runs_out_of_space(build_dir: Path) -> dict:
+        ckpts = store.work_path("latent", build_dir.name.split("-")[1]) / "checkpoints"
+        (ckpts / "1.orbax-checkpoint-tmp" / "default.orbax-checkpoint-tmp").mkdir(parents=True)
+        (ckpts / "1.orbax-checkpoint-tmp" / "default.orbax-checkpoint-tmp" / "d").write_bytes(b"partial")
+        raise ValueError(TENSORSTORE_FULL.format(d=ckpts))
+
+    with pytest.raises(ArtifactError, match=r"ocdbt\.process_0/: building latent/\w+ failed: no space left on the d"):
+        store.build("latent", 1, {}, {}, 0, orbax_runs_out_of_space, code=CODE)
+    assert list((tmp_path / ".work" / "latent").iterdir()) == [] and list((tmp_path / ".tmp").iterdir()) == []
+
+    def another_value_error(build_dir: Path) -> dict:
+        raise ValueError("a bug, not the disk")
+
+    with pytest.raises(ValueError, match="a bug, not the disk"):  # only disk-full is turned into a line
+        store.build("latent", 1, {}, {}, 0, another_value_error, code=CODE)
+
+
+def test_orbax_disk_full_log_records_are_dropped_and_others_kept():
+    import logging
+
+    from vipra_jax.train.checkpoint import DiskFullNoise
+
+    noise = DiskFullNoise()
+
+    def record(msg, exc=None):
+        return logging.LogRecord("absl", logging.ERROR, __file__, 1, msg, None, (type(exc), exc, None) if exc else None)
+
+    full = ValueError(TENSORSTORE_FULL.format(d="/s"))
+    wrapped = RuntimeError("Save Finalize thread (save_finalize) failed")
+    wrapped.__cause__ = full
+    assert not noise.filter(record(f"_SignalingThread.run() raised an exception: {full}"))
+    assert not noise.filter(record("Failed to run 3 Handler Commit operations", wrapped))  # the cause says it
+    assert noise.filter(record("Failed to run 3 Handler Commit operations", RuntimeError("permission denied")))
+    assert noise.filter(record("Finished saving checkpoint to `/s/1`."))

@@ -92,6 +92,17 @@ def disk_error_message(e: OSError, doing: str) -> str:
     return f"{where}: {doing} failed: {what}"
 
 
+def disk_full_path(e: BaseException) -> str | None:
+    """The file named by a disk-full failure that a library raised as something other than OSError (Orbax writes
+    checkpoints through TensorStore, which raises `ValueError('RESOURCE_EXHAUSTED: ... local file "…" ... No space
+    left on device [os_error_code='28']')`); None for any other exception."""
+    text = str(e)
+    if not isinstance(e, ValueError) or not ("No space left on device" in text or "os_error_code='28'" in text):
+        return None
+    m = re.search(r'(?:local file|Failed writing:) "([^"]+)"', text)
+    return m.group(1) if m else "?"
+
+
 def legacy_message(path: Path, stage: str) -> str:
     return (
         f"{path}: built before code versions entered artifact ids (no 'code_version' in its {MANIFEST}), so the "
@@ -790,6 +801,13 @@ class Store:
                 self._tidy_work(stage, id_)
                 if isinstance(e, OSError) and e.errno in DISK_ERRNOS:  # disk full, read-only: one line, no traceback
                     raise ArtifactError(disk_error_message(e, f"building {stage}/{id_}")) from e
+                full = disk_full_path(e)
+                if full is not None:
+                    raise ArtifactError(
+                        disk_error_message(
+                            OSError(errno.ENOSPC, "No space left on device", full), f"building {stage}/{id_}"
+                        )
+                    ) from e
                 raise
             self._verified_path(stage, id_).unlink(missing_ok=True)
             return self.verify(stage, id_, deep=True), True

@@ -4,12 +4,17 @@ Each finished checkpoint is hashed (`checkpoint_digests.json` beside the Orbax d
 hash first: a checkpoint whose bytes changed is discarded with a message and the run resumes from the previous
 good one (or starts over), so a damaged checkpoint can never put other weights under the same artifact id.
 Saves stay asynchronous: a checkpoint is hashed once Orbax has finished it (at the next save, or at close).
+
+A save that fails because the disk is full makes Orbax's background threads log the same error with a traceback
+from each of them; those records are dropped (`DiskFullNoise`), since the failure itself reaches the build, which
+reports it as one line (`vipra_jax/artifacts.py`, `disk_full_path`). Every other Orbax record is kept.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -18,6 +23,22 @@ import jax
 import orbax.checkpoint as ocp
 
 DIGESTS = "checkpoint_digests.json"
+_DISK_FULL = ("No space left on device", "os_error_code='28'")
+
+
+class DiskFullNoise(logging.Filter):
+    """Drops the log records (with their tracebacks) that Orbax's threads write for a save the disk had no room for."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        texts = [record.getMessage()]
+        err = record.exc_info[1] if record.exc_info else None
+        while err is not None:
+            texts.append(str(err))
+            err = err.__cause__ or err.__context__
+        return not any(m in t for t in texts for m in _DISK_FULL)
+
+
+_NOISE = DiskFullNoise()
 
 
 def tree_digest(root: Path) -> str:
@@ -37,6 +58,8 @@ class Checkpointer:
         if every < 1:
             raise ValueError(f"checkpoint every: expected >= 1 steps, got {every}")
         self.every = every
+        if _NOISE not in logging.getLogger("absl").filters:  # Orbax logs through absl's logger
+            logging.getLogger("absl").addFilter(_NOISE)
         self.directory = Path(directory).absolute()
         self.digests_path = self.directory.parent / f"{self.directory.name}_{DIGESTS}"
         self.manager = ocp.CheckpointManager(
