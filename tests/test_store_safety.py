@@ -495,3 +495,20 @@ def test_orbax_disk_full_log_records_are_dropped_and_others_kept():
     assert not noise.filter(record("Failed to run 3 Handler Commit operations", wrapped))  # the cause says it
     assert noise.filter(record("Failed to run 3 Handler Commit operations", RuntimeError("permission denied")))
     assert noise.filter(record("Finished saving checkpoint to `/s/1`."))
+
+
+def _fails_before_a_checkpoint(cfg, inputs, seed, *, work_dir):
+    from vipra_jax.config import ConfigError
+
+    (work_dir / "tensorboard").mkdir()  # what a training run sets up before its first step
+    raise ConfigError("pretrain.model.dim: 0; expected at least 1")
+
+
+def test_a_failed_training_build_leaves_no_empty_work_directory(tmp_path, capsys):
+    from stages.runner import Stage
+
+    stage = Stage("toy_train", 1, ("data",), {}, _fails_before_a_checkpoint, resumable=True)
+    assert stage.main(["--preset", "tiny", "--store", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: pretrain.model.dim: 0; expected at least 1"
+    assert list((tmp_path / ".work" / "toy_train").iterdir()) == []  # no empty .work/toy_train/<id>/ left behind
+    assert list((tmp_path / ".tmp").iterdir()) == []

@@ -431,7 +431,7 @@ class Store:
             for p in sorted((q for q in wdir.rglob("*") if q.is_dir()), reverse=True):
                 with contextlib.suppress(OSError):
                     p.rmdir()  # only succeeds when empty
-            wdir.rmdir()
+            wdir.rmdir()  # (the stage's folder stays: another build of the stage may be creating its own in it)
 
     def unfinished(self) -> list[Path]:
         """Work directories of builds that stopped before their artifact was made (they resume when rebuilt)."""
