@@ -512,3 +512,14 @@ def test_a_failed_training_build_leaves_no_empty_work_directory(tmp_path, capsys
     assert capsys.readouterr().err.strip().splitlines()[-1] == "error: pretrain.model.dim: 0; expected at least 1"
     assert list((tmp_path / ".work" / "toy_train").iterdir()) == []  # no empty .work/toy_train/<id>/ left behind
     assert list((tmp_path / ".tmp").iterdir()) == []
+
+
+def test_a_file_where_the_work_folder_belongs_is_one_line_and_verified_records_are_optional(tmp_path):
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, _produce, code=CODE)
+    (tmp_path / ".work").write_text("oops")
+    with pytest.raises(ArtifactError, match=rf"^{tmp_path / '.work'}: a file where the store keeps its checkpoints"):
+        store.work_path("latent", art.id)
+    shutil.rmtree(tmp_path / ".verified")
+    (tmp_path / ".verified").write_text("oops")  # records are a cache: a load without them rehashes
+    assert store.load("latent", art.id).id == art.id

@@ -609,9 +609,10 @@ class Store:
 
     def _read_verified(self, stage: str, id_: str) -> dict[str, list[Any]]:
         try:
-            return json.loads(self._verified_path(stage, id_).read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+            records = json.loads(self._verified_path(stage, id_).read_text())
+        except (OSError, ValueError):  # none, unreadable or torn: a cache, so the load rehashes
             return {}
+        return records if isinstance(records, dict) else {}
 
     def _write_verified(self, stage: str, id_: str, records: Mapping[str, list[Any]]) -> None:
         """Record a verification (a cache of hashes); a store this process cannot write keeps no record."""
