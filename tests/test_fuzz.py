@@ -168,7 +168,8 @@ def test_an_edited_manifest_is_corrupt_or_unchanged_and_never_a_traceback(data):
         elif how == "bytes":
             new = data.draw(st.binary(max_size=64))
         else:
-            new = original[: data.draw(st.integers(0, len(original)))]
+            # a fraction of the length: the manifest's own length varies (build_seconds), hypothesis' draws must not
+            new = original[: len(original) * data.draw(st.integers(0, 1000)) // 1000]
         mpath.write_bytes(new)
         try:
             store.load("latent", art.id)

@@ -523,3 +523,13 @@ def test_a_file_where_the_work_folder_belongs_is_one_line_and_verified_records_a
     shutil.rmtree(tmp_path / ".verified")
     (tmp_path / ".verified").write_text("oops")  # records are a cache: a load without them rehashes
     assert store.load("latent", art.id).id == art.id
+
+
+def test_infinity_in_an_edited_recipe_is_corrupt_not_a_traceback(tmp_path):
+    """Found by the manifest fuzzer: json reads `Infinity`, the id's canonical JSON refuses it."""
+    store = Store(tmp_path)
+    art, _ = store.build("latent", 1, {}, {}, 0, _produce, code=CODE)
+    text = (art.path / "manifest.json").read_text().replace('"config": {}', '"config": {"lr": Infinity}')
+    (art.path / "manifest.json").write_text(text)
+    with pytest.raises(ArtifactCorrupted, match=r"manifest\.json: the recipe cannot be hashed \(Out of range float"):
+        store.load("latent", art.id)

@@ -527,6 +527,8 @@ class Store:
             )
         except (KeyError, TypeError, AttributeError, CodeVersionError, ArtifactError) as e:
             raise ArtifactCorrupted(f"{mpath}: field 'code' or 'code_version': {e}") from None
+        except ValueError as e:  # Infinity or NaN in the recipe (json reads them; canonical JSON refuses them)
+            raise ArtifactCorrupted(f"{mpath}: the recipe cannot be hashed ({e})") from None
         if recipe_id != manifest["id"]:
             raise ArtifactCorrupted(f"{mpath}: recipe hashes to {recipe_id}, not its id {manifest['id']}")
         if "payload_digest" in manifest and payload_digest(manifest["files"]) != manifest["payload_digest"]:
