@@ -34,9 +34,11 @@ from vipra_jax.data import batch as batch_lib
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
+from vipra_jax.envs.metrics import funnel_step
 from vipra_jax.envs.native import NativeEnv, check_backend, host_scan
 
 STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong", "diverged")
+FUNNEL_STEPS = ("reach", "lift")  # the funnel's own per-step tests (`vipra_jax.envs.metrics.funnel_step`)
 
 
 @struct.dataclass
@@ -132,6 +134,9 @@ class LoopConfig:
     record: int = 2  # episodes per batch whose frames are returned
     backend: str = "mjx"  # physics: "mjx" (inside the jitted scan) or "native" (MuJoCo C between jitted halves)
     threads: int = 0  # native: worker threads (0: every CPU core)
+    reach_distance: float = 0.03  # funnel: TCP to the source's centre of mass, m (`eval.reach_distance`)
+    lift_height: float = 0.02  # funnel: source above where it settled while grasped, m (`eval.lift_height`)
+    expert: bool = False  # record the scripted expert's action at every replan (`eval.expert_actions`)
 
 
 class ClosedLoop:
@@ -143,13 +148,25 @@ class ClosedLoop:
     """
 
     def __init__(
-        self, env: BridgeEnv, policy: ChunkPolicy, segment: int, record: int, backend: str = "mjx", threads: int = 0
+        self,
+        env: BridgeEnv,
+        policy: ChunkPolicy,
+        segment: int,
+        record: int,
+        backend: str = "mjx",
+        threads: int = 0,
+        *,
+        funnel: tuple[float, float] = (0.03, 0.02),
+        expert: bool = False,
     ):
+        """`funnel`: (reach distance, lift height) of the funnel's tests; `expert`: record the scripted expert's
+        action (`expert_lib.query`) in the state of every replan, beside the policy's first executed one."""
         if segment < 1 or record < 0:
             raise ValueError(f"eval: segment_steps ({segment}) must be >= 1 and record ({record}) >= 0")
         check_backend(backend, env.cfg.physics.controller)
         self.env, self.policy, self.length, self.record = env, policy, segment, record
         self.backend, self.threads = backend, threads
+        self.funnel, self.expert = funnel, expert
         if backend == "mjx":
             self.reset = jax.jit(self._reset)
             self.segment = jax.jit(self._segment)
@@ -193,15 +210,41 @@ class ClosedLoop:
             keys = jax.vmap(lambda k: jax.random.fold_in(k, ls.step))(ls.keys)
             obs = Observation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
             chunk, carry = policy(weights, obs, ls.carry)
-            return chunk.astype(jnp.float32), carry
+            return chunk.astype(jnp.float32), carry, self._expert_action(ls.env)
 
-        chunk, carry = jax.lax.cond(offset == 0, replan, lambda ls: (ls.chunk, ls.carry), ls)
+        def keep(ls):
+            return ls.chunk, ls.carry, jnp.zeros((ls.chunk.shape[0], ACTION_DIM), jnp.float32)
+
+        chunk, carry, expert = jax.lax.cond(offset == 0, replan, keep, ls)
         action = chunk[:, offset]
-        return image, offset, chunk, carry, action
+        return image, offset, chunk, carry, (action, expert)
 
-    def _finish(self, ls: Loop, env: State, image, offset, chunk, carry, action):
+    def _expert_action(self, env: State) -> Float[Array, "B 7"]:
+        """The noise-free scripted expert's action in each world's state (zeros unless `expert`)."""
+        if not self.expert:
+            return jnp.zeros((env.reward.shape[0], ACTION_DIM), jnp.float32)
+        body, tcp = self.env.object_body, self.env.tcp_site
+        return jax.vmap(lambda s: expert_lib.query(s, body, tcp))(env).astype(jnp.float32)
+
+    def _funnel(self, env: State) -> dict[str, Array]:
+        tables, site = self.env.tables, self.env.tcp_site
+        reach, lift = self.funnel
+
+        def one(s: State):
+            tcp = s.data.site_xpos[site]
+            return funnel_step(
+                tables, s.data, s.info["layout"], s.info["settled_pos"], s.metrics["grasp"], tcp, reach, lift
+            )
+
+        return jax.vmap(one)(env)
+
+    def _finish(self, ls: Loop, env: State, image, offset, chunk, carry, actions):
         """The next loop state and the step's record, once the env has stepped."""
+        action, expert = actions
         record = {k: env.metrics[k] for k in STEP_METRICS}
+        record.update(self._funnel(env))
+        if self.expert:
+            record["expert_action"] = expert
         record["action"] = action
         record["proprio"] = ls.env.obs["proprio"]  # the state the action was chosen in (replay checks)
         record["replan"] = offset == 0
@@ -218,9 +261,9 @@ class ClosedLoop:
 
     def _segment(self, weights, loop: Loop, execute: Int[Array, ""]):
         def one_step(ls: Loop, _):
-            image, offset, chunk, carry, action = self._choose(weights, ls, execute)
-            env = jax.vmap(self.env.step)(ls.env, action)
-            return self._finish(ls, env, image, offset, chunk, carry, action)
+            image, offset, chunk, carry, actions = self._choose(weights, ls, execute)
+            env = jax.vmap(self.env.step)(ls.env, actions[0])
+            return self._finish(ls, env, image, offset, chunk, carry, actions)
 
         return jax.lax.scan(one_step, loop, None, length=self.length)
 
@@ -243,9 +286,9 @@ class ClosedLoop:
         return self._native_loop(states, k_pol, k_run, text)
 
     def _native_pre(self, weights, ls: Loop, execute):
-        image, offset, chunk, carry, action = self._choose(weights, ls, execute)
-        info, command = jax.vmap(self.env.command)(ls.env, action)
-        return (ls, info, image, offset, chunk, carry, action), command
+        image, offset, chunk, carry, actions = self._choose(weights, ls, execute)
+        info, command = jax.vmap(self.env.command)(ls.env, actions[0])
+        return (ls, info, image, offset, chunk, carry, actions), command
 
     def _native_post(self, c, data):
         ls, info, *rest = c
@@ -272,6 +315,8 @@ class Rollouts:
     policy_calls: Int[np.ndarray, " E"]  # chunks computed within the episode's horizon
     frames: dict[int, UInt8[np.ndarray, "T H W 3"]]  # episode index -> its frames (recorded episodes only)
     timing: dict[str, float]
+    replan: Float[np.ndarray, "E T"] | None = None  # 1 where the policy was asked for a chunk
+    expert_actions: Float[np.ndarray, "E T 7"] | None = None  # the expert's action at each replan (`LoopConfig.expert`)
 
 
 def evaluate(
@@ -297,14 +342,25 @@ def evaluate(
         raise ValueError(f"eval.num_envs: expected >= 1, got {num_envs}")
     if not 1 <= loop.execute <= policy.horizon:
         raise ValueError(f"eval.execute_steps: {loop.execute} is not in 1..{policy.horizon} (the policy's chunk)")
-    cl = closed_loop or ClosedLoop(env, policy, loop.segment, loop.record, loop.backend, loop.threads)
+    cl = closed_loop or ClosedLoop(
+        env,
+        policy,
+        loop.segment,
+        loop.record,
+        loop.backend,
+        loop.threads,
+        funnel=(loop.reach_distance, loop.lift_height),
+        expert=loop.expert,
+    )
     execute = jnp.int32(loop.execute)
     weights = policy.weights()
     order = sorted(range(len(specs)), key=lambda i: (specs[i].horizon, i))  # batches of one horizon where possible
     t_max = max(s.horizon for s in specs)
     n = len(specs)
     horizon = np.array([s.horizon for s in specs], np.int32)
-    steps = {k: np.zeros((n, t_max), np.float32) for k in STEP_METRICS}
+    steps = {k: np.zeros((n, t_max), np.float32) for k in (*STEP_METRICS, *FUNNEL_STEPS)}
+    replan = np.zeros((n, t_max), np.float32)
+    expert = np.zeros((n, t_max, ACTION_DIM), np.float32) if cl.expert else None
     actions = np.zeros((n, t_max, ACTION_DIM), np.float32)
     proprio = np.zeros((n, t_max, PROPRIO_DIM), np.float32)
     calls = np.zeros(n, np.int32)
@@ -339,8 +395,11 @@ def evaluate(
         rec = {k: np.concatenate([r[k] for r in records], axis=0) for k in records[0]}  # [T, B, ...]
         for j, i in enumerate(idx[:real]):
             h = specs[i].horizon
-            for k in STEP_METRICS:
+            for k in steps:
                 steps[k][i, :h] = rec[k][:h, j]
+            replan[i, :h] = rec["replan"][:h]  # one flag per step: every world replans together
+            if expert is not None:
+                expert[i, :h] = rec["expert_action"][:h, j]
             actions[i, :h] = rec["action"][:h, j]
             proprio[i, :h] = rec["proprio"][:h, j]
             calls[i] = int(rec["replan"][:h].sum())
@@ -350,7 +409,7 @@ def evaluate(
             log(f"[eval] batch {timing['batches']}: {real} episodes x {b_horizon} steps in {elapsed:.1f}s")
     if timing["run_seconds"] > 0:
         timing["env_steps_per_second"] = timing["env_steps"] / timing["run_seconds"]
-    return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing)
+    return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing, replan, expert)
 
 
 def record_first(n: int, record: int) -> list[int]:

@@ -126,3 +126,117 @@ def smoothness_figure(
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)
+
+
+FUNNEL_COLUMNS = (("reach", "reach"), ("grasp", "grasp"), ("lift", "lift"), ("carry", "carry"), ("success", "success"))
+
+
+def funnel_table(columns: Mapping[str, Mapping], variant: str = "grid") -> str:
+    """Per task and policy, the share of episodes (%) that passed each funnel stage (`evals.scoring.funnel`): the
+    stage where a row's share drops is where that policy fails."""
+    columns = {
+        label: s["table"][variant]
+        for label, s in columns.items()
+        if variant in s["table"] and "funnel_reach" in s["table"][variant]["average"]
+    }
+    if not columns:
+        return f"(no funnel for the {variant} variant)\n"
+    tasks = _task_order(next(iter(columns.values())))
+    lines = ["| task | policy | " + " | ".join(t for _, t in FUNNEL_COLUMNS) + " |", "|---|---|" + "---|" * 5]
+    for task in [*tasks, "average"]:
+        for label, rows in columns.items():
+            if task not in rows:
+                continue
+            cells = [f"{100 * rows[task][f'funnel_{k}']['rate']:.1f}" for k, _ in FUNNEL_COLUMNS]
+            name = "AVG" if task == "average" else TASK_LABELS.get(task, task)
+            lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def expert_table(columns: Mapping[str, Mapping], variant: str = "grid") -> str:
+    """Per task and policy: the executed first action against the scripted expert's in the same state."""
+    columns = {
+        label: s["expert_agreement"][variant]
+        for label, s in columns.items()
+        if variant in s.get("expert_agreement", {})
+    }
+    if not columns:
+        return f"(no expert comparison for the {variant} variant: eval.expert_actions was off)\n"
+    tasks = _task_order(next(iter(columns.values())))
+    head = (
+        "| task | policy | translation error (m) | rotation error (rad) | gripper agrees (%) |\n|---|---|---|---|---|"
+    )
+    lines = [head]
+    for task in [*tasks, "average"]:
+        for label, rows in columns.items():
+            if task in rows:
+                r = rows[task]
+                name = "AVG" if task == "average" else TASK_LABELS.get(task, task)
+                lines.append(
+                    f"| {name} | {label} | {r['expert_pos_error']:.4f} | {r['expert_rot_error']:.4f} | "
+                    f"{100 * r['expert_gripper_agreement']:.1f} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def headline_line(columns: Mapping[str, Mapping]) -> str:
+    """The equal-weight random/held-out headline of each policy (`evals.scoring.headline`), where it exists."""
+    parts = [
+        f"{label} {100 * h['rate']:.1f} [{100 * h['lo']:.0f}–{100 * h['hi']:.0f}]"
+        for label, s in columns.items()
+        if (h := s.get("headline"))
+    ]
+    if not parts:
+        return ""
+    variants = next(s["headline"]["variants"] for s in columns.values() if s.get("headline"))
+    return f"Headline success ({' and '.join(variants)}, equal weight, 95 %): " + ", ".join(parts) + ".\n"
+
+
+def budget_rows(curves: Mapping[str, Mapping[int, Mapping]], variant: str) -> list[dict]:
+    """[{policy, steps, rate, lo, hi}] of the variant's average success, from {policy: {train steps: summary}}."""
+    rows = []
+    for label, by_step in curves.items():
+        for steps in sorted(by_step):
+            table = by_step[steps]["table"]
+            if variant in table:
+                r = table[variant]["average"]["success"]
+                rows.append({"policy": label, "steps": steps, "rate": r["rate"], "lo": r["lo"], "hi": r["hi"]})
+    return rows
+
+
+def budget_table(curves: Mapping[str, Mapping[int, Mapping]], variants: Sequence[str]) -> str:
+    """Success (%, 95 %) against finetune steps: a row per step, a column per policy, a block per variant."""
+    parts = []
+    for v in variants:
+        rows = budget_rows(curves, v)
+        if not rows:
+            continue
+        labels = list(dict.fromkeys(r["policy"] for r in rows))
+        steps = sorted({r["steps"] for r in rows})
+        cell = {(r["policy"], r["steps"]): _cell(r, True) for r in rows}
+        lines = [f"### {v}\n", "| finetune steps | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        lines += [f"| {s} | " + " | ".join(cell.get((p, s), "–") for p in labels) + " |" for s in steps]
+        parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
+
+
+def budget_figure(path: str | os.PathLike[str], curves: Mapping[str, Mapping[int, Mapping]], variants: Sequence[str]):
+    """Average success against finetune steps, one line per policy with its 95 % interval as a band, a panel per
+    variant."""
+    variants = [v for v in variants if budget_rows(curves, v)]
+    fig, axes = plt.subplots(1, max(1, len(variants)), figsize=(5 * max(1, len(variants)), 3.8), squeeze=False)
+    for ax, v in zip(axes[0], variants, strict=False):
+        rows = budget_rows(curves, v)
+        for label in dict.fromkeys(r["policy"] for r in rows):
+            mine = [r for r in rows if r["policy"] == label]
+            x = [r["steps"] for r in mine]
+            ax.plot(x, [100 * r["rate"] for r in mine], marker="o", label=label)
+            ax.fill_between(x, [100 * r["lo"] for r in mine], [100 * r["hi"] for r in mine], alpha=0.2)
+        ax.set_xlabel("finetune steps")
+        ax.set_ylabel("average success (%)")
+        ax.set_title(v, fontsize=10)
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)

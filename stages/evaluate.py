@@ -6,7 +6,9 @@ Stages:
   `evals.bridge.evaluate` in the same renderer and physics the data came from (`physics.backend`: MJX, or
   MuJoCo C on CPU threads). Writes `episodes.jsonl` (one row
   per episode: its metrics and policy calls), `summary.json` (per variant and task: success, first-success,
-  grasp, consecutive grasp, moved-correct/-wrong object with Wilson 95 % intervals; mean jerk per action
+  grasp, consecutive grasp, moved-correct/-wrong object and the funnel (reach, grasp, lift, carry, success) with
+  95 % intervals (Wilson; on the grid clustered by layout), the equal-weight random/held-out headline, with
+  `eval.expert_actions` the first action against the scripted expert's; mean jerk per action
   dimension), `table.md`, `montage.mp4` (recorded successes and failures) and `actions.npz` (executed actions of
   the first episodes, for the smoothness figure). Timings go to the manifest's metrics (`time/...`) only.
 - `report` (inputs `vipra_fm`, and where given `vipra_ar`, `scratch_fm`, `scratch_ar`): `report.md` and
@@ -37,8 +39,8 @@ from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
 from vipra_jax.policy.build import load_policy
 
 # 2: grasp is SIMPLER's check_grasp (contact forces), moved_correct/-wrong are final-step values; summary.json
-# names the action chunk and +SP3
-SCHEMA_VERSION = 2
+# names the action chunk and +SP3; 3: the funnel, grid intervals clustered by layout, the headline, eval-time knobs
+SCHEMA_VERSION = 3
 REPORT_SCHEMA_VERSION = 1
 
 
@@ -60,22 +62,34 @@ def closed_loop(cfg: Config, policy: ChunkPolicy, seed: int, log=None) -> tuple[
         record=c.record_per_batch,
         backend=cfg.physics.backend,
         threads=cfg.physics.threads,
+        reach_distance=c.reach_distance,
+        lift_height=c.lift_height,
+        expert=c.expert_actions,
     )
     return specs, evaluate(env, policy, specs, seed=seed, num_envs=c.num_envs, loop=loop, log=log)
 
 
 def score(specs: list[EpisodeSpec], out: Rollouts) -> tuple[dict[str, np.ndarray], dict]:
-    """SIMPLER's episode metrics and the per-variant, per-task table (`summary.json`'s `table`)."""
+    """SIMPLER's episode metrics and the funnel's, and the per-variant, per-task table (`summary.json`'s `table`;
+    grid intervals clustered by layout)."""
     m = scoring.episode_metrics(out.steps, out.horizon)
+    if all(k in out.steps for k in ("reach", "lift")):
+        m.update(scoring.funnel(out.steps, out.horizon))
+    if out.expert_actions is not None and out.replan is not None:
+        m.update(scoring.expert_agreement(out.actions, out.expert_actions, out.replan, out.horizon))
     task = np.array([s.task for s in specs])
     variant = np.array([s.variant for s in specs])
-    return m, scoring.aggregate(task, variant, m)
+    layout = np.array([s.episode for s in specs])
+    return m, scoring.aggregate(task, variant, m, layout)
 
 
 def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     c = cfg.eval
     art = inputs["policy"]
-    policy = load_policy(Store(art.path.parents[1]), art)
+    # the eval-time knobs win over the policy's training settings (never retraining)
+    policy = load_policy(
+        Store(art.path.parents[1]), art, snapshot_step=c.snapshot_step, flow_steps=c.flow_steps, noise=c.noise
+    )
     if policy.image_size != cfg.data.image_size:
         raise ConfigError(
             f"data.image_size: {cfg.data.image_size}, but policy {art.stage}/{art.id} sees {policy.image_size}² frames"
@@ -97,14 +111,22 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             "action_chunk": policy.action.horizon,
             "future_frame": policy.action.future_frame_loss,
             "flow_steps": policy.model.flow.steps if policy.action.kind == "fm" else None,
+            "noise": policy.model.flow.noise_scale if policy.action.kind == "fm" else None,
+            # the optimiser steps behind the evaluated weights: a snapshot's, or the run's whole
+            "snapshot_step": c.snapshot_step,
+            "train_steps": c.snapshot_step or art.manifest["config"]["finetune"]["run"]["steps"],
         },
         "execute_steps": c.execute_steps,
         "episodes": len(specs),
         "policy_calls": int(out.policy_calls.sum()),
         "diverged_episodes": int(m["diverged"].sum()),
         "table": table,
+        "headline": scoring.headline(table),
         "jerk": scoring.mean_jerk(out.actions, out.horizon).tolist(),
     }
+    expert = {k: m[k] for k in m if k.startswith("expert_")}
+    if expert:
+        summary["expert_agreement"] = scoring.mean_by_task(task, np.array([s.variant for s in specs]), expert)
     rows = [
         {
             "task": T.TASKS[s.task].name,
@@ -129,7 +151,12 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     files = {
         "summary.json": _json(summary),
         "episodes.jsonl": "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode(),
-        "table.md": (f"# {art.stage}/{art.id}: closed-loop evaluation\n\n" + R.policy_table(summary)).encode(),
+        "table.md": (
+            f"# {art.stage}/{art.id}: closed-loop evaluation\n\n"
+            + R.policy_table(summary)
+            + "".join(f"### funnel ({v})\n\n" + R.funnel_table({"policy": summary}, v) + "\n" for v in table)
+            + R.headline_line({"policy": summary})
+        ).encode(),
         "actions.npz": actions.getvalue(),
     }
     picks = R.pick_montage(m["success"], sorted(out.frames), c.montage_episodes)
@@ -146,6 +173,12 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
         "success": grid["average"]["success"]["rate"],
         "grasp": grid["average"]["grasp"]["rate"],
         **{f"success/{k}": v["success"]["rate"] for k, v in grid.items() if k != "average"},
+        **{
+            f"funnel/{k}": grid["average"][f"funnel_{k}"]["rate"]
+            for k in scoring.FUNNEL
+            if f"funnel_{k}" in grid["average"]
+        },
+        **({"headline": summary["headline"]["rate"]} if summary["headline"] else {}),
         **{f"time/{k}": v for k, v in out.timing.items()},
     }
     return Payload(files=files, metrics=metrics)
@@ -196,9 +229,10 @@ def _gap(summaries: Mapping[str, dict], a: str, b: str, variant: str = "grid") -
         return ""
     ra, rb = (summaries[x]["table"][variant]["average"]["success"] for x in (a, b))
     apart = ra["lo"] > rb["hi"] or rb["lo"] > ra["hi"]
+    kind = "clustered by layout" if "n_eff" in ra else "Wilson"
     return (
-        f"{a} − {b}, average success ({variant}): {100 * (ra['rate'] - rb['rate']):+.1f} points; pooled Wilson "
-        f"95 % intervals [{100 * ra['lo']:.0f}–{100 * ra['hi']:.0f}] vs [{100 * rb['lo']:.0f}–{100 * rb['hi']:.0f}]"
+        f"{a} − {b}, average success ({variant}): {100 * (ra['rate'] - rb['rate']):+.1f} points; 95 % intervals "
+        f"({kind}) [{100 * ra['lo']:.0f}–{100 * ra['hi']:.0f}] vs [{100 * rb['lo']:.0f}–{100 * rb['hi']:.0f}]"
         f" ({'do not overlap' if apart else 'overlap'}).\n"
     )
 
@@ -208,12 +242,17 @@ def _tables(summaries: Mapping[str, dict], title: str) -> str:
     parts = [f"# {title}\n"]
     for v in variants:
         parts.append(f"## {v}\n\n" + R.comparison_table(summaries, v))
-    return "\n".join(parts)
+    for v in variants:  # where each policy fails: the funnel, and its first actions against the expert's
+        parts.append(f"## Funnel ({v}): episodes (%) that passed each stage\n\n" + R.funnel_table(summaries, v))
+        if any("expert_agreement" in s for s in summaries.values()):
+            parts.append(f"## First action against the expert's ({v})\n\n" + R.expert_table(summaries, v))
+    headline = R.headline_line(summaries)
+    return "\n".join(parts) + ("\n" + headline if headline else "")
 
 
 def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     summaries = _summaries(inputs, REPORT_COLUMNS)
-    md = _tables(summaries, "SIMPLER Bridge: success and grasp rates (%, Wilson 95 % intervals)")
+    md = _tables(summaries, "SIMPLER Bridge: success and grasp rates (%, 95 % intervals; grid: clustered by layout)")
     md += "\n" + _gap(summaries, "ViPRA-FM", "Scratch-FM") + _gap(summaries, "ViPRA-AR", "Scratch-AR")
     md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
     files = {"report.md": md.encode(), "report.json": _json(summaries)}
@@ -241,7 +280,7 @@ def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payloa
 
 def run_ablations(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     summaries = _summaries(inputs, ABLATION_COLUMNS)
-    md = _tables(summaries, "Ablations: success and grasp rates (%, Wilson 95 % intervals)")
+    md = _tables(summaries, "Ablations: success and grasp rates (%, 95 % intervals; grid: clustered by layout)")
     md += "\n" + "".join(_gap(summaries, "ViPRA", label) for label in summaries if label != "ViPRA")
     md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
     metrics = {

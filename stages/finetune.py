@@ -8,7 +8,8 @@ Two stages share one run function:
   randomly initialised; it has no pretrain input, so it cannot read pretrained weights, and its id covers those
   model parts only: `pretrain.optim` and the rest of `pretrain` are never read.
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
-raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log
+raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log,
+`snapshots/step_NNNNN/params.npz` (the weights at each of `finetune.run.snapshot_steps`, for the budget curve),
 and `eval.json`: on the demos artifact's validation demos (never trained on), the MSE of sampled chunks
 (normalised units) against the demonstrated ones, and the demo files of either split. Training uses exactly the
 first `finetune.num_demos` training demos.
@@ -48,6 +49,7 @@ from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import TextRows
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 from vipra_jax.train.run import train_model
+from vipra_jax.train.snapshots import snapshot_name
 
 # 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
 # AR bins.json holds per-bin decode values (the mean of each bin's training actions)
@@ -168,6 +170,8 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         **policy_files(trained, stats, bpe),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps(report, indent=1).encode(),
+        # the budget curve's weights: `eval.snapshot_step` evaluates one (`finetune.run.snapshot_steps`)
+        **{snapshot_name(s): (work_dir / snapshot_name(s)).read_bytes() for s in c.run.snapshot_steps},
     }
     metrics = {
         "steps": c.run.steps,

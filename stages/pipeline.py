@@ -4,6 +4,8 @@
     python -m stages.pipeline report     ViPRA-FM/AR and Scratch-FM/AR evaluations -> the `report` artifact
     python -m stages.pipeline ablations  ViPRA, -AC, -SP2, -LA, +SP3, Scratch -> the `ablations` artifact
     python -m stages.pipeline demo       collect -> ... -> eval for ViPRA-FM and Scratch-FM, and their report
+    python -m stages.pipeline budget     every `finetune.run.snapshot_steps` snapshot (and the final weights) of
+                                         each `--roles` policy evaluated -> budget.md/json/png in `--out`
     python -m stages.pipeline repro      the tiny pipeline built twice into fresh stores; every payload compared
 
 Inputs are passed explicitly from stage to stage (never "the latest"), so a config variant (e.g. the -SP2
@@ -14,6 +16,7 @@ touch (`make ablations` retrains only what each variant changes).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
@@ -21,6 +24,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
+from evals import report as R
 from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
 from stages.runner import build, seed_arg
 from vipra_jax import config as config_lib
@@ -98,6 +102,43 @@ def report(cfg: Config, seed: int, store: Store, roles: Sequence[str] = tuple(RE
 
 def ablations(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> Artifact:
     return _report(evaluate.ABLATIONS, ABLATION_VARIANTS, cfg, seed, store, log)
+
+
+def budget(
+    cfg: Config, seed: int, store: Store, roles: Sequence[str], out: Path, log: Log = _stderr
+) -> dict[str, dict[int, Artifact]]:
+    """Success against finetune steps: for each role, one training run (its snapshots at
+    `finetune.run.snapshot_steps`) and an evaluation of each snapshot and of the final weights (`eval.snapshot_step`,
+    a distinct eval artifact each); `out` gets budget.md (the table), budget.json and budget.png (the curves)."""
+    unknown = [r for r in roles if r not in REPORT_VARIANTS]
+    if unknown or not roles:
+        raise ConfigError(f"budget --roles: {unknown or 'none'}; expected some of {', '.join(REPORT_VARIANTS)}")
+    evals: dict[str, dict[int, Artifact]] = {}
+    for role in roles:
+        base = variant(cfg, REPORT_VARIANTS[role])
+        evals[role] = {}
+        for step in (*base.finetune.run.snapshot_steps, 0):  # upstream is shared: only the eval's config differs
+            log(f"[pipeline] budget: {role} at {step or base.finetune.run.steps} finetune steps")
+            evals[role][step or base.finetune.run.steps] = build_chain(
+                variant(base, {"eval.snapshot_step": step}), seed, store, log
+            )["eval"]
+    curves = {
+        evaluate.REPORT_COLUMNS.get(role, role): {
+            steps: json.loads(art.file("summary.json").read_text()) for steps, art in by_step.items()
+        }
+        for role, by_step in evals.items()
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    sources = {
+        evaluate.REPORT_COLUMNS.get(r, r): {s: f"{a.stage}/{a.id}" for s, a in b.items()} for r, b in evals.items()
+    }
+    md = f"# Success against finetune steps (preset {cfg.preset}, seed {seed}; 95 % intervals)\n\n"
+    md += R.budget_table(curves, cfg.eval.variants) + "\nSources: " + json.dumps(sources) + "\n"
+    (out / "budget.md").write_text(md)
+    rows = {v: R.budget_rows(curves, v) for v in cfg.eval.variants}
+    (out / "budget.json").write_text(json.dumps({"rows": rows, "sources": sources}, indent=1, sort_keys=True))
+    R.budget_figure(out / "budget.png", curves, cfg.eval.variants)
+    return evals
 
 
 # ---------------------------------------------------------------------------------------------- reproducibility
@@ -182,10 +223,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("command", choices=("eval", "report", "ablations", "demo", "repro"))
+    parser.add_argument("command", choices=("eval", "report", "ablations", "demo", "repro", "budget"))
     parser.add_argument("--seed", type=seed_arg, default=0)
     parser.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
     parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
+    parser.add_argument("--roles", default="vipra_fm,scratch_fm", help="budget: the policies (report roles)")
+    parser.add_argument("--out", default="budget", help="budget: the directory for budget.md/json/png")
     try:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
@@ -203,9 +246,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"demo: {time.perf_counter() - t0:.0f}s")
         elif args.command == "ablations":
             _print_file(ablations(cfg, args.seed, store), "ablations.md")
+        elif args.command == "budget":
+            roles = [r.strip() for r in args.roles.split(",") if r.strip()]
+            budget(cfg, args.seed, store, roles, Path(args.out))
+            print((Path(args.out) / "budget.md").read_text())
         else:
             overrides = [a for a in argv if a not in ("repro",)]
-            overrides = _strip(overrides, ("--seed", "--store", "--repro-dir"))
+            overrides = _strip(overrides, ("--seed", "--store", "--repro-dir", "--roles", "--out"))
             with tempfile.TemporaryDirectory(dir=args.repro_dir) as tmp:
                 roots = [Path(tmp) / "a", Path(tmp) / "b"]
                 diffs = repro(overrides, roots, args.seed)

@@ -59,6 +59,9 @@ class RunConfig:
     fsdp: int = 1  # devices per parameter shard (mesh ('data', 'fsdp') over every local device)
     # rows of `metrics.jsonl`, which is part of the payload (and the last row is the manifest's train metrics)
     log_every: int = 5
+    # parameter snapshots kept at these optimiser steps (increasing, below `steps`; the final weights are the
+    # artifact's own): `vipra_jax.train.snapshots`; finetune stores them as `snapshots/step_NNNNN/params.npz`
+    snapshot_steps: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -317,6 +320,17 @@ class EvalConfig:
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
     montage_episodes: int = 8  # successes and failures in `montage.mp4`
     smoothness_episodes: int = 16  # executed action sequences kept in `actions.npz` for the smoothness figure
+    # Eval-time knobs, never retraining (`vipra_jax.policy.build.load_policy`; the eval's choice wins):
+    snapshot_step: int = 0  # the finetune snapshot to evaluate (one of finetune.run.snapshot_steps); 0: the final
+    flow_steps: int = 0  # FM Euler steps at sampling; 0: the policy's own (finetune.flow_steps)
+    noise: float = 1.0  # FM initial-noise scale: 1 samples, 0 integrates from zero noise (the mean action)
+    # The funnel (`vipra_jax.envs.metrics.funnel_step`): reached = TCP within `reach_distance` m of the source's
+    # centre of mass; lifted = grasped with the source `lift_height` m above where it settled
+    reach_distance: float = 0.03
+    lift_height: float = 0.02
+    # at each replan, ask the scripted expert for its action in the reached state and score the executed first
+    # action against it (`evals.bridge.ExpertQuery`); costs one expert step per replan
+    expert_actions: bool = False
 
 
 @dataclass(frozen=True)
@@ -529,7 +543,7 @@ _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
             "vit_depth vit_heads enc_depth dec_depth heads dim_head quant_dim code_grid channels downsample width "
             "depth kv_heads mlp_dim text_len latent_chunk action_chunk frame_stride holdout_every eval_windows "
             "episodes seeds execute_steps segment_steps flow_levels flow_warps flow_iters video_stride min_steps "
-            "flow_steps res_blocks patch"
+            "flow_steps res_blocks patch snapshot_steps"
         ).split(),
         _AT_LEAST_1,
     ),
@@ -553,11 +567,14 @@ _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
     "time_beta_b": (0.0, math.inf, "greater than 0"),
 }
 _KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "eval.flow_steps": (0, INT_MAX, "0 (the policy's own) or more"),
+    "eval.reach_distance": (0.0, math.inf, "greater than 0"),
+    "eval.lift_height": (0.0, math.inf, "greater than 0"),
     "collect.max_steps": _AT_LEAST_1,  # eval.max_steps 0 means SIMPLER's lengths
     "collect.demo_episodes": _AT_LEAST_1,
 }
 _OPEN_HIGH = {"b1", "b2", "dropout", "sigma_min"}  # high end excluded
-_OPEN_LOW = {"lr", "fps", "rope_theta", "norm_eps", "time_beta_a", "time_beta_b"}  # low end excluded
+_OPEN_LOW = {"lr", "fps", "rope_theta", "norm_eps", "time_beta_a", "time_beta_b", "reach_distance", "lift_height"}
 _MEMBERS: dict[str, tuple[str, ...]] = {
     "collect.tasks": SIMPLER_TASKS,
     "eval.tasks": SIMPLER_TASKS,

@@ -125,6 +125,52 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     return action, new
 
 
+QUERY_TOL = 0.006  # m: `act`'s own arrival test
+
+
+def phase_in(env_state, body_ids, tcp_site: int) -> Int[Array, ""]:
+    """The phase the expert would be in at a state it did not steer itself (a policy's), read off the state:
+    holding the source (check_grasp): LIFT below the carry height, CARRY until above the place point, then LOWER
+    and RELEASE at the place height; the source already on the target and not held: RETREAT; otherwise APPROACH
+    until aligned above the grasp point, DESCEND to the grasp height, then CLOSE. The geometry is `act`'s, without
+    the per-episode noise (`query`)."""
+    data, info = env_state.data, env_state.info
+    task = info["layout"].task
+    src, tgt = jnp.asarray(T.SOURCE)[task], jnp.asarray(T.TARGET)[task]
+    bodies = jnp.asarray(body_ids)
+    src_pos, tgt_pos, src_com = data.xpos[bodies[src]], data.xpos[bodies[tgt]], data.xipos[bodies[src]]
+    half_src, half_tgt = _HALF[src], _HALF[tgt]
+    is_basket = tgt == T.TARGET[T.TASK_INDEX["eggplant_in_basket"]]
+    grasp_z = jnp.maximum(src_pos[2], PAD_HALF_LENGTH + 0.004)
+    lift_z = jnp.where(is_basket, 0.16, 0.12)
+    support_top = jnp.where(is_basket, tgt_pos[2] - half_tgt[2] + 0.012, tgt_pos[2] + half_tgt[2])
+    place_z = jnp.maximum(support_top + half_src[2] + 0.012, PAD_HALF_LENGTH + 0.006) + jnp.where(is_basket, 0.03, 0.0)
+    pos, rot = info["target_pos"], info["target_rot"]
+    cur_yaw = jnp.arctan2(-rot[0, 1], rot[1, 1])
+    aligned = jnp.abs(_wrap(grasp_yaw(_yaw_of(data.xquat[bodies[src]]), _ELONGATED[src], cur_yaw) - cur_yaw)) < 0.05
+    held = env_state.metrics["grasp"] > 0
+    over_place = jnp.linalg.norm(pos[:2] - tgt_pos[:2]) < QUERY_TOL
+    over_grasp = (jnp.linalg.norm(pos[:2] - src_com[:2]) < QUERY_TOL) & aligned
+    carrying = jnp.where(pos[2] < lift_z - QUERY_TOL, LIFT, CARRY)
+    placing = jnp.where(jnp.abs(pos[2] - place_z) < QUERY_TOL, RELEASE, LOWER)
+    reaching = jnp.where(over_grasp, jnp.where(pos[2] > grasp_z + QUERY_TOL, DESCEND, CLOSE), APPROACH)
+    free = jnp.where(env_state.metrics["src_on_target"] > 0, RETREAT, reaching)
+    return jnp.where(held, jnp.where(over_place, placing, carrying), free).astype(jnp.int32)
+
+
+def query(env_state, body_ids, tcp_site: int) -> Float[Array, "7"]:
+    """The noise-free expert's action at any state (the phase from `phase_in`): what it would do where a policy is."""
+    expert = ExpertState(
+        phase=phase_in(env_state, body_ids, tcp_site),
+        phase_steps=jnp.int32(0),
+        speed=jnp.float32(0.025),
+        offset=jnp.zeros(2, jnp.float32),
+        place_offset=jnp.zeros(2, jnp.float32),
+        pause=jnp.int32(0),
+    )
+    return act(env_state, expert, body_ids, tcp_site)[0]
+
+
 @struct.dataclass
 class PlayState:
     """Random smooth motion ("play"): per-episode sinusoid mixtures for each axis, gripper toggles."""

@@ -10,6 +10,11 @@
 - src_on_target: |dxy| <= |target half extents xy| + 3 mm and 0 < dz, dz - h_target - h_source <= 2 cm (6 cm for
   the eggplant, whose target is the basket's floor); for carrot and cube the source must also not touch the table.
 - success: src_on_target at this step; the episode's success is its value at the final step.
+
+The closed loop's funnel adds two per-step tests (`funnel_step`; `evals.scoring.funnel` chains them per episode):
+- reach: the TCP within `reach_distance` of the source's centre of mass (3 cm by default: the expert closes with
+  its TCP at most ~2.2 cm above a flat object's centre, and a hover 10 cm above is no reach);
+- lift: grasp (check_grasp) at this step and the source's centre `lift_height` above where it settled (2 cm).
 """
 
 from __future__ import annotations
@@ -186,3 +191,21 @@ def step_metrics(
         "moved_wrong": moved_wrong.astype(f),
         "grasp_run": run.astype(jnp.int32),
     }
+
+
+def funnel_step(
+    tables: MetricTables,
+    data: mjx.Data,
+    layout: T.Layout,
+    settled: Float[Array, "nobj 3"],
+    grasp: Float[Array, ""],
+    tcp: Float[Array, "3"],
+    reach_distance: float,
+    lift_height: float,
+) -> dict[str, Array]:
+    """The funnel's per-step tests (module docstring): `reach` and `lift`, as 0/1 floats (`grasp`: this step's)."""
+    body = jnp.asarray(tables.object_body)[jnp.asarray(T.SOURCE)[layout.task]]
+    com = data.xipos[body]
+    reach = jnp.linalg.norm(com - tcp) <= reach_distance
+    lift = (grasp > 0) & (data.xpos[body, 2] - settled[jnp.asarray(T.SOURCE)[layout.task], 2] >= lift_height)
+    return {"reach": reach.astype(jnp.float32), "lift": lift.astype(jnp.float32)}

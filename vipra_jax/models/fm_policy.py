@@ -31,7 +31,10 @@ class FlowMatching:
     beta_a: float = 1.5
     beta_b: float = 1.0
     sigma_min: float = 0.001
-    steps: int = 10  # Euler steps at inference (`finetune.flow_steps`)
+    steps: int = 10  # Euler steps at inference (`finetune.flow_steps`; `eval.flow_steps` overrides it)
+    # Scale of the initial noise x_0 at inference (`eval.noise`): 1 samples the chunk, 0 integrates from x_0 = 0,
+    # the deterministic chunk at the centre of the noise distribution ("the mean action")
+    noise_scale: float = 1.0
     # Unroll the Euler loop into straight-line code: same arithmetic, no device loop. At batch 1 on a GPU the loop's
     # per-iteration condition and launches are most of a chunk's time (benchmarks/policy_latency.py --unroll-euler).
     unroll: bool = False
@@ -142,4 +145,4 @@ class FlowMatchingPolicy(PolicyModel):
     def sample_actions(self, rng: Array, obs: Observation) -> Float[Array, "B H A"]:
         cache, _, _ = self.context(obs)
         noise = standard_normal(rng, (obs.batch_size, self.action.horizon, self.action.action_dim))
-        return self.integrate(cache, noise)
+        return self.integrate(cache, self.flow.noise_scale * noise)

@@ -6,7 +6,8 @@
   head fits on the training actions before it is built (AR's bins);
 - `policy_files(model, stats, bpe)`: the model's part of a `finetune` artifact (`params.npz`, `model.json`,
   `action.json`, `action_stats.json`, the head's own files such as AR's `bins.json`, BPE's `text_tokenizer.json`);
-- `load_policy(store, art)`: the `Policy` of such an artifact.
+- `load_policy(store, art, ...)`: the `Policy` of such an artifact (its final weights or a snapshot's), with the
+  eval-time sampling knobs (`eval.flow_steps`, `eval.noise`) winning over the artifact's training settings.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.params_io import load_npz_model, state_to_npz
+from vipra_jax.train.snapshots import snapshot_name
 
 
 def action_shape(cfg: Config) -> ActionShape:
@@ -100,14 +102,41 @@ def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | Non
     return files
 
 
-def load_policy(store: Store, art: Artifact) -> Policy:
-    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs)."""
+def inference_settings(settings: dict, flow_steps: int = 0, noise: float = 1.0) -> dict:
+    """`training_settings` with the eval's sampling choices: `flow_steps` Euler steps (0: the trained policy's own)
+    and initial-noise scale `noise` (FM; the AR head decodes greedily and reads neither)."""
+    flow = settings["flow"]
+    return {**settings, "flow": dataclasses.replace(flow, steps=flow_steps or flow.steps, noise_scale=noise)}
+
+
+def weights_file(art: Artifact, snapshot_step: int = 0) -> str:
+    """The artifact's final weights (`snapshot_step` 0) or its snapshot at that step; refused with the steps it has."""
+    if not snapshot_step:
+        return "params.npz"
+    name = snapshot_name(snapshot_step)
+    if name not in art.files:
+        have = sorted(int(f.split("/")[1][5:]) for f in art.files if f.startswith("snapshots/"))
+        raise ConfigError(
+            f"eval.snapshot_step: {snapshot_step}, but {art.stage}/{art.id} keeps snapshots at {have or 'no step'} "
+            "(finetune.run.snapshot_steps); 0 evaluates its final weights"
+        )
+    return name
+
+
+def load_policy(
+    store: Store, art: Artifact, *, snapshot_step: int = 0, flow_steps: int = 0, noise: float = 1.0
+) -> Policy:
+    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs): its
+    weights at `snapshot_step` (0: final), sampled with `flow_steps` Euler steps (0: as trained) from initial
+    noise scaled by `noise` (`inference_settings`)."""
     shape = video_shape_from_json(art.file("model.json").read_text())
     action = ActionShape(**json.loads(art.file("action.json").read_text()))
     bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None
-    settings = training_settings(config_lib.from_dict(art.manifest["config"]))
+    trained = training_settings(config_lib.from_dict(art.manifest["config"]))
+    settings = inference_settings(trained, flow_steps, noise)
     model = load_npz_model(
-        lambda: make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings), art.file("params.npz")
+        lambda: make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings),
+        art.file(weights_file(art, snapshot_step)),
     )
     tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None

@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.log import MetricLogger
+from vipra_jax.train.snapshots import Snapshots
 from vipra_jax.train.state import TrainState
 
 
@@ -29,14 +30,18 @@ def fit(
     logger: MetricLogger | None = None,
     log_every: int = 10,
     desc: str = "train",
+    snapshots: Snapshots | None = None,
 ) -> tuple[TrainState, dict]:
-    """Run `train_step` until `steps` optimiser steps are done; returns (state, last metrics)."""
+    """Run `train_step` until `steps` optimiser steps are done; returns (state, last metrics). `snapshots` keeps the
+    parameters at its steps (written before that step's checkpoint, so a resumed run has them all)."""
     if checkpointer is not None:
         restored = checkpointer.restore_latest(state)
         if restored is not None:
             state = restored
             print(f"resumed {desc} from step {int(state.step)} of {steps}", file=sys.stderr)
     start = int(state.step)
+    if snapshots is not None:
+        snapshots.check_resumed(start)
     if logger is not None:
         logger.truncate_after(start)
     metrics: dict = {}
@@ -52,6 +57,8 @@ def fit(
             t_last, n_last = now, done
             row = logger.log(done, metrics, {"steps_per_s": rate})
             bar.set_postfix(loss=f"{row.get('loss', float('nan')):.4f}")
+        if snapshots is not None:
+            snapshots.maybe_save(done, state)
         if checkpointer is not None:
             checkpointer.maybe_save(done, state, force=done == steps)
         bar.update(1)

@@ -19,6 +19,7 @@ from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.log import MetricLogger
 from vipra_jax.train.loop import fit
 from vipra_jax.train.optim import build_optimizer
+from vipra_jax.train.snapshots import Snapshots, check_snapshot_steps
 from vipra_jax.train.state import (
     LossFn,
     PostUpdate,
@@ -52,7 +53,9 @@ def train_model(
     `init_sharded_state`) or a built module whose weights came from elsewhere (a checkpoint, pretrained weights);
     build the latter from host arrays (`nnx.eval_shape` + numpy values) and it too reaches the devices only as shards.
     The step donates the state, so the old parameters and moments are freed as the new ones are written.
+    `run.snapshot_steps` keeps the weights at those steps in `work_dir/snapshots` (`vipra_jax.train.snapshots`).
     """
+    snapshot_steps = check_snapshot_steps(run.snapshot_steps, run.steps, section)
     mesh = sharding.make_mesh(fsdp=run.fsdp)
     if run.batch_size % mesh.size:
         raise ConfigError(f"{section}.run.batch_size: {run.batch_size} is not divisible by the {mesh.size} devices")
@@ -87,6 +90,7 @@ def train_model(
             logger=logger,
             log_every=run.log_every,
             desc=f"{section} {work_dir.name}",  # the build's id: `resumed latent 1a2b... from step N`
+            snapshots=Snapshots(work_dir, snapshot_steps, graphdef) if snapshot_steps else None,
         )
     finally:
         checkpointer.close()
