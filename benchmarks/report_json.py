@@ -4,10 +4,11 @@
         [--card "2-core CPU"] [--report ID]
 
 Reads the newest `report` artifact of the store (or `--report ID`) and, through its inputs, the two evaluations,
-their policies and everything upstream: the report's `report.json` (per policy, variant and task: success, grasp
-and the other metrics with Wilson 95 % intervals), each finetune's validation chunk MSE, the LAM's held-out code
-statistics, the image tokenizer's held-out PSNR and code usage, the pretrain validation metrics, and every
-artifact's build time. Adds the card, the date and the commit. Prints the ViPRA-FM − Scratch-FM gap per variant.
+their policies and everything upstream: the report's `report.json` (per policy, variant and task: success, grasp,
+the other metrics and the funnel with 95 % intervals, the grid's clustered by layout), each finetune's validation
+chunk MSE, the LAM's held-out code statistics, the image tokenizer's held-out PSNR and code usage, the pretrain
+validation metrics, and every artifact's build time. Adds the card, the date and the commit. Prints the
+ViPRA-FM − Scratch-FM gap per variant.
 """
 
 from __future__ import annotations

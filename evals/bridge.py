@@ -12,8 +12,10 @@ randomised and held-out variants), sorted by horizon (60 steps, 120 for the eggp
 segments of `segment` control steps; every batch and segment has the same shapes, so the loop compiles once.
 Each episode has its own PRNG key (layout for the random variants, the policy's noise), so its trajectory does not
 depend on which batch it lands in. What comes back per episode are the per-step metrics (success, grasp,
-moved-correct/-wrong object), the executed actions, the proprio each was chosen in and, for the first `record`
-episodes of each batch, the frames; `evals.scoring` turns them into SIMPLER's episode metrics.
+moved-correct/-wrong object, and the funnel's reach and lift tests), the executed actions, the proprio each was
+chosen in, which steps replanned, with `LoopConfig.expert` the scripted expert's action in the state of each
+replan (`expert_lib.query`) and, for the first `record` episodes of each batch, the frames; `evals.scoring` turns
+them into SIMPLER's episode metrics, the funnel and the expert agreement.
 """
 
 from __future__ import annotations
