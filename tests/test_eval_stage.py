@@ -1,5 +1,6 @@
 """`make eval` and `make report` on the tiny store: the eval artifact's table, rows, montage and the report."""
 
+import io
 import json
 
 import cv2
@@ -31,8 +32,17 @@ def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
     # the summary is exactly the aggregate of the episode rows
     task = np.array([T.TASK_INDEX[r["task"]] for r in rows])
     variant = np.array([T.VARIANTS[r["variant"]] for r in rows])
-    metrics = {k: np.array([r[k] for r in rows]) for k in scoring.EPISODE_METRICS}
-    assert scoring.aggregate(task, variant, metrics) == summary["table"]
+    metrics = {k: np.array([r[k] for r in rows]) for k in (*scoring.EPISODE_METRICS, *scoring.FUNNEL_METRICS)}
+    layout = np.array([r["episode"] for r in rows])
+    assert scoring.aggregate(task, variant, metrics, layout) == summary["table"]  # grid: clustered by layout
+    assert "n_eff" in summary["table"]["grid"]["average"]["success"]
+    # the funnel falls stage by stage in every row
+    for r in rows:
+        stages = [r[f"funnel_{k}"] for k in scoring.FUNNEL]
+        assert stages == sorted(stages, reverse=True) and set(stages) <= {0.0, 1.0}, r
+    assert "### funnel (grid)" in art.file("table.md").read_text()
+    assert summary["policy"]["flow_steps"] == 10 and summary["policy"]["noise"] == 1.0
+    assert summary["policy"]["train_steps"] == C.preset("tiny").finetune.run.steps
     assert art.manifest["metrics"]["success"] == summary["table"]["grid"]["average"]["success"]["rate"]
     assert art.manifest["metrics"]["episodes"] == n and "time/first_batch_seconds" in art.manifest["metrics"]
     table = art.file("table.md").read_text()
@@ -80,6 +90,36 @@ def test_eval_refuses_to_execute_more_actions_than_the_policy_returns(evaluated)
     cfg = C.override(C.preset("tiny"), {"eval.execute_steps": 15})
     with pytest.raises(ConfigError, match=r"eval.execute_steps: 15, but finetune/.* chunks of 14 actions"):
         evaluate.run_eval(cfg, {"policy": policy}, 0)
+
+
+@pytest.mark.slow
+def test_the_eval_time_knobs_reach_the_closed_loop(evaluated):
+    """execute_steps 1/4/14 replan as often as they say; zero noise gives one trajectory whatever the seed (the grid's
+    layouts are fixed), sampled noise does not; 20 Euler steps move the actions."""
+    store, art = evaluated
+    policy = store.find(f"finetune/{art.inputs['policy']}")
+    tiny = C.preset("tiny")
+
+    def run(seed=0, **keys):
+        cfg = C.override(tiny, {f"eval.{k}": v for k, v in keys.items()})
+        out = evaluate.run_eval(cfg, {"policy": policy}, seed)
+        rows = [json.loads(line) for line in out.files["episodes.jsonl"].decode().splitlines()]
+        with np.load(io.BytesIO(out.files["actions.npz"])) as z:
+            return rows, z["actions"], json.loads(out.files["summary.json"])
+
+    for execute in (1, 4, 14):
+        rows, _, summary = run(execute_steps=execute)
+        assert summary["execute_steps"] == execute
+        assert {r["policy_calls"] for r in rows} == {-(-tiny.eval.max_steps // execute)}, execute
+    _, mean0, s0 = run(0, noise=0.0)
+    _, mean1, _ = run(1, noise=0.0)
+    np.testing.assert_array_equal(mean0, mean1)
+    assert s0["policy"]["noise"] == 0.0
+    _, sampled0, _ = run(0)
+    _, sampled1, _ = run(1)
+    assert np.abs(sampled0 - sampled1).max() > 1e-4
+    _, twenty, s20 = run(0, noise=0.0, flow_steps=20)
+    assert s20["policy"]["flow_steps"] == 20 and np.abs(twenty - mean0).max() > 1e-6
 
 
 def test_the_ablation_variants_change_what_the_paper_changed():
