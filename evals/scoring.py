@@ -15,7 +15,8 @@ the target counts in `success` but not here).
 
 Intervals (`aggregate`): Wilson 95 % where every episode draws its own layout (random, held_out); on the grid,
 whose 24 layouts per task are fixed so that repeats of a layout are not independent, a Wilson interval at the
-design-effect sample size of the clusters (`clustered_rate`; docs/design.md, "Closed-loop evaluation").
+design-effect sample size of the clusters (`clustered_rate`; see docs/design.md,
+"Funnel, knobs, budgets, intervals").
 Everything here is numpy and pure.
 """
 

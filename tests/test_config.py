@@ -217,6 +217,14 @@ ADDED = {
     "tokenizer.run.fsdp": 1,  # the tokenizer stage passed fsdp=1
     "latent.model.decoder_context": "clip",  # added after the move, its default the official decoder
     "latent.max_static_agreement": 0.8,  # added after the flat layout: the motion-blindness gate
+    # budget snapshots (none) and the eval-time knobs and funnel tests (issue 35), at the behaviour before them
+    **{f"{s}.run.snapshot_steps": [] for s in ("latent", "tokenizer", "pretrain", "finetune")},
+    "eval.snapshot_step": 0,
+    "eval.flow_steps": 0,
+    "eval.noise": 1.0,
+    "eval.reach_distance": 0.03,
+    "eval.lift_height": 0.02,
+    "eval.expert_actions": False,
 }
 
 
