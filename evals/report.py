@@ -232,9 +232,10 @@ def budget_figure(path: str | os.PathLike[str], curves: Mapping[str, Mapping[int
             x = [r["steps"] for r in mine]
             ax.plot(x, [100 * r["rate"] for r in mine], marker="o", label=label)
             ax.fill_between(x, [100 * r["lo"] for r in mine], [100 * r["hi"] for r in mine], alpha=0.2)
+        ax.set_xticks(sorted({r["steps"] for r in rows}))
         ax.set_xlabel("finetune steps")
         ax.set_ylabel("average success (%)")
-        ax.set_title(v, fontsize=10)
+        ax.set_title(f"{v} (95 % intervals)", fontsize=10)
         ax.set_ylim(0, 100)
         ax.legend(fontsize=8)
     fig.tight_layout()
