@@ -52,6 +52,9 @@ def test_scripted_expert_through_the_eval_loop_solves_each_task(expert_env, expe
     assert m["moved_correct"].tolist() == [1.0] * 4 and m["moved_wrong"].tolist() == [0.0] * 4
     assert (m["first_success_step"] > 0).all() and (m["first_success_step"] <= out.horizon).all()
     assert m["diverged"].tolist() == [0.0] * 4
+    # in MJX too (check_grasp from contact forces), the expert passes every stage of the funnel
+    funnel = scoring.funnel(out.steps, out.horizon)
+    assert {k: v.tolist() for k, v in funnel.items()} == {k: [1.0] * 4 for k in scoring.FUNNEL_METRICS}
     assert out.policy_calls.tolist() == out.horizon.tolist() == [60] * 4  # execute 1: a call per step
     # Grasp follows the expert's gripper: false before it first closes (approach, no contact), true for the whole
     # hold (close .. the last closed step, lift and carry), false again once it has opened over the target.
