@@ -85,7 +85,7 @@ def _base_model(
 ) -> tuple[PolicyModel, BPETokenizer | None]:
     """(policy model, BPE or None): pretrained video weights, or the same architecture at random init."""
     if "pretrain" in inputs:
-        video, bpe = load_pretrained(inputs["pretrain"])
+        video, bpe = load_pretrained(inputs["pretrain"], cfg.finetune.pretrain_step)
         model = policy_model(cfg, video.shape, seed, bins)
         nnx.update(model.video, nnx.state(video))
         return model, bpe
@@ -123,6 +123,8 @@ def evaluate(model: PolicyModel, windows, stats, cfg: Config, seed: int) -> dict
 def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.finetune
     check_inputs(inputs)
+    if c.pretrain_step and "pretrain" not in inputs:
+        raise ConfigError(f"finetune.pretrain_step: {c.pretrain_step}, but a Scratch policy reads no pretrain weights")
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
     tokens, actions, instructions, frames = load_demos(inputs, names, train_files if c.augment else ())

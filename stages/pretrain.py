@@ -3,8 +3,9 @@
 Inputs: `videos` (instructions, from the episodes' metadata), `labels` (latent action chunks of the videos, from
 `make latent`), `image_tokens` and the `tokenizer` that made them (from `make tokenizer`). Output `pretrain`: weights
 (`params.npz`), the model's shape (`model.json`), the text tokenizer (`text_tokenizer.json`, BPE only), the training
-log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also in the manifest) and
-`predictions.png` (frame t, true and predicted frame t+H of held-out windows, decoded by the tokenizer).
+log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also in the manifest),
+`predictions.png` (frame t, true and predicted frame t+H of held-out windows, decoded by the tokenizer) and the
+weights at each of `pretrain.run.snapshot_steps` (`snapshots/step_NNNNN/params.npz`: `finetune.pretrain_step`).
 Usage:
     python -m stages.pretrain --preset tiny --seed 0 [--pretrain.model.text_encoder bpe]
         [--pretrain.model.future_frame false]
@@ -37,6 +38,7 @@ from vipra_jax.models.vq_tokenizer import VQTokenizer
 from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn, pretrain_losses
 from vipra_jax.train.run import train_model
+from vipra_jax.train.snapshots import snapshot_name
 
 SCHEMA_VERSION = 1
 PICTURE_WINDOWS = 8
@@ -155,6 +157,8 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         "model.json": video_shape_to_json(shape),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps({"validation": val, "held_out_episodes": len(held_ids)}, indent=1).encode(),
+        # the pretraining budget's weights: `finetune.pretrain_step` starts a policy from one
+        **{snapshot_name(s): (work_dir / snapshot_name(s)).read_bytes() for s in c.run.snapshot_steps},
     }
     if bpe is not None:
         files["text_tokenizer.json"] = bpe.spec.encode()

@@ -7,15 +7,18 @@ import json
 import jax
 import numpy as np
 import pytest
+from flax import nnx
 from lam_helpers import batch_fn, moving_squares, setup
 
-from stages import evaluate, finetune, pipeline
+from stages import evaluate, finetune, pipeline, pretrain
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.config import ConfigError
+from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.policy.build import load_policy
 from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.loop import fit
+from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.snapshots import Snapshots, check_snapshot_steps, snapshot_name
 
 
@@ -52,10 +55,6 @@ def test_snapshots_hold_the_weights_of_their_step_and_a_resumed_run_writes_the_s
     # the snapshot at 2 is the state of a run of 2 steps
     _, state, _ = setup()
     two, _ = fit(on_device(state), step, batches, 2)
-    from flax import nnx
-
-    from vipra_jax.train.params_io import state_to_npz
-
     expected = tmp_path / "two.npz"
     expected.write_bytes(state_to_npz(nnx.state(nnx.merge(graphdef, jax.device_get(two.params), two.buffers))))
     got, want = _npz(straight.path(2)), _npz(expected)
@@ -154,3 +153,31 @@ def test_each_snapshot_gets_its_own_evaluation_and_the_budget_command_plots_them
     assert (
         by_step[30].id == build(evaluate.EVAL, cfg, 0, store, {"policy": by_step[30].manifest["inputs"]["policy"]}).id
     )
+
+
+def test_a_policy_starts_from_a_pretrain_snapshot(pretrained, tokenized, collected):
+    """The pretraining budget: one pretrain run with a snapshot, a finetune from it (`finetune.pretrain_step`)."""
+    store, videos, plain = pretrained
+    _, tok, image_tokens, demo_tokens = tokenized
+    _, _, demos = collected
+    labels = store.find(f"labels/{plain.inputs['labels']}")
+    cfg = C.override(C.preset("tiny"), {"pretrain.run.snapshot_steps": "10"})
+    pre = build(
+        pretrain.PRETRAIN,
+        cfg,
+        0,
+        store,
+        {"videos": videos, "labels": labels, "image_tokens": image_tokens, "tokenizer": tok},
+    )
+    assert snapshot_name(10) in pre.files
+    assert pre.file("params.npz").read_bytes() == plain.file("params.npz").read_bytes()  # snapshots only read
+    at10, final = load_pretrained(pre, 10)[0], load_pretrained(pre)[0]
+    w10, wf = (jax.tree.leaves(nnx.state(m)) for m in (at10, final))
+    assert len(w10) == len(wf) and any(not np.array_equal(a, b) for a, b in zip(w10, wf, strict=True))
+    with pytest.raises(ConfigError, match=r"finetune.pretrain_step: 20, but pretrain/\w+ keeps snapshots at \[10\]"):
+        load_pretrained(pre, 20)
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    from_10 = build(finetune.FINETUNE, C.override(cfg, {"finetune.pretrain_step": 10}), 0, store, inputs)
+    from_final = build(finetune.FINETUNE, cfg, 0, store, inputs)
+    assert from_10.id != from_final.id
+    assert from_10.file("params.npz").read_bytes() != from_final.file("params.npz").read_bytes()

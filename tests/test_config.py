@@ -220,6 +220,7 @@ ADDED = {
     # budget snapshots (none) and the eval-time knobs and funnel tests (issue 35), at the behaviour before them
     **{f"{s}.run.snapshot_steps": [] for s in ("latent", "tokenizer", "pretrain", "finetune")},
     "eval.snapshot_step": 0,
+    "finetune.pretrain_step": 0,
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

@@ -296,6 +296,9 @@ class FinetuneConfig:
     future_frame_weight: float = 1.0
     num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
     flow_steps: int = 10  # Euler steps at inference
+    # start from the pretrain artifact's snapshot at this step (pretrain.run.snapshot_steps); 0: its final weights.
+    # The pretraining budget curve: one pretrain run, a finetune from each snapshot
+    pretrain_step: int = 0
     time_beta_a: float = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: float = 1.0
     sigma_min: float = 0.001

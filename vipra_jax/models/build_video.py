@@ -19,6 +19,7 @@ from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train.params_io import load_npz_model
+from vipra_jax.train.snapshots import weights_name
 
 
 def _split_video_model(cfg: Config) -> tuple[dict, dict]:
@@ -81,9 +82,11 @@ def build_video_model(cfg: Config, shape: VideoModelShape, seed: int) -> VideoMo
     return model
 
 
-def load_pretrained(art: Artifact) -> tuple[VideoModel, BPETokenizer | None]:
-    """The trained model of a `pretrain` artifact and its BPE text tokenizer (None with MiniLM)."""
+def load_pretrained(art: Artifact, step: int = 0) -> tuple[VideoModel, BPETokenizer | None]:
+    """The trained model of a `pretrain` artifact (its snapshot at `step` of `pretrain.run.snapshot_steps`, 0: the
+    final weights) and its BPE text tokenizer (None with MiniLM)."""
     shape = video_shape_from_json(art.file("model.json").read_text())
-    model = load_npz_model(lambda: VideoModel(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))
+    weights = art.file(weights_name(art, step, "finetune.pretrain_step"))
+    model = load_npz_model(lambda: VideoModel(shape, rngs=nnx.Rngs(0)), weights)
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
     return model, bpe

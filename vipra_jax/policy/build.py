@@ -32,7 +32,7 @@ from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.params_io import load_npz_model, state_to_npz
-from vipra_jax.train.snapshots import snapshot_name
+from vipra_jax.train.snapshots import weights_name
 
 
 def action_shape(cfg: Config) -> ActionShape:
@@ -109,20 +109,6 @@ def inference_settings(settings: dict, flow_steps: int = 0, noise: float = 1.0) 
     return {**settings, "flow": dataclasses.replace(flow, steps=flow_steps or flow.steps, noise_scale=noise)}
 
 
-def weights_file(art: Artifact, snapshot_step: int = 0) -> str:
-    """The artifact's final weights (`snapshot_step` 0) or its snapshot at that step; refused with the steps it has."""
-    if not snapshot_step:
-        return "params.npz"
-    name = snapshot_name(snapshot_step)
-    if name not in art.files:
-        have = sorted(int(f.split("/")[1][5:]) for f in art.files if f.startswith("snapshots/"))
-        raise ConfigError(
-            f"eval.snapshot_step: {snapshot_step}, but {art.stage}/{art.id} keeps snapshots at {have or 'no step'} "
-            "(finetune.run.snapshot_steps); 0 evaluates its final weights"
-        )
-    return name
-
-
 def load_policy(
     store: Store, art: Artifact, *, snapshot_step: int = 0, flow_steps: int = 0, noise: float = 1.0
 ) -> Policy:
@@ -136,7 +122,7 @@ def load_policy(
     settings = inference_settings(trained, flow_steps, noise)
     model = load_npz_model(
         lambda: make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings),
-        art.file(weights_file(art, snapshot_step)),
+        art.file(weights_name(art, snapshot_step, "eval.snapshot_step")),
     )
     tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None

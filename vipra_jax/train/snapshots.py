@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 from flax import nnx
 
+from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
 from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.state import TrainState
@@ -24,6 +25,21 @@ from vipra_jax.train.state import TrainState
 def snapshot_name(step: int) -> str:
     """A snapshot's path inside a work directory or an artifact: `snapshots/step_01000/params.npz`."""
     return f"snapshots/step_{step:05d}/params.npz"
+
+
+def weights_name(art: Artifact, step: int, key: str) -> str:
+    """An artifact's final weights (`step` 0: `params.npz`) or its snapshot at `step`; refused, naming the config
+    `key` that asked and the steps the artifact keeps."""
+    if not step:
+        return "params.npz"
+    name = snapshot_name(step)
+    if name not in art.files:
+        have = sorted(int(f.split("/")[1][5:]) for f in art.files if f.startswith("snapshots/step_"))
+        raise ConfigError(
+            f"{key}: {step}, but {art.stage}/{art.id} keeps snapshots at {have or 'no step'} "
+            "(its run.snapshot_steps); 0 takes its final weights"
+        )
+    return name
 
 
 def check_snapshot_steps(snapshot_steps: Sequence[int], steps: int, section: str) -> tuple[int, ...]:
