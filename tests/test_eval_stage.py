@@ -68,7 +68,8 @@ def test_report_renders_table_and_smoothness_figure(evaluated):
     rep = build(evaluate.REPORT, C.preset("tiny"), 0, store, {"vipra_fm": art})
     assert rep.inputs == {"vipra_fm": art.id}
     md = rep.file("report.md").read_text()
-    assert "| task | ViPRA-FM |" in md and md.count("| AVG |") == 2  # success and grasp blocks
+    assert "| task | ViPRA-FM |" in md and md.count("| AVG |") == 3  # success and grasp blocks, the funnel
+    assert "## Funnel (grid)" in md and "| AVG | ViPRA-FM |" in md
     assert f"ViPRA-FM = finetune/{art.inputs['policy']}" in md
     img = cv2.imread(str(rep.file("smoothness.png")))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 800
