@@ -3,6 +3,7 @@ across a kill and resume), stored in the finetune artifact, evaluated one eval a
 pipeline's budget table and curve."""
 
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -13,6 +14,7 @@ from lam_helpers import batch_fn, moving_squares, setup
 from stages import evaluate, finetune, pipeline, pretrain
 from stages.runner import build
 from vipra_jax import config as C
+from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.policy.build import load_policy
@@ -90,11 +92,22 @@ SNAPSHOTS = {"finetune.run.snapshot_steps": "10,20"}
 
 
 @pytest.fixture(scope="module")
-def budget_policy(pretrained, tokenized, collected):
+def own_store(tmp_path_factory, trained, tokenized, pretrained):
+    """A store of its own holding copies of the tiny chain's upstream artifacts: the snapshot runs and their evals
+    must not show up in the session store, whose tests count its evaluations and take its latest artifacts."""
+    _, videos, demos, lam, labels, _ = trained
+    _, tok, image_tokens, demo_tokens = tokenized
+    root = tmp_path_factory.mktemp("budget_store")
+    for a in (videos, demos, lam, labels, tok, image_tokens, demo_tokens, pretrained[2]):
+        shutil.copytree(a.path, root / a.stage / a.id)
+    return Store(root)
+
+
+@pytest.fixture(scope="module")
+def budget_policy(own_store):
     """The tiny ViPRA-FM run (30 steps) with snapshots at 10 and 20: (store, finetune artifact, cfg)."""
-    store, _, pre = pretrained
-    _, tok, _, demo_tokens = tokenized
-    _, _, demos = collected
+    store = own_store
+    pre, tok, demos, demo_tokens = (store.list(s)[0] for s in ("pretrain", "tokenizer", "demos", "demo_image_tokens"))
     cfg = C.override(C.preset("tiny"), SNAPSHOTS)
     art = build(
         finetune.FINETUNE,
@@ -155,12 +168,13 @@ def test_each_snapshot_gets_its_own_evaluation_and_the_budget_command_plots_them
     )
 
 
-def test_a_policy_starts_from_a_pretrain_snapshot(pretrained, tokenized, collected):
+def test_a_policy_starts_from_a_pretrain_snapshot(own_store):
     """The pretraining budget: one pretrain run with a snapshot, a finetune from it (`finetune.pretrain_step`)."""
-    store, videos, plain = pretrained
-    _, tok, image_tokens, demo_tokens = tokenized
-    _, _, demos = collected
-    labels = store.find(f"labels/{plain.inputs['labels']}")
+    store = own_store
+    plain, videos, labels, tok, image_tokens, demos, demo_tokens = (
+        store.list(s)[0]
+        for s in ("pretrain", "videos", "labels", "tokenizer", "image_tokens", "demos", "demo_image_tokens")
+    )
     cfg = C.override(C.preset("tiny"), {"pretrain.run.snapshot_steps": "10"})
     pre = build(
         pretrain.PRETRAIN,
