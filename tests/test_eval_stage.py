@@ -116,9 +116,10 @@ def test_the_eval_time_knobs_reach_the_closed_loop(evaluated):
     _, mean1, _ = run(1, noise=0.0)
     np.testing.assert_array_equal(mean0, mean1)
     assert s0["policy"]["noise"] == 0.0
-    _, sampled0, _ = run(0)
+    with np.load(art.file("actions.npz")) as z:  # `make eval`: sampled, seed 0
+        sampled0 = z["actions"]
     _, sampled1, _ = run(1)
-    assert np.abs(sampled0 - sampled1).max() > 1e-4
+    assert np.abs(sampled0 - sampled1).max() > 1e-4 and np.abs(sampled0 - mean0).max() > 1e-4
     _, twenty, s20 = run(0, noise=0.0, flow_steps=20)
     assert s20["policy"]["flow_steps"] == 20 and np.abs(twenty - mean0).max() > 1e-6
 
