@@ -363,7 +363,8 @@ def record_first(n: int, record: int) -> list[int]:
 
 # ---------------------------------------------------------------------------------------------- policies
 class VipraPolicy:
-    """A `vipra_jax.policy.Policy` (ViPRA-FM/AR, Scratch) as a chunk policy: pixels and instruction in."""
+    """A `vipra_jax.policy.Policy` (ViPRA-FM/AR, Scratch, the visuomotor baseline) as a chunk policy: pixels and
+    instruction in (and the proprio, for a policy that reads it)."""
 
     def __init__(self, policy):
         self.policy = policy
@@ -381,8 +382,11 @@ class VipraPolicy:
     def __call__(self, weights, obs: Observation, carry):
         if obs.frames is None:
             raise ValueError("eval: this policy needs pixels; the env was built with render=False")
-        # one key per episode, so an episode's sample does not depend on the batch it runs in
-        return self.policy.chunk(weights, batch_lib.Observation(obs.text, images=obs.frames), obs.keys), carry
+        # one key per episode, so an episode's sample does not depend on the batch it runs in; the proprio only
+        # reaches a policy built to read it (the visuomotor baseline's option)
+        proprio = obs.proprio if getattr(self.policy, "reads_proprio", False) else None
+        step_obs = batch_lib.Observation(obs.text, images=obs.frames, proprio=proprio)
+        return self.policy.chunk(weights, step_obs, obs.keys), carry
 
 
 class ExpertPolicy:

@@ -9,8 +9,10 @@ Stages:
   grasp, consecutive grasp, moved-correct/-wrong object with Wilson 95 % intervals; mean jerk per action
   dimension), `table.md`, `montage.mp4` (recorded successes and failures) and `actions.npz` (executed actions of
   the first episodes, for the smoothness figure). Timings go to the manifest's metrics (`time/...`) only.
-- `report` (inputs `vipra_fm`, and where given `vipra_ar`, `scratch_fm`, `scratch_ar`): `report.md` and
-  `report.json` with the paper's Table 1 layout, and `smoothness.png` (FM vs AR executed actions, mean jerk).
+- `eval_visuomotor` (a `finetune_visuomotor` artifact: the pixel baseline): the same evaluation.
+- `report` (inputs `vipra_fm`, and where given `vipra_ar`, `scratch_fm`, `scratch_ar`, `baseline_fm`,
+  `baseline_fm_proprio`): `report.md` and `report.json` with the paper's Table 1 layout beside the visuomotor
+  baseline's columns, and `smoothness.png` (FM vs AR executed actions, mean jerk).
 - `ablations` (inputs `vipra`, and where given `no_ac`, `no_sp2`, `no_la`, `plus_sp3`, `scratch`):
   `ablations.md` / `ablations.json`.
 `python -m stages.pipeline eval|report|ablations` builds these with everything upstream (see stages/pipeline.py).
@@ -92,7 +94,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
         "policy": {
             "artifact": f"{art.stage}/{art.id}",
             "head": policy.action.kind,
-            "init": "scratch" if art.stage == "finetune_scratch" else "pretrained",
+            "init": POLICY_INIT[art.stage],
             "action_attention": policy.action.action_attention,
             "action_chunk": policy.action.horizon,
             "future_frame": policy.action.future_frame_loss,
@@ -167,9 +169,21 @@ EVAL_SCRATCH = Stage(
     run_eval,
     "Closed-loop evaluation of a Scratch policy on the four SIMPLER Bridge tasks.",
 )
+EVAL_VISUOMOTOR = Stage(
+    "eval_visuomotor",
+    SCHEMA_VERSION,
+    ("data.image_size", "eval", "physics"),
+    {"policy": "finetune_visuomotor"},
+    run_eval,
+    "Closed-loop evaluation of the visuomotor baseline (pixels, no tokenizer) on the four SIMPLER Bridge tasks.",
+)
+# the policy stage -> `summary.json`'s policy.init, and the evaluation stage of its policies
+POLICY_INIT = {"finetune": "pretrained", "finetune_scratch": "scratch", "finetune_visuomotor": "visuomotor"}
 
 # ---------------------------------------------------------------------------------------------- reports
 REPORT_COLUMNS = {
+    "baseline_fm": "Baseline-FM",  # the visuomotor calibration (docs/baseline.md), and with proprio
+    "baseline_fm_proprio": "Baseline-FM+P",
     "scratch_ar": "Scratch-AR",
     "vipra_ar": "ViPRA-AR",
     "scratch_fm": "Scratch-FM",
@@ -215,6 +229,7 @@ def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payloa
     summaries = _summaries(inputs, REPORT_COLUMNS)
     md = _tables(summaries, "SIMPLER Bridge: success and grasp rates (%, Wilson 95 % intervals)")
     md += "\n" + _gap(summaries, "ViPRA-FM", "Scratch-FM") + _gap(summaries, "ViPRA-AR", "Scratch-AR")
+    md += _gap(summaries, "Baseline-FM", "ViPRA-FM") + _gap(summaries, "Baseline-FM+P", "Baseline-FM")
     md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
     files = {"report.md": md.encode(), "report.json": _json(summaries)}
     samples, jerk, task = {}, {}, None
@@ -252,8 +267,14 @@ def run_ablations(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Pay
     return Payload(files={"ablations.md": md.encode(), "ablations.json": _json(summaries)}, metrics=metrics)
 
 
+def _eval_stage(role: str) -> str:
+    if role.startswith("baseline"):
+        return "eval_visuomotor"
+    return "eval_scratch" if role.startswith("scratch") else "eval"
+
+
 def _eval_inputs(columns: Mapping[str, str], required: str) -> dict[str, str]:
-    return {r: ("eval_scratch" if r.startswith("scratch") else "eval") for r in columns} | {required: "eval"}
+    return {r: _eval_stage(r) for r in columns} | {required: "eval"}
 
 
 REPORT = Stage(
@@ -263,7 +284,7 @@ REPORT = Stage(
     _eval_inputs(REPORT_COLUMNS, "vipra_fm"),
     run_report,
     "Table 1: ViPRA-FM/AR and Scratch-FM/AR success and grasp rates, and the action-smoothness figure.",
-    optional=("vipra_ar", "scratch_fm", "scratch_ar"),
+    optional=("vipra_ar", "scratch_fm", "scratch_ar", "baseline_fm", "baseline_fm_proprio"),
 )
 ABLATIONS = Stage(
     "ablations",

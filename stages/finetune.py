@@ -14,6 +14,7 @@ and `eval.json`: on the demos artifact's validation demos (never trained on), th
 first `finetune.num_demos` training demos.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.model.head ar] [--finetune.init scratch]
+`--finetune.init visuomotor` builds the pixel baseline instead (`finetune_visuomotor`, stages/visuomotor.py).
 """
 
 from __future__ import annotations
@@ -194,6 +195,7 @@ FINETUNE = Stage(
     run_finetune,
     "Finetune the pretrained video model into a policy (flow matching or action bins) on the demos.",
     resumable=True,
+    excludes=("finetune.visuomotor",),  # the pixel baseline's part (stages/visuomotor.py)
 )
 FINETUNE_SCRATCH = Stage(
     "finetune_scratch",
@@ -211,10 +213,16 @@ FINETUNE_SCRATCH = Stage(
     run_finetune,
     "The Scratch baseline: the same policy architecture from random init, trained on the demos.",
     resumable=True,
+    excludes=("finetune.visuomotor",),
 )
 
 
 def stage_for(cfg: Config) -> Stage:
+    """The stage `finetune.init` names: `finetune`, `finetune_scratch` or the pixel baseline's."""
+    if cfg.finetune.init == "visuomotor":
+        from stages.visuomotor import FINETUNE_VISUOMOTOR  # noqa: PLC0415
+
+        return FINETUNE_VISUOMOTOR
     return FINETUNE if cfg.finetune.init == "pretrained" else FINETUNE_SCRATCH
 
 

@@ -1,9 +1,11 @@
 """The pipeline through the artifact store: every command builds what it needs, reusing what exists.
 
     python -m stages.pipeline eval       [--preset P] [--seed S] [--store DIR] [--SECTION.KEY VALUE ...]
-    python -m stages.pipeline report     ViPRA-FM/AR and Scratch-FM/AR evaluations -> the `report` artifact
+    python -m stages.pipeline report     ViPRA-FM/AR, Scratch-FM/AR and the baseline (without, with proprio)
+                                         evaluations -> the `report` artifact
     python -m stages.pipeline ablations  ViPRA, -AC, -SP2, -LA, +SP3, Scratch -> the `ablations` artifact
-    python -m stages.pipeline demo       collect -> ... -> eval for ViPRA-FM and Scratch-FM, and their report
+    python -m stages.pipeline demo       collect -> ... -> eval for ViPRA-FM, Scratch-FM and the visuomotor
+                                         baseline, and their report
     python -m stages.pipeline repro      the tiny pipeline built twice into fresh stores; every payload compared
 
 Inputs are passed explicitly from stage to stage (never "the latest"), so a config variant (e.g. the -SP2
@@ -21,7 +23,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
+from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor
 from stages.runner import build, seed_arg
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
@@ -36,13 +38,18 @@ def _stderr(s: str) -> None:
 
 
 def build_chain(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> dict[str, Artifact]:
-    """collect -> latent -> tokenizer -> pretrain -> finetune (per `cfg.finetune`) -> eval, each input explicit."""
+    """collect -> latent -> tokenizer -> pretrain -> finetune (per `cfg.finetune`) -> eval, each input explicit;
+    with `finetune.init visuomotor`, demos -> finetune_visuomotor -> eval_visuomotor."""
     a: dict[str, Artifact] = {}
 
     def b(name, stage, **inputs):
         a[name] = build(stage, cfg, seed, store, inputs, log=log)
         return a[name]
 
+    if cfg.finetune.init == "visuomotor":  # the pixel baseline reads the demos and nothing else upstream
+        policy = b("policy", visuomotor.FINETUNE_VISUOMOTOR, demos=b("demos", collect.DEMOS))
+        b("eval", evaluate.EVAL_VISUOMOTOR, policy=policy)
+        return a
     videos, demos = b("videos", collect.VIDEOS), b("demos", collect.DEMOS)
     lam = b("latent", latent.LATENT, videos=videos)
     labels = b("labels", latent.LABELS, lam=lam, videos=videos)
@@ -70,7 +77,12 @@ REPORT_VARIANTS = {
     "vipra_ar": {"finetune.model.head": "ar", "finetune.init": "pretrained"},
     "scratch_fm": {"finetune.model.head": "fm", "finetune.init": "scratch"},
     "scratch_ar": {"finetune.model.head": "ar", "finetune.init": "scratch"},
+    # the calibrating pixel policy (docs/baseline.md), without and with the proprio vector ViPRA never reads
+    "baseline_fm": {"finetune.init": "visuomotor"},
+    "baseline_fm_proprio": {"finetune.init": "visuomotor", "finetune.visuomotor.proprio": True},
 }
+# `make demo`'s table: ViPRA-FM and Scratch-FM beside the baseline
+DEMO_ROLES = ("vipra_fm", "scratch_fm", "baseline_fm")
 # As the paper's ablation table: -AC drops chunking in both stages (1 latent transition, 1-step actions, so the
 # policy replans every step); +SP3 moves future-frame prediction from pretraining into finetuning (pretrain "H-step
 # L", finetune "FS + H-step A"), where the actions attend to the generated frame.
@@ -198,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             _print_file(report(cfg, args.seed, store), "report.md")
         elif args.command == "demo":
             t0 = time.perf_counter()
-            art = report(cfg, args.seed, store, roles=("vipra_fm", "scratch_fm"))
+            art = report(cfg, args.seed, store, roles=DEMO_ROLES)
             _print_file(art, "report.md")
             print(f"demo: {time.perf_counter() - t0:.0f}s")
         elif args.command == "ablations":

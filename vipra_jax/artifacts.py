@@ -40,7 +40,14 @@ _STAGE_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
 
 # The make target that builds each stage's artifacts, for error messages.
-MAKE_TARGET = {"videos": "data", "demos": "data", "labels": "latent", "demo_labels": "latent"}
+MAKE_TARGET = {
+    "videos": "data",
+    "demos": "data",
+    "labels": "latent",
+    "demo_labels": "latent",
+    "finetune_visuomotor": "finetune ARGS='--finetune.init visuomotor'",
+    "eval_visuomotor": "eval ARGS='--finetune.init visuomotor'",
+}
 
 
 class ArtifactError(RuntimeError):

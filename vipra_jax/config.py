@@ -164,6 +164,31 @@ class ActionModelConfig:
     dropout: float = 0.1  # in the noisy-action encoder
 
 
+@dataclass(frozen=True)
+class VisuomotorConfig:
+    """The calibrating baseline (`finetune.init visuomotor`, docs/baseline.md): raw pixels through a GroupNorm ResNet,
+    the instruction pooled, optionally the proprio vector, and a FiLM 1D-conv flow-matching head over the chunk
+    (`vipra_jax.models.visuomotor`). Its flow settings and chunk are the `finetune` section's, as ViPRA-FM's."""
+
+    widths: tuple[int, ...] = (8, 16)  # channels per ResNet stage; every stage after the first halves the size
+    blocks: int = 1  # basic residual blocks per stage (2 with 4 stages: ResNet-18's layout)
+    groups: int = 4  # GroupNorm groups (every width a multiple of it)
+    stem_stride: int = 1  # the first conv's stride (64 px frames keep their resolution for the small objects)
+    keypoints: int = 16  # spatial-softmax keypoints per frame (Diffusion Policy's pooling): 2 numbers each
+    feature_dim: int = 64  # the observation feature that conditions the denoiser
+    proprio: bool = False  # read the 8-D proprio (TCP xyz, quaternion, gripper); ViPRA's policies never do
+    text_encoder: Literal["minilm", "bpe"] = "minilm"  # the instruction as the other policies get it
+    text_len: int = 16
+    bpe_vocab: int = 384
+    denoiser_width: int = 64
+    denoiser_blocks: int = 2  # FiLM residual 1D-conv blocks over the chunk's time axis
+    denoiser_kernel: int = 5
+    # training-frame augmentation: "shift" (pad by shift_pad, random crop back; the same shift for frames t-1 and
+    # t), "official" (finetune.augment's crop-resize + colour jitter, each image on its own), or "none"
+    augment: Literal["none", "shift", "official"] = "shift"
+    shift_pad: int = 4
+
+
 def _optim(**kw: Any) -> Any:
     return field(default_factory=functools.partial(OptimConfig, **kw))
 
@@ -285,7 +310,9 @@ class PretrainConfig:
 class FinetuneConfig:
     """Action decoder over the pretrained model: flow matching (ViPRA-FM) or action bins (ViPRA-AR)."""
 
-    init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: same architecture, random init (baseline)
+    # pretrained: the video model's weights; scratch: same architecture, random init (Scratch-FM/AR); visuomotor:
+    # the calibrating pixel policy of `visuomotor` (its own stage, reading only what it uses)
+    init: Literal["pretrained", "scratch", "visuomotor"] = "pretrained"
     model: ActionModelConfig = _part(ActionModelConfig)
     optim: OptimConfig = _optim(max_grad_norm=1.0)
     run: RunConfig = _run(batch_size=8)
@@ -299,6 +326,7 @@ class FinetuneConfig:
     # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
     augment: bool = False
     eval_windows: int = 32  # windows of the validation demos whose sampled chunks are scored
+    visuomotor: VisuomotorConfig = _part(VisuomotorConfig)  # read by `finetune_visuomotor` only
 
 
 @dataclass(frozen=True)
@@ -524,12 +552,13 @@ _AT_LEAST_1 = (1, INT_MAX, "at least 1")
 _BATCH = (1, BATCH_MAX, f"from 1 to {BATCH_MAX}")
 _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
     **dict.fromkeys(
-        (  # noqa: SIM905  (42 names: as a list literal, one per line)
+        (  # noqa: SIM905  (51 names: as a list literal, one per line)
             "steps fsdp log_every checkpoint_every max_to_keep image_size horizon action_dim patch_size dim "
             "vit_depth vit_heads enc_depth dec_depth heads dim_head quant_dim code_grid channels downsample width "
             "depth kv_heads mlp_dim text_len latent_chunk action_chunk frame_stride holdout_every eval_windows "
             "episodes seeds execute_steps segment_steps flow_levels flow_warps flow_iters video_stride min_steps "
-            "flow_steps res_blocks patch"
+            "flow_steps res_blocks patch widths blocks groups stem_stride keypoints feature_dim denoiser_width "
+            "denoiser_blocks denoiser_kernel"
         ).split(),
         _AT_LEAST_1,
     ),

@@ -9,6 +9,9 @@ the future frame alike:
 - `HueSaturationValue(5, 20, 20)`, p = 0.5: in OpenCV's uint8 HSV (hue in [0, 180), saturation and value in
   [0, 255]) hue += U(+-5) (mod 180), saturation += U(+-20), value += U(+-20), clipped.
 Images here are float in [0, 1]; the shifts are scaled to that range. Evaluation never augments.
+
+`random_shift` is the other policies' usual augmentation (DrQ, Diffusion Policy's random crop): pad by `pad` pixels
+with the border repeated, crop back to H x W at a uniform random offset; the visuomotor baseline's default.
 """
 
 from __future__ import annotations
@@ -89,5 +92,20 @@ def augment_images(
     def one(k, image):
         k_crop, k_colour = jax.random.split(k)
         return colour_jitter(k_colour, random_resized_crop(k_crop, image, cfg.crop_area), cfg)
+
+    return jax.vmap(one)(jax.random.split(key, images.shape[0]), images)
+
+
+def random_shift(key: Array, images: Float[Array, "N H W C"], pad: int) -> Float[Array, "N H W C"]:
+    """Each image shifted by its own uniform integer offset in [-pad, pad] per axis, the border repeated (stack
+    frames on the channel axis to shift them together)."""
+    if pad == 0:
+        return images
+    _, h, w, _ = images.shape
+
+    def one(k, image):
+        padded = jnp.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        y0, x0 = jax.random.randint(k, (2,), 0, 2 * pad + 1)
+        return jax.lax.dynamic_slice(padded, (y0, x0, 0), (h, w, image.shape[-1]))
 
     return jax.vmap(one)(jax.random.split(key, images.shape[0]), images)

@@ -3,7 +3,8 @@
 - `Text`: the instruction, as BPE ids or frozen MiniLM features (whichever the model's `text_encoder` takes), with
   the validity mask of each position.
 - `Observation`: the conditioning of every stage, text and frames t-1, t (their image tokens, or their pixels where
-  the step tokenises them itself), plus frame t+H where a loss predicts it (pretraining's future frame, +SP3).
+  the step tokenises them itself), plus frame t+H where a loss predicts it (pretraining's future frame, +SP3), and
+  the proprio vector for a policy that reads it (the visuomotor baseline).
 - `Actions`: a finetuning window's targets, the normalised action chunk and, for the binned head, its bins.
 - `TokenBatch`: what `data.token_windows` gathers, an observation with the window's latent or raw action chunk.
 
@@ -53,12 +54,15 @@ class Observation:
     future: Int[Array, "B N"] | None = None  # frame t+H's tokens: a training target, teacher-forced
     images: UInt8[Array, "B 2 H W 3"] | None = None  # pixels of frames t-1, t (tokenised inside the step)
     future_images: UInt8[Array, "B H W 3"] | None = None  # pixels of frame t+H (+SP3 with augmentation)
+    # the robot's state at t (TCP xyz, quaternion, gripper); only a policy built to read it does (the baseline's
+    # `finetune.visuomotor.proprio`), ViPRA's policies never
+    proprio: Float[Array, "B P"] | None = None
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Observation:
         """From the flat form: `text_valid`, `text_ids` or `text_features`, `frames` and/or `images`, optionally
-        `future` and `future_images`."""
-        fields = ("frames", "future", "images", "future_images")
+        `future`, `future_images` and `proprio`."""
+        fields = ("frames", "future", "images", "future_images", "proprio")
         _require_known(d, ("text_valid", "text_ids", "text_features", *fields), "observation")
         if "frames" not in d and "images" not in d:
             raise BatchError("observation: no frames (image tokens) and no images (pixels)")

@@ -80,3 +80,25 @@ def demo_windows(
         action_chunk=action_chunk,
         images=[frames[i] for i in ids] if pixels else None,
     )
+
+
+def load_pixel_demos(demos: Artifact, files: Sequence[str], with_proprio: bool):
+    """(frames uint8 [T, H, W, 3], actions [T, A], proprio [T, P] or None, instructions) of these episode files of
+    a `demos` artifact, for a policy that reads pixels (no image tokens); proprio is kept only `with_proprio`, and
+    then every demo must carry it."""
+    frames, act, proprio, instr = [], [], [], []
+    for key in files:
+        path = demos.path / key
+        (ep,) = read_episodes([path])
+        if ep.actions is None:
+            raise ConfigError(f"{path}: a demo without actions; finetuning needs the demos artifact (make data)")
+        if with_proprio and ep.proprio is None:
+            raise ConfigError(
+                f"{path}: a demo without proprio, but finetune.visuomotor.proprio is true (set it false, or use "
+                "demos that record /proprio)"
+            )
+        frames.append(ep.frames)
+        act.append(ep.actions)
+        proprio.append(ep.proprio if with_proprio else None)
+        instr.append(ep.meta.instruction)
+    return frames, act, (proprio if with_proprio else None), instr

@@ -6,6 +6,8 @@
   head fits on the training actions before it is built (AR's bins);
 - `policy_files(model, stats, bpe)`: the model's part of a `finetune` artifact (`params.npz`, `model.json`,
   `action.json`, `action_stats.json`, the head's own files such as AR's `bins.json`, BPE's `text_tokenizer.json`);
+- `visuomotor_shape(cfg, image_size, text_vocab)` / `visuomotor_model(...)` / `visuomotor_files(...)`: the same
+  for the pixel baseline (`finetune_visuomotor`, models/visuomotor.py);
 - `load_policy(store, art)`: the `Policy` of such an artifact.
 """
 
@@ -28,6 +30,7 @@ from vipra_jax.models.fm_policy import FlowMatching, FlowMatchingPolicy
 from vipra_jax.models.policy_model import ActionShape, PolicyModel
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.models.visuomotor import PROPRIO_DIM, ShapeError, VisuomotorPolicy, VisuomotorShape
 from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.params_io import load_npz_model, state_to_npz
@@ -100,8 +103,58 @@ def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | Non
     return files
 
 
+def visuomotor_shape(cfg: Config, image_size: int, text_vocab: int) -> VisuomotorShape:
+    """The baseline's architecture from `finetune.visuomotor`, the chunk and the frames it is trained on."""
+    action = action_shape(cfg)  # checks the chunk against data.horizon
+    v = dataclasses.asdict(cfg.finetune.visuomotor)
+    proprio = v.pop("proprio")
+    for training_only in ("augment", "shift_pad", "bpe_vocab"):
+        v.pop(training_only)
+    try:
+        return VisuomotorShape(
+            image_size=image_size,
+            horizon=action.horizon,
+            action_dim=action.action_dim,
+            text_vocab=text_vocab,
+            proprio_dim=PROPRIO_DIM if proprio else 0,
+            **v,
+        )
+    except ShapeError as e:
+        raise ConfigError(str(e)) from None
+
+
+def visuomotor_model(cfg: Config, shape: VisuomotorShape, seed: int) -> VisuomotorPolicy:
+    return VisuomotorPolicy(shape, flow=training_settings(cfg)["flow"], rngs=nnx.Rngs(seed))
+
+
+def visuomotor_files(model: VisuomotorPolicy, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
+    """The model's part of a `finetune_visuomotor` artifact: weights (with the proprio statistics), shape, chunk,
+    action statistics, and the BPE where the instruction is read through one."""
+    files = {
+        "params.npz": state_to_npz(nnx.state(model)),
+        "visuomotor.json": model.shape.to_json(),
+        "action.json": json.dumps(dataclasses.asdict(model.action), indent=1, sort_keys=True).encode(),
+        "action_stats.json": stats.to_json(),
+    }
+    if bpe is not None:
+        files["text_tokenizer.json"] = bpe.spec.encode()
+    return files
+
+
+def _load_visuomotor(art: Artifact) -> Policy:
+    shape = VisuomotorShape.from_json(art.file("visuomotor.json").read_text())
+    flow = training_settings(config_lib.from_dict(art.manifest["config"]))["flow"]
+    model = load_npz_model(lambda: VisuomotorPolicy(shape, flow=flow, rngs=nnx.Rngs(0)), art.file("params.npz"))
+    bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
+    stats = ActionStats.from_json(art.file("action_stats.json").read_text())
+    return Policy(model, None, stats, TextRows(shape.text_encoder, shape.text_len, bpe), image_size=shape.image_size)
+
+
 def load_policy(store: Store, art: Artifact) -> Policy:
-    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs)."""
+    """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs), or of
+    a `finetune_visuomotor` one (pixels in, no tokenizer)."""
+    if "visuomotor.json" in art.files:
+        return _load_visuomotor(art)
     shape = video_shape_from_json(art.file("model.json").read_text())
     action = ActionShape(**json.loads(art.file("action.json").read_text()))
     bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None

@@ -3,7 +3,9 @@
 One object for evaluation, benchmarks and serving. The jitted function takes every weight as an argument (policy,
 tokenizer) and does, on device: tokenise frames t-1 and t, then the model's `sample_actions` (the prefix once, then
 the 10-step Euler integrator over its KV cache for FM, greedy decoding of the action bins for AR), and un-normalise.
-Instructions become text rows on the host, once per distinct instruction (MiniLM features or BPE ids).
+A pixel policy (the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the
+frames themselves and, where it was built to, the proprio vector. Instructions become text rows on the host, once
+per distinct instruction (MiniLM features or BPE ids).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from jaxtyping import Array, Float, UInt8
 from vipra_jax.data.batch import Observation, Text
 from vipra_jax.models.policy_model import PolicyModel
 from vipra_jax.models.text import BPETokenizer, MiniLM, text_rows
+from vipra_jax.models.visuomotor import VisuomotorPolicy
 from vipra_jax.models.vq_tokenizer import VQTokenizer
 from vipra_jax.policy.normalize import ActionStats
 
@@ -46,29 +49,45 @@ class TextRows:
 
 
 class Policy:
-    def __init__(self, model: PolicyModel, tokenizer: VQTokenizer, stats: ActionStats, text: TextRows):
+    """`tokenizer`: the frozen image tokenizer of a token policy (ViPRA, Scratch), None for a pixel policy, which
+    then names the `image_size` it was trained on."""
+
+    def __init__(
+        self,
+        model: PolicyModel | VisuomotorPolicy,
+        tokenizer: VQTokenizer | None,
+        stats: ActionStats,
+        text: TextRows,
+        image_size: int | None = None,
+    ):
+        if (tokenizer is None) == (image_size is None):
+            raise ValueError("policy: give a tokenizer (token policy) or an image_size (pixel policy), not both")
         self.model = model
         self.action = model.action
         self.stats, self.text = stats, text
-        self.image_size = tokenizer.shape.image_size
+        self.image_size = tokenizer.shape.image_size if tokenizer is not None else image_size
+        self.reads_proprio = bool(getattr(model, "reads_proprio", False))
         self._model = nnx.split(model)
-        self._tokenizer = nnx.split(tokenizer)
+        self._tokenizer = nnx.split(tokenizer) if tokenizer is not None else None
         self._fn = jax.jit(self.chunk)
 
     @property
     def weights(self):
         """Everything `chunk` reads that is an array: pass it as a jit argument, never close over it."""
-        return self._model[1], self._tokenizer[1]
+        return self._model[1], (self._tokenizer[1] if self._tokenizer is not None else None)
 
     def text_rows(self, instructions: Sequence[str]) -> Text:
         """Text inputs of the prefix for each instruction (host side, cached per distinct instruction)."""
         return self.text.rows(list(instructions))
 
     def chunk(self, weights, obs: Observation, rng: Array) -> Float[Array, "B H A"]:
-        """Pure and jittable: un-normalised action chunks for an observation of pixels (`obs.images`, frames t-1, t);
-        `rng` is one key, or one per example (`PolicyModel.sample_actions`)."""
+        """Pure and jittable: un-normalised action chunks for an observation of pixels (`obs.images`, frames t-1, t;
+        and `obs.proprio` for a policy that reads it); `rng` is one key, or one per example
+        (`PolicyModel.sample_actions`)."""
         model_state, tok_state = weights
         model = nnx.merge(self._model[0], model_state)
+        if self._tokenizer is None:  # a pixel policy reads the frames itself
+            return self.stats.denormalize(model.sample_actions(rng, obs))
         tok = nnx.merge(self._tokenizer[0], tok_state)
         images = obs.images
         b = images.shape[0]
@@ -78,9 +97,14 @@ class Policy:
         return self.stats.denormalize(a)
 
     def act(
-        self, frames: UInt8[np.ndarray, "B 2 H W 3"], instructions: Sequence[str], seed: int | jax.Array = 0
+        self,
+        frames: UInt8[np.ndarray, "B 2 H W 3"],
+        instructions: Sequence[str],
+        seed: int | jax.Array = 0,
+        proprio: Float[np.ndarray, "B P"] | None = None,
     ) -> Float[np.ndarray, "B H A"]:
-        """Action chunks for frames (t-1, t) and instructions; `seed` (or a key) draws the FM noise."""
+        """Action chunks for frames (t-1, t) and instructions; `seed` (or a key) draws the FM noise; `proprio` [B, 8]
+        is read only by a policy built to read it (and required by one)."""
         frames = np.asarray(frames)
         want = f"uint8 [B, 2, {self.image_size}, {self.image_size}, 3]"
         if frames.ndim != 5 or frames.shape[1] != 2 or frames.shape[2:] != (self.image_size, self.image_size, 3):
@@ -96,6 +120,15 @@ class Policy:
             )
         if len(instructions) != len(frames):
             raise ValueError(f"policy: {len(instructions)} instructions for {len(frames)} frame pairs")
+        state = None
+        if self.reads_proprio:
+            state = np.asarray(proprio, np.float32) if proprio is not None else None
+            if state is None or state.shape != (len(frames), 8) or not np.isfinite(state).all():
+                got = "none" if proprio is None else f"{np.asarray(proprio).dtype} {np.shape(proprio)}"
+                want = f"finite float [{len(frames)}, 8]"
+                raise ValueError(f"policy: proprio: this policy reads it; expected {want}, got {got}")
+            state = jnp.asarray(state)
         key = jax.random.PRNGKey(seed) if isinstance(seed, int) else seed
         text = jax.tree.map(jnp.asarray, self.text_rows(instructions))
-        return np.asarray(self._fn(self.weights, Observation(text, images=jnp.asarray(frames)), key))
+        obs = Observation(text, images=jnp.asarray(frames), proprio=state)
+        return np.asarray(self._fn(self.weights, obs, key))
