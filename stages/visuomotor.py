@@ -3,7 +3,8 @@
 Stage `finetune_visuomotor` (input: `demos` only; `--finetune.init visuomotor`): a Diffusion-Policy-style policy
 (models/visuomotor.py: GroupNorm ResNet over frames t-1 and t, the instruction pooled, the proprio vector where
 `finetune.visuomotor.proprio`, a FiLM 1D-conv flow-matching head over the chunk), from random init, on exactly the
-first `finetune.num_demos` training demos, with ViPRA-FM's flow settings, chunk, optimiser and run (`finetune.*`).
+first `finetune.num_demos` training demos, with ViPRA-FM's flow settings and chunk (`finetune.*`) and its own
+optimiser and run (`finetune.visuomotor.optim`, `.run`).
 No tokenizer, no LAM, no pretraining: its id covers the keys it reads only.
 Writes: `params.npz` (with the proprio statistics), `visuomotor.json` + `action.json` (shapes),
 `action_stats.json`, `text_tokenizer.json` (BPE), `metrics.jsonl`, and `eval.json`: on the validation demos,
@@ -47,7 +48,7 @@ def evaluate(
 ) -> dict[str, float]:
     """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step,
     on the windows `stages.finetune.evaluate` draws, and the mean predictor's on the same windows."""
-    c, batch = cfg.finetune, cfg.finetune.run.batch_size
+    c, batch = cfg.finetune, cfg.finetune.visuomotor.run.batch_size
     ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, batch)]
     ids = np.resize(ids, max(batch, len(ids) - len(ids) % batch))
     fn = jax.jit(lambda m, obs, k: m.sample_actions(k, obs))
@@ -104,7 +105,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
     train = windows(train_ids)
 
     def train_batch(step: int) -> tuple[Observation, Actions]:
-        obs, chunk = train.gather(step_indices(len(train), step, c.run.batch_size, seed))
+        obs, chunk = train.gather(step_indices(len(train), step, v.run.batch_size, seed))
         return obs, Actions(stats.normalize(chunk).astype(np.float32))
 
     trained, last = train_model(
@@ -116,7 +117,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
         c.runtime,
         work_dir,
         seed=seed,
-        section="finetune",
+        section="finetune.visuomotor",
     )
     mean_action = stats.normalize(train_actions).mean(0).astype(np.float32)
     val = evaluate(trained, windows(val_ids), stats, mean_action, cfg, seed) if val_ids else None
@@ -127,7 +128,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
         "eval.json": json.dumps(report, indent=1).encode(),
     }
     metrics = {
-        "steps": c.run.steps,
+        "steps": v.run.steps,
         "demos": len(train_files),
         "val_demos": len(val_files),
         "windows": len(train),
@@ -149,6 +150,8 @@ UNREAD = (
     "finetune.model.dropout",
     "finetune.future_frame_weight",
     "finetune.augment",
+    "finetune.optim",  # the baseline trains by finetune.visuomotor.optim and .run
+    "finetune.run",
 )
 FINETUNE_VISUOMOTOR = Stage(
     "finetune_visuomotor",

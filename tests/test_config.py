@@ -206,6 +206,13 @@ MOVED = {
     "ingest": {"runtime": "prefetch"},
 }
 # Keys the flat layout did not have, at the values the code used for them then.
+def _leaves(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 ADDED = {
     **{
         f"{s}.optim.{k}": v
@@ -217,21 +224,53 @@ ADDED = {
     "tokenizer.run.fsdp": 1,  # the tokenizer stage passed fsdp=1
     "latent.model.decoder_context": "clip",  # added after the move, its default the official decoder
     "latent.max_static_agreement": 0.8,  # added after the flat layout: the motion-blindness gate
+    # the visuomotor baseline's part (docs/baseline.md), added after the flat layout: its schema defaults
+    **{f"finetune.visuomotor.{k}": v for k, v in _leaves(C.to_dict(C.VisuomotorConfig())).items()},
 }
 
 
 # Values changed on purpose since the flat layout was recorded: {preset: {key: value}}.
+_BASELINE_SMALL_SHAPE = {
+    "finetune.visuomotor.widths": [32, 64, 128, 256],
+    "finetune.visuomotor.blocks": 2,
+    "finetune.visuomotor.groups": 8,
+    "finetune.visuomotor.keypoints": 32,
+    "finetune.visuomotor.feature_dim": 256,
+    "finetune.visuomotor.denoiser_width": 256,
+    "finetune.visuomotor.denoiser_blocks": 3,
+}
 CHANGED = {
     "tiny": {"physics.backend": "native"},  # MuJoCo C on the CPU: MJX's compiles were most of the tiny chain's time
-    "small": {"eval.record_per_batch": 8},  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
+    "small": {
+        "eval.record_per_batch": 8,  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
+        **_BASELINE_SMALL_SHAPE,
+        "finetune.visuomotor.optim.lr": 3e-4,
+        "finetune.visuomotor.optim.warmup_steps": 200,
+        "finetune.visuomotor.optim.weight_decay": 1e-6,
+        "finetune.visuomotor.run.batch_size": 128,
+        "finetune.visuomotor.run.steps": 5000,
+        "finetune.visuomotor.run.log_every": 100,
+    },
+    "cpu": {
+        "finetune.visuomotor.widths": [16, 32, 64],
+        "finetune.visuomotor.stem_stride": 2,
+        "finetune.visuomotor.groups": 8,
+        "finetune.visuomotor.feature_dim": 128,
+        "finetune.visuomotor.denoiser_width": 128,
+        "finetune.visuomotor.optim.warmup_steps": 50,
+        "finetune.visuomotor.run.batch_size": 32,
+        "finetune.visuomotor.run.steps": 1000,
+        "finetune.visuomotor.run.log_every": 50,
+    },
+    "paper": {
+        **_BASELINE_SMALL_SHAPE,
+        "finetune.visuomotor.optim.warmup_steps": 500,
+        "finetune.visuomotor.optim.weight_decay": 1e-6,
+        "finetune.visuomotor.run.batch_size": 256,
+        "finetune.visuomotor.run.steps": 12000,
+        "finetune.visuomotor.run.log_every": 100,
+    },
 }
-
-
-def _leaves(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
 
 
 def _new_key(section: str, name: str) -> str:

@@ -2,7 +2,7 @@
 
 import pytest
 
-from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
+from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor
 from vipra_jax import config as C
 
 STAGES = (
@@ -17,8 +17,10 @@ STAGES = (
     pretrain.PRETRAIN,
     finetune.FINETUNE,
     finetune.FINETUNE_SCRATCH,
+    visuomotor.FINETUNE_VISUOMOTOR,
     evaluate.EVAL,
     evaluate.EVAL_SCRATCH,
+    evaluate.EVAL_VISUOMOTOR,
     evaluate.REPORT,
     evaluate.ABLATIONS,
 )
@@ -63,12 +65,30 @@ def test_no_runtime_key_reaches_any_id():
         ("tokenizer.token_batch", 32, {"tokenizer", "image_tokens", "demo_image_tokens"}),
         ("tokenizer.model.channels", 16, {"tokenizer"}),
         # the data section reaches the stages that read the field
-        ("data.horizon", 12, {"videos", "demos", "labels", "demo_labels", "pretrain", "finetune", "finetune_scratch"}),
-        ("data.image_size", 32, {"videos", "demos", "latent", "tokenizer", "eval", "eval_scratch"}),
+        (
+            "data.horizon",
+            12,
+            {"videos", "demos", "labels", "demo_labels", "pretrain", "finetune", "finetune_scratch"}
+            | {"finetune_visuomotor"},
+        ),
+        ("data.image_size", 32, {"videos", "demos", "latent", "tokenizer", "eval", "eval_scratch", "eval_visuomotor"}),
         ("data.jpeg_quality", 80, {"videos", "demos"}),
+        # the token policies' optimiser, run, head and augmentation flag; the baseline has its own
         ("finetune.optim.lr", 0.5, {"finetune", "finetune_scratch"}),
         ("finetune.run.log_every", 2, {"finetune", "finetune_scratch"}),  # metrics.jsonl rows are payload
-        ("eval.episodes", 3, {"eval", "eval_scratch"}),
+        ("finetune.model.head", "ar", {"finetune", "finetune_scratch"}),
+        ("finetune.augment", True, {"finetune", "finetune_scratch"}),
+        # what every FM policy shares: the demos, the chunk, the flow
+        ("finetune.num_demos", 2, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
+        ("finetune.model.action_chunk", 7, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
+        ("finetune.flow_steps", 20, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
+        # the baseline's own part reaches its id only
+        ("finetune.visuomotor.proprio", True, {"finetune_visuomotor"}),
+        ("finetune.visuomotor.widths", (8, 16, 32), {"finetune_visuomotor"}),
+        ("finetune.visuomotor.run.steps", 7, {"finetune_visuomotor"}),
+        ("finetune.visuomotor.optim.lr", 0.5, {"finetune_visuomotor"}),
+        ("finetune.init", "scratch", {"finetune", "finetune_scratch"}),  # the baseline's stage is its one value
+        ("eval.episodes", 3, {"eval", "eval_scratch", "eval_visuomotor"}),
     ],
 )
 def test_a_key_moves_exactly_the_ids_of_the_stages_that_read_it(key, value, moves):
@@ -80,5 +100,5 @@ def test_the_scratch_id_holds_the_video_model_shape_and_not_pretrain_training():
     got = finetune.FINETUNE_SCRATCH.config_of(TINY)
     assert set(got["pretrain"]) == {"model"} and got["pretrain"]["model"] == C.to_dict(TINY.pretrain.model)
     assert got["latent"] == {"model": {"codebook_size": 8, "code_grid": 2}}
-    assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f != "runtime"}
+    assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f not in ("runtime", "visuomotor")}
     assert got["data"] == {"horizon": 14, "action_dim": 7}

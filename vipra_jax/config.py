@@ -164,11 +164,24 @@ class ActionModelConfig:
     dropout: float = 0.1  # in the noisy-action encoder
 
 
+def _optim(**kw: Any) -> Any:
+    return field(default_factory=functools.partial(OptimConfig, **kw))
+
+
+def _run(**kw: Any) -> Any:
+    return field(default_factory=functools.partial(RunConfig, **kw))
+
+
+def _part(cls: type) -> Any:
+    return field(default_factory=cls)
+
+
 @dataclass(frozen=True)
 class VisuomotorConfig:
     """The calibrating baseline (`finetune.init visuomotor`, docs/baseline.md): raw pixels through a GroupNorm ResNet,
     the instruction pooled, optionally the proprio vector, and a FiLM 1D-conv flow-matching head over the chunk
-    (`vipra_jax.models.visuomotor`). Its flow settings and chunk are the `finetune` section's, as ViPRA-FM's."""
+    (`vipra_jax.models.visuomotor`). Its flow settings, chunk, demos and validation windows are the `finetune`
+    section's, as ViPRA-FM's; its optimiser and run are its own."""
 
     widths: tuple[int, ...] = (8, 16)  # channels per ResNet stage; every stage after the first halves the size
     blocks: int = 1  # basic residual blocks per stage (2 with 4 stages: ResNet-18's layout)
@@ -187,18 +200,10 @@ class VisuomotorConfig:
     # t), "official" (finetune.augment's crop-resize + colour jitter, each image on its own), or "none"
     augment: Literal["none", "shift", "official"] = "shift"
     shift_pad: int = 4
-
-
-def _optim(**kw: Any) -> Any:
-    return field(default_factory=functools.partial(OptimConfig, **kw))
-
-
-def _run(**kw: Any) -> Any:
-    return field(default_factory=functools.partial(RunConfig, **kw))
-
-
-def _part(cls: type) -> Any:
-    return field(default_factory=cls)
+    # its own optimiser and run (a pixel policy trained from scratch wants its own recipe); checkpoints follow
+    # finetune.runtime
+    optim: OptimConfig = _optim(lr=3e-4, max_grad_norm=1.0)
+    run: RunConfig = _run(batch_size=8)
 
 
 # ---------------------------------------------------------------------------------------------- sections

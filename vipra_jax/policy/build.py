@@ -108,7 +108,7 @@ def visuomotor_shape(cfg: Config, image_size: int, text_vocab: int) -> Visuomoto
     action = action_shape(cfg)  # checks the chunk against data.horizon
     v = dataclasses.asdict(cfg.finetune.visuomotor)
     proprio = v.pop("proprio")
-    for training_only in ("augment", "shift_pad", "bpe_vocab"):
+    for training_only in ("augment", "shift_pad", "bpe_vocab", "optim", "run"):
         v.pop(training_only)
     try:
         return VisuomotorShape(
