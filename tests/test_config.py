@@ -205,6 +205,8 @@ MOVED = {
     },
     "ingest": {"runtime": "prefetch"},
 }
+
+
 # Keys the flat layout did not have, at the values the code used for them then.
 def _leaves(d: dict, prefix: str = "") -> dict:
     out = {}

@@ -1,4 +1,5 @@
-"""The calibrating baseline: a Diffusion-Policy-style visuomotor policy over raw pixels (docs/baseline.md).
+"""The calibrating baseline: a Diffusion-Policy-style visuomotor policy over raw pixels (docs/baseline.md; the
+recipe: docs/sources.md §8).
 
 Frames t-1 and t (uint8 pixels, no tokenizer) each go through one GroupNorm ResNet, pooled into spatial-softmax
 keypoints (Diffusion Policy's pooling) and the mean of the last feature map; the instruction's text rows (MiniLM
@@ -151,8 +152,7 @@ class FiLMBlock(nnx.Module):
         self.norm1 = nnx.GroupNorm(width, num_groups=groups, rngs=rngs)
         self.conv2 = nnx.Conv(width, width, (kernel,), rngs=rngs)
         self.norm2 = nnx.GroupNorm(width, num_groups=groups, rngs=rngs)
-        # zero-initialised FiLM: every block starts as scale 1, shift 0
-        self.film = nnx.Linear(cond, 2 * width, kernel_init=nnx.initializers.zeros, rngs=rngs)
+        self.film = nnx.Linear(cond, 2 * width, rngs=rngs)
 
     def __call__(self, x: Float[Array, "B H D"], cond: Float[Array, "B C"]) -> Float[Array, "B H D"]:
         h = jax.nn.mish(self.norm1(self.conv1(x)))
