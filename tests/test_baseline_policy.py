@@ -69,6 +69,21 @@ def test_the_model_maps_pixels_text_and_proprio_to_chunks_of_the_configured_shap
     assert not np.allclose(np.asarray(model.sample_actions(keys, other_text))[0], a[0])
 
 
+def test_the_instruction_can_come_as_bpe_ids():
+    shape = VisuomotorShape(32, 14, 7, widths=(8,), keypoints=4, feature_dim=16, text_encoder="bpe", text_vocab=40)
+    model = VisuomotorPolicy(shape, rngs=nnx.Rngs(0))
+    obs = _obs(2)
+    ids = jnp.asarray(np.random.default_rng(0).integers(1, 40, (2, 16)), jnp.int32)
+    obs = obs.replace(text=Text(obs.text.valid, ids=ids))
+    a = np.asarray(model.sample_actions(jax.random.PRNGKey(0), obs))
+    assert a.shape == (2, 14, 7) and np.isfinite(a).all()
+    # padding positions (valid False) do not count in the pooled instruction
+    padded = obs.replace(text=Text(obs.text.valid, ids=ids.at[:, 10:].set(3)))
+    np.testing.assert_allclose(model.sample_actions(jax.random.PRNGKey(0), padded), a, atol=1e-6)
+    with pytest.raises(ValueError, match="text_encoder bpe needs text_vocab"):
+        VisuomotorShape(32, 14, 7, text_encoder="bpe")
+
+
 def test_proprio_is_read_only_by_a_model_built_to_read_it():
     plain, with_p = _model(), _model(proprio_dim=8)
     obs = _obs(2, proprio=True)
