@@ -132,7 +132,7 @@ def test_backend_is_a_command_line_switch_that_changes_collect_and_eval_ids():
     cfg, _ = C.parse_args(["--preset", "tiny", "--physics.backend", "native", "--physics.threads", "2"])
     assert cfg.physics.backend == "native" and cfg.physics.threads == 2
     base = C.preset("tiny")
-    for stage in (collect.VIDEOS, collect.DEMOS, eval_stage.EVAL, eval_stage.EVAL_SCRATCH):
+    for stage in (collect.VIDEOS, collect.DEMOS, eval_stage.EVAL, eval_stage.EVAL_SCRATCH, eval_stage.EVAL_VISUOMOTOR):
         ids = {
             artifact_id(stage.name, stage.schema_version, stage.config_of(c), {}, 0, code_version=stage.code.version)
             for c in (base, cfg)
