@@ -65,7 +65,14 @@ _TMP_ENTRY = re.compile(rf"(replaced-)?([a-z][a-z0-9_]*)-([0-9a-f]{{{ID_LEN}}})-
 
 
 # The make target that builds each stage's artifacts, for error messages.
-MAKE_TARGET = {"videos": "data", "demos": "data", "labels": "latent", "demo_labels": "latent"}
+MAKE_TARGET = {
+    "videos": "data",
+    "demos": "data",
+    "labels": "latent",
+    "demo_labels": "latent",
+    "finetune_visuomotor": "finetune ARGS='--finetune.init visuomotor'",
+    "eval_visuomotor": "eval ARGS='--finetune.init visuomotor'",
+}
 
 
 class ArtifactError(RuntimeError):
