@@ -115,6 +115,16 @@ class LatentModelConfig:
     # clip's motion forward without the codes; "previous" frame t alone, so the motion can only come from the codes
     # (docs/latent_collapse.md).
     decoder_context: Literal["clip", "previous"] = "clip"
+    # How the PEG and code-grid convolutions treat time (docs/latent_actions.md): "zeros" (official) pads the clip's
+    # ends with zeros, so a transition's latent depends on its place in the clip whatever the frames show;
+    # "replicate" pads with copies of the end frames, "none" uses 1x3x3 kernels: a still clip's latent is then the
+    # same at every transition index.
+    time_padding: Literal["zeros", "replicate", "none"] = "zeros"
+    # Quantise the change of the encoder's tokens from frame t to t+1 (LAPA) instead of frame t+1's tokens (official).
+    quantize_delta: bool = False
+    # Predict frame t+1 as frame t plus a zero-initialised correction, so training starts at the copy and the loss is
+    # about the change (official: the decoder renders the whole frame).
+    residual_decoder: bool = False
 
 
 @dataclass(frozen=True)
@@ -235,6 +245,18 @@ class LatentConfig:
     # held still (the `cpu` LAM that fooled the perplexity gate: 0.987; a random-init LAM: 0.91)
     max_static_agreement: float = 0.8
     on_collapse: Literal["warn", "refuse"] = "warn"
+    # Gate on the decoder, on the same held-out clips (docs/latent_actions.md): its L1 must be below this multiple of
+    # copy-L1 (predicting frame t+1 by frame t), and the L1 with the codes shuffled across transitions at least
+    # `min_shuffled_l1_ratio` times the L1 with the true codes (the decoder needs the codes); on_decoder_gate says
+    # whether a failure warns (the artifact is still built) or refuses.
+    max_l1_over_copy: float = 1.0
+    min_shuffled_l1_ratio: float = 1.1
+    on_decoder_gate: Literal["warn", "refuse"] = "warn"
+    # Extra L1 weight on the pixels that change from frame t to t+1 by more than 2/255 (0: plain L1, official).
+    changed_pixel_weight: float = 0.0
+    # The pixel term of the loss: "l1" (official) or "mse" (squared error; its optimum is the conditional mean, so a
+    # decoder that starts at the copy is pulled towards codes that carry any motion at all; L1 is still logged).
+    pixel_loss: Literal["l1", "mse"] = "l1"
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
     flow_weight: float = 0.1  # 0 switches the flow-consistency term off (the ablation)

@@ -22,7 +22,7 @@ from jaxtyping import Array, Float, Int
 from vipra_jax.models import nsvq
 from vipra_jax.models.layers import GEGLU
 from vipra_jax.models.optical_flow import FlowConfig, flow_consistency_loss
-from vipra_jax.models.st_transformer import STTransformer
+from vipra_jax.models.st_transformer import STTransformer, time_conv
 from vipra_jax.models.vit import ViT
 
 
@@ -57,6 +57,9 @@ class LAMShape:
     code_grid: int = 2
     peg: bool = True
     decoder_context: str = "clip"  # "clip": causal over frames 0..t; "previous": frame t alone
+    time_padding: str = "zeros"  # PEG and code-grid convs along time: "zeros" (official), "replicate", "none" (1x3x3)
+    quantize_delta: bool = False  # quantise the encoder's token change t -> t+1 (LAPA) instead of frame t+1's tokens
+    residual_decoder: bool = False  # predict frame t+1 as frame t + a zero-initialised correction
 
     @property
     def grid(self) -> int:
@@ -69,6 +72,8 @@ class LAMShape:
     def __post_init__(self):
         if self.decoder_context not in ("clip", "previous"):
             raise ValueError(f"latent.model.decoder_context: 'clip' or 'previous', got {self.decoder_context!r}")
+        if self.time_padding not in ("zeros", "replicate", "none"):
+            raise ValueError(f"latent.model.time_padding: 'zeros', 'replicate' or 'none', got {self.time_padding!r}")
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"latent.model.patch_size: data.image_size {self.image_size} is not a multiple of {self.patch_size}"
@@ -94,15 +99,20 @@ class LatentActionModel(nnx.Module):
             s.image_size, s.patch_size, s.dim, s.vit_depth, s.vit_heads, registers=s.vit_registers, rngs=rngs
         )
         self.encoder = STTransformer(
-            s.enc_depth, s.dim, s.heads, s.dim_head, grid=s.grid, causal=False, peg=s.peg, rngs=rngs
+            s.enc_depth,
+            s.dim,
+            s.heads,
+            s.dim_head,
+            grid=s.grid,
+            causal=False,
+            peg=s.peg,
+            time_padding=s.time_padding,
+            rngs=rngs,
         )
         self.to_quant = nnx.Linear(s.dim, s.quant_dim, rngs=rngs)
         n_down = round(math.log2(s.grid // s.code_grid))
         self.vq_down = nnx.List(
-            [
-                nnx.Conv(s.quant_dim, s.quant_dim, (3, 3, 3), strides=(1, 2, 2), padding="SAME", rngs=rngs)
-                for _ in range(n_down)
-            ]
+            [time_conv(s.quant_dim, s.time_padding, False, stride=2, rngs=rngs) for _ in range(n_down)]
         )
         self.codebook = nnx.Param(jax.random.normal(rngs.params(), (s.codebook_size, s.quant_dim)))
         self.usage = Usage(jnp.zeros((s.codebook_size,), jnp.int32))
@@ -115,9 +125,20 @@ class LatentActionModel(nnx.Module):
         self.code_to_cond = nnx.Linear(s.codes_per_transition * s.quant_dim, s.dim, rngs=rngs)
         self.cond_ff = GEGLU(s.dim, 4, rngs=rngs)
         self.decoder = STTransformer(
-            s.dec_depth, s.dim, s.heads, s.dim_head, grid=s.grid, causal=True, cond_dim=s.dim, peg=s.peg, rngs=rngs
+            s.dec_depth,
+            s.dim,
+            s.heads,
+            s.dim_head,
+            grid=s.grid,
+            causal=True,
+            cond_dim=s.dim,
+            peg=s.peg,
+            time_padding=s.time_padding,
+            rngs=rngs,
         )
         self.to_pixels = nnx.Linear(s.dim, s.patch_size * s.patch_size * 3, rngs=rngs)
+        if s.residual_decoder:  # the prediction starts at the copy of frame t: the loss is about the change
+            self.to_pixels.kernel[...] = jnp.zeros_like(self.to_pixels.kernel[...])
 
     def frame_tokens(self, frames: Float[Array, "N H W 3"]) -> Float[Array, "N P D"]:
         """The per-frame ViT's patch tokens: they depend on the frame alone, so windows that share frames can share
@@ -128,7 +149,10 @@ class LatentActionModel(nnx.Module):
         """Continuous latents of the T-1 transitions of clips given as `frame_tokens`."""
         b, t = tokens.shape[:2]
         s = self.shape
-        tokens = self.encoder(tokens)[:, 1:]
+        tokens = self.encoder(tokens)
+        # the latent of t -> t+1: frame t+1's tokens (official), or their change from frame t's (LAPA: a still
+        # transition gives exactly zero, wherever it sits)
+        tokens = tokens[:, 1:] - tokens[:, :-1] if s.quantize_delta else tokens[:, 1:]
         z = self.to_quant(tokens).reshape(b, t - 1, s.grid, s.grid, s.quant_dim)
         for i, conv in enumerate(self.vq_down):
             z = conv(z)
@@ -167,7 +191,8 @@ class LatentActionModel(nnx.Module):
         else:
             x = self.decoder(x, cond)[:, :, : s.grid**2]
         pixels = self.to_pixels(x).reshape(b * t1, s.grid**2, -1)
-        return _unpatchify(pixels, s.grid, s.patch_size).reshape(b, t1, *context.shape[2:])
+        out = _unpatchify(pixels, s.grid, s.patch_size).reshape(b, t1, *context.shape[2:])
+        return context + out if s.residual_decoder else out
 
     def __call__(self, frames: Float[Array, "B T H W 3"], key: Array | None = None):
         """(reconstruction of frames 1..T-1, code ids [B, T-1, C], continuous latents)."""
@@ -191,6 +216,11 @@ class LossWeights:
     flow: float = 0.1
     flow_kickin_step: int = 60_000
     flow_warmup_steps: int = 10_000
+    changed_pixels: float = 0.0  # extra L1 weight on the pixels that change from frame t to t+1
+    pixel_loss: str = "l1"  # "l1" (official) or "mse": the pixel term of the loss (L1 is logged either way)
+
+
+CHANGE_THRESHOLD = 2 / 255  # a pixel "changes" when a channel moves by more than this (8-bit rounding aside)
 
 
 def flow_weight(step: Int[Array, ""], w: LossWeights) -> Float[Array, ""]:
@@ -207,11 +237,24 @@ def reconstruction_loss(
     weights: LossWeights,
     lpips_fn,
     flow_cfg: FlowConfig = FlowConfig(),
+    previous: Float[Array, "B T1 H W 3"] | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
-    """L1 + w_lpips * LPIPS(2x - 1) + w(step) * flow over the valid predicted frames (`mask`)."""
+    """L1 + w_lpips * LPIPS(2x - 1) + w(step) * flow over the valid predicted frames (`mask`); with
+    `weights.changed_pixels` (needs `previous`, the frames before the targets) plus that weight times the L1 over the
+    pixels that change, so a small moving object is not drowned by the static scene."""
     b, t1 = recon.shape[:2]
     denom = jnp.maximum(mask.sum(), 1.0)
-    l1 = jnp.sum(jnp.abs(recon - target).mean((2, 3, 4)) * mask) / denom
+    err = jnp.abs(recon - target)
+    l1 = jnp.sum(err.mean((2, 3, 4)) * mask) / denom
+    # L1's best guess for a pixel is its conditional median: the copy of frame t until the codes make a change more
+    # likely than not, so a decoder that starts at the copy gets no pull towards codes that are barely informative;
+    # the squared error's best guess is the mean, which moves with any information the codes carry.
+    pixel = jnp.sum((err * err).mean((2, 3, 4)) * mask) / denom if weights.pixel_loss == "mse" else l1
+    changed_l1 = jnp.float32(0.0)
+    if weights.changed_pixels:
+        changed = (jnp.abs(target - previous).max(-1, keepdims=True) > CHANGE_THRESHOLD).astype(err.dtype)
+        per_frame = (err * changed).sum((2, 3, 4)) / jnp.maximum(3 * changed.sum((2, 3, 4)), 1.0)
+        changed_l1 = jnp.sum(per_frame * mask) / denom
     flat = lambda x: x.reshape(b * t1, *x.shape[2:]) * 2 - 1  # noqa: E731
     lp = jnp.sum(lpips_fn(flat(recon), flat(target)).reshape(b, t1) * mask) / denom if weights.lpips else 0.0
     w_flow = flow_weight(step, weights)
@@ -220,5 +263,8 @@ def reconstruction_loss(
         flow = jax.lax.cond(
             w_flow > 0, lambda: flow_consistency_loss(recon, target, mask, flow_cfg), lambda: jnp.float32(0.0)
         )
-    loss = l1 + weights.lpips * lp + w_flow * flow
-    return loss, {"loss": loss, "l1": l1, "lpips": jnp.asarray(lp), "flow": flow, "flow_weight": w_flow}
+    loss = pixel + weights.changed_pixels * changed_l1 + weights.lpips * lp + w_flow * flow
+    metrics = {"loss": loss, "l1": l1, "pixel": pixel, "lpips": jnp.asarray(lp), "flow": flow, "flow_weight": w_flow}
+    if weights.changed_pixels:
+        metrics["changed_l1"] = changed_l1
+    return loss, metrics

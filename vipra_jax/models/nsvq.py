@@ -34,8 +34,15 @@ def quantize(
     if key is None:
         return q, idx
     noise = jax.random.normal(key, x.shape, x.dtype)
-    err = jnp.linalg.norm(x - q, axis=-1, keepdims=True)
+    err = _safe_norm(x - q)
     return x + err / (jnp.linalg.norm(noise, axis=-1, keepdims=True) + EPS) * noise, idx
+
+
+def _safe_norm(d: Float[Array, "N D"]) -> Float[Array, "N 1"]:
+    """||d|| with a finite gradient where d is exactly 0 (a latent sitting on its code: quantised deltas of still
+    transitions are all equal, and a code restarted at one of them matches it exactly); equal to the plain norm
+    for any ||d||^2 above 1e-30."""
+    return jnp.sqrt(jnp.maximum(jnp.sum(d * d, axis=-1, keepdims=True), 1e-30))
 
 
 def usage(idx: Int[Array, "..."], codebook_size: int) -> Int[Array, " K"]:

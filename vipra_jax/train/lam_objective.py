@@ -27,7 +27,14 @@ from vipra_jax.models.optical_flow import FlowConfig
 
 def loss_weights(cfg: Config) -> LossWeights:
     c = cfg.latent
-    return LossWeights(c.lpips_weight, c.flow_weight, c.flow_kickin_step, c.flow_warmup_steps)
+    return LossWeights(
+        c.lpips_weight,
+        c.flow_weight,
+        c.flow_kickin_step,
+        c.flow_warmup_steps,
+        changed_pixels=c.changed_pixel_weight,
+        pixel_loss=c.pixel_loss,
+    )
 
 
 def flow_config(cfg: Config) -> FlowConfig:
@@ -59,7 +66,9 @@ def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx
         model.restart_pool[...] = flat[pick].astype(pool.dtype)
         lpips = nnx.merge(lpips_graphdef, frozen) if lpips_graphdef is not None else None
         pair_mask = mask[:, 1:] * mask[:, :-1]
-        loss, metrics = reconstruction_loss(recon, frames[:, 1:], pair_mask, step, weights, lpips, flow_cfg)
+        loss, metrics = reconstruction_loss(
+            recon, frames[:, 1:], pair_mask, step, weights, lpips, flow_cfg, previous=frames[:, :-1]
+        )
         counts = nsvq.usage(idx, model.shape.codebook_size)
         model.usage[...] = model.usage[...] + counts
         metrics["batch_perplexity"] = nsvq.perplexity(counts)
