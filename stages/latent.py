@@ -36,13 +36,16 @@ from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.models import nsvq
 from vipra_jax.models.build_lam import build_lam, lam_shape, load_lam
 from vipra_jax.models.lam import LatentActionModel
+from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vit import load_dinov2
 from vipra_jax.train.lam_objective import flow_config, loss_weights, lr_multipliers, make_loss_fn, make_post_update
 from vipra_jax.train.params_io import state_to_npz
 from vipra_jax.train.run import train_model
 
-SCHEMA_VERSION = 3  # 2: held-out code statistics, restart pool, collapse gate; 3: motion-blindness in the gate
+# 2: held-out code statistics, restart pool, collapse gate; 3: motion-blindness in the gate; 4: the decoder gate
+# (true-code, shuffled-code and copy L1 in codes.json and the manifest)
+SCHEMA_VERSION = 4
 # 2: held-out code statistics, restart pool, collapse gate; 3: the manifest's metrics name the codebook size (the
 # labels' alphabet), which pretraining reads now that labelling's id holds no LAM config
 LABEL_SCHEMA_VERSION = 3
@@ -52,42 +55,6 @@ EVAL_CLIPS = 64  # fixed clips whose hard codes give the artifact's code statist
 
 def load_videos(art: Artifact) -> list:
     return read_episodes(episode_paths(art.path / "episodes"))
-
-
-def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
-    """Hard-code usage over fixed clips: perplexity, unique codes, entropy (bits), counts per token position; and
-    whether the codes see motion at all: the perplexity given the transition's index in the clip and the token
-    position (1.0: the codes are fixed by where a transition sits, whatever moves), and the share of codes equal to
-    those of the same clip held still (its first frame repeated; 1.0: the codes ignore the motion)."""
-    infer = jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))
-    idx = np.asarray(infer(model, jnp.asarray(clips)))  # [B, T-1, C]
-    still = np.asarray(infer(model, jnp.asarray(np.repeat(clips[:, :1], clips.shape[1], axis=1))))
-    k = model.shape.codebook_size
-    counts = np.bincount(idx.reshape(-1), minlength=k)
-    p = counts / counts.sum()
-    entropy = float(-(p[p > 0] * np.log2(p[p > 0])).sum())
-    per_position = np.stack([np.bincount(idx[..., c].reshape(-1), minlength=k) for c in range(idx.shape[-1])])
-    per_slot = np.stack(
-        [np.bincount(idx[:, j, c], minlength=k) for j in range(idx.shape[1]) for c in range(idx.shape[2])]
-    )
-    return {
-        "perplexity": float(2**entropy),
-        "unique_codes": int((counts > 0).sum()),
-        "entropy_bits": entropy,
-        "counts": counts.tolist(),
-        "counts_per_position": per_position.tolist(),
-        "perplexity_per_position": [round(float(x), 4) for x in _perplexities(per_position)],
-        # exp of the mean entropy over (transition index, token position): the code's spread where it sits
-        "perplexity_given_transition": round(float(np.exp(np.mean(np.log(_perplexities(per_slot))))), 4),
-        "static_agreement": round(float((idx == still).mean()), 4),
-        "clips": len(clips),
-    }
-
-
-def _perplexities(counts: np.ndarray) -> np.ndarray:
-    """exp(entropy) of each row of code counts."""
-    p = counts / np.maximum(counts.sum(1, keepdims=True), 1)
-    return np.exp(-np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), axis=1))
 
 
 SOURCES = ("videos", "videos_2", "videos_3")  # the corpus: one videos artifact, or a weighted mixture
@@ -165,6 +132,25 @@ def collapse_findings(stats: dict, min_perplexity: float, max_static_agreement: 
     return out
 
 
+def decoder_findings(l1s: dict, max_l1_over_copy: float, min_shuffled_l1_ratio: float) -> list[str]:
+    """Why the decoder fails its gate (empty: it passes), from `lam_stats.decoder_l1s` on held-out clips: it does no
+    better than copying the previous frame, or it does about as well with other transitions' codes (it does not
+    need the codes, so they need not carry the motion)."""
+    out = []
+    if l1s["l1_over_copy"] >= max_l1_over_copy:
+        out.append(
+            f"held-out L1 {l1s['l1']:.5f} is {l1s['l1_over_copy']:.2f}x copy-L1 {l1s['copy_l1']:.5f} (copying frame t "
+            f"for frame t+1; latent.max_l1_over_copy {max_l1_over_copy})"
+        )
+    if l1s["shuffled_l1_ratio"] < min_shuffled_l1_ratio:
+        out.append(
+            f"L1 with shuffled codes {l1s['shuffled_l1']:.5f} is only {l1s['shuffled_l1_ratio']:.3f}x L1 with the true "
+            f"codes {l1s['l1']:.5f} (latent.min_shuffled_l1_ratio {min_shuffled_l1_ratio}): the decoder does not need "
+            "the codes"
+        )
+    return out
+
+
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
     data, heldout, sources = corpus(cfg, inputs)
@@ -192,14 +178,22 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
     )
     stats_data = heldout if heldout is not None else data  # one episode cannot be split: its own clips
     eval_ids = np.random.default_rng([seed, 7]).permutation(len(stats_data))[: min(EVAL_CLIPS, len(stats_data))]
-    stats = code_statistics(trained, np.stack([stats_data.clip(int(i)) for i in eval_ids]))
+    eval_clips = np.stack([stats_data.clip(int(i)) for i in eval_ids])
+    stats = code_statistics(trained, eval_clips)
     stats["heldout"] = heldout is not None
+    stats["decoder"] = decoder_l1s(trained, eval_clips, seed)
+    where = "held-out" if heldout is not None else "training"
     findings = collapse_findings(stats, c.min_perplexity, c.max_static_agreement)
     if findings:
-        where = "held-out" if heldout is not None else "training"
         msg = f"latent: the codebook has collapsed on {len(eval_ids)} {where} clips: " + "; ".join(findings)
         if c.on_collapse == "refuse":
             raise ConfigError(msg + " (latent.on_collapse refuse)")
+        print(f"warning: {msg}", file=sys.stderr)
+    dec_findings = decoder_findings(stats["decoder"], c.max_l1_over_copy, c.min_shuffled_l1_ratio)
+    if dec_findings:
+        msg = f"latent: the decoder fails its gate on {len(eval_ids)} {where} clips: " + "; ".join(dec_findings)
+        if c.on_decoder_gate == "refuse":
+            raise ConfigError(msg + " (latent.on_decoder_gate refuse)")
         print(f"warning: {msg}", file=sys.stderr)
     shape = lam_shape(cfg)
     files = {
@@ -225,6 +219,9 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "codes/heldout": stats["heldout"],
         "codes/collapsed": bool(findings),
         "codes/findings": findings,
+        **{f"decoder/{k}": v for k, v in stats["decoder"].items()},
+        "decoder/failed": bool(dec_findings),
+        "decoder/findings": dec_findings,
     }
     return Payload(files=files, metrics=metrics)
 
