@@ -1,0 +1,79 @@
+"""The controlled LAM benchmark's fast version (evals/lam_controlled.py at 32², a few hundred steps): the chosen LAM's
+codes separate the motions where the official layout's are fixed by the transition's place, and the `latent`
+stage's gates catch the official layout."""
+
+import numpy as np
+import pytest
+
+from evals import lam_controlled as lc
+from stages.latent import collapse_findings, decoder_findings
+
+STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return {
+        name: lc.run_variant(
+            name, lc.VARIANTS[name], preset="tiny", size=32, steps=STEPS, train_clips=192, held_clips=96, seed=0
+        )
+        for name in ("official", "chosen")
+    }
+
+
+def test_the_clips_move_as_labelled():
+    side, step = 32 // 5, 32 // 8
+    clips, labels = lc.square_clips(40, 4, 32, seed=0)
+    assert set(labels.tolist()) == set(lc.SQUARE_LABELS)
+    for clip, label in zip(clips, labels, strict=True):
+        if label == lc.STILL:
+            assert (clip == clip[:1]).all()
+            continue
+        for t in range(3):  # every step: the square's old and new strips change, `step` px each
+            ys, xs = np.nonzero((clip[t + 1] != clip[t]).any(-1))
+            along, across = (xs, ys) if lc._MOVES[int(label)][1] else (ys, xs)
+            assert np.ptp(across) == side - 1 and np.ptp(along) == side + step - 1
+            moved = along.mean() - (along.min() + along.max()) / 2  # 0: both strips, symmetric
+            assert abs(moved) < 1e-9
+    grips, glabels = lc.gripper_clips(40, 4, 32, seed=0)
+    bar_h, g_step = 32 // 3, 32 // 16
+    assert set(glabels.tolist()) == set(lc.GRIPPER_LABELS)
+    for clip, label in zip(grips, glabels, strict=True):
+        changed = [(clip[t + 1] != clip[t]).any(-1).sum() for t in range(3)]
+        # two bars of width g_step each move by g_step: each leaves g_step columns and enters g_step others
+        assert changed == ([0] * 3 if label == lc.STILL else [2 * bar_h * 2 * g_step] * 3)
+
+
+def test_the_code_table_and_mutual_information_on_known_codes():
+    codes = np.array([[0, 1], [0, 1], [2, 3], [2, 3], [4, 4]])
+    labels = np.array([1, 1, 2, 2, 0])
+    table = lc.fit_code_table(codes, labels)
+    assert lc.predict_code_table(table, np.array([[0, 1], [2, 3], [2, 1], [4, 4]])).tolist()[:2] == [1, 2]
+    mi, h = lc.mutual_information_bits(codes, labels)
+    np.testing.assert_allclose(mi, h)  # the codes determine the label
+    mi0, _ = lc.mutual_information_bits(np.zeros((4, 2), int), np.array([0, 1, 2, 3]))
+    assert mi0 == 0.0
+
+
+def test_the_chosen_lam_separates_the_motions_and_the_official_does_not(rows):
+    official, chosen = rows["official"], rows["chosen"]
+    # the official layout's codes are those of the clip held still: motion does not reach them
+    assert official["static_agreement_transition"] >= 0.5 and official["mutual_information_bits"] < 1.0
+    # the chosen layout's codes differ from the still clip's and carry most of the label's information
+    assert chosen["static_agreement_transition"] <= 0.2
+    assert (
+        chosen["mutual_information_bits"] >= 1.5
+        and chosen["mutual_information_bits"] >= 3 * official["mutual_information_bits"]
+    )
+    assert chosen["direction_accuracy"] >= 1.5 * 0.2 and chosen["direction_accuracy"] > official["direction_accuracy"]
+    assert chosen["perplexity_given_transition"] > 2 * official["perplexity_given_transition"]
+    # it starts at the copy and stays near it; the official decoder renders the scene worse than copying
+    assert chosen["l1_over_copy"] < 1.5 < official["l1_over_copy"]
+
+
+def test_the_stage_gates_catch_the_official_layout(rows):
+    official = rows["official"]
+    collapse = collapse_findings(official, min_perplexity=4.0, max_static_agreement=0.8)
+    assert any("held still" in f for f in collapse)
+    decoder = decoder_findings(official, max_l1_over_copy=1.0, min_shuffled_l1_ratio=1.1)
+    assert any("copy-L1" in f for f in decoder) and any("does not need the codes" in f for f in decoder)

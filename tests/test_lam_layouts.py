@@ -1,0 +1,95 @@
+"""The LAM's layout options: position-free latents (time padding, quantised deltas), the residual decoder that
+starts at the copy, and the changed-pixel loss weight."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from vipra_jax.models.lam import LAMShape, LatentActionModel, LossWeights, reconstruction_loss
+
+SHAPE = LAMShape(image_size=32, patch_size=8, dim=32, heads=2, dim_head=16, code_grid=2, enc_depth=2, dec_depth=1)
+
+
+def _still_clips(n=3, t=6, seed=0):
+    """Clips of one random frame repeated `t` times: [n, t, 32, 32, 3] in [0, 1]."""
+    frame = jax.random.uniform(jax.random.key(seed), (n, 1, 32, 32, 3))
+    return jnp.repeat(frame, t, axis=1)
+
+
+def _spread_over_index(model, clips):
+    """Largest difference between a still clip's latents at two transition indices."""
+    z = model.encode(clips)  # [B, T-1, C, Q]
+    return float(jnp.abs(z - z[:, :1]).max()), float(jnp.abs(z).max())
+
+
+@pytest.mark.parametrize(
+    "time_padding,delta", [("none", False), ("replicate", False), ("none", True), ("replicate", True)]
+)
+def test_a_position_free_latent_is_the_same_at_every_transition_index_of_a_still_clip(time_padding, delta):
+    model = LatentActionModel(
+        dataclasses.replace(SHAPE, time_padding=time_padding, quantize_delta=delta), rngs=nnx.Rngs(1)
+    )
+    spread, scale = _spread_over_index(model, _still_clips())
+    assert spread < 1e-5 * max(scale, 1.0)
+    assert scale > 1e-2 or delta  # a still clip's deltas are zero, so their latent is the convs' biases (0 at init)
+    codes = np.asarray(model.infer_codes(_still_clips()))
+    assert (codes == codes[:, :1]).all()
+
+
+def test_the_official_zero_padding_makes_a_still_clips_latent_depend_on_its_index():
+    model = LatentActionModel(SHAPE, rngs=nnx.Rngs(1))  # time_padding "zeros", frame t+1's tokens
+    spread, scale = _spread_over_index(model, _still_clips())
+    assert spread > 0.05 * scale
+
+
+def test_quantised_deltas_of_a_still_clip_equal_those_of_any_other_still_clip():
+    """With deltas, a still transition's latent is the model's response to zero change: the same for every scene."""
+    model = LatentActionModel(dataclasses.replace(SHAPE, time_padding="none", quantize_delta=True), rngs=nnx.Rngs(1))
+    a, b = model.encode(_still_clips(seed=0)), model.encode(_still_clips(seed=5))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+
+@pytest.mark.parametrize("context", ["clip", "previous"])
+def test_the_residual_decoder_outputs_the_copy_of_frame_t_at_init(context):
+    shape = dataclasses.replace(SHAPE, residual_decoder=True, decoder_context=context)
+    model = LatentActionModel(shape, rngs=nnx.Rngs(0))
+    frames = jax.random.uniform(jax.random.key(3), (2, 4, 32, 32, 3))
+    recon, idx, _ = model(frames)
+    np.testing.assert_array_equal(np.asarray(recon), np.asarray(frames[:, :-1]))
+    official = LatentActionModel(dataclasses.replace(shape, residual_decoder=False), rngs=nnx.Rngs(0))
+    assert float(jnp.abs(official(frames)[0] - frames[:, :-1]).mean()) > 0.05
+    # ... and it is no constant: the correction head gets gradient at once
+    grads = nnx.grad(lambda m: jnp.abs(m(frames)[0] - frames[:, 1:]).mean())(model)
+    assert float(jnp.abs(grads.to_pixels.kernel[...]).max()) > 0
+
+
+def test_the_changed_pixel_weight_adds_the_l1_of_the_pixels_that_change():
+    prev = jnp.zeros((1, 1, 8, 8, 3))
+    target = prev.at[:, :, :2, :2].set(1.0)  # 4 of 64 pixels change
+    recon = prev  # the copy: wrong exactly on the changed pixels, by 1
+    mask = jnp.ones((1, 1))
+    plain, m0 = reconstruction_loss(recon, target, mask, jnp.int32(0), LossWeights(lpips=0.0, flow=0.0), None)
+    weighted, m1 = reconstruction_loss(
+        recon, target, mask, jnp.int32(0), LossWeights(lpips=0.0, flow=0.0, changed_pixels=2.0), None, previous=prev
+    )
+    np.testing.assert_allclose(float(plain), 4 / 64, rtol=1e-6)
+    np.testing.assert_allclose(float(m1["changed_l1"]), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(float(weighted), 4 / 64 + 2.0, rtol=1e-6)
+
+
+def test_time_padding_zeros_keeps_the_official_parameters():
+    """The default layout's variables are the official ones, path for path (checkpoints and artifacts unchanged)."""
+    paths = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(LatentActionModel(SHAPE, rngs=nnx.Rngs(0))))}
+    assert "encoder/blocks/0/peg/conv/kernel" in paths and "vq_down/0/kernel" in paths
+    free = LatentActionModel(dataclasses.replace(SHAPE, time_padding="none"), rngs=nnx.Rngs(0))
+    assert free.vq_down[0].kernel[...].shape[:3] == (1, 3, 3)
+    assert free.encoder.blocks[0].peg.conv.kernel[...].shape[:3] == (1, 3, 3)
+
+
+def test_an_unknown_time_padding_is_refused_with_its_key():
+    with pytest.raises(ValueError, match="latent.model.time_padding"):
+        LAMShape(time_padding="reflect")
