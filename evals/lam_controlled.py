@@ -67,11 +67,20 @@ VARIANTS: dict[str, dict[str, object]] = {
         "latent.model.quantize_delta": True,
         "latent.model.residual_decoder": True,
     },
+    "position_free+residual+previous": {
+        "latent.model.time_padding": "none",
+        "latent.model.quantize_delta": True,
+        "latent.model.residual_decoder": True,
+        "latent.model.decoder_context": "previous",
+    },
+    "mse": {"latent.pixel_loss": "mse"},
+    # the presets' LAM (vipra_jax/presets.py MOTION_LAM)
     "chosen": {
         "latent.model.time_padding": "none",
         "latent.model.quantize_delta": True,
         "latent.model.residual_decoder": True,
         "latent.model.decoder_context": "previous",
+        "latent.pixel_loss": "mse",
     },
 }
 GOAL = {"direction_accuracy": 0.9, "static_agreement": 0.2, "shuffled_l1_ratio": 1.5}

@@ -217,13 +217,32 @@ ADDED = {
     "tokenizer.run.fsdp": 1,  # the tokenizer stage passed fsdp=1
     "latent.model.decoder_context": "clip",  # added after the move, its default the official decoder
     "latent.max_static_agreement": 0.8,  # added after the flat layout: the motion-blindness gate
+    # added after the flat layout, their defaults the official LAM (docs/latent_actions.md); the decoder gate
+    "latent.model.time_padding": "zeros",
+    "latent.model.quantize_delta": False,
+    "latent.model.residual_decoder": False,
+    "latent.changed_pixel_weight": 0.0,
+    "latent.pixel_loss": "l1",
+    "latent.max_l1_over_copy": 1.0,
+    "latent.min_shuffled_l1_ratio": 1.1,
+    "latent.on_decoder_gate": "warn",
 }
 
 
 # Values changed on purpose since the flat layout was recorded: {preset: {key: value}}.
+# The LAM that carries the motion (docs/latent_actions.md) is the default of tiny, cpu and small; paper keeps the
+# official layout.
+_MOTION_LAM = {
+    "latent.model.time_padding": "none",
+    "latent.model.quantize_delta": True,
+    "latent.model.residual_decoder": True,
+    "latent.model.decoder_context": "previous",
+    "latent.pixel_loss": "mse",
+}
 CHANGED = {
-    "tiny": {"physics.backend": "native"},  # MuJoCo C on the CPU: MJX's compiles were most of the tiny chain's time
-    "small": {"eval.record_per_batch": 8},  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
+    "tiny": {"physics.backend": "native", **_MOTION_LAM},  # MuJoCo C: MJX's compiles were most of the tiny chain
+    "cpu": dict(_MOTION_LAM),
+    "small": {"eval.record_per_batch": 8, **_MOTION_LAM},  # two eval batches of 960 recorded 8 of a 16 montage
 }
 
 

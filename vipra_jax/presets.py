@@ -17,6 +17,19 @@ def _preset(name: str, keys: Mapping[str, Any]) -> Config:
     return override(Config(preset=name), keys)
 
 
+# The LAM whose codes carry the motion (docs/latent_actions.md; the controlled benchmark in benchmarks/RESULTS.md,
+# "Latent actions on controlled clips"): position-free latents (no zero padding along time, quantised token deltas),
+# a decoder that starts at the copy of frame t and sees frame t alone, trained on the squared pixel error (its optimum
+# moves with any motion the codes carry; L1's stays at the copy). `paper` keeps the official layout.
+MOTION_LAM = {
+    "latent.model.time_padding": "none",
+    "latent.model.quantize_delta": True,
+    "latent.model.residual_decoder": True,
+    "latent.model.decoder_context": "previous",
+    "latent.pixel_loss": "mse",
+}
+
+
 def tiny() -> Config:
     # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss; MuJoCo C physics, as on
     # any CPU: MJX's step compiles for ~30 s per program shape on 2 cores, longer than tiny's whole collect takes
@@ -25,6 +38,7 @@ def tiny() -> Config:
         "tiny",
         {
             "physics.backend": "native",
+            **MOTION_LAM,
             "latent.flow_kickin_step": 15,
             "latent.flow_warmup_steps": 10,
             "latent.flow_levels": 2,
@@ -50,6 +64,7 @@ def small() -> Config:
             "collect.max_steps": 60,
             "collect.num_envs": 512,
             "latent.frames": 8,
+            **MOTION_LAM,
             "latent.model.patch_size": 8,
             "latent.model.dim": 256,
             "latent.model.vit_depth": 4,
@@ -134,6 +149,7 @@ def cpu() -> Config:
             "collect.max_steps": 60,
             "collect.num_envs": 64,
             "latent.frames": 6,
+            **MOTION_LAM,
             "latent.model.dim": 64,
             "latent.model.vit_depth": 2,
             "latent.model.vit_heads": 4,
