@@ -1,4 +1,5 @@
-"""The LAM's quality gate on held-out codes: collapse by perplexity, unused codes, and codes blind to motion."""
+"""The LAM's quality gates on held-out clips: collapse by perplexity, unused codes, codes blind to motion, and a
+decoder that does not beat the copy or does not need its codes."""
 
 from dataclasses import dataclass
 
@@ -6,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from stages.latent import code_statistics, collapse_findings
+from stages.latent import code_statistics, collapse_findings, decoder_findings
+from vipra_jax.models.lam import LAMShape, LatentActionModel
+from vipra_jax.models.lam_stats import decoder_l1s
 
 
 @dataclass(frozen=True)
@@ -69,3 +72,41 @@ def test_the_gate_names_each_finding():
     assert findings == ["perplexity 1.00 of 4 codes is below latent.min_perplexity 2.0", "3 of 4 codes are never used"]
     # statistics written before the motion measure (no static_agreement) are judged as before
     assert collapse_findings({**stats, "perplexity": 3.0, "unique_codes": 4}, 2.0, 0.5) == []
+
+
+class OracleDecoder(nnx.Module):
+    """Codes that name the transition, and a decoder that looks its next frame up: it needs the codes entirely."""
+
+    def __init__(self, clips):
+        self.shape = _Shape(codebook_size=clips.shape[0] * (clips.shape[1] - 1))
+        self.next_frames = nnx.Variable(jnp.asarray(clips[:, 1:], jnp.float32).reshape(-1, *clips.shape[2:]) / 255)
+
+    def infer_codes(self, frames):
+        b, t = frames.shape[:2]
+        return jnp.arange(b * (t - 1)).reshape(b, t - 1, 1)
+
+    def codes_to_vectors(self, idx):
+        return idx[..., None]
+
+    def decode(self, context, codes):
+        return self.next_frames[...][codes[..., 0, 0]]
+
+
+def test_the_decoder_gate_passes_a_decoder_that_needs_its_codes():
+    clips = _clips(n=8, t=4, size=8)
+    l1s = decoder_l1s(OracleDecoder(clips), clips, seed=0)
+    assert l1s["l1"] == 0.0 and l1s["copy_l1"] > 0.05
+    assert l1s["shuffled_l1"] > 0.05 and l1s["shuffled_l1_ratio"] > 1e6
+    assert decoder_findings(l1s, max_l1_over_copy=1.0, min_shuffled_l1_ratio=1.1) == []
+
+
+def test_the_decoder_gate_fails_a_decoder_that_copies_the_previous_frame():
+    """A residual decoder at init outputs frame t whatever the codes: L1 equals copy-L1, shuffling changes nothing."""
+    shape = LAMShape(image_size=32, patch_size=8, dim=32, heads=2, dim_head=16, residual_decoder=True)
+    clips = np.random.default_rng(0).integers(0, 256, (4, 4, 32, 32, 3), np.uint8)
+    l1s = decoder_l1s(LatentActionModel(shape, rngs=nnx.Rngs(0)), clips, seed=0)
+    np.testing.assert_allclose(l1s["l1"], l1s["copy_l1"], rtol=1e-6)
+    np.testing.assert_allclose(l1s["shuffled_l1_ratio"], 1.0, rtol=1e-6)
+    findings = decoder_findings(l1s, max_l1_over_copy=1.0, min_shuffled_l1_ratio=1.1)
+    assert len(findings) == 2 and "copy-L1" in findings[0] and "does not need the codes" in findings[1]
+    assert decoder_findings(l1s, max_l1_over_copy=1.01, min_shuffled_l1_ratio=1.0) == []

@@ -28,6 +28,12 @@ def test_tiny_latent_trains_and_reports_codes(trained):
     assert sum(codes["counts"]) == codes["clips"] * (cfg.frames - 1) * m.code_grid**2
     assert 1.0 <= codes["perplexity"] <= m.codebook_size
     assert np.array(codes["counts_per_position"]).shape == (m.code_grid**2, m.codebook_size)
+    dec = codes["decoder"]  # the decoder gate's numbers, in codes.json and the manifest
+    assert set(dec) == {"l1", "shuffled_l1", "copy_l1", "l1_over_copy", "shuffled_l1_ratio"} and dec["copy_l1"] > 0
+    np.testing.assert_allclose(dec["l1_over_copy"], dec["l1"] / dec["copy_l1"], rtol=1e-9)
+    assert lam.metrics["decoder/l1"] == dec["l1"] and lam.metrics["decoder/failed"] == bool(
+        lam.metrics["decoder/findings"]
+    )
     assert not (store.root / ".work" / "latent" / lam.id).exists()  # checkpoints removed once the artifact exists
     model = load_lam(lam)
     assert model.shape.codebook_size == m.codebook_size
