@@ -2,7 +2,8 @@
 
 Builds three artifacts, in order, from one config and seed:
 - `latent`: LAM weights (`params.npz`, every variable incl. the codebook and usage counts), its shape
-  (`lam.json`), the training log (`metrics.jsonl`) and code statistics on a fixed evaluation set (`codes.json`).
+  (`lam.json`), the training log (`metrics.jsonl`) and code statistics on a fixed evaluation set (`codes.json`,
+  with the decoder's true-code, shuffled-code and copy L1 under `decoder`: the gates of docs/latent_actions.md).
 - `labels` (videos) and `demo_labels` (demos): for every step t of every episode, the codes of transitions
   t -> t+1 ... t+13 -> t+14, read from a 16-frame window [t-1 .. t+14] clamped to the episode, exactly like the
   official labeller (docs/sources.md §1): `labels.npz` maps each episode file to uint8 [T, 14, C].
