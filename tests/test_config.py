@@ -237,10 +237,28 @@ ADDED = {
     "eval.expert_actions": False,
     # the visuomotor baseline's part (docs/baseline.md), added after the flat layout: its schema defaults
     **{f"finetune.visuomotor.{k}": v for k, v in _leaves(C.to_dict(C.VisuomotorConfig())).items()},
+    # added after the flat layout, their defaults the official LAM (docs/latent_actions.md); the decoder gate
+    "latent.model.time_padding": "zeros",
+    "latent.model.quantize_delta": False,
+    "latent.model.residual_decoder": False,
+    "latent.changed_pixel_weight": 0.0,
+    "latent.pixel_loss": "l1",
+    "latent.max_l1_over_copy": 1.0,
+    "latent.min_shuffled_l1_ratio": 1.1,
+    "latent.on_decoder_gate": "warn",
 }
 
 
 # Values changed on purpose since the flat layout was recorded: {preset: {key: value}}.
+# The LAM that carries the motion (docs/latent_actions.md) is the default of tiny, cpu and small; paper keeps the
+# official layout.
+_MOTION_LAM = {
+    "latent.model.time_padding": "none",
+    "latent.model.quantize_delta": True,
+    "latent.model.residual_decoder": True,
+    "latent.model.decoder_context": "previous",
+    "latent.pixel_loss": "mse",
+}
 _BASELINE_SMALL_SHAPE = {
     "finetune.visuomotor.widths": [32, 64, 128, 256],
     "finetune.visuomotor.blocks": 2,
@@ -251,9 +269,10 @@ _BASELINE_SMALL_SHAPE = {
     "finetune.visuomotor.denoiser_blocks": 3,
 }
 CHANGED = {
-    "tiny": {"physics.backend": "native"},  # MuJoCo C on the CPU: MJX's compiles were most of the tiny chain's time
+    "tiny": {"physics.backend": "native", **_MOTION_LAM},  # MuJoCo C: MJX's compiles were most of the tiny chain
     "small": {
         "eval.record_per_batch": 8,  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
+        **_MOTION_LAM,
         **_BASELINE_SMALL_SHAPE,
         "finetune.visuomotor.optim.lr": 3e-4,
         "finetune.visuomotor.optim.warmup_steps": 200,
@@ -263,6 +282,7 @@ CHANGED = {
         "finetune.visuomotor.run.log_every": 100,
     },
     "cpu": {
+        **_MOTION_LAM,
         "finetune.visuomotor.widths": [16, 32, 64],
         "finetune.visuomotor.stem_stride": 2,
         "finetune.visuomotor.groups": 8,
