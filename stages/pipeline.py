@@ -120,7 +120,7 @@ def budget(
     cfg: Config, seed: int, store: Store, roles: Sequence[str], out: Path, log: Log = _stderr
 ) -> dict[str, dict[int, Artifact]]:
     """Success against finetune steps: for each role, one training run (its snapshots at
-    `finetune.run.snapshot_steps`) and an evaluation of each snapshot and of the final weights (`eval.snapshot_step`,
+    `finetune.run.snapshot_steps`, the baseline's at `finetune.visuomotor.run.snapshot_steps`) and an evaluation of each snapshot and of the final weights (`eval.snapshot_step`,
     a distinct eval artifact each); `out` gets budget.md (the table), budget.json and budget.png (the curves)."""
     unknown = [r for r in roles if r not in REPORT_VARIANTS]
     if unknown or not roles:
@@ -128,10 +128,12 @@ def budget(
     evals: dict[str, dict[int, Artifact]] = {}
     for role in roles:
         base = variant(cfg, REPORT_VARIANTS[role])
+        # the baseline trains with its own run part (finetune.visuomotor.run: steps and snapshots)
+        run = base.finetune.visuomotor.run if base.finetune.init == "visuomotor" else base.finetune.run
         evals[role] = {}
-        for step in (*base.finetune.run.snapshot_steps, 0):  # upstream is shared: only the eval's config differs
-            log(f"[pipeline] budget: {role} at {step or base.finetune.run.steps} finetune steps")
-            evals[role][step or base.finetune.run.steps] = build_chain(
+        for step in (*run.snapshot_steps, 0):  # upstream is shared: only the eval's config differs
+            log(f"[pipeline] budget: {role} at {step or run.steps} finetune steps")
+            evals[role][step or run.steps] = build_chain(
                 variant(base, {"eval.snapshot_step": step}), seed, store, log
             )["eval"]
     curves = {
