@@ -85,6 +85,12 @@ def score(specs: list[EpisodeSpec], out: Rollouts) -> tuple[dict[str, np.ndarray
     return m, scoring.aggregate(task, variant, m, layout)
 
 
+def _train_steps(art) -> int:
+    """The optimiser steps of a policy artifact's whole run (the baseline's run part is its own)."""
+    ft = art.manifest["config"]["finetune"]
+    return int((ft["visuomotor"] if art.stage == "finetune_visuomotor" else ft)["run"]["steps"])
+
+
 def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     c = cfg.eval
     art = inputs["policy"]
@@ -116,7 +122,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             "noise": policy.model.flow.noise_scale if policy.action.kind == "fm" else None,
             # the optimiser steps behind the evaluated weights: a snapshot's, or the run's whole
             "snapshot_step": c.snapshot_step,
-            "train_steps": c.snapshot_step or art.manifest["config"]["finetune"]["run"]["steps"],
+            "train_steps": c.snapshot_step or _train_steps(art),
         },
         "execute_steps": c.execute_steps,
         "episodes": len(specs),
