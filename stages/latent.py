@@ -200,7 +200,8 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         msg = f"latent: the codebook has collapsed on {len(eval_ids)} {where} clips: " + "; ".join(findings)
         if c.on_collapse == "refuse":
             raise ConfigError(msg + " (latent.on_collapse refuse)")
-        print(f"warning: {msg}", file=sys.stderr)
+        tiny = "; expected at the tiny preset (tens of steps on a few clips: its codes never spread out), not a fault"
+        print(f"warning: {msg}" + (tiny if cfg.preset == "tiny" else ""), file=sys.stderr)
     shape = lam_shape(cfg)
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),

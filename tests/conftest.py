@@ -4,6 +4,8 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 
 
+import time  # noqa: E402
+
 import pytest  # noqa: E402
 
 # Modules that read the same session fixture (`expert_episodes`, below): on one worker, it runs once.
@@ -35,6 +37,26 @@ def _group(item) -> str:
     return mark.args[0] if mark.args else mark.kwargs.get("name", "")
 
 
+# `make test-fast` leaves out the tests marked `heavy`: those that read the tiny chain or the MJX expert run (the
+# session fixtures below, minutes to build), and the modules whose own fixtures compile MJX programs or run stages
+# in subprocesses (each a minute or more on 2 cores; `--durations` of a full run).
+HEAVY_FIXTURES = {"collected", "expert_env", "expert_episodes"}
+HEAVY_MODULES = {
+    "test_envs.py",
+    "test_replay_demos.py",
+    "test_brax.py",
+    "test_kill_resume.py",
+    "test_native.py",
+    "test_eval.py",
+    "test_frame_fidelity.py",
+}
+
+
+def is_heavy(filename: str, fixtures) -> bool:
+    """Whether a test belongs to the full suite only (not `make test-fast`)."""
+    return filename in HEAVY_MODULES or bool(HEAVY_FIXTURES & set(fixtures))
+
+
 def pytest_collection_modifyitems(config, items):
     # `--dist loadgroup` sends every unmarked test to whichever worker is free, so a module-scoped fixture (a
     # compiled env, a built demos artifact) is built once per worker that runs one of its tests. Keep each
@@ -42,8 +64,86 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(module_group(item.path.name)))
+        if is_heavy(item.path.name, getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.heavy)
     rank = {g: i for i, g in enumerate(FIRST)}
     items.sort(key=lambda item: rank.get(_group(item), len(FIRST)))  # stable: collection order within a rank
+
+
+# ------------------------------------------------------------------ progress by group
+# A full run is 20+ minutes of dots: one line per finished group (its tests, failures, seconds) with the run's
+# count and elapsed time, so a reader knows how far it is. Under pytest-xdist the controller prints it: it sees
+# every worker's reports, and names each test's group from its file as `module_group` does.
+class Progress:
+    def __init__(self) -> None:
+        self.total: dict[str, int] = {}  # group -> tests
+        self.done: dict[str, int] = {}
+        self.failed: dict[str, set[str]] = {}
+        self.started: dict[str, float] = {}
+        self.t0 = time.monotonic()
+        self.config = None  # the process that prints: not an xdist worker
+
+    @staticmethod
+    def group(nodeid: str) -> str:
+        return module_group(nodeid.split("::", 1)[0].rsplit("/", 1)[-1])
+
+    def collected(self, nodeids) -> None:
+        if self.total:  # xdist: every worker collects the same tests; the first one's count is the count
+            return
+        for i in nodeids:
+            g = self.group(i)
+            self.total[g] = self.total.get(g, 0) + 1
+
+    def start(self, nodeid: str) -> None:
+        self.started.setdefault(self.group(nodeid), time.monotonic())
+
+    def report(self, rep) -> None:
+        g = self.group(rep.nodeid)
+        if rep.failed:
+            self.failed.setdefault(g, set()).add(rep.nodeid)
+        if rep.when == "teardown":  # every test's last report, whatever its outcome
+            self.done[g] = self.done.get(g, 0) + 1
+            reporter = self.config and self.config.pluginmanager.get_plugin("terminalreporter")
+            if self.done[g] == self.total.get(g) and reporter:
+                if reporter._tw.width_of_current_line:  # after a row of dots
+                    reporter.write("\n")
+                reporter.write_line(self.line(g, time.monotonic()))
+
+    def line(self, g: str, now: float) -> str:
+        n, bad = self.total[g], len(self.failed.get(g, ()))
+        m, s = divmod(int(now - self.t0), 60)
+        finished = sum(1 for k, v in self.total.items() if self.done.get(k) == v)
+        return (
+            f"[progress] {g}: {n} test{'s' * (n != 1)}"
+            + (f", {bad} failed" if bad else "")
+            + f" in {now - self.started.get(g, now):.0f}s; {sum(self.done.values())}/{sum(self.total.values())} "
+            f"tests, {finished}/{len(self.total)} groups, {m}:{s:02d} elapsed"
+        )
+
+
+_PROGRESS = Progress()
+
+
+def pytest_configure(config):
+    if not hasattr(config, "workerinput"):
+        _PROGRESS.config = config
+
+
+def pytest_collection_finish(session):
+    _PROGRESS.collected(item.nodeid for item in session.items)
+
+
+def pytest_runtest_logstart(nodeid, location):
+    _PROGRESS.start(nodeid)
+
+
+def pytest_runtest_logreport(report):
+    _PROGRESS.report(report)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_node_collection_finished(node, ids):
+    _PROGRESS.collected(ids)
 
 
 # ------------------------------------------------------------------ the scripted expert through the eval loop
