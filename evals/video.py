@@ -1,15 +1,26 @@
-"""Montages of episode batches: an mp4 (OpenCV) with one tile per episode, and a still PNG strip for docs."""
+"""Montages of episode batches: an H.264 mp4 with one tile per episode, and a still PNG strip for docs.
+
+The mp4 is H.264 (libx264 through PyAV's FFmpeg) in yuv420p with the index up front (`faststart`): what browsers,
+the report page (evals/report_html.py) and most previews play. One encoder thread, so two builds of the same frames
+give the same bytes (the montage is an eval payload file, hashed in its manifest and compared by `make repro`).
+"""
 
 from __future__ import annotations
 
 import math
 import os
 from collections.abc import Sequence
+from fractions import Fraction
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 from jaxtyping import UInt8
+
+# x264's constant-quality factor: 17 is near transparent for these flat, rendered frames (tests/test_video.py
+# decodes a montage back within a few grey levels) and keeps a 16-episode 64 px montage near 100 kB.
+CRF = 17
 
 
 def tile(
@@ -47,22 +58,35 @@ def write_montage(
     labels: Sequence[str] | None = None,
     scale: int = 2,
 ) -> Path:
-    """Write an mp4 where tile i shows episode i; returns the path."""
+    """Write an H.264 mp4 where tile i shows episode i; returns the path. A grid of odd height or width gets one
+    black row or column (yuv420p needs even sizes)."""
     episodes = np.asarray(episodes)
     if episodes.ndim != 5 or episodes.shape[-1] != 3 or episodes.dtype != np.uint8:
         raise ValueError(f"episodes: expected uint8 [B, T, H, W, 3], got {episodes.dtype} {episodes.shape}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    first = tile(episodes[:, 0], cols, labels, scale)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (first.shape[1], first.shape[0]))
-    if not writer.isOpened():
-        raise RuntimeError(f"{path}: OpenCV could not open an mp4 writer")
-    try:
-        for t in range(episodes.shape[1]):
-            writer.write(tile(episodes[:, t], cols, labels, scale)[..., ::-1])
-    finally:
-        writer.release()
+    frames = [tile(episodes[:, t], cols, labels, scale) for t in range(episodes.shape[1])]
+    h, w = frames[0].shape[:2]
+    pad = ((0, h % 2), (0, w % 2), (0, 0))
+    with av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"}) as out:
+        stream = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+        stream.width, stream.height = w + w % 2, h + h % 2
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"crf": str(CRF), "preset": "medium", "threads": "1"}
+        stream.codec_context.thread_count = 1
+        for img in frames:
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(np.pad(img, pad), format="rgb24")))
+        out.mux(stream.encode())  # flush the encoder's delayed frames
     return path
+
+
+def read_video(path: str | os.PathLike[str]) -> tuple[UInt8[np.ndarray, "T H W 3"], str, float]:
+    """Every frame of a video file as RGB, its codec's name and its duration in seconds (for tests and checks)."""
+    with av.open(str(path)) as f:
+        stream = f.streams.video[0]
+        frames = np.stack([fr.to_ndarray(format="rgb24") for fr in f.decode(stream)])
+        seconds = float(stream.duration * stream.time_base) if stream.duration else len(frames) / float(stream.rate)
+        return frames, stream.codec_context.name, seconds
 
 
 def filmstrip(episodes: UInt8[np.ndarray, "B T H W 3"], num_frames: int = 8, scale: int = 2) -> np.ndarray:
