@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
+from evals.report_html import write_report_html
 from stages import collect, evaluate, finetune, latent, pretrain, tokenizer
 from stages.runner import build, seed_arg
 from vipra_jax import config as config_lib
@@ -162,6 +163,15 @@ def _print_file(art: Artifact, rel: str) -> None:
     print(f"({art.stage}/{art.id}: {art.path})")
 
 
+def _print_pages(store: Store, art: Artifact) -> None:
+    """Where to look: each evaluation's montage, then (the last line) the report's page for a browser."""
+    for role, eval_id in art.inputs.items():
+        ev = store.find(eval_id, verify=False)
+        if "montage.mp4" in ev.files:
+            print(f"montage {role}: {ev.file('montage.mp4')}")
+    print(f"open in a browser: {write_report_html(store, art).resolve()}")
+
+
 def _strip(argv: Sequence[str], flags: Sequence[str]) -> list[str]:
     """argv without the given `--flag VALUE` / `--flag=VALUE` options."""
     out, skip = [], False
@@ -195,14 +205,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "eval":
             _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
         elif args.command == "report":
-            _print_file(report(cfg, args.seed, store), "report.md")
+            art = report(cfg, args.seed, store)
+            _print_file(art, "report.md")
+            _print_pages(store, art)
         elif args.command == "demo":
             t0 = time.perf_counter()
             art = report(cfg, args.seed, store, roles=("vipra_fm", "scratch_fm"))
             _print_file(art, "report.md")
             print(f"demo: {time.perf_counter() - t0:.0f}s")
+            _print_pages(store, art)
         elif args.command == "ablations":
-            _print_file(ablations(cfg, args.seed, store), "ablations.md")
+            art = ablations(cfg, args.seed, store)
+            _print_file(art, "ablations.md")
+            _print_pages(store, art)
         else:
             overrides = [a for a in argv if a not in ("repro",)]
             overrides = _strip(overrides, ("--seed", "--store", "--repro-dir"))
