@@ -30,7 +30,7 @@ help: ## this list (the default goal): every target and what it does
 
 # One line, and the closest preset, for a PRESET that is not one (config.preset names the presets, not the closest).
 preset-check:
-	@$(PY) -c 'import difflib, sys; from vipra_jax.presets import PRESETS; p = sys.argv[1]; close = difflib.get_close_matches(p, sorted(PRESETS), 1); hint = f" (did you mean {close[0]}?)" if close else ""; p in PRESETS or sys.exit(f"make: PRESET={p} is not a preset{hint}; expected one of {\", \".join(sorted(PRESETS))}")' '$(PRESET)'
+	@$(PY) -c 'import difflib, sys; from vipra_jax.presets import PRESETS; p = sys.argv[1]; names = ", ".join(sorted(PRESETS)); close = difflib.get_close_matches(p, sorted(PRESETS), 1); hint = f" (did you mean {close[0]}?)" if close else ""; p in PRESETS or sys.exit(f"make: PRESET={p} is not a preset{hint}; expected one of {names}")' '$(PRESET)'
 
 setup: ## create .venv and install the package with dev tools
 	$(PYTHON) -m venv $(VENV)

@@ -38,17 +38,28 @@ def _group(item) -> str:
 
 
 # `make test-fast` leaves out the tests marked `heavy`: those that read the tiny chain or the MJX expert run (the
-# session fixtures below, minutes to build), and the modules whose own fixtures compile MJX programs or run stages
-# in subprocesses (each a minute or more on 2 cores; `--durations` of a full run).
+# session fixtures below, minutes to build), and the modules whose tests compile MJX programs, train models or run
+# stages in subprocesses: each a minute or more of XLA compiles on 2 cores (the groups' `[progress]` seconds).
 HEAVY_FIXTURES = {"collected", "expert_env", "expert_episodes"}
 HEAVY_MODULES = {
+    # MJX programs
     "test_envs.py",
     "test_replay_demos.py",
     "test_brax.py",
-    "test_kill_resume.py",
     "test_native.py",
     "test_eval.py",
     "test_frame_fidelity.py",
+    # stage builds in subprocesses
+    "test_kill_resume.py",
+    # model compiles and short trainings (loaded 2-core machine: 70-560 s of wall time each)
+    "test_transformer.py",
+    "test_policy.py",
+    "test_tokenizer.py",
+    "test_serving.py",
+    "test_video_model.py",
+    "test_nsvq.py",
+    "test_train.py",
+    "test_labelling.py",
 }
 
 
