@@ -72,11 +72,15 @@ def _jsonl(path: Path) -> list[dict]:
 
 def gather(store: Store, report: Artifact) -> ReportPage:
     """What the page shows, read from the report artifact and the artifacts upstream of it."""
-    data_file = next((f for f in report.files if f.endswith(".json")), None)
+
+    def named(ext: str) -> str | None:  # report.json / ablations.json: the stage's own, else the first one
+        own = f"{report.stage}{ext}"
+        return own if own in report.files else next((f for f in report.files if f.endswith(ext)), None)
+
+    data_file, md = named(".json"), named(".md")
     if data_file is None:
         raise ArtifactError(f"{report.stage}/{report.id}: no .json data file to render (it has {report.files})")
     page = ReportPage(f"{report.stage}/{report.id}", json.loads(report.file(data_file).read_text()))
-    md = next((f for f in report.files if f.endswith(".md")), None)
     page.markdown = report.file(md).read_text() if md else ""
     page.figures = {f: report.file(f).read_bytes() for f in report.files if f.endswith(".png")}
     index = {a.id: a for a in store.list()}

@@ -4,6 +4,7 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 
 
+import resource  # noqa: E402
 import time  # noqa: E402
 
 import pytest  # noqa: E402
@@ -85,10 +86,31 @@ def pytest_collection_modifyitems(config, items):
 # A full run is 20+ minutes of dots: one line per finished group (its tests, failures, seconds) with the run's
 # count and elapsed time, so a reader knows how far it is. Under pytest-xdist the controller prints it: it sees
 # every worker's reports, and names each test's group from its file as `module_group` does.
+def _cpu_seconds() -> float:
+    """CPU time of this process (every thread: XLA compiles on its own) and of its finished subprocesses."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+_CPU_AT_SETUP = pytest.StashKey[float]()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    # a test's CPU seconds, setup (and the fixtures it builds) to teardown, ride on its teardown report: the xdist
+    # controller receives them with the report
+    if call.when == "setup":
+        item.stash[_CPU_AT_SETUP] = _cpu_seconds()
+    outcome = yield
+    if call.when == "teardown" and _CPU_AT_SETUP in item.stash:
+        outcome.get_result().user_properties.append(("cpu_seconds", _cpu_seconds() - item.stash[_CPU_AT_SETUP]))
+
+
 class Progress:
     def __init__(self) -> None:
         self.total: dict[str, int] = {}  # group -> tests
         self.done: dict[str, int] = {}
+        self.cpu: dict[str, float] = {}
         self.failed: dict[str, set[str]] = {}
         self.started: dict[str, float] = {}
         self.t0 = time.monotonic()
@@ -114,6 +136,7 @@ class Progress:
             self.failed.setdefault(g, set()).add(rep.nodeid)
         if rep.when == "teardown":  # every test's last report, whatever its outcome
             self.done[g] = self.done.get(g, 0) + 1
+            self.cpu[g] = self.cpu.get(g, 0.0) + dict(rep.user_properties).get("cpu_seconds", 0.0)
             reporter = self.config and self.config.pluginmanager.get_plugin("terminalreporter")
             if self.done[g] == self.total.get(g) and reporter:
                 if reporter._tw.width_of_current_line:  # after a row of dots
@@ -127,8 +150,9 @@ class Progress:
         return (
             f"[progress] {g}: {n} test{'s' * (n != 1)}"
             + (f", {bad} failed" if bad else "")
-            + f" in {now - self.started.get(g, now):.0f}s; {sum(self.done.values())}/{sum(self.total.values())} "
-            f"tests, {finished}/{len(self.total)} groups, {m}:{s:02d} elapsed"
+            + f" in {now - self.started.get(g, now):.0f}s ({self.cpu.get(g, 0):.0f} CPU-s); "
+            f"{sum(self.done.values())}/{sum(self.total.values())} tests, {finished}/{len(self.total)} groups, "
+            f"{m}:{s:02d} elapsed, {sum(self.cpu.values()):.0f} CPU-s in tests"
         )
 
 
