@@ -128,7 +128,7 @@ def _fmt(v) -> str:
     if isinstance(v, bool) or v is None:
         return str(v).lower()
     if isinstance(v, float):
-        return f"{v:.4g}"
+        return f"{v + 0.0:.4g}"  # + 0.0: -0.0 reads as 0
     if isinstance(v, int | str):
         return str(v)
     return json.dumps(v, sort_keys=True)
