@@ -195,3 +195,16 @@ def test_the_tiny_chains_report_page_has_every_stages_curves_and_plays(evaluated
     (video,) = run.value["videos"]
     max_steps = C.preset("tiny").eval.max_steps
     assert video["error"] is None and video["duration"] == pytest.approx(max_steps / 5, abs=0.05)
+
+
+def test_the_pipeline_names_the_montages_and_ends_with_the_pages_path(toy_report, tmp_path, monkeypatch, capsys):
+    from stages import pipeline
+
+    store, report = toy_report
+    monkeypatch.chdir(tmp_path)
+    pipeline._print_pages(store, report)
+    lines = capsys.readouterr().out.splitlines()
+    for role, eval_id in report.inputs.items():
+        assert f"montage {role}: {store.find(eval_id).file('montage.mp4')}" in lines
+    page = tmp_path / "reports" / report.stage / report.id / "report.html"
+    assert lines[-1] == f"open in a browser: {page}" and page.read_text().startswith("<!DOCTYPE html>")
