@@ -99,6 +99,8 @@ def gather(store: Store, report: Artifact) -> ReportPage:
             page.montages[label] = ev.file("montage.mp4").read_bytes()
         for a in _ancestors(ev, index):
             users.setdefault(a.id, []).append(label)
+    order = {label: i for i, label in enumerate(page.data)}  # the montages in the data's column order
+    page.montages = dict(sorted(page.montages.items(), key=lambda kv: order.get(kv[0], len(order))))
     for a in sorted((index[i] for i in users), key=lambda a: (a.manifest["created"], a.stage, a.id)):
         if "metrics.jsonl" in a.files:
             page.curves.append(Curve(f"{a.stage}/{a.id}", users[a.id], _jsonl(a.file("metrics.jsonl"))))

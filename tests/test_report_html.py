@@ -101,7 +101,7 @@ def test_gather_reads_the_report_and_everything_upstream(toy_report):
     store, report = toy_report
     page = H.gather(store, report)
     assert set(page.data) == {"ViPRA-FM", "Scratch-FM", "Baseline"}
-    assert set(page.montages) == {"ViPRA-FM", "Scratch-FM"}  # each eval's montage under its column's label
+    assert list(page.montages) == ["ViPRA-FM", "Scratch-FM"]  # each eval's montage under its column's label
     assert all(m[4:8] == b"ftyp" for m in page.montages.values())
     assert [c.artifact.split("/")[0] for c in page.curves] == ["toy_policy"]  # the shared policy, once
     assert sorted(page.curves[0].used_by) == ["Scratch-FM", "ViPRA-FM"] and len(page.curves[0].rows) == 10
