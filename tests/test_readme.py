@@ -49,8 +49,15 @@ def _venv(name: str) -> list[str]:
     return [sys.executable] if name == "python" else [sys.executable, "-m", "stages.cli"]
 
 
+def _env(**extra: str) -> dict[str, str]:
+    """This environment as a user's shell has it: without the variables of a make that runs the suite (`make
+    test`), which would turn a `make` started here into a sub-make (`make[1]: ...`)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS", "MAKEFILES")}
+    return {**env, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), **extra}
+
+
 def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = _env()
     return subprocess.run(cmd, cwd=kw.pop("cwd", ROOT), env=env, capture_output=True, text=True, timeout=180, **kw)
 
 
@@ -140,7 +147,7 @@ def test_make_clean_names_the_caches_it_leaves(tmp_path):
     lpips.mkdir()
     xla.mkdir()
     args = ["make", "-s", "-f", str(ROOT / "Makefile"), "clean", f"VIPRA_CACHE={lpips}"]
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(xla)}
+    env = _env(JAX_COMPILATION_CACHE_DIR=str(xla))
     out = subprocess.run(args, cwd=work, env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert (
