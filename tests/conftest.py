@@ -41,7 +41,7 @@ def _group(item) -> str:
 # `make test-fast` leaves out the tests marked `heavy`: those that read the tiny chain or the MJX expert run (the
 # session fixtures below, minutes to build), and the modules whose tests compile MJX programs, train models or run
 # stages in subprocesses: each a minute or more of XLA compiles on 2 cores (the groups' `[progress]` seconds).
-# What is left (~300 tests) took 296 CPU-seconds with a cold compile cache (README, "Tests and their times").
+# What is left (~300 tests) takes ~295 CPU-seconds with a cold compile cache (README, "Tests and their times").
 HEAVY_FIXTURES = {"collected", "expert_env", "expert_episodes"}
 HEAVY_MODULES = {
     # MJX programs
