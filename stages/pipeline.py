@@ -27,6 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from evals import report as R
+from evals.report_html import write_report_html
 from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor
 from stages.runner import build, seed_arg
 from vipra_jax import config as config_lib
@@ -217,6 +218,15 @@ def _print_file(art: Artifact, rel: str) -> None:
     print(f"({art.stage}/{art.id}: {art.path})")
 
 
+def _print_pages(store: Store, art: Artifact) -> None:
+    """Where to look: each evaluation's montage, then (the last line) the report's page for a browser."""
+    for role, eval_id in art.inputs.items():
+        ev = store.find(eval_id, verify=False)
+        if "montage.mp4" in ev.files:
+            print(f"montage {role}: {ev.file('montage.mp4')}")
+    print(f"open in a browser: {write_report_html(store, art).resolve()}")
+
+
 def _strip(argv: Sequence[str], flags: Sequence[str]) -> list[str]:
     """argv without the given `--flag VALUE` / `--flag=VALUE` options."""
     out, skip = [], False
@@ -252,14 +262,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "eval":
             _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
         elif args.command == "report":
-            _print_file(report(cfg, args.seed, store), "report.md")
+            art = report(cfg, args.seed, store)
+            _print_file(art, "report.md")
+            _print_pages(store, art)
         elif args.command == "demo":
             t0 = time.perf_counter()
             art = report(cfg, args.seed, store, roles=DEMO_ROLES)
             _print_file(art, "report.md")
             print(f"demo: {time.perf_counter() - t0:.0f}s")
+            _print_pages(store, art)
         elif args.command == "ablations":
-            _print_file(ablations(cfg, args.seed, store), "ablations.md")
+            art = ablations(cfg, args.seed, store)
+            _print_file(art, "ablations.md")
+            _print_pages(store, art)
         elif args.command == "budget":
             roles = [r.strip() for r in args.roles.split(",") if r.strip()]
             budget(cfg, args.seed, store, roles, Path(args.out))
