@@ -121,8 +121,9 @@ def budget(
     cfg: Config, seed: int, store: Store, roles: Sequence[str], out: Path, log: Log = _stderr
 ) -> dict[str, dict[int, Artifact]]:
     """Success against finetune steps: for each role, one training run (its snapshots at
-    `finetune.run.snapshot_steps`, the baseline's at `finetune.visuomotor.run.snapshot_steps`) and an evaluation of each snapshot and of the final weights (`eval.snapshot_step`,
-    a distinct eval artifact each); `out` gets budget.md (the table), budget.json and budget.png (the curves)."""
+    `finetune.run.snapshot_steps`, the baseline's at `finetune.visuomotor.run.snapshot_steps`) and an evaluation of
+    each snapshot and of the final weights (`eval.snapshot_step`, a distinct eval artifact each); `out` gets
+    budget.md (the table), budget.json and budget.png (the curves)."""
     unknown = [r for r in roles if r not in REPORT_VARIANTS]
     if unknown or not roles:
         raise ConfigError(f"budget --roles: {unknown or 'none'}; expected some of {', '.join(REPORT_VARIANTS)}")
@@ -134,9 +135,9 @@ def budget(
         evals[role] = {}
         for step in (*run.snapshot_steps, 0):  # upstream is shared: only the eval's config differs
             log(f"[pipeline] budget: {role} at {step or run.steps} finetune steps")
-            evals[role][step or run.steps] = build_chain(
-                variant(base, {"eval.snapshot_step": step}), seed, store, log
-            )["eval"]
+            evals[role][step or run.steps] = build_chain(variant(base, {"eval.snapshot_step": step}), seed, store, log)[
+                "eval"
+            ]
     curves = {
         evaluate.REPORT_COLUMNS.get(role, role): {
             steps: json.loads(art.file("summary.json").read_text()) for steps, art in by_step.items()
