@@ -56,32 +56,29 @@ SQUARE_LABELS = (STILL, UP, DOWN, LEFT, RIGHT)
 GRIPPER_LABELS = (STILL, OPEN, CLOSE)
 _MOVES = {STILL: (0, 0), UP: (-1, 0), DOWN: (1, 0), LEFT: (0, -1), RIGHT: (0, 1)}  # (dy, dx) per step
 
-# The LAM layouts compared (config overrides on the preset). "official" is ViPRA's; each other row adds one change.
+# The LAM layouts compared: the official layout (set explicitly: the presets' defaults are not it any more) and each
+# change on top of it; "chosen" is the presets' LAM (vipra_jax/presets.py MOTION_LAM).
+OFFICIAL: dict[str, object] = {
+    "latent.model.time_padding": "zeros",
+    "latent.model.quantize_delta": False,
+    "latent.model.residual_decoder": False,
+    "latent.model.decoder_context": "clip",
+    "latent.pixel_loss": "l1",
+    "latent.changed_pixel_weight": 0.0,
+}
+_POSITION_FREE = {"latent.model.time_padding": "none", "latent.model.quantize_delta": True}
+_RESIDUAL = {"latent.model.residual_decoder": True}
+_PREVIOUS = {"latent.model.decoder_context": "previous"}
+_MSE = {"latent.pixel_loss": "mse"}
 VARIANTS: dict[str, dict[str, object]] = {
-    "official": {},
-    "previous": {"latent.model.decoder_context": "previous"},
-    "position_free": {"latent.model.time_padding": "none", "latent.model.quantize_delta": True},
-    "residual": {"latent.model.residual_decoder": True},
-    "position_free+residual": {
-        "latent.model.time_padding": "none",
-        "latent.model.quantize_delta": True,
-        "latent.model.residual_decoder": True,
-    },
-    "position_free+residual+previous": {
-        "latent.model.time_padding": "none",
-        "latent.model.quantize_delta": True,
-        "latent.model.residual_decoder": True,
-        "latent.model.decoder_context": "previous",
-    },
-    "mse": {"latent.pixel_loss": "mse"},
-    # the presets' LAM (vipra_jax/presets.py MOTION_LAM)
-    "chosen": {
-        "latent.model.time_padding": "none",
-        "latent.model.quantize_delta": True,
-        "latent.model.residual_decoder": True,
-        "latent.model.decoder_context": "previous",
-        "latent.pixel_loss": "mse",
-    },
+    "official": OFFICIAL,
+    "previous": {**OFFICIAL, **_PREVIOUS},
+    "position_free": {**OFFICIAL, **_POSITION_FREE},
+    "residual": {**OFFICIAL, **_RESIDUAL},
+    "mse": {**OFFICIAL, **_MSE},
+    "position_free+residual": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL},
+    "position_free+residual+previous": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS},
+    "chosen": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS, **_MSE},
 }
 GOAL = {"direction_accuracy": 0.9, "static_agreement": 0.2, "shuffled_l1_ratio": 1.5}
 
@@ -374,7 +371,7 @@ def _parse_variant(text: str) -> tuple[str, dict[str, object]]:
     pairs = [p.partition("=") for p in spec.split(",")]
     if any(not sep for _, sep, _ in pairs):
         raise SystemExit(f"--variants: {text!r}: expected name:key=value,key=value")
-    return name, {k: v for k, _, v in pairs}
+    return name, {**OFFICIAL, **{k: v for k, _, v in pairs}}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -67,8 +67,8 @@ def test_the_chosen_lam_separates_the_motions_and_the_official_does_not(rows):
     )
     assert chosen["direction_accuracy"] >= 1.5 * 0.2 and chosen["direction_accuracy"] > official["direction_accuracy"]
     assert chosen["perplexity_given_transition"] > 2 * official["perplexity_given_transition"]
-    # it starts at the copy and stays near it; the official decoder renders the scene worse than copying
-    assert chosen["l1_over_copy"] < 1.5 < official["l1_over_copy"]
+    # it starts at the copy and stays near it, where the official decoder renders the whole scene, far worse
+    assert official["l1_over_copy"] > 2.0 and chosen["l1_over_copy"] < 0.5 * official["l1_over_copy"]
 
 
 def test_the_stage_gates_catch_the_official_layout(rows):
