@@ -7,6 +7,7 @@ import pytest
 
 from evals import lam_controlled as lc
 from stages.latent import collapse_findings, decoder_findings
+from vipra_jax import presets
 
 STEPS = 200
 
@@ -19,6 +20,17 @@ def rows():
         )
         for name in ("official", "chosen")
     }
+
+
+def test_the_benchmarks_chosen_lam_is_the_presets_and_official_is_the_paper_layout():
+    assert {k: lc.VARIANTS["chosen"][k] for k in presets.MOTION_LAM} == presets.MOTION_LAM
+    paper = lc.bench_config("paper", 32, 10, {})
+    official = lc.bench_config("tiny", 32, 10, lc.VARIANTS["official"])
+    for key in lc.OFFICIAL:
+        section, _, leaf = key.rpartition(".")
+        part = official.latent.model if section.endswith("model") else official.latent
+        want = paper.latent.model if section.endswith("model") else paper.latent
+        assert getattr(part, leaf) == getattr(want, leaf), key
 
 
 def test_the_clips_move_as_labelled():

@@ -21,7 +21,10 @@ def test_tiny_latent_trains_and_reports_codes(trained):
     m, run = cfg.model, cfg.run
     rows = [json.loads(line) for line in lam.file("metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(run.log_every, run.steps + 1, run.log_every))
-    assert rows[-1]["l1"] < rows[0]["l1"]  # it learns
+    # it learns: the pixel term it trains (MSE from the copy in the tiny preset's residual LAM) plus LPIPS falls (the
+    # flow term kicks in mid-run, so the whole loss need not)
+    objective = [r["pixel"] + cfg.lpips_weight * r["lpips"] for r in rows]
+    assert objective[-1] < objective[0]
     assert rows[0]["flow_weight"] == 0 and rows[-1]["flow_weight"] > 0  # the flow term kicked in mid-run
     assert all(np.isfinite(r["loss"]) for r in rows)
     codes = json.loads(lam.file("codes.json").read_text())
