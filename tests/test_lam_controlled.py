@@ -7,7 +7,7 @@ import pytest
 
 from evals import lam_controlled as lc
 from stages.latent import collapse_findings, decoder_findings
-from vipra_jax import presets
+from vipra_jax import config as C
 
 STEPS = 200
 
@@ -23,7 +23,10 @@ def rows():
 
 
 def test_the_benchmarks_chosen_lam_is_the_presets_and_official_is_the_paper_layout():
-    assert {k: lc.VARIANTS["chosen"][k] for k in presets.MOTION_LAM} == presets.MOTION_LAM
+    for name in ("tiny", "cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
+        assert C.to_dict(lc.bench_config(name, 32, 10, lc.VARIANTS["chosen"])) == C.to_dict(
+            lc.bench_config(name, 32, 10, {})
+        )
     paper = lc.bench_config("paper", 32, 10, {})
     official = lc.bench_config("tiny", 32, 10, lc.VARIANTS["official"])
     for key in lc.OFFICIAL:

@@ -17,19 +17,6 @@ def _preset(name: str, keys: Mapping[str, Any]) -> Config:
     return override(Config(preset=name), keys)
 
 
-# The LAM whose codes carry the motion (docs/latent_actions.md; the controlled benchmark in benchmarks/RESULTS.md,
-# "Latent actions on controlled clips"): position-free latents (no zero padding along time, quantised token deltas),
-# a decoder that starts at the copy of frame t and sees frame t alone, trained on the squared pixel error (its optimum
-# moves with any motion the codes carry; L1's stays at the copy). `paper` keeps the official layout.
-MOTION_LAM = {
-    "latent.model.time_padding": "none",
-    "latent.model.quantize_delta": True,
-    "latent.model.residual_decoder": True,
-    "latent.model.decoder_context": "previous",
-    "latent.pixel_loss": "mse",
-}
-
-
 def tiny() -> Config:
     # the flow term kicks in mid-run, on a cheap estimator, so CI exercises the whole loss; MuJoCo C physics, as on
     # any CPU: MJX's step compiles for ~30 s per program shape on 2 cores, longer than tiny's whole collect takes
@@ -38,7 +25,13 @@ def tiny() -> Config:
         "tiny",
         {
             "physics.backend": "native",
-            **MOTION_LAM,
+            # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
+            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            "latent.model.time_padding": "none",
+            "latent.model.quantize_delta": True,
+            "latent.model.residual_decoder": True,
+            "latent.model.decoder_context": "previous",
+            "latent.pixel_loss": "mse",
             "latent.flow_kickin_step": 15,
             "latent.flow_warmup_steps": 10,
             "latent.flow_levels": 2,
@@ -64,7 +57,13 @@ def small() -> Config:
             "collect.max_steps": 60,
             "collect.num_envs": 512,
             "latent.frames": 8,
-            **MOTION_LAM,
+            # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
+            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            "latent.model.time_padding": "none",
+            "latent.model.quantize_delta": True,
+            "latent.model.residual_decoder": True,
+            "latent.model.decoder_context": "previous",
+            "latent.pixel_loss": "mse",
             "latent.model.patch_size": 8,
             "latent.model.dim": 256,
             "latent.model.vit_depth": 4,
@@ -149,7 +148,13 @@ def cpu() -> Config:
             "collect.max_steps": 60,
             "collect.num_envs": 64,
             "latent.frames": 6,
-            **MOTION_LAM,
+            # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
+            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            "latent.model.time_padding": "none",
+            "latent.model.quantize_delta": True,
+            "latent.model.residual_decoder": True,
+            "latent.model.decoder_context": "previous",
+            "latent.pixel_loss": "mse",
             "latent.model.dim": 64,
             "latent.model.vit_depth": 2,
             "latent.model.vit_heads": 4,
