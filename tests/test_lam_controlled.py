@@ -7,6 +7,7 @@ import pytest
 
 from evals import lam_controlled as lc
 from stages.latent import collapse_findings, decoder_findings
+from vipra_jax import config as C
 
 STEPS = 200
 
@@ -19,6 +20,20 @@ def rows():
         )
         for name in ("official", "chosen")
     }
+
+
+def test_the_benchmarks_chosen_lam_is_the_presets_and_official_is_the_paper_layout():
+    for name in ("tiny", "cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
+        assert C.to_dict(lc.bench_config(name, 32, 10, lc.VARIANTS["chosen"])) == C.to_dict(
+            lc.bench_config(name, 32, 10, {})
+        )
+    paper = lc.bench_config("paper", 32, 10, {})
+    official = lc.bench_config("tiny", 32, 10, lc.VARIANTS["official"])
+    for key in lc.OFFICIAL:
+        section, _, leaf = key.rpartition(".")
+        part = official.latent.model if section.endswith("model") else official.latent
+        want = paper.latent.model if section.endswith("model") else paper.latent
+        assert getattr(part, leaf) == getattr(want, leaf), key
 
 
 def test_the_clips_move_as_labelled():
@@ -67,8 +82,8 @@ def test_the_chosen_lam_separates_the_motions_and_the_official_does_not(rows):
     )
     assert chosen["direction_accuracy"] >= 1.5 * 0.2 and chosen["direction_accuracy"] > official["direction_accuracy"]
     assert chosen["perplexity_given_transition"] > 2 * official["perplexity_given_transition"]
-    # it starts at the copy and stays near it; the official decoder renders the scene worse than copying
-    assert chosen["l1_over_copy"] < 1.5 < official["l1_over_copy"]
+    # it starts at the copy and stays near it, where the official decoder renders the whole scene, far worse
+    assert official["l1_over_copy"] > 2.0 and chosen["l1_over_copy"] < 0.5 * official["l1_over_copy"]
 
 
 def test_the_stage_gates_catch_the_official_layout(rows):
