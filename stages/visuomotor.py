@@ -110,10 +110,10 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
 
     trained, last = train_model(
         model,
-        c.optim,
+        v.optim,
         make_loss_fn(v.augment, v.shift_pad),
         train_batch,
-        c.run,
+        v.run,
         c.runtime,
         work_dir,
         seed=seed,

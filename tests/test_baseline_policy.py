@@ -28,7 +28,8 @@ from vipra_jax.policy.normalize import ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.visuomotor_objective import augment_pair
 
-TINY = C.override(C.preset("tiny"), {"finetune.init": "visuomotor"})
+# the token policies' optimiser and run set to what would show if the baseline read them (it reads its own)
+TINY = C.override(C.preset("tiny"), {"finetune.init": "visuomotor", "finetune.run.steps": 3, "finetune.optim.lr": 0.5})
 PROPRIO = C.override(TINY, {"finetune.visuomotor.proprio": True})
 
 
@@ -176,7 +177,8 @@ def test_the_baseline_learns_on_the_tiny_demos_and_its_policy_acts(baseline, fir
     assert set(art.manifest["inputs"]) == {"demos"}
     assert {"params.npz", "visuomotor.json", "action.json", "action_stats.json", "eval.json"} <= set(art.files)
     rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == TINY.finetune.visuomotor.run.steps // TINY.finetune.visuomotor.run.log_every
+    run = TINY.finetune.visuomotor.run
+    assert [r["step"] for r in rows] == list(range(run.log_every, run.steps + 1, run.log_every))  # its own run
     assert rows[-1]["fm"] < 0.6 * rows[0]["fm"]  # the flow loss falls on the 4 tiny demos
     val = json.loads(art.file("eval.json").read_text())["validation"]
     assert val["windows"] == TINY.finetune.eval_windows and np.isfinite(val["action_mse"])
