@@ -194,7 +194,7 @@ def cpu() -> Config:
             "finetune.run.log_every": 50,
             "finetune.runtime.checkpoint_every": 200,
             "finetune.eval_windows": 128,
-            # the visuomotor baseline, cut to what 2 cores train in ~15 min (stride-2 stem, three stages)
+            # the visuomotor baseline cut for 2 cores (stride-2 stem, three stages): 0.8-2.1 s a step of 32
             "finetune.visuomotor.widths": (16, 32, 64),
             "finetune.visuomotor.stem_stride": 2,
             "finetune.visuomotor.groups": 8,
