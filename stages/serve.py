@@ -80,11 +80,6 @@ def serve_main(argv: Sequence[str]) -> int:
             max_message_bytes=int(args.max_message_mib * 2**20),
         )
         policy = load_policy(store, art)
-        if policy.reads_proprio:  # requests' `state` is validated but not yet passed to the policy
-            raise ConfigError(
-                f"--policy {args.policy}: {art.stage}/{art.id} reads proprio (finetune.visuomotor.proprio true); "
-                "serving passes none to a policy yet: serve one built without it"
-            )
     except (ArtifactError, ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

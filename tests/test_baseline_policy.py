@@ -263,3 +263,38 @@ def test_the_baseline_evaluation_stage_names_its_policy(baseline):
     # the report's column (the same evaluation standing in for ViPRA-FM's, which the report requires)
     md = eval_stage.run_report(cfg, {"vipra_fm": ev, "baseline_fm": ev}, 0).files["report.md"].decode()
     assert "| task | Baseline-FM | ViPRA-FM |" in md and "Baseline-FM − ViPRA-FM" in md
+
+
+def test_the_server_passes_the_request_state_to_a_policy_that_reads_proprio():
+    from vipra_jax.models.text import BPETokenizer
+    from vipra_jax.serving.client import PolicyClient, ServerError
+    from vipra_jax.serving.server import PolicyServer, ServeConfig
+
+    bpe = BPETokenizer.train(["put carrot on plate"], 300)
+    shape = VisuomotorShape(
+        32,
+        14,
+        7,
+        widths=(8,),
+        keypoints=4,
+        feature_dim=16,
+        text_encoder="bpe",
+        text_vocab=bpe.vocab_size,
+        text_len=6,
+        proprio_dim=8,
+    )
+    stats = ActionStats((0.0,) * 7, (1.0,) * 7)
+    policy = Policy(VisuomotorPolicy(shape, rngs=nnx.Rngs(0)), None, stats, TextRows("bpe", 6, bpe), image_size=32)
+    srv = PolicyServer(policy, {"artifact": "finetune_visuomotor/test"}, ServeConfig(batch_sizes=(1,))).start()
+    try:
+        frames = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+        state = np.linspace(-1, 1, 8).astype(np.float32)
+        with PolicyClient(f"ws://127.0.0.1:{srv.port}") as c:
+            assert "required" in c.metadata["observation"]["state"]
+            reply = c.infer({"images": frames, "prompt": "put carrot on plate", "seed": 3, "state": state})
+            want = policy.act(frames[None], ["put carrot on plate"], seed=3, proprio=state[None])[0]
+            np.testing.assert_array_equal(reply["actions"], want)
+            with pytest.raises(ServerError, match="observation.state: this policy reads proprio"):
+                c.infer({"images": frames, "prompt": "put carrot on plate", "seed": 3})
+    finally:
+        srv.stop()

@@ -85,7 +85,8 @@ class PolicyServer:
                 "images": f"uint8 [2, {s}, {s}, 3]: RGB frames t-1 and t (or 'image')",
                 "image": f"uint8 [{s}, {s}, 3]: frame t; t-1 is this connection's previous frame",
                 "prompt": "str: the instruction",
-                "state": f"float [{request_lib.STATE_DIM}]: proprio, optional, unused by this policy",
+                "state": f"float [{request_lib.STATE_DIM}]: proprio, "
+                + ("required: this policy reads it" if policy.reads_proprio else "optional, unused by this policy"),
                 "rng": "uint32 [2]: the noise key, optional (or 'seed': int)",
                 "reset": "bool: a new episode, optional",
             },
@@ -110,8 +111,9 @@ class PolicyServer:
         frames = np.stack([np.stack([items[i].previous, items[i].request.image]) for i in pick])
         keys = np.stack([items[i].key for i in pick])
         prompts = [items[i].request.prompt for i in pick]
+        proprio = np.stack([items[i].request.state for i in pick]) if self.policy.reads_proprio else None
         tic = time.perf_counter()
-        actions = self.policy.act(frames, prompts, seed=keys)
+        actions = self.policy.act(frames, prompts, seed=keys, proprio=proprio)
         return actions[:n], 1000 * (time.perf_counter() - tic), size
 
     def warm_up(self) -> dict[int, float]:
@@ -121,7 +123,8 @@ class PolicyServer:
         for b in self.config.batch_sizes:
             tic = time.perf_counter()
             frames = np.zeros((b, 2, s, s, 3), np.uint8)
-            self.policy.act(frames, ["warm up"] * b, seed=np.zeros((b, 2), np.uint32))
+            proprio = np.zeros((b, request_lib.STATE_DIM), np.float32) if self.policy.reads_proprio else None
+            self.policy.act(frames, ["warm up"] * b, seed=np.zeros((b, 2), np.uint32), proprio=proprio)
             times[b] = time.perf_counter() - tic
         return times
 
@@ -180,6 +183,11 @@ class PolicyServer:
             async for message in ws:
                 try:
                     req = request_lib.parse_request(unpackb(message), self.policy.image_size)
+                    if self.policy.reads_proprio and req.state is None:
+                        raise RequestError(
+                            f"observation.state: this policy reads proprio; expected finite float "
+                            f"[{request_lib.STATE_DIM}] (TCP xyz, quaternion wxyz, gripper), got none"
+                        )
                 except (WireError, RequestError) as e:
                     self.stats["errors"] += 1
                     log.warning("bad request from %s: %s", peer, e)
