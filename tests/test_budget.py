@@ -100,7 +100,9 @@ def own_store(tmp_path_factory, trained, tokenized, pretrained):
     root = tmp_path_factory.mktemp("budget_store")
     for a in (videos, demos, lam, labels, tok, image_tokens, demo_tokens, pretrained[2]):
         shutil.copytree(a.path, root / a.stage / a.id)
-    return Store(root)
+    store = Store(root)
+    store.adopt()  # a folder of copied artifacts is a store only once marked (docs/artifacts.md)
+    return store
 
 
 @pytest.fixture(scope="module")
