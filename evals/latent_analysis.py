@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -27,11 +28,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from vipra_jax.artifacts import Store  # noqa: E402
+from vipra_jax.artifacts import ArtifactError, Store  # noqa: E402
 from vipra_jax.data import episode_paths, read_episodes  # noqa: E402
 from vipra_jax.models.build_lam import load_lam  # noqa: E402
 from vipra_jax.models.lam import LatentActionModel  # noqa: E402
-from vipra_jax.store_env import default_store  # noqa: E402
+from vipra_jax.store_env import store_from_arg  # noqa: E402
 
 DIRECTIONS = {"up": (2, 1), "down": (2, -1), "left": (1, 1), "right": (1, -1)}  # (action dim, sign); +y is left
 MOTION_THRESHOLD = 0.005  # m per step: smaller commanded motions count as still
@@ -199,8 +200,12 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", default=None, help="a second latent artifact for the probe (e.g. no flow loss)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
-    store = Store(args.store) if args.store else default_store()
-    result, out = analyse(store, args.latent, args.demos, args.compare, args.out)
+    try:  # an empty --store or $VIPRA_ARTIFACTS, a missing or damaged store: one line
+        store = store_from_arg(args.store)
+        result, out = analyse(store, args.latent, args.demos, args.compare, args.out)
+    except ArtifactError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(result["probe_test_mse"]))
     print(out)
     return 0

@@ -455,15 +455,15 @@ def write_report_html(store: Store, report: Artifact, out: str | Path | None = N
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from vipra_jax.store_env import default_store  # noqa: PLC0415
+    from vipra_jax.store_env import store_from_arg  # noqa: PLC0415
 
     p = argparse.ArgumentParser(prog="python -m evals.report_html", description=__doc__.split("\n\n")[0])
     p.add_argument("id", nargs="?", default=None, help="report or ablations id (prefix); default: the newest report")
     p.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
     p.add_argument("--out", default=None, help="the page's path (default reports/<stage>/<id>/report.html)")
     args = p.parse_args(argv)
-    store = Store(args.store) if args.store else default_store()
-    try:
+    try:  # an empty --store or $VIPRA_ARTIFACTS, a missing or damaged store: one line
+        store = store_from_arg(args.store)
         art = store.find(args.id) if args.id else store.latest("report")
         print(write_report_html(store, art, args.out))
     except ArtifactError as e:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -21,14 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from vipra_jax import config as C
-from vipra_jax.artifacts import Store
+from vipra_jax.artifacts import ArtifactError, Store
 from vipra_jax.data.batch import Text
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import TokenWindows
 from vipra_jax.models.build_video import load_pretrained
 from vipra_jax.models.text import text_rows
-from vipra_jax.store_env import default_store
+from vipra_jax.store_env import store_from_arg
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
 # Held-out wordings (never seen in training) of the four SIMPLER instructions.
@@ -140,8 +141,12 @@ def main(argv=None) -> int:
     ap.add_argument("--windows", type=int, default=256)
     ap.add_argument("--out", default="reports/text_probe.json")
     args = ap.parse_args(argv)
-    store = Store(args.store) if args.store else default_store()
-    results = [probe(store, pid, args.windows) for pid in args.pretrain]
+    try:  # an empty --store or $VIPRA_ARTIFACTS, a missing or damaged store: one line
+        store = store_from_arg(args.store)
+        results = [probe(store, pid, args.windows) for pid in args.pretrain]
+    except ArtifactError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))

@@ -66,6 +66,26 @@ def test_an_empty_variable_is_an_error_not_the_current_directory(tmp_path, monke
     assert _tree(tmp_path) == before and photo.read_text() == "a photo"
 
 
+@pytest.mark.parametrize(
+    "module, argv",
+    [("evals.latent_analysis", []), ("evals.report_html", []), ("evals.text_probe", ["--pretrain", "0123"])],
+)
+def test_the_analysis_commands_refuse_an_empty_store_variable_in_one_line(tmp_path, monkeypatch, capsys, module, argv):
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("VIPRA_ARTIFACTS", "")
+    assert importlib.import_module(module).main(argv) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "error: $VIPRA_ARTIFACTS is set but empty; unset it (the store is then ./artifacts) or set "
+        "it to the store's directory"
+    ]
+    monkeypatch.delenv("VIPRA_ARTIFACTS")
+    assert importlib.import_module(module).main([*argv, "--store", str(tmp_path / "missing")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []  # nothing was created
+
+
 def test_gc_in_a_folder_that_is_not_a_marked_store_touches_nothing(tmp_path, monkeypatch, capsys):
     photo = _user_folder(tmp_path)
     (tmp_path / ".tmp").mkdir()
