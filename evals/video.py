@@ -13,7 +13,6 @@ from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 from jaxtyping import UInt8
@@ -21,6 +20,18 @@ from jaxtyping import UInt8
 # x264's constant-quality factor: 17 is near transparent for these flat, rendered frames (tests/test_video.py
 # decodes a montage back within a few grey levels) and keeps a 16-episode 64 px montage near 100 kB.
 CRF = 17
+
+
+def _pyav():
+    """PyAV, imported where a video is written or read: an evaluation with `eval.montage_episodes 0` needs none (the
+    offline GPU machine's carried tree has no room for its 30 MB wheel beside the others, docs/gpu.md)."""
+    try:
+        import av  # noqa: PLC0415
+    except ImportError:
+        raise RuntimeError(
+            "montage.mp4: PyAV is not installed (pip install 'av>=18.1.1'); or evaluate with --eval.montage_episodes 0"
+        ) from None
+    return av
 
 
 def tile(
@@ -68,6 +79,7 @@ def write_montage(
     frames = [tile(episodes[:, t], cols, labels, scale) for t in range(episodes.shape[1])]
     h, w = frames[0].shape[:2]
     pad = ((0, h % 2), (0, w % 2), (0, 0))
+    av = _pyav()
     with av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"}) as out:
         stream = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
         stream.width, stream.height = w + w % 2, h + h % 2
@@ -82,7 +94,7 @@ def write_montage(
 
 def read_video(path: str | os.PathLike[str]) -> tuple[UInt8[np.ndarray, "T H W 3"], str, float]:
     """Every frame of a video file as RGB, its codec's name and its duration in seconds (for tests and checks)."""
-    with av.open(str(path)) as f:
+    with _pyav().open(str(path)) as f:
         stream = f.streams.video[0]
         frames = np.stack([fr.to_ndarray(format="rgb24") for fr in f.decode(stream)])
         seconds = float(stream.duration * stream.time_base) if stream.duration else len(frames) / float(stream.rate)
