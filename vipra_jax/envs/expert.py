@@ -128,7 +128,7 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
 QUERY_TOL = 0.006  # m: `act`'s own arrival test
 
 
-def phase_in(env_state, body_ids, tcp_site: int) -> Int[Array, ""]:
+def phase_in(env_state, body_ids) -> Int[Array, ""]:
     """The phase the expert would be in at a state it did not steer itself (a policy's), read off the state:
     holding the source (check_grasp): LIFT below the carry height, CARRY until above the place point, then LOWER
     and RELEASE at the place height; the source already on the target and not held: RETREAT; otherwise APPROACH
@@ -161,7 +161,7 @@ def phase_in(env_state, body_ids, tcp_site: int) -> Int[Array, ""]:
 def query(env_state, body_ids, tcp_site: int) -> Float[Array, "7"]:
     """The noise-free expert's action at any state (the phase from `phase_in`): what it would do where a policy is."""
     expert = ExpertState(
-        phase=phase_in(env_state, body_ids, tcp_site),
+        phase=phase_in(env_state, body_ids),
         phase_steps=jnp.int32(0),
         speed=jnp.float32(0.025),
         offset=jnp.zeros(2, jnp.float32),
