@@ -189,6 +189,10 @@ def _fsync_tree(root: Path) -> None:
 
 
 def _git_commit() -> str | None:
+    """The commit the code came from: `VIPRA_GIT_COMMIT` where a copy's own git metadata is stale (the GPU runner's
+    tree travels with the checkout's session-start .git), else `git rev-parse HEAD` beside this file."""
+    if os.environ.get("VIPRA_GIT_COMMIT"):
+        return os.environ["VIPRA_GIT_COMMIT"]
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],
