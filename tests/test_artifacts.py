@@ -460,7 +460,7 @@ def test_verify_reports_every_unreadable_artifact_and_gc_removes_only_manifestle
 
 
 def test_manifest_names_the_commit_the_runner_passes(tmp_path, monkeypatch):
-    """A copy whose .git is stale (the GPU runner's tree) records the sending checkout's commit from VIPRA_GIT_COMMIT."""
+    """A copy with a stale .git (the GPU runner's tree) records the sending checkout's commit from VIPRA_GIT_COMMIT."""
     monkeypatch.setenv("VIPRA_GIT_COMMIT", "0123abcd" * 5)
     art, _ = Store(tmp_path).build("collect", 1, {"n": 2}, {}, 0, _produce, code=CODE)
     assert json.loads((art.path / "manifest.json").read_text())["git_commit"] == "0123abcd" * 5
