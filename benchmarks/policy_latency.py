@@ -33,12 +33,12 @@ from vipra_jax.policy.build import action_shape, policy_model
 from vipra_jax.presets import PRESETS
 
 
-def build(config: str, dtype: str, image_tokens: int | None, text_len: int | None):
+def build(config: str, dtype: str, image_tokens: int | None, text_len: int | None, attention: str | None = None):
     cfg = C.preset(config if config in PRESETS else "paper")
     t = transformer_shape(cfg)
     if config in CONFIGS:
         t = dataclasses.replace(t, **CONFIGS[config])
-    t = dataclasses.replace(t, dtype=dtype, remat="none")
+    t = dataclasses.replace(t, dtype=dtype, remat="none", attention=attention or t.attention)
     grid = cfg.data.image_size // cfg.tokenizer.model.downsample
     shape = VideoModelShape(
         transformer=t,
@@ -65,6 +65,32 @@ def inputs(shape: VideoModelShape, b: int) -> Observation:
     )
 
 
+def samplers(cfg: C.Config, shape: VideoModelShape, param_dtype: str, unroll_euler: bool):
+    """(weights cast to `param_dtype`, jitted cached sampler, jitted uncached reference, parameter count, action
+    shape): `fn(weights, obs, key)` -> a chunk of actions."""
+    cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
+    action = action_shape(cfg)
+    model = policy_model(cfg, shape, 0)
+    model.flow = dataclasses.replace(model.flow, unroll=unroll_euler)
+    graphdef, state = nnx.split(model)
+    del model
+    state = jax.tree.map(
+        lambda x: x.astype(jnp.dtype(param_dtype)) if jnp.issubdtype(x.dtype, jnp.floating) else x, state
+    )
+    n_params = int(sum(x.size for x in jax.tree.leaves(state)))
+
+    @jax.jit
+    def cached(st, obs, key):
+        return nnx.merge(graphdef, st).sample_actions(key, obs)
+
+    @jax.jit
+    def uncached(st, obs, key):
+        noise = jax.random.normal(key, (obs.batch_size, action.horizon, action.action_dim))
+        return nnx.merge(graphdef, st).integrate_uncached(obs, noise)
+
+    return state, cached, uncached, n_params, action
+
+
 def time_fn(fn, args, repeats: int, warmup: int = 3) -> tuple[float, float]:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
@@ -85,6 +111,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, nargs="+", default=[1])
     ap.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16", help="compute dtype")
     ap.add_argument("--param-dtype", choices=["float32", "bfloat16"], default="bfloat16")
+    ap.add_argument("--attention", choices=["xla", "cudnn"], default=None, help="default: the preset's")
     ap.add_argument("--image-tokens", type=int, default=None)
     ap.add_argument("--text-len", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=100)
@@ -92,27 +119,9 @@ def main() -> None:
     ap.add_argument("--unroll-euler", action="store_true", help="the Euler loop unrolled (FlowMatching.unroll)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len)
-    cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
-    action = action_shape(cfg)
-    model = policy_model(cfg, shape, 0)
-    model.flow = dataclasses.replace(model.flow, unroll=args.unroll_euler)
-    graphdef, state = nnx.split(model)
-    del model
-    state = jax.tree.map(
-        lambda x: x.astype(jnp.dtype(args.param_dtype)) if jnp.issubdtype(x.dtype, jnp.floating) else x, state
-    )
-    n_params = int(sum(x.size for x in jax.tree.leaves(state)))
+    cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len, args.attention)
+    state, cached, uncached, n_params, action = samplers(cfg, shape, args.param_dtype, args.unroll_euler)
     steps = cfg.finetune.flow_steps
-
-    @jax.jit
-    def cached(st, obs, key):
-        return nnx.merge(graphdef, st).sample_actions(key, obs)
-
-    @jax.jit
-    def uncached(st, obs, key):
-        noise = jax.random.normal(key, (obs.batch_size, action.horizon, action.action_dim))
-        return nnx.merge(graphdef, st).integrate_uncached(obs, noise)
 
     prefix_len = shape.text_len + 2 * (shape.image_tokens + 1)
     for b in args.batch:
@@ -128,6 +137,7 @@ def main() -> None:
                 "params": n_params,
                 "dtype": args.dtype,
                 "param_dtype": args.param_dtype,
+                "attention": shape.transformer.attention,
                 "prefix_tokens": prefix_len,
                 "action_tokens": action.horizon,
                 "euler_steps": steps,

@@ -246,6 +246,9 @@ ADDED = {
     "latent.max_l1_over_copy": 1.0,
     "latent.min_shuffled_l1_ratio": 1.1,
     "latent.on_decoder_gate": "warn",
+    # the attention kernel (issue 39), its default the call the models always made
+    "pretrain.model.attention": "xla",
+    "latent.model.attention": "xla",
 }
 
 

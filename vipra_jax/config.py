@@ -128,6 +128,9 @@ class LatentModelConfig:
     # Predict frame t+1 as frame t plus a zero-initialised correction, so training starts at the copy and the loss is
     # about the change (official: the decoder renders the whole frame).
     residual_decoder: bool = False
+    # The attention kernel of the ST-transformers (vipra_jax.models.attention): "xla", or "cudnn" where cuDNN
+    # takes the call; the LAM computes in float32, which cuDNN does not take, so today "cudnn" runs XLA's path.
+    attention: Literal["xla", "cudnn"] = "xla"
 
 
 @dataclass(frozen=True)
@@ -157,6 +160,9 @@ class VideoModelConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
     scan_layers: bool = True
     remat: Literal["none", "full", "dots"] = "none"
+    # The attention kernel (docs/design.md, "Attention kernels"): "xla" einsum-softmax-einsum, or "cudnn" fused flash
+    # attention where cuDNN takes the call (CUDA, bf16/fp16), XLA's elsewhere. The policy inherits it via model.json.
+    attention: Literal["xla", "cudnn"] = "xla"
     text_encoder: Literal["minilm", "bpe"] = "minilm"
     text_len: int = 16  # text positions (padded/truncated)
     bpe_vocab: int = 384  # BPE vocabulary trained on the instructions (text_encoder=bpe)

@@ -63,6 +63,7 @@ class LAMShape:
     time_padding: str = "zeros"  # PEG and code-grid convs along time: "zeros" (official), "replicate", "none" (1x3x3)
     quantize_delta: bool = False  # quantise the encoder's token change t -> t+1 (LAPA) instead of frame t+1's tokens
     residual_decoder: bool = False  # predict frame t+1 as frame t + a zero-initialised correction
+    attention: str = "xla"  # the ST-transformers' attention kernel (vipra_jax.models.attention)
 
     @property
     def grid(self) -> int:
@@ -110,6 +111,7 @@ class LatentActionModel(nnx.Module):
             causal=False,
             peg=s.peg,
             time_padding=s.time_padding,
+            attention=s.attention,
             rngs=rngs,
         )
         self.to_quant = nnx.Linear(s.dim, s.quant_dim, rngs=rngs)
@@ -137,6 +139,7 @@ class LatentActionModel(nnx.Module):
             cond_dim=s.dim,
             peg=s.peg,
             time_padding=s.time_padding,
+            attention=s.attention,
             rngs=rngs,
         )
         self.to_pixels = nnx.Linear(s.dim, s.patch_size * s.patch_size * 3, rngs=rngs)

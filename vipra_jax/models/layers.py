@@ -7,6 +7,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 
+from vipra_jax.models.attention import AttentionImpl, attend
+
 
 def rope(x: Float[Array, "B T H D"], theta: float = 10_000.0) -> Float[Array, "B T H D"]:
     """Rotary position embedding over axis 1 (positions 0..T-1), rotate-half convention."""
@@ -25,8 +27,8 @@ class Attention(nnx.Module):
     One fused qkv projection, as DINOv2; the official LAQ projects q and kv separately (the same function).
     """
 
-    def __init__(self, dim: int, heads: int, dim_head: int, *, rngs: nnx.Rngs):
-        self.heads, self.dim_head = heads, dim_head
+    def __init__(self, dim: int, heads: int, dim_head: int, *, attention: AttentionImpl = "xla", rngs: nnx.Rngs):
+        self.heads, self.dim_head, self.attention = heads, dim_head, attention
         self.qkv = nnx.Linear(dim, 3 * heads * dim_head, rngs=rngs)
         self.proj = nnx.Linear(heads * dim_head, dim, rngs=rngs)
 
@@ -35,7 +37,7 @@ class Attention(nnx.Module):
         q, k, v = jnp.split(self.qkv(x).reshape(b, t, 3 * self.heads, self.dim_head), 3, axis=2)
         if use_rope:
             q, k = rope(q), rope(k)
-        out = jax.nn.dot_product_attention(q, k, v, is_causal=causal)
+        out = attend(q, k, v, causal=causal, implementation=self.attention)
         return self.proj(out.reshape(b, t, self.heads * self.dim_head))
 
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 
+from vipra_jax.models.attention import AttentionImpl
 from vipra_jax.models.layers import GEGLU, Attention, FiLM
 
 TimePadding = Literal["zeros", "replicate", "none"]
@@ -86,15 +87,16 @@ class STBlock(nnx.Module):
         cond_dim: int | None = None,
         peg: bool = True,
         time_padding: TimePadding = "zeros",
+        attention: AttentionImpl = "xla",
         rngs: nnx.Rngs,
     ):
         self.causal = causal
         self.film = FiLM(dim, cond_dim, rngs=rngs) if cond_dim else None
         self.peg = PEG(dim, grid, causal, time_padding, rngs=rngs) if peg else None
         self.norm_t = nnx.LayerNorm(dim, rngs=rngs)
-        self.attn_t = Attention(dim, heads, dim_head, rngs=rngs)
+        self.attn_t = Attention(dim, heads, dim_head, attention=attention, rngs=rngs)
         self.norm_s = nnx.LayerNorm(dim, rngs=rngs)
-        self.attn_s = Attention(dim, heads, dim_head, rngs=rngs)
+        self.attn_s = Attention(dim, heads, dim_head, attention=attention, rngs=rngs)
         self.norm_ff = nnx.LayerNorm(dim, rngs=rngs)
         self.ff = GEGLU(dim, 4, rngs=rngs)
 
@@ -126,6 +128,7 @@ class STTransformer(nnx.Module):
         cond_dim: int | None = None,
         peg: bool = True,
         time_padding: TimePadding = "zeros",
+        attention: AttentionImpl = "xla",
         rngs: nnx.Rngs,
     ):
         self.blocks = nnx.List(
@@ -139,6 +142,7 @@ class STTransformer(nnx.Module):
                     cond_dim=cond_dim,
                     peg=peg,
                     time_padding=time_padding,
+                    attention=attention,
                     rngs=rngs,
                 )
                 for _ in range(depth)

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
+from vipra_jax.models.attention import IMPLEMENTATIONS, AttentionImpl, attend
+
 Remat = Literal["none", "full", "dots"]
 Dtype = Literal["float32", "bfloat16"]
 
@@ -41,8 +43,11 @@ class TransformerShape:
     dtype: Dtype = "float32"  # compute dtype; parameters stay float32
     scan_layers: bool = True
     remat: Remat = "none"
+    attention: AttentionImpl = "xla"  # the attention kernel (vipra_jax.models.attention): "xla" or "cudnn"
 
     def __post_init__(self) -> None:
+        if self.attention not in IMPLEMENTATIONS:
+            raise ValueError(f"transformer: attention must be one of {IMPLEMENTATIONS}, got {self.attention!r}")
         if self.heads % self.kv_heads:
             raise ValueError(f"transformer: heads ({self.heads}) must be a multiple of kv_heads ({self.kv_heads})")
         if not self.head_dim and self.width % self.heads:
@@ -140,7 +145,7 @@ def _block_forward(
         keys = jnp.concatenate([prefix[0].astype(k.dtype), k], axis=1)
         values = jnp.concatenate([prefix[1].astype(v.dtype), v], axis=1)
     attn_mask = None if mask is None else mask[:, None]  # [B, 1, Tq, Tk]
-    out = jax.nn.dot_product_attention(q, keys, values, mask=attn_mask, is_causal=causal and mask is None)
+    out = attend(q, keys, values, attn_mask, causal and mask is None, s.attention)
     x = x + blk.o_proj(out.reshape(b, t, s.heads * s.dim_head))
     h = blk.mlp_norm(x)
     x = x + blk.down_proj(jax.nn.silu(blk.gate_proj(h)) * blk.up_proj(h))
