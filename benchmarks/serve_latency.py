@@ -10,6 +10,11 @@ sends `--requests` observations (frames t-1, t, an instruction, its own seed) on
 the round trip, the server's `infer_ms` (the batch's policy call) and `queue_ms` (waiting for the batch window and
 the batch before); transport = round trip - infer - queue (msgpack, websocket, loopback, Python). Without
 `--policy`, the policy has random weights of the preset's shapes (BPE text: no MiniLM weights needed).
+
+`--breakdown` adds one row of the host-side parts of a 1-client request, timed in this process (median of
+`--requests` calls each, ms): decoding and checking a request, packing a reply, `Policy.act` at batch 1, the
+server's own call of the same chunk (weights flattened once, device text rows), flattening the weight state
+alone, and a jitted call that computes nothing over the weight state and over the flat weights (the dispatch).
 """
 
 from __future__ import annotations
@@ -144,21 +149,73 @@ def measure(uri: str, clients: int, requests: int, warmup: int = 3) -> dict:
     }
 
 
+def breakdown(config: str, requests: int) -> dict:
+    """Host-side parts of a 1-client request (see the module docstring), in this process."""
+    import statistics  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    from vipra_jax.serving import request as request_lib  # noqa: PLC0415
+    from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
+    from vipra_jax.serving.wire import packb, unpackb  # noqa: PLC0415
+
+    policy = random_policy(config)
+    server = PolicyServer(policy, {}, ServeConfig(batch_sizes=(1,)))
+    s = policy.image_size
+    frames = np.random.default_rng(0).integers(0, 256, (1, 2, s, s, 3), dtype=np.uint8)
+    message = packb({"images": frames[0], "prompt": INSTRUCTIONS[0], "seed": 3})
+    keys, prompts = np.array([[0, 3]], np.uint32), [INSTRUCTIONS[0]]
+    reply = {"actions": np.zeros((14, 7), np.float32), "server_timing": {"infer_ms": 1.0, "queue_ms": 1.0}}
+    weights = policy.weights
+    leaves = jax.tree.leaves(weights)
+    nothing = jax.jit(lambda w: 0)
+
+    def ms(fn) -> float:
+        jax.block_until_ready(fn())  # compile / warm
+        times = []
+        for _ in range(requests):
+            tic = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(time.perf_counter() - tic)
+        return 1000 * statistics.median(times)
+
+    return {
+        "benchmark": "serve_breakdown",
+        "device": jax.devices()[0].device_kind,
+        "weight_arrays": len(leaves),
+        "unpack_and_check_ms": ms(lambda: request_lib.parse_request(unpackb(message), s)),
+        "pack_reply_ms": ms(lambda: packb(reply)),
+        "policy_act_ms": ms(lambda: policy.act(frames, prompts, seed=keys)),
+        "server_call_ms": ms(lambda: server._act(frames, prompts, keys, None)),
+        "flatten_weight_state_ms": ms(lambda: jax.tree.flatten(weights)),
+        "dispatch_weight_state_ms": ms(lambda: nothing(weights)),
+        "dispatch_flat_weights_ms": ms(lambda: nothing(leaves)),
+        "requests": requests,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="tiny", help="preset of the random-weight policy (tiny, cpu, small)")
     p.add_argument("--policy", default=None, help="a finetune artifact instead (with --store)")
     p.add_argument("--store", default="artifacts")
     p.add_argument("--server", default=None, help="measure a running server instead of starting one")
-    p.add_argument("--clients", type=int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--clients", type=int, nargs="*", default=[1, 8, 64], help="none: no server (with --breakdown)")
     p.add_argument("--requests", type=int, default=50, help="per client")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64])
     p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--breakdown", action="store_true", help="also time the host-side parts in this process")
     p.add_argument("--out", default=None)
     p.add_argument("--_serve", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args._serve:
         _serve(args)
+        return
+    if args.breakdown:
+        row = breakdown(args.config, args.requests)
+        row.update(date=dt.date.today().isoformat(), config=args.config)
+        emit(row, args.out)
+    if not args.clients:
         return
     proc = None
     uri = args.server

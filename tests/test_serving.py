@@ -205,6 +205,22 @@ def test_bad_requests_get_one_line_and_the_server_keeps_serving(server):
         np.testing.assert_array_equal(c.infer(good)["actions"], want)
 
 
+def test_a_lone_client_skips_the_window_and_a_second_connection_restores_it(policy):
+    """A request waits out the batch window only while another open connection could still join its batch."""
+    cfg = ServeConfig(batch_sizes=(1, 2), window_ms=400.0)
+    with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start() as srv:
+        ask = {"images": _frames(6), "prompt": PROMPTS[0], "seed": 1}
+        with PolicyClient(_uri(srv)) as c:
+            c.infer(ask)
+            alone = [c.infer(ask)["server_timing"]["queue_ms"] for _ in range(3)]
+            assert max(alone) < 200, alone  # the 400 ms window was not waited out
+            with PolicyClient(_uri(srv)):  # connected, silent: it could have sent a request
+                t = c.infer(ask)["server_timing"]
+            assert t["queue_ms"] >= 350 and t["batch"] == 1, t
+            time.sleep(0.2)  # the silent connection's close reaches the server
+            assert c.infer(ask)["server_timing"]["queue_ms"] < 200
+
+
 def test_api_key_and_health_check(policy):
     cfg = ServeConfig(batch_sizes=(1,), window_ms=0.0, api_key="s3cret")
     with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start(warm=False) as srv:

@@ -8,7 +8,13 @@ the server cannot act on gets one text frame `error: <field>: <what was expected
 
 Batching: requests that arrive within `window_ms` of the first one waiting (at most `max(batch_sizes)`) run as one
 call of the jitted policy, padded to the smallest of `batch_sizes` that holds them, so nothing compiles while
-serving: `start()` compiles every batch size before it reports ready. The policy runs on one worker thread, so the
+serving: `start()` compiles every batch size before it reports ready. A connection has at most one request
+waiting (a client waits for its reply), so once every open connection has one, no other can join and the batch
+runs without waiting out the window: a lone client never waits for it.
+
+The call is `Policy.chunk` over the policy's weights flattened once at start: flattening the nnx weight state on
+every call costs the host more than a small policy's chunk computes (docs/serving.md, "Where the time goes").
+Text rows are kept on the device per batch of prompts. The policy runs on one worker thread, so the
 event loop keeps reading and checking requests while a batch computes. Each request carries (or is given) its own
 PRNG key, so its chunk does not depend on the other requests of its batch.
 """
@@ -26,10 +32,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import websockets
 import websockets.asyncio.server as ws_server
 
+from vipra_jax.data.batch import Observation, Text
 from vipra_jax.policy.policy import Policy
 from vipra_jax.serving import request as request_lib
 from vipra_jax.serving.request import Request, RequestError
@@ -40,6 +48,7 @@ log = logging.getLogger("vipra.serve")
 PROTOCOL = "openpi-websocket/msgpack-numpy"
 ACTION_MEANING = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 DEFAULT_BATCH_SIZES = (1, 2, 4, 8, 16, 32, 64)
+TEXT_CACHE = 4096  # batches of prompts whose device text rows are kept (a robot fleet repeats a few instructions)
 
 
 @dataclass(frozen=True)
@@ -95,6 +104,11 @@ class PolicyServer:
             **metadata,
         }
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vipra-policy")
+        leaves, treedef = jax.tree.flatten(policy.weights)
+        self._weights = leaves
+        self._chunk = jax.jit(lambda w, obs, key: policy.chunk(jax.tree.unflatten(treedef, w), obs, key))
+        self._text: dict[tuple[str, ...], Text] = {}
+        self._connections = 0  # open connections past the handshake: at most one waiting request each
         self._counter = 0
         self._queue: asyncio.Queue[_Pending] | None = None
         self._thread: threading.Thread | None = None
@@ -104,6 +118,22 @@ class PolicyServer:
         self.stats = {"requests": 0, "errors": 0, "batches": 0}
 
     # ------------------------------------------------------------------ the policy, on its worker thread
+    def _text_rows(self, prompts: tuple[str, ...]) -> Text:
+        if prompts not in self._text:
+            if len(self._text) >= TEXT_CACHE:
+                self._text.clear()
+            self._text[prompts] = jax.device_put(self.policy.text_rows(prompts))
+        return self._text[prompts]
+
+    def _act(self, frames: np.ndarray, prompts: Sequence[str], keys: np.ndarray, proprio: np.ndarray | None):
+        """`Policy.act` on requests that `request.parse_request` has checked: the same chunk, bit for bit."""
+        obs = Observation(
+            self._text_rows(tuple(prompts)),
+            images=frames,
+            proprio=None if proprio is None else jnp.asarray(proprio, jnp.float32),
+        )
+        return np.asarray(self._chunk(self._weights, obs, keys))
+
     def _infer(self, items: Sequence[_Pending]) -> tuple[np.ndarray, float, int]:
         n = len(items)
         size = next(b for b in self.config.batch_sizes if b >= n)
@@ -113,7 +143,7 @@ class PolicyServer:
         prompts = [items[i].request.prompt for i in pick]
         proprio = np.stack([items[i].request.state for i in pick]) if self.policy.reads_proprio else None
         tic = time.perf_counter()
-        actions = self.policy.act(frames, prompts, seed=keys, proprio=proprio)
+        actions = self._act(frames, prompts, keys, proprio)
         return actions[:n], 1000 * (time.perf_counter() - tic), size
 
     def warm_up(self) -> dict[int, float]:
@@ -124,8 +154,9 @@ class PolicyServer:
             tic = time.perf_counter()
             frames = np.zeros((b, 2, s, s, 3), np.uint8)
             proprio = np.zeros((b, request_lib.STATE_DIM), np.float32) if self.policy.reads_proprio else None
-            self.policy.act(frames, ["warm up"] * b, seed=np.zeros((b, 2), np.uint32), proprio=proprio)
+            self._act(frames, ["warm up"] * b, np.zeros((b, 2), np.uint32), proprio)
             times[b] = time.perf_counter() - tic
+        self._text.clear()  # the warm-up prompt is no client's
         return times
 
     # ------------------------------------------------------------------ the event loop
@@ -135,7 +166,7 @@ class PolicyServer:
         while True:
             items = [await self._queue.get()]
             deadline = loop.time() + window
-            while len(items) < largest:
+            while len(items) < min(largest, max(1, self._connections)):
                 try:
                     items.append(self._queue.get_nowait())
                     continue
@@ -178,8 +209,11 @@ class PolicyServer:
         peer = ws.remote_address
         log.info("connection from %s", peer)
         previous: np.ndarray | None = None  # this connection's last frame (for 'image' requests)
+        counted = False
         try:
             await ws.send(packb(self.metadata))
+            self._connections += 1
+            counted = True
             async for message in ws:
                 try:
                     req = request_lib.parse_request(unpackb(message), self.policy.image_size)
@@ -214,6 +248,8 @@ class PolicyServer:
             log.info("connection from %s closed%s%s", peer, why, sent)
         else:
             log.info("connection from %s closed", peer)
+        finally:
+            self._connections -= counted
 
     def _process_request(self, connection: ws_server.ServerConnection, request) -> Any:
         if request.path == "/healthz":
