@@ -121,7 +121,7 @@ def main() -> None:
     card = jax.devices()[0].device_kind
     if tiny:
         args.policy_config, args.pretrain_config = "tiny", "tiny"
-        args.pretrain_batch, args.repeats, args.steps = [2], 3, 2
+        args.pretrain_batch, args.repeats, args.steps = [2], 20, 5
     common = {"card": card, "size": "tiny" if tiny else "full", "baseline": "xla"}
 
     # (a) the policy's batch-1 chunk
