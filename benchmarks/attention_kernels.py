@@ -11,7 +11,8 @@ Rows (each with `card`, `what`, `attention`, `kernel`, `ms`, `ratio_vs_baseline`
   largest error against the float32 formula (`max_abs_err`), and for the causal pretraining call the gradients'
   largest error against XLA's gradients (`grad_max_abs_err`);
 - `policy_chunk`: the `--policy-config` policy's batch-1 chunk (prefix + `finetune.flow_steps` Euler passes of the
-  action block against the prefix cache; `policy_latency.samplers`), median of `--repeats` calls;
+  action block against the prefix cache; `policy_latency.samplers`), median of `--repeats` calls, the two kernels'
+  calls interleaved (both compiled and warmed first) so that both see the same machine;
 - `pretrain_step`: the `pretrain` step of `--pretrain-config` (default `1b`: width 2048, 20 layers, 16 heads of 128,
   ~1.2B parameters with the heads) at each `--pretrain-batch` x `--remat`, bf16, median of `--steps` steps
   (`pretrain_mfu.time_pretrain_step`); tokens/s and MFU. FLOPs per step = batch x (6 x decoder matmul parameters
@@ -30,11 +31,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from policy_latency import build, inputs, samplers, time_fn  # benchmarks/ is on sys.path when run as a script
+from policy_latency import build, inputs, samplers  # benchmarks/ is on sys.path when run as a script
 from pretrain_mfu import pretrain_shape, time_pretrain_step
 from rows import emit
 
@@ -135,13 +138,26 @@ def main() -> None:
         for row in numerics_rows(card, t.heads, t.kv_heads, t.dim_head, prefix_len, seq + seq % 2):
             emit({**common, **row}, args.out)
     if "policy" not in args.skip:
-        base = None
-        for impl in IMPLEMENTATIONS:
+        runs = {}
+        for impl in IMPLEMENTATIONS:  # compiled and warmed first, then timed call for call in turn
             cfg, shape = build(args.policy_config, "bfloat16", pol["image_tokens"], pol["text_len"], impl)
             state, cached, _, n_params, action = samplers(cfg, shape, "bfloat16", args.unroll_euler)
-            ms, compile_s = time_fn(cached, (state, inputs(shape, 1), jax.random.key(0)), args.repeats)
-            ms *= 1e3
-            base = ms if impl == "xla" else base
+            call_args = (state, inputs(shape, 1), jax.random.key(0))
+            tic = time.perf_counter()
+            jax.block_until_ready(cached(*call_args))
+            compile_s = time.perf_counter() - tic
+            for _ in range(3):
+                jax.block_until_ready(cached(*call_args))
+            runs[impl] = (cached, call_args, compile_s, shape, n_params, action, cfg)
+        times = {impl: [] for impl in IMPLEMENTATIONS}
+        for _ in range(args.repeats):  # interleaved: both kernels see the same machine (a shared CPU, clocks)
+            for impl, (fn, call_args, *_) in runs.items():
+                tic = time.perf_counter()
+                jax.block_until_ready(fn(*call_args))
+                times[impl].append(time.perf_counter() - tic)
+        base = 1e3 * statistics.median(times["xla"])
+        for impl, (_, _, compile_s, shape, n_params, action, cfg) in runs.items():
+            ms = 1e3 * statistics.median(times[impl])
             t = shape.transformer
             q_suffix = (1, action.horizon, t.heads, t.dim_head)
             emit(
@@ -155,7 +171,7 @@ def main() -> None:
                         impl, (1, prefix_len, t.heads, t.dim_head), prefix_len, jnp.bfloat16, False
                     ),
                     "ms": ms,
-                    "ratio_vs_baseline": ms / base if base else None,
+                    "ratio_vs_baseline": ms / base,
                     "batch": 1,
                     "params": n_params,
                     "prefix_tokens": prefix_len,

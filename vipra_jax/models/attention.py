@@ -15,8 +15,9 @@ bf16/fp16 inputs (an f32 model keeps XLA's path rather than being rounded to bf1
 dimension that is a multiple of 8 and at most 256 on Hopper (128 before), and with a mask only when T and S are even
 (cuDNN's backward pass with a bias needs even lengths). A fully masked query row gets the mean of the values from
 XLA (every logit is replaced by the same large negative); cuDNN adds that large negative to logits that are tiny
-beside it, so the row's logits are again all equal in float32 and the result is the same mean. The models produce
-such rows only for padding queries, whose outputs nothing reads.
+beside it, so the row's logits should again be all equal in float32 and give the same mean (benchmarks/
+attention_kernels.py's `numerics/padding` row checks it on a GPU). The models produce such rows only for padding
+queries, whose outputs nothing reads.
 """
 
 from __future__ import annotations
