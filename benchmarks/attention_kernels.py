@@ -8,8 +8,8 @@
 Rows (each with `card`, `what`, `attention`, `kernel`, `ms`, `ratio_vs_baseline` = ms / the "xla" row's ms):
 - `numerics/<mask>`: one attention call of the timed models' shapes in bf16 (causal prefix and pretraining,
   the policy's suffix against its cached prefix, prefix-causal, padding with fully masked rows), the kernel's
-  largest error against the float32 formula (`max_abs_err`), and for the causal pretraining call the gradients'
-  largest error against XLA's gradients (`grad_max_abs_err`);
+  largest error against the float32 formula (`max_abs_err`), and its gradients' (of sum(out^2) in q, k, v) largest
+  difference from XLA's gradients (`grad_max_abs_err`, beside their largest magnitude `grad_max_abs`);
 - `policy_chunk`: the `--policy-config` policy's batch-1 chunk (prefix + `finetune.flow_steps` Euler passes of the
   action block against the prefix cache; `policy_latency.samplers`), median of `--repeats` calls, the two kernels'
   calls interleaved (both compiled and warmed first) so that both see the same machine;
@@ -19,7 +19,8 @@ Rows (each with `card`, `what`, `attention`, `kernel`, `ms`, `ratio_vs_baseline`
   x T + 6 x L x heads x head_dim x T^2 (causal scores, forward + backward: half of the T x T matrix, QK^T and PV)
   + 6 x width x predicted tokens x vocabularies (the heads)), `pretrain_mfu.model_flops_per_step`; MFU = FLOPs /
   step time / 989 TFLOP/s (dense bf16, H100 and H200 SXM), null where the card's peak is not known (a CPU).
-  A configuration that runs out of memory gives a row with `error` instead of times.
+  A configuration that runs out of memory gives a row with `error` instead of times, as does a "cudnn" call that
+  cuDNN refuses at run time (the "xla" rows still come).
 
 `kernel` is what ran: "cudnn", or "xla" with the reason cuDNN could not take the call (`cudnn_fallback`), for the
 call named in the row (the pretraining and prefix calls are causal without a mask; the suffix has a mask).
@@ -53,6 +54,11 @@ def _kernel(impl: str, q_shape: tuple[int, ...], kv_len: int, dtype, has_mask: b
     return "cudnn" if not reason else f"xla ({reason})"
 
 
+def _first_line(e: Exception) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0][:300] if text else ''}"
+
+
 def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
@@ -84,24 +90,31 @@ def numerics_rows(card: str, heads: int, kv_heads: int, head_dim: int, prefix: i
         grads = {}
         for impl in IMPLEMENTATIONS:
             fn = jax.jit(lambda q, k, v, impl=impl, m=m, causal=causal: attend(q, k, v, m, causal, impl))
-            out = fn(q, k, v)
-            row = {
-                "card": card,
-                "what": f"numerics/{name}",
-                "attention": impl,
-                "kernel": _kernel(impl, q.shape, s, q.dtype, m is not None),
-                "shape": {"T": t, "S": s, "heads": heads, "kv_heads": kv_heads, "head_dim": head_dim},
-                "max_abs_err": float(jnp.abs(out.astype(jnp.float32) - ref).max()),
-                "max_abs_ref": float(jnp.abs(ref).max()),
-            }
-            if name == "causal":
-                loss = lambda q, k, v, fn=fn: (fn(q, k, v).astype(jnp.float32) ** 2).sum()  # noqa: E731
+            loss = lambda q, k, v, fn=fn: (fn(q, k, v).astype(jnp.float32) ** 2).sum()  # noqa: E731
+            try:
+                out = fn(q, k, v)
                 grads[impl] = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(q, k, v)
-                row["grad_max_abs_err"] = max(
-                    float(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)).max())
-                    for a, b in zip(grads[impl], grads["xla"], strict=True)
-                )
-            rows.append(row)
+            except Exception as e:  # noqa: BLE001 - a kernel that cannot run is a row, not the end of the run
+                if impl == "xla":
+                    raise
+                rows.append({"card": card, "what": f"numerics/{name}", "attention": impl, "error": _first_line(e)})
+                continue
+            rows.append(
+                {
+                    "card": card,
+                    "what": f"numerics/{name}",
+                    "attention": impl,
+                    "kernel": _kernel(impl, q.shape, s, q.dtype, m is not None),
+                    "shape": {"T": t, "S": s, "heads": heads, "kv_heads": kv_heads, "head_dim": head_dim},
+                    "max_abs_err": float(jnp.abs(out.astype(jnp.float32) - ref).max()),
+                    "max_abs_ref": float(jnp.abs(ref).max()),
+                    "grad_max_abs_err": max(
+                        float(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)).max())
+                        for a, b in zip(grads[impl], grads["xla"], strict=True)
+                    ),
+                    "grad_max_abs": max(float(jnp.abs(b.astype(jnp.float32)).max()) for b in grads["xla"]),
+                }
+            )
     return rows
 
 
@@ -144,7 +157,13 @@ def main() -> None:
             state, cached, _, n_params, action = samplers(cfg, shape, "bfloat16", args.unroll_euler)
             call_args = (state, inputs(shape, 1), jax.random.key(0))
             tic = time.perf_counter()
-            jax.block_until_ready(cached(*call_args))
+            try:
+                jax.block_until_ready(cached(*call_args))
+            except Exception as e:  # noqa: BLE001 - a kernel that cannot run is a row, not the end of the run
+                if impl == "xla":
+                    raise
+                emit({**common, "what": "policy_chunk", "attention": impl, "error": _first_line(e)}, args.out)
+                continue
             compile_s = time.perf_counter() - tic
             for _ in range(3):
                 jax.block_until_ready(cached(*call_args))
@@ -206,12 +225,12 @@ def main() -> None:
                     }
                     try:
                         timed = time_pretrain_step(cfg, shape, batch, steps=args.steps)
-                    except Exception as e:  # noqa: BLE001 - out of memory is a result; anything else is raised
-                        if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+                    except Exception as e:  # noqa: BLE001 - out of memory, or cuDNN refusing, is a row
+                        oom = "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower()
+                        if not oom and impl == "xla":
                             raise
-                        emit(
-                            {**row, "batch": batch, "error": f"out of memory: {str(e).splitlines()[0][:200]}"}, args.out
-                        )
+                        error = ("out of memory: " if oom else "") + _first_line(e)
+                        emit({**row, "batch": batch, "error": error}, args.out)
                         continue
                     ms = timed.pop("step_ms")
                     base = ms if impl == "xla" else base

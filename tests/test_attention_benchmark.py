@@ -32,7 +32,7 @@ def test_attention_benchmark_runs_tiny_on_a_cpu(tmp_path):
         for r in by[name].values():
             assert 0 <= r["max_abs_err"] < 0.02 * max(1.0, r["max_abs_ref"])  # bf16 against the float32 formula
         assert by[name]["cudnn"]["max_abs_err"] == by[name]["xla"]["max_abs_err"]  # the same kernel on a CPU
-    assert by["numerics/causal"]["cudnn"]["grad_max_abs_err"] == 0.0
+        assert by[name]["cudnn"]["grad_max_abs_err"] == 0.0 and by[name]["xla"]["grad_max_abs"] > 0
     for what in ("policy_chunk", "pretrain_step"):
         xla, cudnn = by[what]["xla"], by[what]["cudnn"]
         assert xla["ratio_vs_baseline"] == 1.0 and 0 < xla["ms"] < 60_000

@@ -25,6 +25,7 @@ from __future__ import annotations
 from typing import Literal
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -33,9 +34,10 @@ IMPLEMENTATIONS: tuple[str, ...] = ("xla", "cudnn")
 
 
 def _is_cuda() -> bool:
+    """The test JAX's cuDNN attention makes of the backend (a CUDA build, not ROCm)."""
     try:
-        return jax.default_backend() == "gpu" and "cuda" in jax.devices()[0].client.platform_version.lower()
-    except Exception:  # noqa: BLE001 - no device client: certainly no cuDNN
+        return jax.default_backend() == "gpu" and "cuda" in jax.extend.backend.get_backend().platform_version
+    except Exception:  # noqa: BLE001 - no backend to ask: certainly no cuDNN
         return False
 
 
