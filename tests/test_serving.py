@@ -221,6 +221,18 @@ def test_a_lone_client_skips_the_window_and_a_second_connection_restores_it(poli
             assert c.infer(ask)["server_timing"]["queue_ms"] < 200
 
 
+def test_device_text_rows_are_the_policys_and_bounded(policy):
+    from vipra_jax.serving import server as server_lib
+
+    srv = PolicyServer(policy, {}, ServeConfig(batch_sizes=(1, 2)))
+    pair = (PROMPTS[0], PROMPTS[1])
+    for got, want in zip(jax.tree.leaves(srv._text_rows(pair)), jax.tree.leaves(policy.text_rows(pair)), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), want)
+    for i in range(server_lib.TEXT_CACHE + 6):
+        srv._text_rows((f"prompt {i}",))
+        assert len(srv._text) <= server_lib.TEXT_CACHE
+
+
 def test_api_key_and_health_check(policy):
     cfg = ServeConfig(batch_sizes=(1,), window_ms=0.0, api_key="s3cret")
     with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start(warm=False) as srv:

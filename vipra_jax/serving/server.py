@@ -48,7 +48,9 @@ log = logging.getLogger("vipra.serve")
 PROTOCOL = "openpi-websocket/msgpack-numpy"
 ACTION_MEANING = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 DEFAULT_BATCH_SIZES = (1, 2, 4, 8, 16, 32, 64)
-TEXT_CACHE = 4096  # batches of prompts whose device text rows are kept (a robot fleet repeats a few instructions)
+# batches of prompts whose device text rows are kept: a lone robot repeats its instruction; bounded because a batch
+# of 64 MiniLM rows is 64 x text_len x 384 floats (2.4 MB at 24 positions)
+TEXT_CACHE = 64
 
 
 @dataclass(frozen=True)
