@@ -205,6 +205,34 @@ def test_bad_requests_get_one_line_and_the_server_keeps_serving(server):
         np.testing.assert_array_equal(c.infer(good)["actions"], want)
 
 
+def test_a_lone_client_skips_the_window_and_a_second_connection_restores_it(policy):
+    """A request waits out the batch window only while another open connection could still join its batch."""
+    cfg = ServeConfig(batch_sizes=(1, 2), window_ms=400.0)
+    with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start() as srv:
+        ask = {"images": _frames(6), "prompt": PROMPTS[0], "seed": 1}
+        with PolicyClient(_uri(srv)) as c:
+            c.infer(ask)
+            alone = [c.infer(ask)["server_timing"]["queue_ms"] for _ in range(3)]
+            assert max(alone) < 200, alone  # the 400 ms window was not waited out
+            with PolicyClient(_uri(srv)):  # connected, silent: it could have sent a request
+                t = c.infer(ask)["server_timing"]
+            assert t["queue_ms"] >= 350 and t["batch"] == 1, t
+            time.sleep(0.2)  # the silent connection's close reaches the server
+            assert c.infer(ask)["server_timing"]["queue_ms"] < 200
+
+
+def test_device_text_rows_are_the_policys_and_bounded(policy):
+    from vipra_jax.serving import server as server_lib
+
+    srv = PolicyServer(policy, {}, ServeConfig(batch_sizes=(1, 2)))
+    pair = (PROMPTS[0], PROMPTS[1])
+    for got, want in zip(jax.tree.leaves(srv._text_rows(pair)), jax.tree.leaves(policy.text_rows(pair)), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), want)
+    for i in range(server_lib.TEXT_CACHE + 6):
+        srv._text_rows((f"prompt {i}",))
+        assert len(srv._text) <= server_lib.TEXT_CACHE
+
+
 def test_api_key_and_health_check(policy):
     cfg = ServeConfig(batch_sizes=(1,), window_ms=0.0, api_key="s3cret")
     with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start(warm=False) as srv:
