@@ -7,7 +7,8 @@ fixed noise per window, and reports their squared error in normalised units:
 - per action dimension, per position in the chunk, and for the first action (the one executed first);
 - beside the data's own second moment per dimension: the error of always predicting the training mean (zero in
   normalised units); a sample from a perfect posterior that knows nothing of the window scores twice the variance;
-- with each window's image tokens replaced by another window's (`shuffled_images`) and its instruction replaced
+- with each window's image tokens (and pixels, for a policy with a pixel encoder) replaced by another window's
+  (`shuffled_images`) and its instruction replaced
   by another window's (`shuffled_text`): an input the policy ignores leaves the error where it was.
 
 Dimensions the demos never move (constant in the training split, normalised to zero) are left out of the
@@ -50,8 +51,8 @@ def shuffled(obs: Observation, part: str) -> Observation:
     """The observation with its image tokens (`part` "images") or its instruction ("text") rolled by SHIFT along the
     batch axis; everything else as it was."""
     roll = lambda x: None if x is None else np.roll(x, SHIFT, axis=0)  # noqa: E731
-    if part == "images":
-        return obs.replace(frames=roll(obs.frames))
+    if part == "images":  # the tokens, and the pixels where a pixel encoder reads them
+        return obs.replace(frames=roll(obs.frames), images=roll(obs.images))
     if part == "text":
         return obs.replace(text=jax.tree.map(roll, obs.text))
     raise ValueError(f"shuffled: part {part!r}; expected 'images' or 'text'")
@@ -70,9 +71,10 @@ def chunk_errors(
     inputs = _inputs(store, art)
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files[:TRAIN_DEMOS] + val_files
-    loaded = load_demos(inputs, names)
     policy = load_policy(store, art)
     model = policy.model
+    pixels = model.reads_pixels  # `finetune.model.pixel_encoder`: the windows carry their frames
+    loaded = load_demos(inputs, names, names if pixels else ())
     table, rows = instruction_table(loaded[2])
     text = policy.text.rows(table)
     stats = ActionStats.from_json(art.file("action_stats.json").read_text())
@@ -84,7 +86,7 @@ def chunk_errors(
         ids = list(ids)
         if not ids:
             continue
-        w = demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk)
+        w = demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk, pixels)
         n = min(windows, len(w)) // batch * batch
         if n == 0:
             raise ValueError(f"{art.stage}/{art.id}: {len(w)} {split} windows, fewer than one batch of {batch}")

@@ -53,7 +53,8 @@ from vipra_jax.train.run import train_model
 from vipra_jax.train.snapshots import snapshot_name
 
 # 2: exactly `num_demos` training demos, validation demos scored; 3: action_chunk, +SP3 coupling; 4: augment;
-# AR bins.json holds per-bin decode values (the mean of each bin's training actions)
+# AR bins.json holds per-bin decode values (the mean of each bin's training actions). The pixel encoder
+# (finetune.model.pixel_*) kept the version: configs without it build what they built (their ids stay)
 SCHEMA_VERSION = 4
 
 
@@ -128,7 +129,10 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         raise ConfigError(f"finetune.pretrain_step: {c.pretrain_step}, but a Scratch policy reads no pretrain weights")
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
-    tokens, actions, instructions, frames = load_demos(inputs, names, train_files if c.augment else ())
+    # pixels where the step augments them (training demos) and where the policy reads them (every demo)
+    pixel_policy = c.model.pixel_encoder != "none"
+    with_frames = names if pixel_policy else train_files if c.augment else ()
+    tokens, actions, instructions, frames = load_demos(inputs, names, with_frames)
     train_ids, val_ids = list(range(len(train_files))), list(range(len(train_files), len(names)))
     train_actions = np.concatenate([actions[i] for i in train_ids])
     stats = ActionStats.fit(train_actions)
@@ -145,17 +149,20 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         return demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk, pixels)
 
     # augmentation works on pixels, so the training windows carry frames; validation scores un-augmented tokens
-    train = windows(train_ids, c.augment)
-    val_windows = windows(val_ids, False) if val_ids else None
+    # (and, for a policy with a pixel encoder, un-augmented frames)
+    train = windows(train_ids, c.augment or pixel_policy)
+    val_windows = windows(val_ids, pixel_policy) if val_ids else None
     loss_fn = make_loss_fn()
     frozen = None
-    if c.augment:
+    if c.augment or pixel_policy:
         tokenizer = load_tokenizer(inputs["tokenizer"])
         if tokenizer.shape.image_size != train.images[0].shape[1]:
+            key = "finetune.augment" if c.augment else "finetune.model.pixel_encoder"
             raise ConfigError(
-                f"finetune.augment: the demos' frames are {train.images[0].shape[1]} px, "
-                f"tokenizer/{inputs['tokenizer'].id} takes {tokenizer.shape.image_size} px"
+                f"{key}: the demos' frames are {train.images[0].shape[1]} px, "
+                f"tokenizer/{inputs['tokenizer'].id} takes {tokenizer.shape.image_size} px (the loop renders those)"
             )
+    if c.augment:
         tok_graphdef, frozen = nnx.split(tokenizer)
         loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
 

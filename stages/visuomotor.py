@@ -143,7 +143,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
     return Payload(files=files, metrics=metrics)
 
 
-# the `finetune` keys this stage never reads (the token policies' head, +SP3, their augmentation flag)
+# the `finetune` keys this stage never reads (the token policies' head, +SP3, pixel tokens, augmentation flag)
 UNREAD = (
     "finetune.init",
     "finetune.model.head",
@@ -151,6 +151,8 @@ UNREAD = (
     "finetune.model.bins",
     "finetune.model.future_frame_loss",
     "finetune.model.dropout",
+    *(f"finetune.model.{k}" for k in ("pixel_encoder", "pixel_tokens", "pixel_widths", "pixel_blocks")),
+    *(f"finetune.model.{k}" for k in ("pixel_groups", "pixel_stem_stride", "pixel_keypoints")),
     "finetune.future_frame_weight",
     "finetune.augment",
     "finetune.optim",  # the baseline trains by finetune.visuomotor.optim and .run

@@ -175,6 +175,18 @@ class ActionModelConfig:
     bins: int = 256  # AR: quantile bins per action dimension
     future_frame_loss: bool = False  # +SP3: the future frame before the actions: its CE, generated at inference
     dropout: float = 0.1  # in the noisy-action encoder
+    # Pixels beside the tokens (docs/differences.md, "The policy's pixel tokens"): "resnet" runs frames t-1 and t
+    # through the baseline's GroupNorm ResNet + spatial-softmax encoder (models/pixel_encoder.py) and projects
+    # them to `pixel_tokens` extra prefix tokens after frame t's; "none" is the paper's token-only prefix. The
+    # `pixel_*` fields are the encoder's layout (the baseline's defaults); while pixel_encoder is "none" none of
+    # them enters an artifact id (config.hashed), so configs that never set them keep their ids.
+    pixel_encoder: Literal["none", "resnet"] = "none"
+    pixel_tokens: int = 4  # prefix tokens the two frames' features are projected to
+    pixel_widths: tuple[int, ...] = (8, 16)  # channels per ResNet stage; each stage after the first halves the size
+    pixel_blocks: int = 1  # basic residual blocks per stage
+    pixel_groups: int = 4  # GroupNorm groups (every width a multiple of it)
+    pixel_stem_stride: int = 1
+    pixel_keypoints: int = 16  # spatial-softmax keypoints per frame
 
 
 def _optim(**kw: Any) -> Any:
@@ -596,13 +608,14 @@ _AT_LEAST_1 = (1, INT_MAX, "at least 1")
 _BATCH = (1, BATCH_MAX, f"from 1 to {BATCH_MAX}")
 _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
     **dict.fromkeys(
-        (  # noqa: SIM905  (52 names: as a list literal, one per line)
+        (  # noqa: SIM905  (58 names: as a list literal, one per line)
             "steps fsdp log_every checkpoint_every max_to_keep image_size horizon action_dim patch_size dim "
             "vit_depth vit_heads enc_depth dec_depth heads dim_head quant_dim code_grid channels downsample width "
             "depth kv_heads mlp_dim text_len latent_chunk action_chunk frame_stride holdout_every eval_windows "
             "episodes seeds execute_steps segment_steps flow_levels flow_warps flow_iters video_stride min_steps "
             "flow_steps res_blocks patch snapshot_steps widths blocks groups stem_stride keypoints feature_dim "
-            "denoiser_width denoiser_blocks denoiser_kernel"
+            "denoiser_width denoiser_blocks denoiser_kernel pixel_tokens pixel_widths pixel_blocks pixel_groups "
+            "pixel_stem_stride pixel_keypoints"
         ).split(),
         _AT_LEAST_1,
     ),
@@ -731,13 +744,32 @@ def hashed(cfg: Config, paths: Sequence[str], exclude: Sequence[str] = ()) -> di
         for p in parents:
             node = node.setdefault(p, {})
         node[name] = to_dict(value, runtime=False) if dataclasses.is_dataclass(value) else _json_value(value)
-    for path in exclude:
+    for path in (*exclude, *_switched_off(cfg)):
         *parents, name = path.split(".")
         node = out
         for p in parents:
             node = node.get(p, {})
         node.pop(name, None)
     return out
+
+
+# Options added after artifacts were built without them: (switch key, its "off" value, the prefix of the option's
+# fields beside it). While the switch is off, the switch and those fields stay out of every id, so a config that
+# never sets them has the id it had before the option existed.
+_OFF_SWITCHES: tuple[tuple[str, Any, str], ...] = (("finetune.model.pixel_encoder", "none", "pixel_"),)
+
+
+def _switched_off(cfg: Config) -> list[str]:
+    """The keys `_OFF_SWITCHES` leaves out of `cfg`'s ids."""
+    keys = []
+    for switch, off, prefix in _OFF_SWITCHES:
+        part, _, name = switch.rpartition(".")
+        node: Any = cfg
+        for p in part.split("."):
+            node = getattr(node, p)
+        if getattr(node, name) == off:
+            keys += [f"{part}.{f.name}" for f in dataclasses.fields(node) if f.name.startswith(prefix)]
+    return keys
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

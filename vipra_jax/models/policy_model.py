@@ -4,8 +4,9 @@
 inference, both over typed batches (`data.batch`). Its heads are siblings: `FlowMatchingPolicy` (ViPRA-FM,
 models/fm_policy.py) and `BinnedPolicy` (ViPRA-AR, models/ar_policy.py); `policy.build` picks one from the config.
 
-Training sequence: [prefix: text, frame t-1, frame t] [frame t+H: +SP3 only] [actions]. The prefix is causal, as
-in pretraining, so its KV cache is the pretrained model's. The context the actions attend to is the prefix, and with
+Training sequence: [prefix: text, frame t-1, frame t, (pixel tokens)] [frame t+H: +SP3 only] [actions]. The prefix
+is causal, as in pretraining, so its KV cache is the pretrained model's; with `pixel_encoder resnet` a few tokens of
+frames t-1, t's pixels (models/pixel_encoder.py, fresh weights) follow frame t's tokens inside it (docs/differences.md). The context the actions attend to is the prefix, and with
 +SP3 also the future frame: as the official `generate_latent_state_action_pred`, +SP3 inference first generates the
 future frame's tokens greedily over the prefix cache, then the actions attend to prefix + generated frame (so the
 actions are coupled to the predicted frame, and inference pays for generating it). Action positions follow the
@@ -16,6 +17,8 @@ the base; a head says how many tokens a chunk takes, whether its block is causal
 from __future__ import annotations
 
 import abc
+import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,7 +27,8 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from vipra_jax.data.batch import Actions, Observation
+from vipra_jax.data.batch import Actions, Observation, spec
+from vipra_jax.models.pixel_encoder import PixelEncoderShape, PixelTokens
 from vipra_jax.models.transformer import KVCache, extend_cache
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.policy import sampling
@@ -43,6 +47,36 @@ class ActionShape:
         False  # +SP3: the future frame before the actions (CE in training, generated at inference)
     )
     dropout: float = 0.1
+    # pixels beside the tokens (`finetune.model.pixel_*`, models/pixel_encoder.py): "resnet" adds `pixel_tokens`
+    # prefix tokens after frame t's, read from `Observation.images`; "none" is the token-only prefix
+    pixel_encoder: Literal["none", "resnet"] = "none"
+    pixel_tokens: int = 4
+    pixel_widths: tuple[int, ...] = (8, 16)
+    pixel_blocks: int = 1
+    pixel_groups: int = 4
+    pixel_stem_stride: int = 1
+    pixel_keypoints: int = 16
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pixel_widths", tuple(self.pixel_widths))  # JSON gives a list; a shape is hashable
+        if self.pixel_encoder not in ("none", "resnet"):
+            raise ValueError(f"action shape: pixel_encoder {self.pixel_encoder!r}; expected 'none' or 'resnet'")
+
+    @property
+    def pixels(self) -> PixelEncoderShape | None:
+        """The pixel encoder's layout, None without one."""
+        if self.pixel_encoder == "none":
+            return None
+        return PixelEncoderShape(
+            self.pixel_widths, self.pixel_blocks, self.pixel_groups, self.pixel_stem_stride, self.pixel_keypoints
+        )
+
+    def to_json(self) -> bytes:
+        """`action.json`: without the pixel fields when there is no pixel encoder (the file it was before them)."""
+        d = dataclasses.asdict(self)
+        if self.pixel_encoder == "none":
+            d = {k: v for k, v in d.items() if not k.startswith("pixel_")}
+        return json.dumps(d, indent=1, sort_keys=True).encode()
 
 
 class PolicyModel(nnx.Module, abc.ABC):
@@ -55,6 +89,15 @@ class PolicyModel(nnx.Module, abc.ABC):
         self.video = VideoModel(video_shape, rngs=rngs)
         self.action = action
         self.future_frame_weight = future_frame_weight
+        if action.pixels is not None:  # fresh weights: never part of the pretrained video model
+            self.pixel_tokens = PixelTokens(
+                action.pixels, action.pixel_tokens, video_shape.transformer.width, rngs=rngs
+            )
+
+    @property
+    def reads_pixels(self) -> bool:
+        """Whether the prefix reads `Observation.images` (frames t-1, t) beside the image tokens."""
+        return self.action.pixels is not None
 
     # ------------------------------------------------------------ what a head defines
 
@@ -105,9 +148,14 @@ class PolicyModel(nnx.Module, abc.ABC):
         """Files an artifact needs besides the weights to rebuild this head (none by default)."""
         return {}
 
-    def inputs_spec(self, batch_size: int) -> tuple[Observation, Actions]:
-        """Shapes and dtypes of a finetuning batch: (observation of image tokens, actions)."""
+    def inputs_spec(self, batch_size: int, image_size: int | None = None) -> tuple[Observation, Actions]:
+        """Shapes and dtypes of a finetuning batch: (observation of image tokens, and with a pixel encoder the
+        frames' pixels, `image_size` square, actions)."""
         obs = self.video.shape.observation_spec(batch_size, future=self.action.future_frame_loss)
+        if self.reads_pixels:
+            if image_size is None:
+                raise ValueError("policy: inputs_spec of a policy with a pixel encoder needs the frames' image_size")
+            obs = obs.replace(images=spec((batch_size, 2, image_size, image_size, 3), "uint8"))
         return obs, self.actions_spec(batch_size)
 
     # ------------------------------------------------------------ masks and positions
@@ -132,9 +180,19 @@ class PolicyModel(nnx.Module, abc.ABC):
 
     # ------------------------------------------------------------ passes
 
-    def prefix(self, obs: Observation) -> tuple[KVCache, Float[Array, "B D"]]:
-        """Run text + frames t-1, t once: (their KV cache, the last prefix hidden state)."""
+    def embed_prefix(self, obs: Observation) -> Float[Array, "B Tp D"]:
+        """[text][frame t-1][frame t] as pretrained, then (with a pixel encoder) its tokens of `obs.images`: after
+        the image tokens, so the prefix's causal mask and KV cache cover them like any prefix position."""
         x = self.video.embed_prefix(obs)
+        if not self.reads_pixels:
+            return x
+        if obs.images is None:
+            raise ValueError("policy: finetune.model.pixel_encoder resnet reads obs.images (frames t-1, t); got none")
+        return jnp.concatenate([x, self.pixel_tokens(obs.images).astype(x.dtype)], axis=1)
+
+    def prefix(self, obs: Observation) -> tuple[KVCache, Float[Array, "B D"]]:
+        """Run text + frames t-1, t (+ pixel tokens) once: (their KV cache, the last prefix hidden state)."""
+        x = self.embed_prefix(obs)
         b, t, _ = x.shape
         h, cache = self.video.transformer(x, jnp.broadcast_to(jnp.arange(t), (b, t)))
         return cache, h[:, -1]
@@ -175,7 +233,7 @@ class PolicyModel(nnx.Module, abc.ABC):
         """One pass over [prefix | future (+SP3: `obs.future`) | suffix embeddings], no cache: (suffix hidden
         states, {"last_context": [B, 1, D] (predicts the first AR token), "future": logits when `with_future`})."""
         v = self.video
-        prefix = v.embed_prefix(obs)
+        prefix = self.embed_prefix(obs)
         b, p, _ = prefix.shape
         parts, pos = [prefix], [jnp.arange(p)]
         n = 0

@@ -1,7 +1,8 @@
 """The calibrating baseline: a Diffusion-Policy-style visuomotor policy over raw pixels (docs/baseline.md; the
 recipe: docs/sources.md §8).
 
-Frames t-1 and t (uint8 pixels, no tokenizer) each go through one GroupNorm ResNet, pooled into spatial-softmax
+Frames t-1 and t (uint8 pixels, no tokenizer) each go through one GroupNorm ResNet (models/pixel_encoder.py, the
+encoder the token policies' `finetune.model.pixel_encoder resnet` shares), pooled into spatial-softmax
 keypoints (Diffusion Policy's pooling) and the mean of the last feature map; the instruction's text rows (MiniLM
 features or BPE ids, as the ViPRA policies get them) are mean-pooled over their valid positions; with
 `proprio_dim` > 0 the proprio vector joins, z-scored by the training demos' statistics (buffers of the model). An
@@ -23,10 +24,11 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 from flax import nnx
-from jaxtyping import Array, Float, UInt8
+from jaxtyping import Array, Float
 
 from vipra_jax.data.batch import Actions, Observation, Text
 from vipra_jax.models.fm_policy import FlowMatching, sample_time, standard_normal, time_embedding
+from vipra_jax.models.pixel_encoder import ImageEncoder, PixelEncoderShape, to_unit
 from vipra_jax.models.policy_model import ActionShape
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.policy import sampling
@@ -80,6 +82,11 @@ class VisuomotorShape:
         return cls(**{**d, "widths": tuple(d["widths"])})
 
     @property
+    def encoder(self) -> PixelEncoderShape:
+        """The ResNet's part of the shape (models/pixel_encoder.py, shared with the token policies' pixel tokens)."""
+        return PixelEncoderShape(self.widths, self.blocks, self.groups, self.stem_stride, self.keypoints)
+
+    @property
     def action(self) -> ActionShape:
         """The chunk as the loop and the reports read it: an FM chunk whose actions all see each other, no dropout."""
         return ActionShape(
@@ -89,58 +96,6 @@ class VisuomotorShape:
 
 class ProprioStats(nnx.Variable):
     """The training demos' proprio mean and std: saved with the weights, never optimised."""
-
-
-class ResBlock(nnx.Module):
-    """ResNet's basic block with GroupNorm (Diffusion Policy replaces BatchNorm so that EMA and small batches work)."""
-
-    def __init__(self, cin: int, cout: int, stride: int, groups: int, *, rngs: nnx.Rngs):
-        self.conv1 = nnx.Conv(cin, cout, (3, 3), strides=stride, use_bias=False, rngs=rngs)
-        self.norm1 = nnx.GroupNorm(cout, num_groups=groups, rngs=rngs)
-        self.conv2 = nnx.Conv(cout, cout, (3, 3), use_bias=False, rngs=rngs)
-        self.norm2 = nnx.GroupNorm(cout, num_groups=groups, rngs=rngs)
-        self.project = stride != 1 or cin != cout
-        if self.project:
-            self.skip = nnx.Conv(cin, cout, (1, 1), strides=stride, use_bias=False, rngs=rngs)
-            self.skip_norm = nnx.GroupNorm(cout, num_groups=groups, rngs=rngs)
-
-    def __call__(self, x: Float[Array, "N H W C"]) -> Float[Array, "N h w D"]:
-        h = jax.nn.relu(self.norm1(self.conv1(x)))
-        h = self.norm2(self.conv2(h))
-        skip = self.skip_norm(self.skip(x)) if self.project else x
-        return jax.nn.relu(h + skip)
-
-
-def spatial_softmax(x: Float[Array, "N H W K"]) -> Float[Array, "N 2K"]:
-    """Each channel's expected (x, y) position under the softmax of its map, coordinates in [-1, 1]."""
-    n, h, w, k = x.shape
-    p = jax.nn.softmax(x.reshape(n, h * w, k), axis=1)
-    ys, xs = jnp.meshgrid(jnp.linspace(-1, 1, h), jnp.linspace(-1, 1, w), indexing="ij")
-    grid = jnp.stack([xs.reshape(-1), ys.reshape(-1)], axis=-1)  # [HW, 2]
-    return jnp.einsum("npk,pc->nkc", p, grid).reshape(n, 2 * k)
-
-
-class ImageEncoder(nnx.Module):
-    """Stem conv, `len(widths)` stages of `blocks` residual blocks (each stage after the first at half the size),
-    pooled into keypoints and the mean feature: [N, 2 K + widths[-1]] per image."""
-
-    def __init__(self, shape: VisuomotorShape, *, rngs: nnx.Rngs):
-        g, w0 = shape.groups, shape.widths[0]
-        self.stem = nnx.Conv(3, w0, (3, 3), strides=shape.stem_stride, use_bias=False, rngs=rngs)
-        self.stem_norm = nnx.GroupNorm(w0, num_groups=g, rngs=rngs)
-        blocks, cin = [], w0
-        for i, w in enumerate(shape.widths):
-            for b in range(shape.blocks):
-                blocks.append(ResBlock(cin, w, 2 if i > 0 and b == 0 else 1, g, rngs=rngs))
-                cin = w
-        self.blocks = nnx.List(blocks)
-        self.keypoint_conv = nnx.Conv(cin, shape.keypoints, (1, 1), rngs=rngs)
-
-    def __call__(self, x: Float[Array, "N H W 3"]) -> Float[Array, "N F"]:
-        h = jax.nn.relu(self.stem_norm(self.stem(x)))
-        for block in self.blocks:
-            h = block(h)
-        return jnp.concatenate([spatial_softmax(self.keypoint_conv(h)), h.mean(axis=(1, 2))], axis=-1)
 
 
 class FiLMBlock(nnx.Module):
@@ -172,8 +127,8 @@ class VisuomotorPolicy(nnx.Module):
         self.action = shape.action
         self.flow = flow or FlowMatching()
         f = shape.feature_dim
-        self.encoder = ImageEncoder(shape, rngs=rngs)
-        per_frame = 2 * shape.keypoints + shape.widths[-1]
+        self.encoder = ImageEncoder(shape.encoder, rngs=rngs)
+        per_frame = shape.encoder.feature_dim
         if shape.text_encoder == "bpe":
             self.text_embed = nnx.Embed(shape.text_vocab, f, rngs=rngs)
         else:
@@ -258,7 +213,3 @@ class VisuomotorPolicy(nnx.Module):
         return sampling.euler_integrate(
             lambda x, t: self.velocity(feature, x, t), noise, self.flow.steps, self.flow.unroll
         )
-
-
-def to_unit(images: UInt8[Array, "B 2 H W 3"]) -> Float[Array, "B 2 H W 3"]:
-    return images.astype(jnp.float32) / 255.0

@@ -44,6 +44,13 @@ def action_shape(cfg: Config) -> ActionShape:
         raise ConfigError(
             f"finetune.model.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {m['action_chunk']}"
         )
+    if m["pixel_encoder"] != "none":
+        bad = [w for w in m["pixel_widths"] if w % m["pixel_groups"]]
+        if bad:
+            raise ConfigError(
+                f"finetune.model.pixel_groups: {m['pixel_groups']} does not divide pixel_widths entry {bad[0]} "
+                "(every entry of pixel_widths must be a multiple of it)"
+            )
     # the shape's names: its kind is the head, its horizon the chunk (`action.json` of every artifact keeps them)
     return ActionShape(kind=m.pop("head"), horizon=m.pop("action_chunk"), action_dim=cfg.data.action_dim, **m)
 
@@ -96,7 +103,7 @@ def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | Non
     files = {
         "params.npz": state_to_npz(nnx.state(model)),
         "model.json": video_shape_to_json(model.video.shape),
-        "action.json": json.dumps(dataclasses.asdict(model.action), indent=1, sort_keys=True).encode(),
+        "action.json": model.action.to_json(),
         "action_stats.json": stats.to_json(),
         **model.head_files(),
     }
@@ -142,7 +149,7 @@ def visuomotor_files(model: VisuomotorPolicy, stats: ActionStats, bpe: BPETokeni
     files = {
         "params.npz": state_to_npz(nnx.state(model)),
         "visuomotor.json": model.shape.to_json(),
-        "action.json": json.dumps(dataclasses.asdict(model.action), indent=1, sort_keys=True).encode(),
+        "action.json": model.action.to_json(),
         "action_stats.json": stats.to_json(),
     }
     if bpe is not None:

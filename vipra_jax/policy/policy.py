@@ -3,8 +3,8 @@
 One object for evaluation, benchmarks and serving. The jitted function takes every weight as an argument (policy,
 tokenizer) and does, on device: tokenise frames t-1 and t, then the model's `sample_actions` (the prefix once, then
 the 10-step Euler integrator over its KV cache for FM, greedy decoding of the action bins for AR), and un-normalise.
-A pixel policy (the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the
-frames themselves and, where it was built to, the proprio vector. Instructions become text rows on the host, once
+A token policy built with `finetune.model.pixel_encoder resnet` gets the frames beside their tokens. A pixel policy
+(the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the frames themselves and, where it was built to, the proprio vector. Instructions become text rows on the host, once
 per distinct instruction (MiniLM features or BPE ids).
 """
 
@@ -93,7 +93,8 @@ class Policy:
         b = images.shape[0]
         x = images.reshape(b * 2, *images.shape[2:]).astype(jnp.float32) / 255.0
         tokens = tok.tokenize(x).reshape(b, 2, -1)
-        a = model.sample_actions(rng, obs.replace(frames=tokens, images=None))
+        # a token policy with a pixel encoder reads the frames beside their tokens
+        a = model.sample_actions(rng, obs.replace(frames=tokens, images=images if model.reads_pixels else None))
         return self.stats.denormalize(a)
 
     def act(

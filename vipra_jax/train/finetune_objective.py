@@ -2,7 +2,8 @@
 
 Batches are (`Observation`, `Actions`) pairs (`data.batch`); the head (flow matching or action bins, + SP3) defines
 the loss. `with_augmented_frames` wraps it for `finetune.augment`: the observation then carries pixels, augmented
-and tokenised by the frozen image tokenizer inside the step.
+and tokenised by the frozen image tokenizer inside the step (and kept, augmented, for a policy whose
+`finetune.model.pixel_encoder` reads them).
 """
 
 from __future__ import annotations
@@ -40,10 +41,13 @@ def with_augmented_frames(loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: Augmen
         pixels = [obs.images.reshape(b * 2, *obs.images.shape[2:])] + ([obs.future_images] if future else [])
         x = augment_images(k_aug, jnp.concatenate(pixels).astype(jnp.float32) / 255.0, cfg)
         tokens = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
+        # a policy with a pixel encoder reads the same augmented frames t-1, t beside their tokens, as uint8 pixels
+        # like the loop's frames (their rounding is below the tokenizer's and the encoder's resolution)
+        pixels = jnp.round(x[: 2 * b] * 255.0).astype(jnp.uint8).reshape(obs.images.shape)
         obs = obs.replace(
             frames=tokens[: 2 * b].reshape(b, 2, -1),
             future=tokens[2 * b :] if future else obs.future,
-            images=None,
+            images=pixels if model.reads_pixels else None,
             future_images=None,
         )
         return loss_fn(model, (obs, actions), step, k_loss, None)

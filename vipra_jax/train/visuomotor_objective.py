@@ -13,7 +13,8 @@ import jax.numpy as jnp
 
 from vipra_jax.data.augment import augment_images, random_shift
 from vipra_jax.data.batch import Actions, Observation
-from vipra_jax.models.visuomotor import VisuomotorPolicy, to_unit
+from vipra_jax.models.pixel_encoder import to_unit
+from vipra_jax.models.visuomotor import VisuomotorPolicy
 
 AUGMENTS = ("none", "shift", "official")
 

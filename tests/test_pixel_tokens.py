@@ -1,0 +1,229 @@
+"""`finetune.model.pixel_encoder resnet`: the token policies read frames t-1, t's pixels through the baseline's
+ResNet as extra prefix tokens. Their effect on the output, the prefix cache, the config and ids, and a tiny Scratch-FM
+run with it: its loss falls, its validation and offline scores read the pixels, its Policy acts in the closed loop."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from evals import policy_offline
+from evals.bridge import EpisodeSpec, LoopConfig, VipraPolicy, evaluate
+from stages import finetune
+from stages.runner import build
+from vipra_jax import config as C
+from vipra_jax.artifacts import Store
+from vipra_jax.config import ConfigError
+from vipra_jax.data import episode_paths, read_episode
+from vipra_jax.data.batch import Actions, Observation, Text, check, fake
+from vipra_jax.envs import tasks as T
+from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.models.pixel_encoder import PixelTokens
+from vipra_jax.models.policy_model import ActionShape
+from vipra_jax.models.text import MINILM_WIDTH
+from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.policy.build import action_shape, load_policy, make_policy_model
+
+TRANSFORMER = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
+VIDEO = VideoModelShape(
+    TRANSFORMER, "minilm", 0, 6, image_codes=16, image_tokens=9, latent_codes=8, codes_per_transition=4, latent_chunk=14
+)
+PIXELS = {"pixel_encoder": "resnet", "pixel_tokens": 3, "pixel_widths": (8, 16), "pixel_keypoints": 4}
+
+
+def _obs(b: int = 2, seed: int = 0) -> Observation:
+    r = np.random.default_rng(seed)
+    text = Text(jnp.ones((b, 6), bool), features=jnp.asarray(r.normal(size=(b, 6, MINILM_WIDTH)), jnp.float32))
+    frames = jnp.asarray(r.integers(0, 16, (b, 2, 9)), jnp.int32)
+    images = jnp.asarray(r.integers(0, 256, (b, 2, 16, 16, 3)), jnp.uint8)
+    return Observation(text, frames, images=images)
+
+
+def _model(**action):
+    return make_policy_model(VIDEO, ActionShape(**action), rngs=nnx.Rngs(0))
+
+
+def _other_images(obs: Observation) -> Observation:
+    return obs.replace(images=jnp.asarray(255 - np.asarray(obs.images)))
+
+
+# ------------------------------------------------------------------------------------------------ the model
+
+
+@pytest.mark.parametrize("kind", ["fm", "ar"])
+def test_the_pixels_change_the_chunk_when_the_tokens_are_fixed_and_only_with_the_encoder(kind):
+    from vipra_jax.policy.normalize import ActionBins
+
+    bins = ActionBins.fit(np.random.default_rng(0).normal(size=(500, 7)), 256) if kind == "ar" else None
+    obs, key = _obs(), jax.random.key(3)
+    with_pixels = make_policy_model(VIDEO, ActionShape(kind=kind, **PIXELS), rngs=nnx.Rngs(0), bins=bins)
+    without = make_policy_model(VIDEO, ActionShape(kind=kind), rngs=nnx.Rngs(0), bins=bins)
+    sample = jax.jit(lambda m, o: m.sample_actions(key, o))
+    a, b = sample(with_pixels, obs), sample(with_pixels, _other_images(obs))
+    assert a.shape == (2, 14, 7) and np.isfinite(np.asarray(a)).all()
+    assert np.abs(np.asarray(a) - np.asarray(b)).max() > 1e-3  # the pixels reach the chunk
+    np.testing.assert_array_equal(np.asarray(sample(with_pixels, obs)), np.asarray(a))  # and deterministically
+    # without the encoder the pixels are never read: the same chunk whatever they are, or with none at all
+    c = sample(without, obs)
+    np.testing.assert_array_equal(np.asarray(c), np.asarray(sample(without, _other_images(obs))))
+    np.testing.assert_array_equal(np.asarray(c), np.asarray(sample(without, obs.replace(images=None))))
+    # the tokens still matter with the encoder on
+    other_tokens = obs.replace(frames=(obs.frames + 5) % 16)
+    assert np.abs(np.asarray(sample(with_pixels, other_tokens)) - np.asarray(a)).max() > 1e-3
+
+
+def test_the_pixel_tokens_follow_the_image_tokens_in_the_prefix_cache():
+    model, obs = _model(**PIXELS), _obs()
+    base = model.video.embed_prefix(obs).shape[1]
+    x = model.embed_prefix(obs)
+    assert x.shape == (2, base + 3, 32)
+    # the first positions are the pretrained prefix unchanged; the last three are the pixel tokens
+    np.testing.assert_array_equal(np.asarray(x[:, :base]), np.asarray(model.video.embed_prefix(obs)))
+    np.testing.assert_allclose(np.asarray(x[:, base:]), np.asarray(model.pixel_tokens(obs.images)), atol=1e-6)
+    cache, h_last = model.prefix(obs)
+    assert cache.k.shape[2] == base + 3 and h_last.shape == (2, 32)
+    # causal prefix: the image tokens' states do not see the pixel tokens, the pixel tokens see the frames
+    k_other = model.prefix(_other_images(obs))[0].k
+    np.testing.assert_allclose(np.asarray(k_other[:, :, :base]), np.asarray(cache.k[:, :, :base]), atol=1e-6)
+    assert np.abs(np.asarray(k_other[:, :, base:]) - np.asarray(cache.k[:, :, base:])).max() > 1e-4
+    with pytest.raises(ValueError, match="pixel_encoder resnet reads obs.images"):
+        model.prefix(obs.replace(images=None))
+
+
+@pytest.mark.parametrize("attention", ["causal", "bidirectional"])
+def test_cached_and_uncached_integration_agree_with_pixel_tokens(attention):
+    model, obs = _model(action_attention=attention, **PIXELS), _obs()
+    key = jax.random.key(1)
+    noise = jax.random.normal(key, (2, 14, 7))  # what sample_actions draws from one key
+    cached = jax.jit(lambda m, o, k: m.sample_actions(k, o))(model, obs, key)
+    uncached = jax.jit(lambda m, o, n: m.integrate_uncached(o, n))(model, obs, noise)
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(uncached), atol=2e-5)
+
+
+def test_the_spec_and_the_loss_read_the_pixels():
+    model = _model(**PIXELS)
+    spec_obs, spec_act = model.inputs_spec(2, image_size=16)
+    assert spec_obs.images.shape == (2, 2, 16, 16, 3) and spec_obs.images.dtype == jnp.uint8
+    obs = _obs()
+    check(obs, spec_obs, "obs")
+    with pytest.raises(ValueError, match="needs the frames' image_size"):
+        model.inputs_spec(2)
+    assert _model().inputs_spec(2)[0].images is None
+    actions = Actions(jax.random.normal(jax.random.key(0), (2, 14, 7)))
+    la, _ = model.compute_loss(jax.random.key(0), obs, actions)
+    lb, _ = model.compute_loss(jax.random.key(0), _other_images(obs), actions)
+    assert np.isfinite(float(la)) and abs(float(la) - float(lb)) > 1e-5
+    # the encoder gets gradients through the loss (it is trained, not a frozen feature)
+    grads = nnx.grad(lambda m: m.compute_loss(jax.random.key(0), obs, actions)[0])(model)
+    g = jax.tree.leaves(nnx.state(grads.pixel_tokens.encoder))
+    assert sum(float(jnp.abs(x).sum()) for x in g) > 0
+    jax.eval_shape(lambda o, a: model.compute_loss(jax.random.key(0), o, a), spec_obs, spec_act)
+    assert fake(spec_obs).images.dtype == jnp.uint8
+
+
+def test_pixel_tokens_are_one_resnet_over_both_frames_projected_to_the_width():
+    from vipra_jax.models.pixel_encoder import PixelEncoderShape
+
+    enc = PixelTokens(PixelEncoderShape(widths=(8,), keypoints=2), 5, 24, rngs=nnx.Rngs(0))
+    images = _obs().images
+    out = enc(images)
+    assert out.shape == (2, 5, 24)
+    swapped = enc(images[:, ::-1])  # frame order matters (t-1 then t)
+    assert np.abs(np.asarray(out) - np.asarray(swapped)).max() > 1e-5
+
+
+# ------------------------------------------------------------------------------------------------ the config
+
+TINY = C.preset("tiny")
+
+
+def test_a_bad_pixel_encoder_value_is_one_clear_line():
+    with pytest.raises(ConfigError, match=r"^finetune\.model\.pixel_encoder: .*'resnet'") as e:
+        C.override(TINY, {"finetune.model.pixel_encoder": "vit"})
+    assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match=r"^finetune\.model\.pixel_tokens: 0; expected at least 1$"):
+        C.override(TINY, {"finetune.model.pixel_tokens": 0})
+    bad_groups = C.override(TINY, {"finetune.model.pixel_encoder": "resnet", "finetune.model.pixel_widths": (8, 10)})
+    with pytest.raises(ConfigError, match=r"^finetune\.model\.pixel_groups: 4 does not divide pixel_widths entry 10"):
+        action_shape(bad_groups)
+    # off, the encoder's layout is never built, so it is never checked
+    assert action_shape(C.override(TINY, {"finetune.model.pixel_widths": (8, 10)})).pixels is None
+
+
+def test_without_the_encoder_no_pixel_key_reaches_an_id_or_action_json():
+    from stages import finetune as ft
+
+    cfg_of = ft.FINETUNE.config_of(TINY)
+    assert not [k for k in cfg_of["finetune"]["model"] if k.startswith("pixel_")]
+    explicit = C.override(TINY, {"finetune.model.pixel_encoder": "none", "finetune.model.pixel_tokens": 9})
+    assert ft.FINETUNE.config_of(explicit) == cfg_of
+    on = C.override(TINY, {"finetune.model.pixel_encoder": "resnet"})
+    got = ft.FINETUNE_SCRATCH.config_of(on)["finetune"]["model"]
+    assert got["pixel_encoder"] == "resnet" and got["pixel_widths"] == [8, 16] and got["pixel_tokens"] == 4
+    # a manifest's config gives the encoder back; an old one (no pixel keys) gives none
+    assert C.from_dict(ft.FINETUNE.config_of(on)).finetune.model.pixel_encoder == "resnet"
+    assert C.from_dict(cfg_of).finetune.model.pixel_encoder == "none"
+    # action.json of a policy without the encoder has exactly the keys it had before the encoder existed
+    old = {"action_attention", "action_dim", "bins", "dropout", "future_frame_loss", "horizon", "kind"}
+    assert set(json.loads(ActionShape().to_json())) == old
+    shape = ActionShape(**PIXELS)
+    assert ActionShape(**json.loads(shape.to_json())) == shape
+
+
+# ------------------------------------------------------------------------------------------------ the stage
+
+PIXEL_SCRATCH = C.override(
+    TINY,
+    {
+        "finetune.init": "scratch",
+        "finetune.model.pixel_encoder": "resnet",
+        "finetune.run.steps": 30,
+        "finetune.run.log_every": 1,
+        "finetune.eval_windows": 8,
+    },
+)
+
+
+@pytest.fixture(scope="module")
+def pixel_scratch(collected, tokenized, tmp_path_factory):
+    _, _, demos = collected
+    _, tok, _, demo_tokens = tokenized
+    store = Store(tmp_path_factory.mktemp("pixel_store"))
+    inputs = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    return store, build(finetune.FINETUNE_SCRATCH, PIXEL_SCRATCH, 0, store, inputs)
+
+
+@pytest.mark.slow
+def test_a_scratch_fm_with_pixel_tokens_learns_and_its_policy_reads_the_frames(pixel_scratch, collected):
+    store, art = pixel_scratch
+    rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["fm"] for r in rows[:5]]), np.mean([r["fm"] for r in rows[-5:]])
+    assert last < 0.8 * first, (first, last)  # the loss falls on the tiny demos
+    action = json.loads(art.file("action.json").read_text())
+    assert action["pixel_encoder"] == "resnet" and action["pixel_tokens"] == 4
+    assert np.isfinite(art.manifest["metrics"]["val/action_mse"])
+    policy = load_policy(store, art)
+    assert policy.model.reads_pixels and hasattr(policy.model, "pixel_tokens")
+    _, _, demos = collected
+    ep = read_episode(episode_paths(demos.path / "episodes")[0])
+    frames, instr = np.stack([ep.frames[[0, 1]], ep.frames[[5, 6]]]), [ep.meta.instruction] * 2
+    a = policy.act(frames, instr, seed=1)
+    assert a.shape == (2, 14, 7) and np.isfinite(a).all()
+    np.testing.assert_array_equal(policy.act(frames, instr, seed=1), a)
+
+    # the offline diagnostics carry the frames into the windows and shuffle them with the tokens
+    errs = policy_offline.chunk_errors(store, art, windows=8, batch=8)
+    s = policy_offline.summarise(errs)
+    assert np.isfinite(s["val"]["true"]["mse"]) and s["val"]["true"]["mse"] != s["val"]["shuffled_images"]["mse"]
+
+    # a few closed-loop steps: the loop's rendered frames reach the encoder
+    env = BridgeEnv(EnvConfig(image_size=64))
+    spec = [EpisodeSpec(T.TASK_INDEX["carrot_on_plate"], T.GRID, 0, 0, 8)]
+    loop = LoopConfig(execute=7, segment=8, record=1, backend="native")
+    out = evaluate(env, VipraPolicy(policy), spec, seed=0, num_envs=1, loop=loop)
+    assert out.actions.shape == (1, 8, 7) and np.isfinite(out.actions).all()
+    assert int(out.policy_calls[0]) == 2  # steps 0 and 7
