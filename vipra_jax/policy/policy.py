@@ -4,8 +4,9 @@ One object for evaluation, benchmarks and serving. The jitted function takes eve
 tokenizer) and does, on device: tokenise frames t-1 and t, then the model's `sample_actions` (the prefix once, then
 the 10-step Euler integrator over its KV cache for FM, greedy decoding of the action bins for AR), and un-normalise.
 A token policy built with `finetune.model.pixel_encoder resnet` gets the frames beside their tokens. A pixel policy
-(the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the frames themselves and, where it was built to, the proprio vector. Instructions become text rows on the host, once
-per distinct instruction (MiniLM features or BPE ids).
+(the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the frames themselves
+and, where it was built to, the proprio vector. Instructions become text rows on the host, once per distinct
+instruction (MiniLM features or BPE ids).
 """
 
 from __future__ import annotations
