@@ -7,11 +7,12 @@ models/fm_policy.py) and `BinnedPolicy` (ViPRA-AR, models/ar_policy.py); `policy
 Training sequence: [prefix: text, frame t-1, frame t, (pixel tokens)] [frame t+H: +SP3 only] [actions]. The prefix
 is causal, as in pretraining, so its KV cache is the pretrained model's; with `pixel_encoder resnet` a few tokens of
 frames t-1, t's pixels (models/pixel_encoder.py, fresh weights) follow frame t's tokens inside it
-(docs/differences.md). The context the actions attend to is the prefix, and with +SP3 also the future frame: as the official `generate_latent_state_action_pred`, +SP3 inference first generates the
-future frame's tokens greedily over the prefix cache, then the actions attend to prefix + generated frame (so the
-actions are coupled to the predicted frame, and inference pays for generating it). Action positions follow the
-context in training and inference alike. Everything about the context (passes, masks, positions, caches) lives in
-the base; a head says how many tokens a chunk takes, whether its block is causal, how it embeds and reads them.
+(docs/differences.md). The context the actions attend to is the prefix, and with +SP3 also the future frame: as the
+official `generate_latent_state_action_pred`, +SP3 inference first generates the future frame's tokens greedily over
+the prefix cache, then the actions attend to prefix + generated frame (so the actions are coupled to the predicted
+frame, and inference pays for generating it). Action positions follow the context in training and inference alike.
+Everything about the context (passes, masks, positions, caches) lives in the base; a head says how many tokens a
+chunk takes, whether its block is causal, how it embeds and reads them.
 """
 
 from __future__ import annotations
