@@ -246,6 +246,12 @@ ADDED = {
     "latent.max_l1_over_copy": 1.0,
     "latent.min_shuffled_l1_ratio": 1.1,
     "latent.on_decoder_gate": "warn",
+    # the token policies' pixel encoder (issue 35), off by default; its layout fields at their schema defaults
+    **{
+        f"finetune.model.{k}": v
+        for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items()
+        if k.startswith("pixel_")
+    },
 }
 
 
@@ -259,7 +265,14 @@ _MOTION_LAM = {
     "latent.model.decoder_context": "previous",
     "latent.pixel_loss": "mse",
 }
+_PIXEL_SMALL_SHAPE = {  # the token policies' pixel encoder in the baseline's layout (off: no id moves)
+    "finetune.model.pixel_widths": [32, 64, 128, 256],
+    "finetune.model.pixel_blocks": 2,
+    "finetune.model.pixel_groups": 8,
+    "finetune.model.pixel_keypoints": 32,
+}
 _BASELINE_SMALL_SHAPE = {
+    **_PIXEL_SMALL_SHAPE,
     "finetune.visuomotor.widths": [32, 64, 128, 256],
     "finetune.visuomotor.blocks": 2,
     "finetune.visuomotor.groups": 8,
@@ -283,6 +296,9 @@ CHANGED = {
     },
     "cpu": {
         **_MOTION_LAM,
+        "finetune.model.pixel_widths": [16, 32, 64],
+        "finetune.model.pixel_stem_stride": 2,
+        "finetune.model.pixel_groups": 8,
         "finetune.visuomotor.widths": [16, 32, 64],
         "finetune.visuomotor.stem_stride": 2,
         "finetune.visuomotor.groups": 8,

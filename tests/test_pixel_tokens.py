@@ -15,7 +15,6 @@ from evals.bridge import EpisodeSpec, LoopConfig, VipraPolicy, evaluate
 from stages import finetune
 from stages.runner import build
 from vipra_jax import config as C
-from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.batch import Actions, Observation, Text, check, fake
@@ -189,10 +188,9 @@ PIXEL_SCRATCH = C.override(
 
 
 @pytest.fixture(scope="module")
-def pixel_scratch(collected, tokenized, tmp_path_factory):
-    _, _, demos = collected
+def pixel_scratch(collected, tokenized):
+    store, _, demos = collected  # the session store: the policy finds its tokenizer there
     _, tok, _, demo_tokens = tokenized
-    store = Store(tmp_path_factory.mktemp("pixel_store"))
     inputs = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     return store, build(finetune.FINETUNE_SCRATCH, PIXEL_SCRATCH, 0, store, inputs)
 

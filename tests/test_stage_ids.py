@@ -87,7 +87,11 @@ def test_no_runtime_key_reaches_any_id():
         ("finetune.visuomotor.widths", (8, 16, 32), {"finetune_visuomotor"}),
         ("finetune.visuomotor.run.steps", 7, {"finetune_visuomotor"}),
         ("finetune.visuomotor.optim.lr", 0.5, {"finetune_visuomotor"}),
-        ("finetune.init", "scratch", {"finetune", "finetune_scratch"}),  # the baseline's stage is its one value
+        ("finetune.init", "scratch", {"finetune", "finetune_scratch"}),
+        # the token policies' pixel encoder: on, it moves their ids only; its layout, while it is off, none
+        ("finetune.model.pixel_encoder", "resnet", {"finetune", "finetune_scratch"}),
+        ("finetune.model.pixel_widths", (8, 16, 32), set()),
+        ("finetune.model.pixel_tokens", 2, set()),  # the baseline's stage is its one value
         ("eval.episodes", 3, {"eval", "eval_scratch", "eval_visuomotor"}),
     ],
 )

@@ -118,6 +118,12 @@ def small() -> Config:
             "finetune.run.log_every": 100,
             "finetune.runtime.checkpoint_every": 500,
             "finetune.eval_windows": 256,
+            # the token policies' pixel encoder, when finetune.model.pixel_encoder resnet turns it on: the baseline's
+            # ResNet layout below (off, these keys reach no id)
+            "finetune.model.pixel_widths": (32, 64, 128, 256),
+            "finetune.model.pixel_blocks": 2,
+            "finetune.model.pixel_groups": 8,
+            "finetune.model.pixel_keypoints": 32,
             # the visuomotor baseline (docs/baseline.md): ResNet-18's layout at 64 px, ~100 epochs of the 100 demos
             "finetune.visuomotor.widths": (32, 64, 128, 256),
             "finetune.visuomotor.blocks": 2,
@@ -215,6 +221,11 @@ def cpu() -> Config:
             "finetune.run.log_every": 50,
             "finetune.runtime.checkpoint_every": 200,
             "finetune.eval_windows": 128,
+            # the token policies' pixel encoder, when finetune.model.pixel_encoder resnet turns it on: the baseline's
+            # ResNet layout below (off, these keys reach no id)
+            "finetune.model.pixel_widths": (16, 32, 64),
+            "finetune.model.pixel_stem_stride": 2,
+            "finetune.model.pixel_groups": 8,
             # the visuomotor baseline cut for 2 cores (stride-2 stem, three stages): 0.8-2.1 s a step of 32
             "finetune.visuomotor.widths": (16, 32, 64),
             "finetune.visuomotor.stem_stride": 2,
@@ -319,6 +330,12 @@ def paper() -> Config:
             "finetune.run.steps": 12_000,
             "finetune.run.log_every": 100,
             "finetune.runtime.checkpoint_every": 1_000,
+            # the token policies' pixel encoder, when finetune.model.pixel_encoder resnet turns it on: the baseline's
+            # ResNet layout below (off, these keys reach no id)
+            "finetune.model.pixel_widths": (32, 64, 128, 256),
+            "finetune.model.pixel_blocks": 2,
+            "finetune.model.pixel_groups": 8,
+            "finetune.model.pixel_keypoints": 32,
             # the visuomotor baseline (not in the paper): small's architecture, the paper's finetune steps
             "finetune.visuomotor.widths": (32, 64, 128, 256),
             "finetune.visuomotor.blocks": 2,
