@@ -113,3 +113,48 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
     # and the real loss runs on them: finite, with the +SP3 future-frame term
     loss, m = with_augmented_frames(make_loss_fn(), graphdef)(model, (obs, actions), 0, key, state)
     assert np.isfinite(float(loss)) and {"fm", "ce/future"} <= set(m)
+
+
+def test_a_policy_with_a_pixel_encoder_reads_the_same_augmented_frames_as_uint8():
+    tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
+    video = VideoModelShape(
+        TransformerShape(width=32, depth=1, heads=2, kv_heads=2, mlp_dim=64),
+        "minilm",
+        0,
+        text_len=4,
+        image_codes=16,
+        image_tokens=4,
+        latent_codes=8,
+        codes_per_transition=4,
+        latent_chunk=14,
+    )
+    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
+    model = make_policy_model(video, action, rngs=nnx.Rngs(0))
+    r = np.random.default_rng(1)
+    images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    obs = Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(3, 4, 384)), jnp.float32),
+            "text_valid": jnp.ones((3, 4), bool),
+            "images": images,
+        }
+    )
+    actions = Actions(jnp.asarray(r.normal(size=(3, 14, 7)), jnp.float32))
+    graphdef, state = nnx.split(tok)
+    seen = {}
+
+    def inner(model, b, step, key, frozen):
+        seen["obs"] = b[0]
+        return jnp.float32(0), {}
+
+    key = jax.random.key(5)
+    with_augmented_frames(inner, graphdef)(model, (obs, actions), 0, key, state)
+    got = seen["obs"]
+    x = A.augment_images(jax.random.split(key)[0], jnp.asarray(images.reshape(6, 16, 16, 3), jnp.float32) / 255)
+    assert got.images.dtype == jnp.uint8 and got.images.shape == (3, 2, 16, 16, 3)
+    # the pixels are the augmented ones the tokens were made from, rounded to uint8
+    np.testing.assert_array_equal(np.asarray(got.images).reshape(6, 16, 16, 3), np.round(np.asarray(x) * 255))
+    np.testing.assert_array_equal(np.asarray(got.frames).reshape(6, -1), np.asarray(tok.tokenize(x).reshape(6, -1)))
+    assert not np.array_equal(np.asarray(got.images), images)  # augmented, not the raw frames
+    loss, _ = with_augmented_frames(make_loss_fn(), graphdef)(model, (obs, actions), 0, key, state)
+    assert np.isfinite(float(loss))
