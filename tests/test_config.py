@@ -248,9 +248,7 @@ ADDED = {
     "latent.on_decoder_gate": "warn",
     # the token policies' pixel encoder (issue 35), off by default; its layout fields at their schema defaults
     **{
-        f"finetune.model.{k}": v
-        for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items()
-        if k.startswith("pixel_")
+        f"finetune.model.{k}": v for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items() if k.startswith("pixel_")
     },
 }
 
