@@ -249,6 +249,10 @@ ADDED = {
     # the attention kernel (issue 39), its default the call the models always made
     "pretrain.model.attention": "xla",
     "latent.model.attention": "xla",
+    # the token policies' pixel encoder (issue 35), off by default; its layout fields at their schema defaults
+    **{
+        f"finetune.model.{k}": v for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items() if k.startswith("pixel_")
+    },
 }
 
 
@@ -262,7 +266,14 @@ _MOTION_LAM = {
     "latent.model.decoder_context": "previous",
     "latent.pixel_loss": "mse",
 }
+_PIXEL_SMALL_SHAPE = {  # the token policies' pixel encoder in the baseline's layout (off: no id moves)
+    "finetune.model.pixel_widths": [32, 64, 128, 256],
+    "finetune.model.pixel_blocks": 2,
+    "finetune.model.pixel_groups": 8,
+    "finetune.model.pixel_keypoints": 32,
+}
 _BASELINE_SMALL_SHAPE = {
+    **_PIXEL_SMALL_SHAPE,
     "finetune.visuomotor.widths": [32, 64, 128, 256],
     "finetune.visuomotor.blocks": 2,
     "finetune.visuomotor.groups": 8,
@@ -286,6 +297,9 @@ CHANGED = {
     },
     "cpu": {
         **_MOTION_LAM,
+        "finetune.model.pixel_widths": [16, 32, 64],
+        "finetune.model.pixel_stem_stride": 2,
+        "finetune.model.pixel_groups": 8,
         "finetune.visuomotor.widths": [16, 32, 64],
         "finetune.visuomotor.stem_stride": 2,
         "finetune.visuomotor.groups": 8,
