@@ -46,6 +46,7 @@ from vipra_jax import config as C
 from vipra_jax.models.build_lam import build_lam
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
+from vipra_jax.models.lpips import LPIPS
 from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update
 from vipra_jax.train.optim import build_optimizer
 from vipra_jax.train.state import init_state, make_train_step
@@ -258,11 +259,12 @@ def train_lam(
     model = build_lam(cfg, seed)
     tx = build_optimizer(c.optim, nnx.state(model, nnx.Param))
     graphdef, state = init_state(model, tx, seed)
+    lpips_graphdef, lpips_state = nnx.split(LPIPS(c.lpips_net)) if c.lpips_weight > 0 else (None, None)
     step = jax.jit(
         make_train_step(
             graphdef,
             tx,
-            make_loss_fn(loss_weights(cfg), flow_config(cfg), None),
+            make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
             make_post_update(c.discard_threshold, c.max_codebook_update_step, c.code_restart),
         )
     )
@@ -270,7 +272,7 @@ def train_lam(
     metrics = {}
     for _ in range(c.run.steps):
         batch = {"frames": jnp.asarray(clips[rng.choice(len(clips), c.run.batch_size, replace=False)])}
-        state, metrics = step(state, batch)
+        state, metrics = step(state, batch, lpips_state)
     model = nnx.merge(graphdef, state.params, state.buffers)
     return model, {k: float(np.asarray(v)) for k, v in metrics.items() if k in ("loss", "l1")}
 
@@ -307,6 +309,7 @@ def run_variant(
         **evaluate(model, train, held, seed),
         "train_s": round(train_s, 1),
     }
+    row["static_share"] = round(row["static_l1"] / max(row["l1"], 1e-12), 4)
     row["passes_goal"] = passes(row)
     return row
 
@@ -327,6 +330,7 @@ TABLE_COLUMNS = (
     ("L1", "l1", "{:.4f}"),
     ("shuffled / true L1", "shuffled_l1_ratio", "{:.2f}"),
     ("L1 / copy-L1", "l1_over_copy", "{:.2f}"),
+    ("static-pixel L1 / L1", "static_share", "{:.2f}"),
     ("goal", "passes_goal", "{}"),
 )
 

@@ -289,7 +289,9 @@ class LatentConfig:
     changed_pixel_weight: float = 0.0
     # The pixel term of the loss: "l1" (official) or "mse" (squared error; its optimum is the conditional mean, so a
     # decoder that starts at the copy is pulled towards codes that carry any motion at all; L1 is still logged).
-    pixel_loss: Literal["l1", "mse"] = "l1"
+    pixel_loss: Literal["l1", "mse", "berhu"] = "l1"
+    # berHu's knee: the pixel term is |e| up to it and (e^2 + c^2) / 2c beyond (docs/latent_actions.md)
+    berhu_threshold: float = 0.05
     lpips_weight: float = 0.5
     lpips_net: Literal["alex", "vgg"] = "alex"
     flow_weight: float = 0.1  # 0 switches the flow-consistency term off (the ablation)
@@ -613,6 +615,7 @@ _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
     "frames": (2, INT_MAX, "at least 2 (a clip has transitions)"),
     "jpeg_quality": (1, 100, "from 1 to 100"),
     "lr": (0.0, math.inf, "greater than 0"),
+    "berhu_threshold": (0.0, math.inf, "greater than 0"),
     "b1": (0.0, 1.0, "in [0, 1)"),
     "b2": (0.0, 1.0, "in [0, 1)"),
     "dropout": (0.0, 1.0, "in [0, 1)"),
@@ -633,7 +636,17 @@ _KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
     "collect.demo_episodes": _AT_LEAST_1,
 }
 _OPEN_HIGH = {"b1", "b2", "dropout", "sigma_min"}  # high end excluded
-_OPEN_LOW = {"lr", "fps", "rope_theta", "norm_eps", "time_beta_a", "time_beta_b", "reach_distance", "lift_height"}
+_OPEN_LOW = {
+    "lr",
+    "berhu_threshold",
+    "fps",
+    "rope_theta",
+    "norm_eps",
+    "time_beta_a",
+    "time_beta_b",
+    "reach_distance",
+    "lift_height",
+}
 _MEMBERS: dict[str, tuple[str, ...]] = {
     "collect.tasks": SIMPLER_TASKS,
     "eval.tasks": SIMPLER_TASKS,

@@ -220,7 +220,8 @@ class LossWeights:
     flow_kickin_step: int = 60_000
     flow_warmup_steps: int = 10_000
     changed_pixels: float = 0.0  # extra L1 weight on the pixels that change from frame t to t+1
-    pixel_loss: str = "l1"  # "l1" (official) or "mse": the pixel term of the loss (L1 is logged either way)
+    pixel_loss: str = "l1"  # "l1" (official), "mse" or "berhu": the pixel term of the loss (L1 is logged either way)
+    berhu_threshold: float = 0.05  # berHu: L1 for errors up to this, squared above (scaled to meet L1 there)
 
 
 CHANGE_THRESHOLD = 2 / 255  # a pixel "changes" when a channel moves by more than this (8-bit rounding aside)
@@ -252,7 +253,17 @@ def reconstruction_loss(
     # L1's best guess for a pixel is its conditional median: the copy of frame t until the codes make a change more
     # likely than not, so a decoder that starts at the copy gets no pull towards codes that are barely informative;
     # the squared error's best guess is the mean, which moves with any information the codes carry.
-    pixel = jnp.sum((err * err).mean((2, 3, 4)) * mask) / denom if weights.pixel_loss == "mse" else l1
+    # berHu (reverse Huber) is L1 near zero and squared beyond `c`: exact copies of the static pixels are its
+    # optimum as with L1 (the squared error tolerates a faint correction everywhere, and every bit of it is L1 lost
+    # to the copy), while a large error is pulled to the mean as with MSE.
+    if weights.pixel_loss == "mse":
+        pixel = jnp.sum((err * err).mean((2, 3, 4)) * mask) / denom
+    elif weights.pixel_loss == "berhu":
+        c = weights.berhu_threshold
+        per = jnp.where(err <= c, err, (err * err + c * c) / (2 * c))
+        pixel = jnp.sum(per.mean((2, 3, 4)) * mask) / denom
+    else:
+        pixel = l1
     changed_l1 = jnp.float32(0.0)
     if weights.changed_pixels:
         changed = (jnp.abs(target - previous).max(-1, keepdims=True) > CHANGE_THRESHOLD).astype(err.dtype)

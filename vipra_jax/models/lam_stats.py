@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vipra_jax.models.lam import LatentActionModel
+from vipra_jax.models.lam import CHANGE_THRESHOLD, LatentActionModel
 
 
 def code_statistics(model: LatentActionModel, clips: np.ndarray) -> dict:
@@ -53,23 +53,36 @@ def decoder_l1s(model: LatentActionModel, clips: np.ndarray, seed: int = 0) -> d
     """Mean L1 (pixels in [0, 1]) of frames 1..T-1 of uint8 `clips` [B, T, H, W, 3] decoded with their own hard codes
     (`l1`), with the hard codes of other transitions (`shuffled_l1`: a fixed random permutation over all the
     clips' transitions, `seed`), and of copying frame t for frame t+1 (`copy_l1`); with the two ratios the gate reads
-    (`l1_over_copy`, `shuffled_l1_ratio`: 1.0 means the decoder ignores the codes)."""
+    (`l1_over_copy`, `shuffled_l1_ratio`: 1.0 means the decoder ignores the codes). Where the decoder loses to the
+    copy: `static_l1` is its L1 summed over the pixels that do not change (the copy's error there is zero, so all of
+    it is excess) divided by all pixels, `changed_l1` the same over the pixels that change (compare
+    `copy_changed_l1`); `static_l1 + changed_l1 == l1`, `changed_fraction` is the share of pixels that change."""
     frames = jnp.asarray(clips, jnp.float32) / 255
     b, t = frames.shape[:2]
     ids = np.asarray(_infer(model, frames))  # [B, T-1, C]
     flat = ids.reshape(b * (t - 1), -1)
     shuffled = flat[np.random.default_rng([seed, 11]).permutation(len(flat))].reshape(ids.shape)
     target = frames[:, 1:]
-    l1 = float(_decode_l1(model, frames, jnp.asarray(ids)))
-    shuffled_l1 = float(_decode_l1(model, frames, jnp.asarray(shuffled)))
-    copy_l1 = float(jnp.abs(target - frames[:, :-1]).mean())
+    l1, static_l1 = (float(x) for x in _decode_l1(model, frames, jnp.asarray(ids)))
+    shuffled_l1 = float(_decode_l1(model, frames, jnp.asarray(shuffled))[0])
+    copy_err = jnp.abs(target - frames[:, :-1])
+    copy_l1 = float(copy_err.mean())
     return {
         "l1": l1,
         "shuffled_l1": shuffled_l1,
         "copy_l1": copy_l1,
         "l1_over_copy": l1 / max(copy_l1, 1e-12),
         "shuffled_l1_ratio": shuffled_l1 / max(l1, 1e-12),
+        "static_l1": static_l1,
+        "changed_l1": l1 - static_l1,
+        "copy_changed_l1": float((copy_err * _changed(frames)).mean()),
+        "changed_fraction": float(_changed(frames).mean()),
     }
+
+
+def _changed(frames: jax.Array) -> jax.Array:
+    """[B, T-1, H, W, 1]: 1 where a pixel changes from frame t to t+1 (the loss's own threshold)."""
+    return (jnp.abs(frames[:, 1:] - frames[:, :-1]).max(-1, keepdims=True) > CHANGE_THRESHOLD).astype(frames.dtype)
 
 
 @jax.jit
@@ -78,5 +91,7 @@ def _infer(model: LatentActionModel, frames: jax.Array) -> jax.Array:
 
 
 @jax.jit
-def _decode_l1(model: LatentActionModel, frames: jax.Array, ids: jax.Array) -> jax.Array:
-    return jnp.abs(model.decode(frames[:, :-1], model.codes_to_vectors(ids)) - frames[:, 1:]).mean()
+def _decode_l1(model: LatentActionModel, frames: jax.Array, ids: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(mean L1 of the decoded frames, the part of that mean from the pixels that do not change)."""
+    err = jnp.abs(model.decode(frames[:, :-1], model.codes_to_vectors(ids)) - frames[:, 1:])
+    return err.mean(), (err * (1 - _changed(frames))).mean()

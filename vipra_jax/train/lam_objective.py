@@ -34,6 +34,7 @@ def loss_weights(cfg: Config) -> LossWeights:
         c.flow_warmup_steps,
         changed_pixels=c.changed_pixel_weight,
         pixel_loss=c.pixel_loss,
+        berhu_threshold=c.berhu_threshold,
     )
 
 
