@@ -93,3 +93,55 @@ def test_time_padding_zeros_keeps_the_official_parameters():
 def test_an_unknown_time_padding_is_refused_with_its_key():
     with pytest.raises(ValueError, match="latent.model.time_padding"):
         LAMShape(time_padding="reflect")
+
+
+def test_berhu_is_l1_below_its_knee_and_squared_above_it():
+    """berHu keeps L1's pull to the exact copy on small errors (constant gradient) and MSE's pull to the mean on
+    large ones; it meets L1 at the knee."""
+    c, mask, step = 0.05, jnp.ones((1, 1)), jnp.int32(0)
+    w = LossWeights(lpips=0.0, flow=0.0, pixel_loss="berhu", berhu_threshold=c)
+    target = jnp.zeros((1, 1, 4, 4, 3))
+
+    def pixel(e):
+        return float(reconstruction_loss(target + e, target, mask, step, w, None)[1]["pixel"])
+
+    np.testing.assert_allclose(pixel(0.02), 0.02, rtol=1e-6)  # L1 below the knee
+    np.testing.assert_allclose(pixel(0.5), (0.25 + c * c) / (2 * c), rtol=1e-6)  # squared above
+    np.testing.assert_allclose(pixel(c), c, rtol=1e-6)  # both branches meet at the knee
+    grad = lambda loss_w, e: float(  # noqa: E731
+        jax.grad(lambda x: reconstruction_loss(target + x, target, mask, step, loss_w, None)[0])(jnp.float32(e))
+    )
+    mse = LossWeights(lpips=0.0, flow=0.0, pixel_loss="mse")
+    # a faint correction on a static pixel: berHu pushes it back as hard as L1 does, MSE barely at all
+    np.testing.assert_allclose(grad(w, 0.004), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(grad(mse, 0.004), 0.008, rtol=1e-4)
+    np.testing.assert_allclose(grad(w, 0.5), 0.5 / c, rtol=1e-5)  # a large error: the mean's pull, scaled
+
+
+def test_the_decoder_l1_splits_into_static_and_changed_pixels():
+    """`decoder_l1s`: at init the residual decoder is the copy (no error on the pixels that stay, the copy's on those
+    that change); a decoder that renders whole frames errs on the static pixels too, and the parts add up."""
+    from vipra_jax.models.lam_stats import decoder_l1s
+
+    rng = np.random.default_rng(0)
+    clips = np.repeat(rng.integers(0, 256, (4, 1, 32, 32, 3), dtype=np.uint8), 4, axis=1)
+    for t in range(4):  # a bright 6 px square moving 4 px a step to the right
+        clips[:, t, 10:16, 2 + 4 * t : 8 + 4 * t] = 250
+    residual = LatentActionModel(
+        dataclasses.replace(SHAPE, residual_decoder=True, decoder_context="previous"), rngs=nnx.Rngs(0)
+    )
+    r = decoder_l1s(residual, clips)
+    assert r["static_l1"] == 0.0 and r["l1"] > 0
+    np.testing.assert_allclose(r["l1"], r["copy_l1"], rtol=1e-6)
+    np.testing.assert_allclose(r["changed_l1"], r["copy_changed_l1"], rtol=1e-5)
+    np.testing.assert_allclose(r["changed_fraction"], 2 * 6 * 4 / (32 * 32), rtol=1e-6)
+    full = decoder_l1s(LatentActionModel(SHAPE, rngs=nnx.Rngs(0)), clips)
+    assert full["static_l1"] > 0.1 * full["l1"]
+    np.testing.assert_allclose(full["static_l1"] + full["changed_l1"], full["l1"], rtol=1e-6)
+
+
+def test_a_berhu_knee_of_zero_is_refused_with_its_key():
+    from vipra_jax import config as C
+
+    with pytest.raises(C.ConfigError, match="latent.berhu_threshold"):
+        C.override(C.preset("tiny"), {"latent.berhu_threshold": 0.0})
