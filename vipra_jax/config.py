@@ -44,9 +44,6 @@ class OptimConfig:
 
     lr: float = 1e-3
     warmup_steps: int = 0
-    # 0: a constant learning rate after the warm-up (official); n: a cosine decay from lr to 0 at step n (a LAM's
-    # residual decoder at a constant rate keeps a faint correction on the static pixels; docs/latent_actions.md)
-    decay_steps: int = 0
     weight_decay: float = 0.0
     max_grad_norm: float = 1.0  # 0: no clipping
     b1: float = 0.9

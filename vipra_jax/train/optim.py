@@ -53,13 +53,6 @@ def build_optimizer(
     paths = jax.tree_util.tree_map_with_path(lambda p, _: path_str(p), params)
     schedule = optax.linear_schedule(cfg.lr / max(cfg.warmup_steps, 1), cfg.lr, max(cfg.warmup_steps, 1))
     schedule = schedule if cfg.warmup_steps else optax.constant_schedule(cfg.lr)
-    if 0 < cfg.decay_steps <= cfg.warmup_steps:
-        raise ValueError(
-            f"optim.decay_steps: {cfg.decay_steps}; expected 0 or more than warmup_steps {cfg.warmup_steps}"
-        )
-    if cfg.decay_steps:  # cosine from lr (after the warm-up) to 0 at decay_steps: the last steps settle
-        cosine = optax.cosine_decay_schedule(cfg.lr, max(cfg.decay_steps - cfg.warmup_steps, 1))
-        schedule = optax.join_schedules([schedule, cosine], [cfg.warmup_steps])
     parts = [optax.clip_by_global_norm(cfg.max_grad_norm)] if cfg.max_grad_norm > 0 else []
     parts.append(
         optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay, mask=jax.tree.map(decays, paths))
