@@ -243,6 +243,7 @@ ADDED = {
     "latent.model.residual_decoder": False,
     "latent.changed_pixel_weight": 0.0,
     "latent.pixel_loss": "l1",
+    "latent.berhu_threshold": 0.05,
     "latent.max_l1_over_copy": 1.0,
     "latent.min_shuffled_l1_ratio": 1.1,
     "latent.on_decoder_gate": "warn",
