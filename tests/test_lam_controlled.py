@@ -19,6 +19,17 @@ def rows():
             name, lc.VARIANTS[name], preset="tiny", size=32, steps=STEPS, train_clips=192, held_clips=96, seed=0
         )
         for name in ("official", "chosen")
+    } | {
+        "berhu": lc.run_variant(
+            "berhu",
+            {**lc.VARIANTS["chosen"], "latent.pixel_loss": "berhu"},
+            preset="tiny",
+            size=32,
+            steps=STEPS,
+            train_clips=192,
+            held_clips=96,
+            seed=0,
+        )
     }
 
 
@@ -92,3 +103,13 @@ def test_the_stage_gates_catch_the_official_layout(rows):
     assert any("held still" in f for f in collapse)
     decoder = decoder_findings(official, max_l1_over_copy=1.0, min_shuffled_l1_ratio=1.1)
     assert any("copy-L1" in f for f in decoder) and any("does not need the codes" in f for f in decoder)
+
+
+def test_berhu_removes_the_faint_correction_that_mse_leaves_on_the_static_pixels(rows):
+    """Why the MSE decoder loses to the copy: most of its excess L1 sits on pixels that do not change (the copy is
+    exact there); berHu, L1 on small errors, pulls them back to the copy while still learning the motion."""
+    mse, berhu = rows["chosen"], rows["berhu"]
+    assert mse["static_l1"] > 0.3 * mse["l1"]  # the floor: a third or more of the MSE decoder's L1
+    assert mse["changed_l1"] < mse["copy_changed_l1"]  # ... where it beats the copy on the pixels that change
+    assert berhu["static_l1"] < 0.6 * mse["static_l1"] and berhu["l1_over_copy"] < mse["l1_over_copy"]
+    assert berhu["changed_l1"] < berhu["copy_changed_l1"]  # not the plain copy: the codes still move pixels
