@@ -71,6 +71,7 @@ _POSITION_FREE = {"latent.model.time_padding": "none", "latent.model.quantize_de
 _RESIDUAL = {"latent.model.residual_decoder": True}
 _PREVIOUS = {"latent.model.decoder_context": "previous"}
 _MSE = {"latent.pixel_loss": "mse"}
+_BERHU = {"latent.pixel_loss": "berhu"}
 VARIANTS: dict[str, dict[str, object]] = {
     "official": OFFICIAL,
     "previous": {**OFFICIAL, **_PREVIOUS},
@@ -79,7 +80,8 @@ VARIANTS: dict[str, dict[str, object]] = {
     "mse": {**OFFICIAL, **_MSE},
     "position_free+residual": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL},
     "position_free+residual+previous": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS},
-    "chosen": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS, **_MSE},
+    "position_free+residual+previous+mse": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS, **_MSE},
+    "chosen": {**OFFICIAL, **_POSITION_FREE, **_RESIDUAL, **_PREVIOUS, **_BERHU},
 }
 GOAL = {"direction_accuracy": 0.9, "static_agreement": 0.2, "shuffled_l1_ratio": 1.5}
 

@@ -258,7 +258,7 @@ _MOTION_LAM = {
     "latent.model.quantize_delta": True,
     "latent.model.residual_decoder": True,
     "latent.model.decoder_context": "previous",
-    "latent.pixel_loss": "mse",
+    "latent.pixel_loss": "berhu",
 }
 _BASELINE_SMALL_SHAPE = {
     "finetune.visuomotor.widths": [32, 64, 128, 256],

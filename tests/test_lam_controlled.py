@@ -20,9 +20,9 @@ def rows():
         )
         for name in ("official", "chosen")
     } | {
-        "berhu": lc.run_variant(
-            "berhu",
-            {**lc.VARIANTS["chosen"], "latent.pixel_loss": "berhu"},
+        "mse": lc.run_variant(
+            "mse",
+            lc.VARIANTS["position_free+residual+previous+mse"],
             preset="tiny",
             size=32,
             steps=STEPS,
@@ -108,7 +108,7 @@ def test_the_stage_gates_catch_the_official_layout(rows):
 def test_berhu_removes_the_faint_correction_that_mse_leaves_on_the_static_pixels(rows):
     """Why the MSE decoder loses to the copy: most of its excess L1 sits on pixels that do not change (the copy is
     exact there); berHu, L1 on small errors, pulls them back to the copy while still learning the motion."""
-    mse, berhu = rows["chosen"], rows["berhu"]
+    mse, berhu = rows["mse"], rows["chosen"]  # the presets' LAM before, and now
     assert mse["static_l1"] > 0.3 * mse["l1"]  # the floor: a third or more of the MSE decoder's L1
     assert mse["changed_l1"] < mse["copy_changed_l1"]  # ... where it beats the copy on the pixels that change
     assert berhu["static_l1"] < 0.6 * mse["static_l1"] and berhu["l1_over_copy"] < mse["l1_over_copy"]

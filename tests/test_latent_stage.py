@@ -32,8 +32,16 @@ def test_tiny_latent_trains_and_reports_codes(trained):
     assert 1.0 <= codes["perplexity"] <= m.codebook_size
     assert np.array(codes["counts_per_position"]).shape == (m.code_grid**2, m.codebook_size)
     dec = codes["decoder"]  # the decoder gate's numbers, in codes.json and the manifest
-    assert set(dec) == {"l1", "shuffled_l1", "copy_l1", "l1_over_copy", "shuffled_l1_ratio"} and dec["copy_l1"] > 0
+    assert (
+        set(dec)
+        == {
+            *("l1", "shuffled_l1", "copy_l1", "l1_over_copy", "shuffled_l1_ratio"),
+            *("static_l1", "changed_l1", "copy_changed_l1", "changed_fraction"),  # where the L1 is lost to the copy
+        }
+        and dec["copy_l1"] > 0
+    )
     np.testing.assert_allclose(dec["l1_over_copy"], dec["l1"] / dec["copy_l1"], rtol=1e-9)
+    np.testing.assert_allclose(dec["static_l1"] + dec["changed_l1"], dec["l1"], rtol=1e-6)
     assert lam.metrics["decoder/l1"] == dec["l1"] and lam.metrics["decoder/failed"] == bool(
         lam.metrics["decoder/findings"]
     )

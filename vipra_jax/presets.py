@@ -26,12 +26,12 @@ def tiny() -> Config:
         {
             "physics.backend": "native",
             # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
-            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            # copy of frame t that sees frame t alone, berHu pixels; `paper` keeps the official layout
             "latent.model.time_padding": "none",
             "latent.model.quantize_delta": True,
             "latent.model.residual_decoder": True,
             "latent.model.decoder_context": "previous",
-            "latent.pixel_loss": "mse",
+            "latent.pixel_loss": "berhu",
             "latent.flow_kickin_step": 15,
             "latent.flow_warmup_steps": 10,
             "latent.flow_levels": 2,
@@ -58,12 +58,12 @@ def small() -> Config:
             "collect.num_envs": 512,
             "latent.frames": 8,
             # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
-            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            # copy of frame t that sees frame t alone, berHu pixels; `paper` keeps the official layout
             "latent.model.time_padding": "none",
             "latent.model.quantize_delta": True,
             "latent.model.residual_decoder": True,
             "latent.model.decoder_context": "previous",
-            "latent.pixel_loss": "mse",
+            "latent.pixel_loss": "berhu",
             "latent.model.patch_size": 8,
             "latent.model.dim": 256,
             "latent.model.vit_depth": 4,
@@ -163,12 +163,12 @@ def cpu() -> Config:
             "collect.num_envs": 64,
             "latent.frames": 6,
             # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
-            # copy of frame t that sees frame t alone, MSE pixels; `paper` keeps the official layout
+            # copy of frame t that sees frame t alone, berHu pixels; `paper` keeps the official layout
             "latent.model.time_padding": "none",
             "latent.model.quantize_delta": True,
             "latent.model.residual_decoder": True,
             "latent.model.decoder_context": "previous",
-            "latent.pixel_loss": "mse",
+            "latent.pixel_loss": "berhu",
             "latent.model.dim": 64,
             "latent.model.vit_depth": 2,
             "latent.model.vit_heads": 4,
