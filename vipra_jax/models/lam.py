@@ -9,7 +9,7 @@ and a linear head to pixels (unpatchified; no output activation, as official). I
 Loss: L1 + lpips_weight * LPIPS + w(step) * flow consistency, w ramping from 0 at the kick-in step to flow_weight.
 Options (defaults official; docs/latent_actions.md): `time_padding` of the PEG and code-grid convs along time,
 `quantize_delta` (the change of the tokens from frame t to t+1, LAPA), `residual_decoder` (frame t + a zero-initialised
-correction), and in the loss an MSE pixel term instead of L1 and an extra weight on the pixels that change.
+correction), and in the loss an MSE or berHu pixel term instead of L1 and an extra weight on the pixels that change.
 """
 
 from __future__ import annotations
