@@ -58,7 +58,7 @@ GRIPPER_LABELS = (STILL, OPEN, CLOSE)
 _MOVES = {STILL: (0, 0), UP: (-1, 0), DOWN: (1, 0), LEFT: (0, -1), RIGHT: (0, 1)}  # (dy, dx) per step
 
 # The LAM layouts compared: the official layout (set explicitly: the presets' defaults are not it any more) and each
-# change on top of it; "chosen" is the LAM of the tiny, cpu and small presets (vipra_jax/presets.py).
+# change on top of it; "chosen" is the LAM of the cpu and small presets (tiny: the same with MSE; vipra_jax/presets.py).
 OFFICIAL: dict[str, object] = {
     "latent.model.time_padding": "zeros",
     "latent.model.quantize_delta": False,

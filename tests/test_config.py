@@ -270,7 +270,11 @@ _BASELINE_SMALL_SHAPE = {
     "finetune.visuomotor.denoiser_blocks": 3,
 }
 CHANGED = {
-    "tiny": {"physics.backend": "native", **_MOTION_LAM},  # MuJoCo C: MJX's compiles were most of the tiny chain
+    "tiny": {
+        "physics.backend": "native",
+        **_MOTION_LAM,
+        "latent.pixel_loss": "mse",
+    },  # MuJoCo C: MJX's compiles were most of the tiny chain
     "small": {
         "eval.record_per_batch": 8,  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
         **_MOTION_LAM,

@@ -34,10 +34,14 @@ def rows():
 
 
 def test_the_benchmarks_chosen_lam_is_the_presets_and_official_is_the_paper_layout():
-    for name in ("tiny", "cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
+    for name in ("cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
         assert C.to_dict(lc.bench_config(name, 32, 10, lc.VARIANTS["chosen"])) == C.to_dict(
             lc.bench_config(name, 32, 10, {})
         )
+    # tiny's (a 30-step smoke run) is the same with MSE pixels
+    assert C.to_dict(lc.bench_config("tiny", 32, 10, lc.VARIANTS["position_free+residual+previous+mse"])) == (
+        C.to_dict(lc.bench_config("tiny", 32, 10, {}))
+    )
     paper = lc.bench_config("paper", 32, 10, {})
     official = lc.bench_config("tiny", 32, 10, lc.VARIANTS["official"])
     for key in lc.OFFICIAL:

@@ -26,12 +26,12 @@ def tiny() -> Config:
         {
             "physics.backend": "native",
             # the LAM whose codes carry the motion (docs/latent_actions.md): position-free latents, a decoder from the
-            # copy of frame t that sees frame t alone, berHu pixels; `paper` keeps the official layout
+            # copy of frame t that sees frame t alone, berHu pixels (tiny: MSE); `paper` keeps the official layout
             "latent.model.time_padding": "none",
             "latent.model.quantize_delta": True,
             "latent.model.residual_decoder": True,
             "latent.model.decoder_context": "previous",
-            "latent.pixel_loss": "berhu",
+            "latent.pixel_loss": "mse",  # cpu/small: berhu; tiny's 30-step smoke run keeps mse (latent_actions.md)
             "latent.flow_kickin_step": 15,
             "latent.flow_warmup_steps": 10,
             "latent.flow_levels": 2,
