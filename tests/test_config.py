@@ -243,6 +243,7 @@ ADDED = {
     "latent.model.residual_decoder": False,
     "latent.changed_pixel_weight": 0.0,
     "latent.pixel_loss": "l1",
+    "latent.berhu_threshold": 0.05,
     "latent.max_l1_over_copy": 1.0,
     "latent.min_shuffled_l1_ratio": 1.1,
     "latent.on_decoder_gate": "warn",
@@ -264,7 +265,7 @@ _MOTION_LAM = {
     "latent.model.quantize_delta": True,
     "latent.model.residual_decoder": True,
     "latent.model.decoder_context": "previous",
-    "latent.pixel_loss": "mse",
+    "latent.pixel_loss": "berhu",
 }
 _PIXEL_SMALL_SHAPE = {  # the token policies' pixel encoder in the baseline's layout (off: no id moves)
     "finetune.model.pixel_widths": [32, 64, 128, 256],
@@ -283,7 +284,11 @@ _BASELINE_SMALL_SHAPE = {
     "finetune.visuomotor.denoiser_blocks": 3,
 }
 CHANGED = {
-    "tiny": {"physics.backend": "native", **_MOTION_LAM},  # MuJoCo C: MJX's compiles were most of the tiny chain
+    "tiny": {
+        "physics.backend": "native",
+        **_MOTION_LAM,
+        "latent.pixel_loss": "mse",
+    },  # MuJoCo C: MJX's compiles were most of the tiny chain
     "small": {
         "eval.record_per_batch": 8,  # two eval batches of 960 recorded 8 episodes for a 16-episode montage
         **_MOTION_LAM,

@@ -19,14 +19,29 @@ def rows():
             name, lc.VARIANTS[name], preset="tiny", size=32, steps=STEPS, train_clips=192, held_clips=96, seed=0
         )
         for name in ("official", "chosen")
+    } | {
+        "mse": lc.run_variant(
+            "mse",
+            lc.VARIANTS["position_free+residual+previous+mse"],
+            preset="tiny",
+            size=32,
+            steps=STEPS,
+            train_clips=192,
+            held_clips=96,
+            seed=0,
+        )
     }
 
 
 def test_the_benchmarks_chosen_lam_is_the_presets_and_official_is_the_paper_layout():
-    for name in ("tiny", "cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
+    for name in ("cpu", "small"):  # the benchmark's chosen LAM is the presets' LAM
         assert C.to_dict(lc.bench_config(name, 32, 10, lc.VARIANTS["chosen"])) == C.to_dict(
             lc.bench_config(name, 32, 10, {})
         )
+    # tiny's (a 30-step smoke run) is the same with MSE pixels
+    assert C.to_dict(lc.bench_config("tiny", 32, 10, lc.VARIANTS["position_free+residual+previous+mse"])) == (
+        C.to_dict(lc.bench_config("tiny", 32, 10, {}))
+    )
     paper = lc.bench_config("paper", 32, 10, {})
     official = lc.bench_config("tiny", 32, 10, lc.VARIANTS["official"])
     for key in lc.OFFICIAL:
@@ -92,3 +107,13 @@ def test_the_stage_gates_catch_the_official_layout(rows):
     assert any("held still" in f for f in collapse)
     decoder = decoder_findings(official, max_l1_over_copy=1.0, min_shuffled_l1_ratio=1.1)
     assert any("copy-L1" in f for f in decoder) and any("does not need the codes" in f for f in decoder)
+
+
+def test_berhu_removes_the_faint_correction_that_mse_leaves_on_the_static_pixels(rows):
+    """Why the MSE decoder loses to the copy: most of its excess L1 sits on pixels that do not change (the copy is
+    exact there); berHu, L1 on small errors, pulls them back to the copy while still learning the motion."""
+    mse, berhu = rows["mse"], rows["chosen"]  # the presets' LAM before, and now
+    assert mse["static_l1"] > 0.3 * mse["l1"]  # the floor: a third or more of the MSE decoder's L1
+    assert mse["changed_l1"] < mse["copy_changed_l1"]  # ... where it beats the copy on the pixels that change
+    assert berhu["static_l1"] < 0.6 * mse["static_l1"] and berhu["l1_over_copy"] < mse["l1_over_copy"]
+    assert berhu["changed_l1"] < berhu["copy_changed_l1"]  # not the plain copy: the codes still move pixels
