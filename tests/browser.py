@@ -8,11 +8,13 @@ value and a full-page PNG screenshot. The protocol is JSON over a websocket (`we
 from __future__ import annotations
 
 import base64
+import contextlib
 import itertools
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -50,7 +52,10 @@ def _devtools_port(proc: subprocess.Popen, deadline: float) -> int:
 def load_page(path: str | os.PathLike[str], script: str, width: int = 1280, timeout: float = 90.0) -> PageRun:
     """Open `path`, wait for its load event, evaluate `script` (an expression; a promise is awaited)."""
     deadline = time.monotonic() + timeout
-    with tempfile.TemporaryDirectory() as profile:
+    # Chromium's helper processes (renderer, zygote, crashpad) outlive a kill of the browser alone and keep writing
+    # into the profile while it is removed ("Directory not empty: 'Default'"): start it as its own process group
+    # and kill the group; a file written after that does not fail the test
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         cmd = [
             chromium() or CHROMIUM,
             "--headless=new",
@@ -63,14 +68,17 @@ def load_page(path: str | os.PathLike[str], script: str, width: int = 1280, time
             f"--window-size={width},900",
             "about:blank",
         ]
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+        )
         try:
             port = _devtools_port(proc, deadline)
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
                 page = next(t for t in json.load(r) if t["type"] == "page")
             return _drive(page["webSocketDebuggerUrl"], Path(path).resolve().as_uri(), script, deadline)
         finally:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
 
 
