@@ -65,7 +65,8 @@ def test_colour_jitter_fires_half_the_time_within_its_limits():
     assert full.min() >= 0 and full.max() <= 1
 
 
-def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_tokenizer():
+def _tokenizer_and_video() -> tuple[VQTokenizer, VideoModelShape]:
+    """A 16 px frozen tokenizer (4 tokens a frame) and a one-layer video model over its codes."""
     tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
     video = VideoModelShape(
         TransformerShape(width=32, depth=1, heads=2, kv_heads=2, mlp_dim=64),
@@ -78,6 +79,11 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
         codes_per_transition=4,
         latent_chunk=14,
     )
+    return tok, video
+
+
+def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_tokenizer():
+    tok, video = _tokenizer_and_video()
     model = make_policy_model(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
     r = np.random.default_rng(0)
     images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
@@ -116,18 +122,7 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
 
 
 def test_a_policy_with_a_pixel_encoder_reads_the_same_augmented_frames_as_uint8():
-    tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
-    video = VideoModelShape(
-        TransformerShape(width=32, depth=1, heads=2, kv_heads=2, mlp_dim=64),
-        "minilm",
-        0,
-        text_len=4,
-        image_codes=16,
-        image_tokens=4,
-        latent_codes=8,
-        codes_per_transition=4,
-        latent_chunk=14,
-    )
+    tok, video = _tokenizer_and_video()
     action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
     model = make_policy_model(video, action, rngs=nnx.Rngs(0))
     r = np.random.default_rng(1)
