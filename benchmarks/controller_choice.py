@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from vipra_jax.envs import expert as X  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.control import rotation_error  # noqa: E402
 from vipra_jax.envs.native import BACKENDS, NativeEnv, host_scan  # noqa: E402
 from vipra_jax.envs.scene import CONTROLLERS, PhysicsConfig  # noqa: E402

@@ -3,7 +3,7 @@
     python benchmarks/eval_throughput.py --envs 64 256 1024 4096 --config small [--out rows.jsonl]
 
 For each number of parallel episodes, three loops over the same grid episodes (one 60-step segment each, timed
-after a compile call, `block_until_ready`), all through `evals.bridge.ClosedLoop`:
+after a compile call, `block_until_ready`), all through `evals.closed_loop.ClosedLoop`:
   physics  no pixels, the no-op policy            -> physics + metrics
   render   pixels, the no-op policy               -> + rendering
   policy   pixels, a random-init ViPRA-FM policy  -> + tokenizer, prefix, 10 Euler steps every `--execute` steps
@@ -23,16 +23,16 @@ import numpy as np
 from flax import nnx
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
-from evals.bridge import ClosedLoop, VipraPolicy, hold_still, plan_episodes
+from evals.closed_loop import ClosedLoop, PolicyAdapter, hold_still, plan_episodes
 from vipra_jax import config as C
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
-from vipra_jax.models.build_tokenizer import tokenizer_shape
-from vipra_jax.models.build_video import video_shape
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
+from vipra_jax.loaders.policy import head_from_config
+from vipra_jax.loaders.tokenizer import tokenizer_shape
+from vipra_jax.loaders.video_model import video_shape
+from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.vq_tokenizer import VQTokenizer
-from vipra_jax.policy.build import policy_model
-from vipra_jax.policy.normalize import ActionStats
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.presets import PRESETS
 
@@ -52,7 +52,7 @@ def random_policy(cfg: C.Config) -> Policy:
         cfg.latent.model.codebook_size,
         cfg.latent.model.code_grid**2,
     )
-    model = policy_model(cfg, shape, 0)
+    model = head_from_config(cfg, shape, 0)
     tok = VQTokenizer(tshape, rngs=nnx.Rngs(1))
     stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
     return Policy(model, tok, stats, TextRows("bpe", shape.text_len, bpe))
@@ -91,7 +91,7 @@ def main() -> None:
     cfg = C.preset(args.config)
     size = cfg.data.image_size
     envs = {False: BridgeEnv(EnvConfig(image_size=size, render=False)), True: BridgeEnv(EnvConfig(image_size=size))}
-    vipra = VipraPolicy(random_policy(cfg))
+    vipra = PolicyAdapter(random_policy(cfg))
     for n in args.envs:
         t_phys, c_phys = time_loop(envs[False], hold_still(14), n, args.execute, args.repeats)
         t_rend, c_rend = time_loop(envs[True], hold_still(14), n, args.execute, args.repeats)

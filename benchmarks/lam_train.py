@@ -19,7 +19,7 @@ import numpy as np
 from flax import nnx
 
 from vipra_jax import config as C
-from vipra_jax.models.build_lam import build_lam
+from vipra_jax.loaders.lam import build_lam
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.train import sharding
 from vipra_jax.train.lam_objective import flow_config, loss_weights, lr_multipliers, make_loss_fn, make_post_update

@@ -28,7 +28,7 @@ from rows import emit  # noqa: E402  (benchmarks/ is on sys.path when run as a s
 
 from vipra_jax.envs import expert as X  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.native import NativeEnv  # noqa: E402
 
 

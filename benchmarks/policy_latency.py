@@ -3,7 +3,7 @@
     python benchmarks/policy_latency.py --config small --batch 1 1024 [--out rows.jsonl]
     python benchmarks/policy_latency.py --config 7b --batch 1 --repeats 100
 
-The timed function is the FM policy's sampler (`FlowMatchingPolicy.sample_actions`: prefix once, then 10 suffix passes
+The timed function is the FM policy's sampler (`FlowMatchingHead.sample_actions`: prefix once, then 10 suffix passes
 of 14 action tokens against its cache) or the uncached reference (`integrate_uncached`: the whole sequence every
 step), on random token inputs of the preset's layout (text + frames t-1, t) and random weights cast to
 `--param-dtype`.
@@ -26,10 +26,10 @@ from pretrain_mfu import CONFIGS  # benchmarks/ is on sys.path when run as a scr
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from vipra_jax import config as C
-from vipra_jax.data.batch import Observation
-from vipra_jax.models.build_video import transformer_shape
+from vipra_jax.loaders.policy import action_shape, head_from_config
+from vipra_jax.loaders.video_model import transformer_shape
+from vipra_jax.models.batch import Observation
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy.build import action_shape, policy_model
 from vipra_jax.presets import PRESETS
 
 
@@ -70,7 +70,7 @@ def samplers(cfg: C.Config, shape: VideoModelShape, param_dtype: str, unroll_eul
     shape): `fn(weights, obs, key)` -> a chunk of actions."""
     cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
     action = action_shape(cfg)
-    model = policy_model(cfg, shape, 0)
+    model = head_from_config(cfg, shape, 0)
     model.flow = dataclasses.replace(model.flow, unroll=unroll_euler)
     graphdef, state = nnx.split(model)
     del model

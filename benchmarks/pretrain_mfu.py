@@ -23,8 +23,8 @@ from flax import nnx
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from vipra_jax import config as C
-from vipra_jax.data.batch import TokenBatch
-from vipra_jax.models.build_video import transformer_shape
+from vipra_jax.loaders.video_model import transformer_shape
+from vipra_jax.models.batch import TokenBatch
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.presets import PRESETS

@@ -45,13 +45,13 @@ def random_policy(config: str):
     from flax import nnx  # noqa: PLC0415
 
     from vipra_jax import config as C  # noqa: PLC0415
-    from vipra_jax.models.build_tokenizer import tokenizer_shape  # noqa: PLC0415
-    from vipra_jax.models.build_video import transformer_shape  # noqa: PLC0415
+    from vipra_jax.loaders.policy import head_from_config  # noqa: PLC0415
+    from vipra_jax.loaders.tokenizer import tokenizer_shape  # noqa: PLC0415
+    from vipra_jax.loaders.video_model import transformer_shape  # noqa: PLC0415
+    from vipra_jax.models.action_norm import ActionStats  # noqa: PLC0415
     from vipra_jax.models.text import BPETokenizer  # noqa: PLC0415
     from vipra_jax.models.video_model import VideoModelShape  # noqa: PLC0415
     from vipra_jax.models.vq_tokenizer import VQTokenizer  # noqa: PLC0415
-    from vipra_jax.policy.build import policy_model  # noqa: PLC0415
-    from vipra_jax.policy.normalize import ActionStats  # noqa: PLC0415
     from vipra_jax.policy.policy import Policy, TextRows  # noqa: PLC0415
 
     cfg = C.preset(config)
@@ -69,7 +69,7 @@ def random_policy(config: str):
         codes_per_transition=cfg.latent.model.code_grid**2,
         latent_chunk=cfg.pretrain.model.latent_chunk,
     )
-    model = policy_model(cfg, shape, seed=0)
+    model = head_from_config(cfg, shape, seed=0)
     tok = VQTokenizer(tshape, rngs=nnx.Rngs(0))
     stats = ActionStats((0.0,) * 7, (0.01,) * 6 + (1.0,))
     return Policy(model, tok, stats, TextRows("bpe", shape.text_len, bpe))
@@ -85,7 +85,7 @@ def _serve(args) -> None:
     logging.basicConfig(level=logging.WARNING)
     if args.policy:
         from vipra_jax.artifacts import Store  # noqa: PLC0415
-        from vipra_jax.policy.build import load_policy  # noqa: PLC0415
+        from vipra_jax.loaders.policy import load_policy  # noqa: PLC0415
 
         store = Store(args.store)
         art = store.find(args.policy)

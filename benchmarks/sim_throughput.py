@@ -15,7 +15,7 @@ Rows (one JSON object per line, printed and appended to --out):
   solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
                (--backend native: `NativeEnv.step`, the jitted JAX halves around the C substeps)
-  loop         the closed loop of evals/bridge.py (`ClosedLoop.segment`, 64² pixels) with the no-op policy and
+  loop         the closed loop of evals/closed_loop.py (`ClosedLoop.segment`, 64² pixels) with the no-op policy and
                with the scripted expert, for the --backend given (both: --backend mjx native)
   eval         wall time of a four-task x N-episode scripted-expert evaluation (60 steps; eggplant 120), one model
                for all tasks and, with --eval-per-task, one model per task (4 compiles)
@@ -41,9 +41,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from evals.bridge import ClosedLoop, ExpertPolicy, hold_still, plan_episodes  # noqa: E402
+from evals.closed_loop import ClosedLoop, ExpertPolicy, hold_still, plan_episodes  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.native import NativeEnv  # noqa: E402
 from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
 from vipra_jax.envs.scene import PhysicsConfig, scene_xml  # noqa: E402

@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 
 from evals.video import filmstrip, write_montage  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
 
 

@@ -43,7 +43,7 @@ from flax import nnx
 from jaxtyping import Int, UInt8
 
 from vipra_jax import config as C
-from vipra_jax.models.build_lam import build_lam
+from vipra_jax.loaders.lam import build_lam
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS

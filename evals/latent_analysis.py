@@ -30,7 +30,7 @@ from flax import nnx  # noqa: E402
 
 from vipra_jax.artifacts import ArtifactError, Store  # noqa: E402
 from vipra_jax.data import episode_paths, read_episodes  # noqa: E402
-from vipra_jax.models.build_lam import load_lam  # noqa: E402
+from vipra_jax.loaders.lam import load_lam  # noqa: E402
 from vipra_jax.models.lam import LatentActionModel  # noqa: E402
 from vipra_jax.store_env import store_from_arg  # noqa: E402
 

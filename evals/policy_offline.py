@@ -31,12 +31,12 @@ from jaxtyping import Float
 
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
-from vipra_jax.data.batch import Observation
+from vipra_jax.data.chunk_batch import chunk_batch
 from vipra_jax.data.demos import demo_files, demo_windows, load_demos
 from vipra_jax.data.token_windows import instruction_table
-from vipra_jax.policy.build import load_policy
-from vipra_jax.policy.chunks import chunk_batch
-from vipra_jax.policy.normalize import ActionStats
+from vipra_jax.loaders.policy import load_policy
+from vipra_jax.models.action_norm import ActionStats
+from vipra_jax.models.batch import Observation
 
 VARIANTS = ("true", "shuffled_images", "shuffled_text")
 TRAIN_DEMOS = 20  # training demos scored (the first ones): enough windows, a fraction of the run's time

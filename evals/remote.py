@@ -1,9 +1,10 @@
-"""The closed loop with the policy behind a server: `RemotePolicy`, a chunk policy whose chunks come over the wire.
+"""The closed loop with the policy behind a server: `RemotePolicyAdapter`, a chunk policy whose chunks come over
+the wire (an adapter: `PolicyClient` connections seen by the loop as a `ChunkPolicy`).
 
-The evaluation is `evals.bridge.evaluate` unchanged (the same episodes, keys, physics and rendering); only the
+The evaluation is `evals.closed_loop.evaluate` unchanged (the same episodes, keys, physics and rendering); only the
 policy's call leaves the jitted loop, through `jax.experimental.io_callback`, to `clients` websocket connections
 ("robots") that send their episodes' requests concurrently, so the server sees them as separate clients and
-batches them. Each request carries the episode's noise key for this step, the one the in-process `VipraPolicy`
+batches them. Each request carries the episode's noise key for this step, the one the in-process `PolicyAdapter`
 uses, so the remote table can be compared with `make eval`'s for the same policy (docs/serving.md says how close).
 """
 
@@ -17,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import io_callback
 
-from evals.bridge import Observation
+from evals.closed_loop import LoopObservation
 from vipra_jax.serving.client import PolicyClient, ServerError
 
 
-class RemotePolicy:
+class RemotePolicyAdapter:
     """`ChunkPolicy` over a policy server; episode i of a batch is sent by client i % clients."""
 
     def __init__(self, uri: str, clients: int = 1, api_key: str | None = None):
@@ -71,7 +72,7 @@ class RemotePolicy:
             self.timings += t
         return out
 
-    def __call__(self, weights, obs: Observation, carry):
+    def __call__(self, weights, obs: LoopObservation, carry):
         if obs.frames is None:
             raise ValueError("eval-remote: the policy needs pixels; the env was built with render=False")
         b = obs.frames.shape[0]

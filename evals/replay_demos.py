@@ -1,7 +1,7 @@
 """Replay the demos' own recorded actions through the closed-loop evaluation: is the action convention intact?
 
 When a trained policy scores low in the closed loop, first rule out the path itself: executed by
-`evals.bridge.evaluate` from the very state each demo started in, do the demos' recorded actions reproduce the
+`evals.closed_loop.evaluate` from the very state each demo started in, do the demos' recorded actions reproduce the
 recorded episodes? If they do not, the convention between the data and the evaluation is broken (delta frame,
 gripper sign, clamping, chunk slicing, reset layout), and no policy trained on that data can score.
 
@@ -36,13 +36,13 @@ import numpy as np  # noqa: E402
 from jaxtyping import Array, Float, Int  # noqa: E402
 
 from evals import scoring  # noqa: E402
-from evals.bridge import ClosedLoop, EpisodeSpec, LoopConfig, Observation, ReplayPolicy, evaluate  # noqa: E402
+from evals.closed_loop import ClosedLoop, EpisodeSpec, LoopConfig, LoopObservation, ReplayPolicy, evaluate  # noqa: E402
 from vipra_jax import config as config_lib  # noqa: E402
 from vipra_jax.artifacts import Artifact, ArtifactError, Store  # noqa: E402
 from vipra_jax.data import Episode, collect_plan, read_episode  # noqa: E402
 from vipra_jax.data.mcap_io import encode_frame  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 
 CHUNK = 14  # actions per chunk, as the policies' (the evaluation executes `execute` of them, then asks again)
 
@@ -96,7 +96,7 @@ class DemoReplayPolicy(ReplayPolicy):
     def init(self, keys, states):
         return jnp.zeros(keys.shape[0], jnp.int32)  # replaced by the demo rows (`DemoReplayLoop`)
 
-    def __call__(self, table, obs: Observation, carry: Int[Array, " B"]):
+    def __call__(self, table, obs: LoopObservation, carry: Int[Array, " B"]):
         rows = jnp.minimum(obs.step + jnp.arange(self.horizon), table.shape[1] - 1)
         return table[carry[:, None], rows[None, :]], carry
 

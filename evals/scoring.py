@@ -81,7 +81,7 @@ def episode_metrics(
 def funnel(steps: Mapping[str, Float[np.ndarray, "E T"]], horizon: Int[np.ndarray, " E"]) -> dict[str, np.ndarray]:
     """Per episode, 0/1 for each stage of `FUNNEL` (`funnel_reach` .. `funnel_success`); each stage counts only
     from the first step of the stage before it, so the shares fall stage by stage. Needs the `reach` and `lift`
-    per-step records of `evals.bridge.FUNNEL_STEPS`."""
+    per-step records of `evals.closed_loop.FUNNEL_STEPS`."""
     horizon = np.asarray(horizon)
     e, t = steps["success"].shape
     live = np.arange(t)[None] < horizon[:, None]

@@ -23,11 +23,11 @@ import numpy as np
 
 from vipra_jax import config as C
 from vipra_jax.artifacts import ArtifactError, Store
-from vipra_jax.data.batch import Text
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import TokenWindows
-from vipra_jax.models.build_video import load_pretrained
+from vipra_jax.loaders.video_model import load_pretrained
+from vipra_jax.models.batch import Text
 from vipra_jax.models.text import text_rows
 from vipra_jax.store_env import store_from_arg
 from vipra_jax.train.pretrain_objective import pretrain_losses

@@ -43,7 +43,7 @@ from vipra_jax.data.collect_plan import (
 )
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 from vipra_jax.envs.native import NativeEnv
 from vipra_jax.envs.rollout import NativeRollout, policy_rollout
 

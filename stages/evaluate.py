@@ -3,7 +3,7 @@
 Stages:
 - `eval` (input `policy`: a `finetune` artifact) and `eval_scratch` (a `finetune_scratch` artifact): every episode
   of the plan (`eval.tasks` x `eval.variants` x `eval.episodes` x `eval.seeds`) run on device by
-  `evals.bridge.evaluate` in the same renderer and physics the data came from (`physics.backend`: MJX, or
+  `evals.closed_loop.evaluate` in the same renderer and physics the data came from (`physics.backend`: MJX, or
   MuJoCo C on CPU threads). Writes `episodes.jsonl` (one row
   per episode: its metrics and policy calls), `summary.json` (per variant and task: success, first-success,
   grasp, consecutive grasp, moved-correct/-wrong object and the funnel (reach, grasp, lift, carry, success) with
@@ -31,14 +31,14 @@ import numpy as np
 
 from evals import report as R
 from evals import scoring
-from evals.bridge import ChunkPolicy, EpisodeSpec, LoopConfig, Rollouts, VipraPolicy, evaluate, plan_episodes
+from evals.closed_loop import ChunkPolicy, EpisodeSpec, LoopConfig, PolicyAdapter, Rollouts, evaluate, plan_episodes
 from evals.video import write_montage
 from stages.runner import Payload, Stage
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
-from vipra_jax.policy.build import load_policy
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
+from vipra_jax.loaders.policy import load_policy
 
 # 2: grasp is SIMPLER's check_grasp (contact forces), moved_correct/-wrong are final-step values; summary.json
 # names the action chunk and +SP3; 3: the funnel, grid intervals clustered by layout, the headline, eval-time knobs
@@ -107,7 +107,7 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             f"eval.execute_steps: {c.execute_steps}, but {art.stage}/{art.id} returns chunks of "
             f"{policy.action.horizon} actions (finetune.model.action_chunk); expected 1..{policy.action.horizon}"
         )
-    specs, out = closed_loop(cfg, VipraPolicy(policy), seed, log=lambda s: print(s, file=sys.stderr))
+    specs, out = closed_loop(cfg, PolicyAdapter(policy), seed, log=lambda s: print(s, file=sys.stderr))
     m, table = score(specs, out)
     task = np.array([s.task for s in specs])
     summary = {

@@ -35,18 +35,18 @@ from stages.runner import main as runner_main
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.data.batch import Actions, Observation
+from vipra_jax.data.chunk_batch import chunk_batch
 from vipra_jax.data.clips import step_indices
 from vipra_jax.data.demos import demo_files, demo_windows, load_demos
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import instruction_table
-from vipra_jax.models.build_tokenizer import load_tokenizer
-from vipra_jax.models.build_video import load_pretrained, video_shape
-from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.loaders.policy import fit_bins, head_from_config, policy_files
+from vipra_jax.loaders.tokenizer import load_tokenizer
+from vipra_jax.loaders.video_model import load_pretrained, video_shape
+from vipra_jax.models.action_norm import ActionBins, ActionStats
+from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.text import BPETokenizer
-from vipra_jax.policy.build import fit_bins, policy_files, policy_model
-from vipra_jax.policy.chunks import chunk_batch
-from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.models.video_action_head import VideoActionHead
 from vipra_jax.policy.policy import TextRows
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 from vipra_jax.train.run import train_model
@@ -84,11 +84,11 @@ def check_inputs(inputs: Mapping[str, Artifact]) -> None:
 
 def _base_model(
     cfg: Config, inputs: Mapping[str, Artifact], seed: int, instructions: list[str], bins: ActionBins | None = None
-) -> tuple[PolicyModel, BPETokenizer | None]:
+) -> tuple[VideoActionHead, BPETokenizer | None]:
     """(policy model, BPE or None): pretrained video weights, or the same architecture at random init."""
     if "pretrain" in inputs:
         video, bpe = load_pretrained(inputs["pretrain"], cfg.finetune.pretrain_step)
-        model = policy_model(cfg, video.shape, seed, bins)
+        model = head_from_config(cfg, video.shape, seed, bins)
         nnx.update(model.video, nnx.state(video))
         return model, bpe
     tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
@@ -102,10 +102,10 @@ def _base_model(
         lam.codebook_size,
         lam.code_grid**2,
     )
-    return policy_model(cfg, shape, seed, bins), bpe
+    return head_from_config(cfg, shape, seed, bins), bpe
 
 
-def evaluate(model: PolicyModel, windows, stats, cfg: Config, seed: int) -> dict[str, float]:
+def evaluate(model: VideoActionHead, windows, stats, cfg: Config, seed: int) -> dict[str, float]:
     """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step."""
     c, batch = cfg.finetune, cfg.finetune.run.batch_size
     ids = np.random.default_rng([seed, 19]).permutation(len(windows))[: max(c.eval_windows, batch)]

@@ -34,8 +34,8 @@ from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
+from vipra_jax.loaders.lam import build_lam, lam_shape, load_lam
 from vipra_jax.models import nsvq
-from vipra_jax.models.build_lam import build_lam, lam_shape, load_lam
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS

@@ -26,12 +26,12 @@ from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.data.batch import TokenBatch
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.token_corpus import load_token_corpus
 from vipra_jax.data.token_windows import MixtureWindows, TokenWindows, instruction_table
-from vipra_jax.models.build_tokenizer import load_tokenizer
-from vipra_jax.models.build_video import build_video_model, video_shape, video_shape_to_json
+from vipra_jax.loaders.tokenizer import load_tokenizer
+from vipra_jax.loaders.video_model import build_video_model, video_shape, video_shape_to_json
+from vipra_jax.models.batch import TokenBatch
 from vipra_jax.models.text import BPETokenizer, text_rows
 from vipra_jax.models.video_model import VideoModel
 from vipra_jax.models.vq_tokenizer import VQTokenizer

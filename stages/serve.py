@@ -50,7 +50,7 @@ def _port(text: str) -> int:
 
 
 def serve_main(argv: Sequence[str]) -> int:
-    from vipra_jax.policy.build import load_policy  # noqa: PLC0415 (JAX loads only when serving)
+    from vipra_jax.loaders.policy import load_policy  # noqa: PLC0415 (JAX loads only when serving)
     from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
 
     p = argparse.ArgumentParser(prog="vipra serve", description="Serve a finetune artifact over websockets.")
@@ -146,11 +146,11 @@ def _eval_remote(cfg, seed: int, args, like) -> int:
     import numpy as np  # noqa: PLC0415
 
     from evals import report as R  # noqa: PLC0415
-    from evals.remote import RemotePolicy  # noqa: PLC0415
+    from evals.remote import RemotePolicyAdapter  # noqa: PLC0415
     from stages.evaluate import closed_loop, score  # noqa: PLC0415
 
     try:
-        policy = RemotePolicy(args.server, args.clients, args.api_key or None)
+        policy = RemotePolicyAdapter(args.server, args.clients, args.api_key or None)
     except (OSError, TimeoutError) as e:
         print(f"error: --server {args.server}: cannot connect ({e})", file=sys.stderr)
         return 2

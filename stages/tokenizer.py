@@ -33,8 +33,8 @@ from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import ClipDataset, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
+from vipra_jax.loaders.tokenizer import load_tokenizer, tokenizer_shape
 from vipra_jax.models import nsvq
-from vipra_jax.models.build_tokenizer import load_tokenizer, tokenizer_shape, tokenizer_shape_dict
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vq_tokenizer import VQTokenizer, psnr
 from vipra_jax.train.params_io import state_to_npz
@@ -189,7 +189,7 @@ def run_tokenizer(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, wor
     stats["held_out_episodes"] = len(held_ids)
     files = {
         "params.npz": state_to_npz(nnx.state(trained)),
-        "tokenizer.json": json.dumps(tokenizer_shape_dict(shape), indent=1, sort_keys=True).encode(),
+        "tokenizer.json": shape.to_json(),
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "eval.json": json.dumps(stats, indent=1).encode(),
         "reconstructions.png": picture(pool[:PICTURE_FRAMES], recon[:PICTURE_FRAMES]),

@@ -1,7 +1,7 @@
 """finetune_visuomotor: the calibrating baseline, a pixel policy trained on the same demos (docs/baseline.md).
 
 Stage `finetune_visuomotor` (input: `demos` only; `--finetune.init visuomotor`): a Diffusion-Policy-style policy
-(models/visuomotor.py: GroupNorm ResNet over frames t-1 and t, the instruction pooled, the proprio vector where
+(models/visuomotor_head.py: GroupNorm ResNet over frames t-1 and t, the instruction pooled, the proprio vector where
 `finetune.visuomotor.proprio`, a FiLM 1D-conv flow-matching head over the chunk), from random init, on exactly the
 first `finetune.num_demos` training demos, with ViPRA-FM's flow settings and chunk (`finetune.*`) and its own
 optimiser and run (`finetune.visuomotor.optim`, `.run`).
@@ -27,15 +27,15 @@ import numpy as np
 from stages.runner import Payload, Stage
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config
-from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.clips import step_indices
 from vipra_jax.data.demos import demo_files, load_pixel_demos
 from vipra_jax.data.pixel_windows import PixelWindows
 from vipra_jax.data.token_windows import instruction_table
+from vipra_jax.loaders.policy import visuomotor_files, visuomotor_head_from_config, visuomotor_shape
+from vipra_jax.models.action_norm import ActionStats
+from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.text import BPETokenizer
-from vipra_jax.models.visuomotor import VisuomotorPolicy
-from vipra_jax.policy.build import visuomotor_files, visuomotor_model, visuomotor_shape
-from vipra_jax.policy.normalize import ActionStats
+from vipra_jax.models.visuomotor_head import VisuomotorHead
 from vipra_jax.policy.policy import TextRows
 from vipra_jax.train.run import train_model
 from vipra_jax.train.snapshots import snapshot_name
@@ -45,7 +45,7 @@ SCHEMA_VERSION = 1
 
 
 def evaluate(
-    model: VisuomotorPolicy, windows: PixelWindows, stats: ActionStats, mean_action, cfg: Config, seed: int
+    model: VisuomotorHead, windows: PixelWindows, stats: ActionStats, mean_action, cfg: Config, seed: int
 ) -> dict[str, float]:
     """Validation demos: MSE of sampled chunks vs the demonstrated ones (normalised units), overall and first step,
     on the windows `stages.finetune.evaluate` draws, and the mean predictor's on the same windows."""
@@ -85,7 +85,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
     stats = ActionStats.fit(train_actions)
     bpe = BPETokenizer.train([instructions[i] for i in train_ids], v.bpe_vocab) if v.text_encoder == "bpe" else None
     shape = visuomotor_shape(cfg, int(frames[0].shape[1]), bpe.vocab_size if bpe else 0)
-    model = visuomotor_model(cfg, shape, seed)
+    model = visuomotor_head_from_config(cfg, shape, seed)
     if proprio is not None:
         train_proprio = np.concatenate([proprio[i] for i in train_ids])
         model.set_proprio_stats(train_proprio.mean(0), train_proprio.std(0) + 1e-6)

@@ -192,7 +192,7 @@ EXPERT_EPISODES = ((0, 1), (1, 7), (2, 13), (3, 13))  # (task, grid episode), 60
 
 @pytest.fixture(scope="session")
 def expert_env():
-    from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+    from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 
     return BridgeEnv(EnvConfig(image_size=32, render=False))
 
@@ -200,7 +200,7 @@ def expert_env():
 @pytest.fixture(scope="session")
 def expert_episodes(expert_env):
     """(specs, Rollouts) of the scripted expert, one step per policy call, on MJX."""
-    from evals.bridge import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate
+    from evals.closed_loop import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate
     from vipra_jax.envs import tasks as T
 
     specs = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in EXPERT_EPISODES]

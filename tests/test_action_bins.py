@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vipra_jax.data.batch import Observation, Text, TokenBatch
-from vipra_jax.policy.chunks import chunk_batch
-from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.data.chunk_batch import chunk_batch
+from vipra_jax.models.action_norm import ActionBins, ActionStats
+from vipra_jax.models.batch import Observation, Text, TokenBatch
 
 
 def _demo_actions(n=3000, seed=0):

@@ -12,15 +12,15 @@ import pytest
 from flax import nnx
 
 from vipra_jax import config as C
-from vipra_jax.data.batch import Observation
+from vipra_jax.loaders.lam import lam_shape
+from vipra_jax.loaders.policy import make_head
+from vipra_jax.loaders.video_model import transformer_shape
 from vipra_jax.models.attention import attend, cudnn_fallback, reference_attention
-from vipra_jax.models.build_lam import lam_shape
-from vipra_jax.models.build_video import transformer_shape
-from vipra_jax.models.policy_model import ActionShape
+from vipra_jax.models.batch import Observation
 from vipra_jax.models.st_transformer import STTransformer
 from vipra_jax.models.transformer import Transformer, TransformerShape, attention_mask
+from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy.build import make_policy_model
 
 B, N, K, H = 2, 4, 2, 16  # GQA: 4 query heads over 2 key/value heads
 TOL = {"float32": 2e-5, "bfloat16": 3e-2}
@@ -160,7 +160,7 @@ def test_policy_cached_and_uncached_euler_agree_with_each_kernel(attention):
         codes_per_transition=4,
         latent_chunk=14,
     )
-    model = make_policy_model(video, ActionShape(action_attention=attention), rngs=nnx.Rngs(0))
+    model = make_head(video, ActionShape(action_attention=attention), rngs=nnx.Rngs(0))
     r = np.random.default_rng(0)
     obs = Observation.from_dict(
         {

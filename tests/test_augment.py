@@ -9,12 +9,12 @@ import numpy as np
 from flax import nnx
 
 from vipra_jax.data import augment as A
-from vipra_jax.data.batch import Actions, Observation
-from vipra_jax.models.policy_model import ActionShape
+from vipra_jax.loaders.policy import make_head
+from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.video_model import VideoModelShape
 from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
-from vipra_jax.policy.build import make_policy_model
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 
 NO_COLOUR = dataclasses.replace(A.AugmentConfig(), colour_p=0.0)
@@ -84,7 +84,7 @@ def _tokenizer_and_video() -> tuple[VQTokenizer, VideoModelShape]:
 
 def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_tokenizer():
     tok, video = _tokenizer_and_video()
-    model = make_policy_model(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
+    model = make_head(video, ActionShape(future_frame_loss=True, dropout=0.0), rngs=nnx.Rngs(0))
     r = np.random.default_rng(0)
     images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
     future = r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
@@ -124,7 +124,7 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
 def test_a_policy_with_a_pixel_encoder_reads_the_same_augmented_frames_as_uint8():
     tok, video = _tokenizer_and_video()
     action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
-    model = make_policy_model(video, action, rngs=nnx.Rngs(0))
+    model = make_head(video, action, rngs=nnx.Rngs(0))
     r = np.random.default_rng(1)
     images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
     obs = Observation.from_dict(

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from evals.bridge import EpisodeSpec, LoopConfig, VipraPolicy, evaluate
+from evals.closed_loop import EpisodeSpec, LoopConfig, PolicyAdapter, evaluate
 from stages import evaluate as eval_stage
 from stages import finetune, pipeline, visuomotor
 from stages.runner import build
@@ -18,13 +18,13 @@ from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.augment import random_shift
-from vipra_jax.data.batch import Actions, Observation, Text
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
+from vipra_jax.loaders.policy import load_policy, visuomotor_shape
+from vipra_jax.models.action_norm import ActionStats
+from vipra_jax.models.batch import Actions, Observation, Text
 from vipra_jax.models.text import MINILM_WIDTH
-from vipra_jax.models.visuomotor import VisuomotorPolicy, VisuomotorShape
-from vipra_jax.policy.build import load_policy, visuomotor_shape
-from vipra_jax.policy.normalize import ActionStats
+from vipra_jax.models.visuomotor_head import VisuomotorHead, VisuomotorShape
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.visuomotor_objective import augment_pair
 
@@ -44,9 +44,9 @@ def _obs(b: int, seed: int = 0, proprio: bool = False) -> Observation:
     return Observation(text, images=images, proprio=state)
 
 
-def _model(proprio_dim: int = 0) -> VisuomotorPolicy:
+def _model(proprio_dim: int = 0) -> VisuomotorHead:
     shape = VisuomotorShape(32, 14, 7, widths=(8, 16), keypoints=4, feature_dim=16, proprio_dim=proprio_dim)
-    return VisuomotorPolicy(shape, rngs=nnx.Rngs(0))
+    return VisuomotorHead(shape, rngs=nnx.Rngs(0))
 
 
 # ------------------------------------------------------------------------------------------------ the model
@@ -72,7 +72,7 @@ def test_the_model_maps_pixels_text_and_proprio_to_chunks_of_the_configured_shap
 
 def test_the_instruction_can_come_as_bpe_ids():
     shape = VisuomotorShape(32, 14, 7, widths=(8,), keypoints=4, feature_dim=16, text_encoder="bpe", text_vocab=40)
-    model = VisuomotorPolicy(shape, rngs=nnx.Rngs(0))
+    model = VisuomotorHead(shape, rngs=nnx.Rngs(0))
     obs = _obs(2)
     ids = jnp.asarray(np.random.default_rng(0).integers(1, 40, (2, 16)), jnp.int32)
     obs = obs.replace(text=Text(obs.text.valid, ids=ids))
@@ -185,7 +185,7 @@ def test_the_baseline_learns_on_the_tiny_demos_and_its_policy_acts(baseline, fir
     assert val["mse_vs_mean_predictor"] == pytest.approx(val["action_mse"] / val["mean_predictor_mse"])
     assert art.manifest["metrics"]["init"] == "visuomotor" and art.manifest["metrics"]["proprio"] is False
     policy = load_policy(store, art)
-    assert type(policy.model) is VisuomotorPolicy and policy.image_size == 64 and not policy.reads_proprio
+    assert type(policy.model) is VisuomotorHead and policy.image_size == 64 and not policy.reads_proprio
     frames, instr, _ = first_frames
     a = policy.act(frames, instr)
     assert a.shape == (2, 14, 7) and np.isfinite(a).all()
@@ -242,7 +242,7 @@ def test_the_baseline_with_proprio_reads_it_in_the_policy_and_in_the_closed_loop
     spec = [EpisodeSpec(T.TASK_INDEX["carrot_on_plate"], T.GRID, 0, 0, 8)]
     loop = LoopConfig(execute=7, segment=8, record=1, backend="native")
     for p in (policy, load_policy(*baseline)):
-        out = evaluate(env, VipraPolicy(p), spec, seed=0, num_envs=1, loop=loop)
+        out = evaluate(env, PolicyAdapter(p), spec, seed=0, num_envs=1, loop=loop)
         assert out.actions.shape == (1, 8, 7) and np.isfinite(out.actions).all()
         assert int(out.policy_calls[0]) == 2  # steps 0 and 7
         assert np.abs(out.actions[0, :, :3]).max() < 0.5 and len(out.frames[0]) == 8
@@ -284,7 +284,7 @@ def test_the_server_passes_the_request_state_to_a_policy_that_reads_proprio():
         proprio_dim=8,
     )
     stats = ActionStats((0.0,) * 7, (1.0,) * 7)
-    policy = Policy(VisuomotorPolicy(shape, rngs=nnx.Rngs(0)), None, stats, TextRows("bpe", 6, bpe), image_size=32)
+    policy = Policy(VisuomotorHead(shape, rngs=nnx.Rngs(0)), None, stats, TextRows("bpe", 6, bpe), image_size=32)
     srv = PolicyServer(policy, {"artifact": "finetune_visuomotor/test"}, ServeConfig(batch_sizes=(1,))).start()
     try:
         frames = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)

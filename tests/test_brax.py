@@ -8,7 +8,7 @@ from brax.envs.wrappers import training as brax_training
 
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.brax_wrappers import FIRST, RNG, ScaledActions, action_scale, wrap_for_brax_training
-from vipra_jax.envs.bridge import REACH_SHARPNESS, STATE_DIM, BridgeEnv, EnvConfig, State
+from vipra_jax.envs.bridge_env import REACH_SHARPNESS, STATE_DIM, BridgeEnv, EnvConfig, State
 from vipra_jax.envs.control import ControlLimits
 
 # ------------------------------------------------------------------ brax's wrappers on a physics-free env

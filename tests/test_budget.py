@@ -16,8 +16,8 @@ from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
-from vipra_jax.models.build_video import load_pretrained
-from vipra_jax.policy.build import load_policy
+from vipra_jax.loaders.policy import load_policy
+from vipra_jax.loaders.video_model import load_pretrained
 from vipra_jax.train.checkpoint import Checkpointer
 from vipra_jax.train.loop import fit
 from vipra_jax.train.params_io import state_to_npz

@@ -359,9 +359,9 @@ def test_keys_go_any_depth_and_runtime_parts_are_left_out_of_the_hashed_config()
 
 
 def test_a_shape_is_built_from_its_model_part_field_for_field():
-    from vipra_jax.models.build_lam import lam_shape
-    from vipra_jax.models.build_tokenizer import tokenizer_shape
-    from vipra_jax.models.build_video import video_shape
+    from vipra_jax.loaders.lam import lam_shape
+    from vipra_jax.loaders.tokenizer import tokenizer_shape
+    from vipra_jax.loaders.video_model import video_shape
     from vipra_jax.models.lam import LAMShape
     from vipra_jax.models.transformer import TransformerShape
     from vipra_jax.models.video_model import VideoModelShape

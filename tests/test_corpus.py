@@ -105,8 +105,8 @@ def test_a_mixed_corpus_trains_the_tiny_latent_stage(tmp_path):
 
 
 def test_mixture_windows_put_each_source_sample_in_its_slot():
-    from vipra_jax.data.batch import Text
     from vipra_jax.data.token_windows import MixtureWindows, TokenWindows
+    from vipra_jax.models.batch import Text
 
     text = Text(np.ones((1, 4), bool), ids=np.zeros((1, 4), np.int32))
 
@@ -125,8 +125,8 @@ def test_mixture_windows_put_each_source_sample_in_its_slot():
 
 
 def test_token_windows_give_k_action_chunks_and_the_pixels_of_their_frames():
-    from vipra_jax.data.batch import Text
     from vipra_jax.data.token_windows import TokenWindows
+    from vipra_jax.models.batch import Text
 
     text = Text(np.ones((1, 4), bool), ids=np.zeros((1, 4), np.int32))
     tokens = [np.arange(6)[:, None].repeat(3, 1).astype(np.int32)]  # frame t's tokens are all t

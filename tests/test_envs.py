@@ -8,7 +8,7 @@ from mujoco import mjx
 
 from vipra_jax.envs import ik
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig, check_action
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig, check_action
 from vipra_jax.envs.control import euler_to_mat, mat_to_quat, rotation_error, top_down
 from vipra_jax.envs.metrics import finger_forces, step_metrics
 from vipra_jax.envs.render import Camera, look_at

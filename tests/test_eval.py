@@ -1,10 +1,10 @@
-"""The closed-loop evaluation (`evals/bridge.py`) and its scoring (`evals/scoring.py`), on CPU MJX without pixels."""
+"""The closed-loop evaluation (`evals/closed_loop.py`) and its scoring (`evals/scoring.py`), on CPU MJX, no pixels."""
 
 import numpy as np
 import pytest
 
 from evals import scoring
-from evals.bridge import (
+from evals.closed_loop import (
     ClosedLoop,
     EpisodeSpec,
     ExpertPolicy,
@@ -16,7 +16,7 @@ from evals.bridge import (
     record_first,
 )
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 
 
 def test_plan_covers_every_task_variant_episode_and_seed():
@@ -223,15 +223,15 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
     """-AC: `finetune.model.action_chunk 1` gives [B, 1, 7] chunks; the loop (execute 1) replans each step."""
     from flax import nnx
 
-    from evals.bridge import VipraPolicy
-    from vipra_jax.models.fm_policy import FlowMatching
-    from vipra_jax.models.policy_model import ActionShape
+    from evals.closed_loop import PolicyAdapter
+    from vipra_jax.loaders.policy import make_head
+    from vipra_jax.models.action_norm import ActionStats
+    from vipra_jax.models.fm_head import FlowMatching
     from vipra_jax.models.text import BPETokenizer
     from vipra_jax.models.transformer import TransformerShape
+    from vipra_jax.models.video_action_head import ActionShape
     from vipra_jax.models.video_model import VideoModelShape
     from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
-    from vipra_jax.policy.build import make_policy_model
-    from vipra_jax.policy.normalize import ActionStats
     from vipra_jax.policy.policy import Policy, TextRows
 
     bpe = BPETokenizer.train([t.instruction for t in T.TASKS], 300)
@@ -246,7 +246,7 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
         codes_per_transition=4,
         latent_chunk=1,
     )
-    model = make_policy_model(video, ActionShape(horizon=1), rngs=nnx.Rngs(0), flow=FlowMatching(steps=2))
+    model = make_head(video, ActionShape(horizon=1), rngs=nnx.Rngs(0), flow=FlowMatching(steps=2))
     tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
     stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
     policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe))
@@ -256,8 +256,8 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
     specs = [EpisodeSpec(T.TASK_INDEX["stack_cube"], T.GRID, 0, 0, 6)]
     # MuJoCo C physics: the loop's chunking is what is tested, and MJX's step would compile for minutes here
     loop = LoopConfig(execute=1, segment=6, backend="native")
-    out = evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=loop)
+    out = evaluate(env, PolicyAdapter(policy), specs, seed=0, num_envs=1, loop=loop)
     assert out.policy_calls.tolist() == [6]  # a new 1-action chunk at every control step
     assert np.abs(np.diff(out.actions[0, :, :6], axis=0)).max() > 0  # each step's action is a fresh sample
     with pytest.raises(ValueError, match="execute_steps: 2 is not in 1..1"):
-        evaluate(env, VipraPolicy(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=2, segment=6))
+        evaluate(env, PolicyAdapter(policy), specs, seed=0, num_envs=1, loop=LoopConfig(execute=2, segment=6))

@@ -125,7 +125,7 @@ def test_the_eval_time_knobs_reach_the_closed_loop(evaluated):
 
 
 def test_the_ablation_variants_change_what_the_paper_changed():
-    from vipra_jax.policy.build import action_shape
+    from vipra_jax.loaders.policy import action_shape
 
     cfg = C.preset("tiny")
     v = {role: pipeline.variant(cfg, keys) for role, keys in pipeline.ABLATION_VARIANTS.items()}

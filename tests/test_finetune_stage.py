@@ -12,11 +12,11 @@ from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.token_corpus import load_tokens
-from vipra_jax.models.ar_policy import BinnedPolicy
-from vipra_jax.models.build_tokenizer import load_tokenizer
-from vipra_jax.models.build_video import load_pretrained
-from vipra_jax.models.fm_policy import FlowMatchingPolicy
-from vipra_jax.policy.build import load_policy
+from vipra_jax.loaders.policy import load_policy
+from vipra_jax.loaders.tokenizer import load_tokenizer
+from vipra_jax.loaders.video_model import load_pretrained
+from vipra_jax.models.ar_head import BinnedHead
+from vipra_jax.models.fm_head import FlowMatchingHead
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def test_finetune_learns_and_its_policy_acts(pretrained, tokenized, demo_frames,
     assert m["init"] == "pretrained" and np.isfinite(m["val/action_mse"])
     assert ("bins.json" in art.files) == (head == "ar")
     policy = load_policy(store, art)
-    assert type(policy.model) is {"fm": FlowMatchingPolicy, "ar": BinnedPolicy}[head]
+    assert type(policy.model) is {"fm": FlowMatchingHead, "ar": BinnedHead}[head]
     frames, instr = demo_frames
     a = policy.act(frames, instr)
     assert a.shape == (2, 14, 7) and np.isfinite(a).all()

@@ -9,7 +9,7 @@ from flax import nnx
 from stages.tokenizer import tokenize_frames
 from vipra_jax.data import Episode, EpisodeMeta, read_episode, write_episode
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
 
 SIZE = 32

@@ -10,14 +10,14 @@ from flax import nnx
 
 from evals import report as R
 from evals import scoring
-from evals.bridge import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate, hold_still
+from evals.closed_loop import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate, hold_still
 from vipra_jax import config as C
 from vipra_jax.envs import tasks as T
-from vipra_jax.models.fm_policy import FlowMatching
-from vipra_jax.models.policy_model import ActionShape
+from vipra_jax.loaders.policy import inference_settings, make_head
+from vipra_jax.models.fm_head import FlowMatching
 from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy.build import inference_settings, make_policy_model
 
 # the expert's grid episodes of tests/conftest.py (one per task), on MuJoCo C: each is solved there too
 EPISODES = [EpisodeSpec(t, T.GRID, e, 0, 60) for t, e in ((0, 1), (1, 7), (2, 13), (3, 13))]
@@ -191,9 +191,9 @@ VIDEO = VideoModelShape(
 
 
 def _sample(flow: FlowMatching, seed: int):
-    from vipra_jax.data.batch import Observation
+    from vipra_jax.models.batch import Observation
 
-    model = make_policy_model(VIDEO, ActionShape(), rngs=nnx.Rngs(0), flow=flow)
+    model = make_head(VIDEO, ActionShape(), rngs=nnx.Rngs(0), flow=flow)
     r = np.random.default_rng(0)
     obs = Observation.from_dict(
         {

@@ -11,7 +11,7 @@ from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.artifacts import Store
 from vipra_jax.data import episode_paths, read_episode
-from vipra_jax.models.build_lam import load_lam
+from vipra_jax.loaders.lam import load_lam
 
 
 @pytest.mark.slow

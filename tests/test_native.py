@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from evals import scoring
-from evals.bridge import ClosedLoop, EpisodeSpec, ExpertPolicy, LoopConfig, evaluate, hold_still
+from evals.closed_loop import ClosedLoop, EpisodeSpec, ExpertPolicy, LoopConfig, evaluate, hold_still
 from stages import collect
 from stages import evaluate as eval_stage
 from stages.runner import build
@@ -15,7 +15,7 @@ from vipra_jax import config as C
 from vipra_jax.artifacts import Store, artifact_id
 from vipra_jax.data import read_episode
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 from vipra_jax.envs.native import NativeEnv, NativePhysics, native_model
 from vipra_jax.envs.scene import PhysicsConfig
 

@@ -11,21 +11,21 @@ import pytest
 from flax import nnx
 
 from evals import policy_offline
-from evals.bridge import EpisodeSpec, LoopConfig, VipraPolicy, evaluate
+from evals.closed_loop import EpisodeSpec, LoopConfig, PolicyAdapter, evaluate
 from stages import finetune
 from stages.runner import build
 from vipra_jax import config as C
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
-from vipra_jax.data.batch import Actions, Observation, Text, check, fake
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
+from vipra_jax.loaders.policy import action_shape, load_policy, make_head
+from vipra_jax.models.batch import Actions, Observation, Text, check, fake
 from vipra_jax.models.pixel_encoder import PixelTokens
-from vipra_jax.models.policy_model import ActionShape
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy.build import action_shape, load_policy, make_policy_model
 
 TRANSFORMER = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
 VIDEO = VideoModelShape(
@@ -43,7 +43,7 @@ def _obs(b: int = 2, seed: int = 0) -> Observation:
 
 
 def _model(**action):
-    return make_policy_model(VIDEO, ActionShape(**action), rngs=nnx.Rngs(0))
+    return make_head(VIDEO, ActionShape(**action), rngs=nnx.Rngs(0))
 
 
 def _other_images(obs: Observation) -> Observation:
@@ -55,12 +55,12 @@ def _other_images(obs: Observation) -> Observation:
 
 @pytest.mark.parametrize("kind", ["fm", "ar"])
 def test_the_pixels_change_the_chunk_when_the_tokens_are_fixed_and_only_with_the_encoder(kind):
-    from vipra_jax.policy.normalize import ActionBins
+    from vipra_jax.models.action_norm import ActionBins
 
     bins = ActionBins.fit(np.random.default_rng(0).normal(size=(500, 7)), 256) if kind == "ar" else None
     obs, key = _obs(), jax.random.key(3)
-    with_pixels = make_policy_model(VIDEO, ActionShape(kind=kind, **PIXELS), rngs=nnx.Rngs(0), bins=bins)
-    without = make_policy_model(VIDEO, ActionShape(kind=kind), rngs=nnx.Rngs(0), bins=bins)
+    with_pixels = make_head(VIDEO, ActionShape(kind=kind, **PIXELS), rngs=nnx.Rngs(0), bins=bins)
+    without = make_head(VIDEO, ActionShape(kind=kind), rngs=nnx.Rngs(0), bins=bins)
     sample = jax.jit(lambda m, o: m.sample_actions(key, o))
     a, b = sample(with_pixels, obs), sample(with_pixels, _other_images(obs))
     assert a.shape == (2, 14, 7) and np.isfinite(np.asarray(a)).all()
@@ -222,6 +222,6 @@ def test_a_scratch_fm_with_pixel_tokens_learns_and_its_policy_reads_the_frames(p
     env = BridgeEnv(EnvConfig(image_size=64))
     spec = [EpisodeSpec(T.TASK_INDEX["carrot_on_plate"], T.GRID, 0, 0, 8)]
     loop = LoopConfig(execute=7, segment=8, record=1, backend="native")
-    out = evaluate(env, VipraPolicy(policy), spec, seed=0, num_envs=1, loop=loop)
+    out = evaluate(env, PolicyAdapter(policy), spec, seed=0, num_envs=1, loop=loop)
     assert out.actions.shape == (1, 8, 7) and np.isfinite(out.actions).all()
     assert int(out.policy_calls[0]) == 2  # steps 0 and 7

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from vipra_jax.data.batch import Actions, BatchError, Observation, check, fake
-from vipra_jax.models.ar_policy import BinnedPolicy
-from vipra_jax.models.fm_policy import FlowMatching, FlowMatchingPolicy, sample_time
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.loaders.policy import make_head
+from vipra_jax.models import sampling
+from vipra_jax.models.action_norm import ActionBins, ActionStats
+from vipra_jax.models.ar_head import BinnedHead
+from vipra_jax.models.batch import Actions, BatchError, Observation, check, fake
+from vipra_jax.models.fm_head import FlowMatching, FlowMatchingHead, sample_time
 from vipra_jax.models.transformer import TransformerShape
+from vipra_jax.models.video_action_head import ActionShape, VideoActionHead
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy import sampling
-from vipra_jax.policy.build import make_policy_model
-from vipra_jax.policy.normalize import ActionBins, ActionStats
 from vipra_jax.train.finetune_objective import make_loss_fn
 
 T = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
@@ -44,13 +44,13 @@ def _obs(b=2, seed=0) -> Observation:
     return _batch(b, seed)[0]
 
 
-def _model(**action) -> PolicyModel:
-    return make_policy_model(VIDEO, ActionShape(**action), rngs=nnx.Rngs(0))
+def _model(**action) -> VideoActionHead:
+    return make_head(VIDEO, ActionShape(**action), rngs=nnx.Rngs(0))
 
 
 def test_the_factory_picks_the_head_and_both_share_the_interface():
     fm, ar = _model(), _model(kind="ar")
-    assert type(fm) is FlowMatchingPolicy and type(ar) is BinnedPolicy
+    assert type(fm) is FlowMatchingHead and type(ar) is BinnedHead
     assert (fm.action_tokens, ar.action_tokens) == (14, 98)
     # the video model's parameters come first from the same rngs: both heads start from the same video weights
     for a, b in zip(jax.tree.leaves(nnx.state(fm.video)), jax.tree.leaves(nnx.state(ar.video)), strict=True):
@@ -60,7 +60,7 @@ def test_the_factory_picks_the_head_and_both_share_the_interface():
         loss, m = model.compute_loss(jax.random.key(0), obs.replace(future=None), actions)
         assert term in m and float(loss) == float(m["loss"]) and np.isfinite(float(loss))
     with pytest.raises(Exception, match="finetune.model.head"):
-        make_policy_model(VIDEO, ActionShape(kind="diffusion"), rngs=nnx.Rngs(0))
+        make_head(VIDEO, ActionShape(kind="diffusion"), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="needs its action bins"):
         ar.sample_actions(jax.random.key(0), obs)
 
@@ -71,7 +71,7 @@ def test_specs_describe_the_batches_the_models_read():
         obs, actions = fake(spec_obs), fake(spec_act)
         check((obs, actions), (spec_obs, spec_act))
         assert (obs.future is None) != model.action.future_frame_loss and obs.frames.shape == (3, 2, 9)
-        assert (actions.tokens is None) == isinstance(model, FlowMatchingPolicy)
+        assert (actions.tokens is None) == isinstance(model, FlowMatchingHead)
         jax.eval_shape(lambda o, a, m=model: m.compute_loss(jax.random.key(0), o, a), spec_obs, spec_act)
     spec_obs, _ = _model().inputs_spec(3)
     with pytest.raises(BatchError, match=r"obs\.frames: expected int32 \[3, 2, 9\], got int32 \[3, 2, 8\]"):
@@ -147,7 +147,7 @@ def test_action_block_masks():
 def test_ar_decoding_equals_teacher_forced_argmax_and_samples_the_bin_values():
     r = np.random.default_rng(0)
     bins = ActionBins.fit(r.normal(size=(500, 7)), 256)
-    model = make_policy_model(VIDEO, ActionShape(kind="ar"), rngs=nnx.Rngs(0), bins=bins)
+    model = make_head(VIDEO, ActionShape(kind="ar"), rngs=nnx.Rngs(0), bins=bins)
     obs = _obs()
     tokens = jax.jit(lambda m, o: m.decode(o))(model, obs)
     assert tokens.shape == (2, 98)
@@ -158,7 +158,7 @@ def test_ar_decoding_equals_teacher_forced_argmax_and_samples_the_bin_values():
     np.testing.assert_array_equal(np.asarray(a), bins.decode(np.asarray(tokens).reshape(2, 14, 7)))
     assert model.head_files() == {"bins.json": bins.to_json()}
     with pytest.raises(ValueError, match="action bins: 7 dimensions x 256 bins, the head has 7 x 64"):
-        make_policy_model(VIDEO, ActionShape(kind="ar", bins=64), rngs=nnx.Rngs(0), bins=bins)
+        make_head(VIDEO, ActionShape(kind="ar", bins=64), rngs=nnx.Rngs(0), bins=bins)
 
 
 def _sp3(kind="fm"):
@@ -218,7 +218,7 @@ def test_fm_time_sampling_and_loss_terms():
     _, m = make_loss_fn()(sp3, _batch(), 0, jax.random.key(0), None)
     assert set(m) == {"fm", "ce/future", "acc/future", "loss"}
     np.testing.assert_allclose(float(m["loss"]), float(m["fm"] + m["ce/future"]), rtol=1e-6)
-    heavy = make_policy_model(VIDEO, ActionShape(future_frame_loss=True), rngs=nnx.Rngs(0), future_frame_weight=3.0)
+    heavy = make_head(VIDEO, ActionShape(future_frame_loss=True), rngs=nnx.Rngs(0), future_frame_weight=3.0)
     _, m3 = make_loss_fn()(heavy, _batch(), 0, jax.random.key(0), None)
     np.testing.assert_allclose(float(m3["loss"]), float(m["fm"] + 3 * m["ce/future"]), rtol=1e-6)
     ar = _model(kind="ar")
@@ -279,7 +279,7 @@ def test_policy_acts_on_frames_and_instructions():
 
     bpe = BPETokenizer.train(["put carrot on plate", "stack the green block on the yellow block"], 300)
     shape = dataclasses.replace(VIDEO, text_encoder="bpe", text_vocab=bpe.vocab_size)
-    model = make_policy_model(shape, ActionShape(), rngs=nnx.Rngs(0), flow=FlowMatching(steps=10))
+    model = make_head(shape, ActionShape(), rngs=nnx.Rngs(0), flow=FlowMatching(steps=10))
     tok = VQTokenizer(TokenizerShape(image_size=24, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
     stats = ActionStats((0.1,) * 6 + (0.0,), (2.0,) * 6 + (1.0,))
     policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe))

@@ -8,7 +8,7 @@ import pytest
 from evals import policy_offline as O
 from vipra_jax import config as C
 from vipra_jax.artifacts import Artifact
-from vipra_jax.data.batch import Observation, Text
+from vipra_jax.models.batch import Observation, Text
 
 
 @pytest.fixture(scope="module")

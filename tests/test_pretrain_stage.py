@@ -15,8 +15,8 @@ from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.data.token_corpus import load_token_corpus, load_tokens
 from vipra_jax.data.token_windows import TokenWindows
-from vipra_jax.models.build_tokenizer import load_tokenizer
-from vipra_jax.models.build_video import load_pretrained
+from vipra_jax.loaders.tokenizer import load_tokenizer
+from vipra_jax.loaders.video_model import load_pretrained
 from vipra_jax.models.text import text_rows
 from vipra_jax.train.pretrain_objective import pretrain_losses
 

@@ -20,7 +20,7 @@ from vipra_jax.train.state import abstract_state, init_sharded_state, init_state
 PAPER_SCRIPT = r"""
 import json, math, jax, numpy as np
 from vipra_jax.presets import PRESETS
-from vipra_jax.models.build_video import build_video_model, video_shape
+from vipra_jax.loaders.video_model import build_video_model, video_shape
 from vipra_jax.train import sharding
 from vipra_jax.train.optim import OptimConfig, build_optimizer
 from vipra_jax.train.state import abstract_state, init_state
@@ -54,7 +54,7 @@ from flax import nnx
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.config import OptimConfig, RunConfig, TrainRuntime
-from vipra_jax.data.batch import TokenBatch
+from vipra_jax.models.batch import TokenBatch
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
 from vipra_jax.train.run import train_model
 from vipra_jax.train.state import TrainState

@@ -176,7 +176,7 @@ def test_sharded_training_on_8_devices_matches_one_device(tmp_path):
 VIDEO_SHARDED_SCRIPT = r"""
 import json, sys, jax, jax.numpy as jnp, numpy as np
 from flax import nnx
-from vipra_jax.data.batch import TokenBatch
+from vipra_jax.models.batch import TokenBatch
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train import sharding

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from vipra_jax.data.batch import TokenBatch, check
+from vipra_jax.models.batch import TokenBatch, check
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.train.optim import OptimConfig, build_optimizer
@@ -134,7 +134,7 @@ def test_loss_falls_when_latents_follow_the_frames():
 
 def test_paper_preset_builds_a_llama_2_7b_shaped_decoder_abstractly():
     from vipra_jax import config as C
-    from vipra_jax.models.build_video import transformer_shape, video_shape
+    from vipra_jax.loaders.video_model import transformer_shape, video_shape
 
     cfg = C.preset("paper")
     t = transformer_shape(cfg)

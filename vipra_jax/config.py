@@ -3,8 +3,8 @@ typed dotted overrides at any depth. The presets (`tiny`, `cpu`, `small`, `paper
 
 A `Config` holds one section per stage (docs/stages.md, "Configs"). A training section (`latent`, `tokenizer`,
 `pretrain`, `finetune`) holds
-- `model`: the architecture, the fields its model's shape is built from (`vipra_jax.models.build_lam`,
-  `build_tokenizer`, `build_video`, `vipra_jax.policy.build`), so an architecture field is declared once, here;
+- `model`: the architecture, the fields its model's shape is built from (`vipra_jax.loaders`: `lam`, `tokenizer`,
+  `video_model`, `policy`), so an architecture field is declared once, here;
 - `optim`: the optimiser (one `OptimConfig` type for every section);
 - `run`: what the run computes besides them: steps, batch size, device layout, log rows;
 - `runtime`: how the run is carried out, never what it computes (checkpoint cadence, streaming, prefetch). It is left
@@ -211,7 +211,7 @@ def _part(cls: type) -> Any:
 class VisuomotorConfig:
     """The calibrating baseline (`finetune.init visuomotor`, docs/baseline.md): raw pixels through a GroupNorm ResNet,
     the instruction pooled, optionally the proprio vector, and a FiLM 1D-conv flow-matching head over the chunk
-    (`vipra_jax.models.visuomotor`). Its flow settings, chunk, demos and validation windows are the `finetune`
+    (`vipra_jax.models.visuomotor_head`). Its flow settings, chunk, demos and validation windows are the `finetune`
     section's, as ViPRA-FM's; its optimiser and run are its own."""
 
     widths: tuple[int, ...] = (8, 16)  # channels per ResNet stage; every stage after the first halves the size
@@ -384,7 +384,7 @@ class FinetuneConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Closed-loop evaluation on the four SIMPLER Bridge tasks (`evals/bridge.py`), on device, batched."""
+    """Closed-loop evaluation on the four SIMPLER Bridge tasks (`evals/closed_loop.py`), on device, batched."""
 
     tasks: tuple[str, ...] = SIMPLER_TASKS
     variants: tuple[str, ...] = ("grid",)  # grid (SIMPLER's 24 layouts), random (training look), held_out
@@ -398,7 +398,7 @@ class EvalConfig:
     record_per_batch: int = 8  # episodes per batch whose frames are kept (montage candidates)
     montage_episodes: int = 8  # successes and failures in `montage.mp4`
     smoothness_episodes: int = 16  # executed action sequences kept in `actions.npz` for the smoothness figure
-    # Eval-time knobs, never retraining (`vipra_jax.policy.build.load_policy`; the eval's choice wins):
+    # Eval-time knobs, never retraining (`vipra_jax.loaders.policy.load_policy`; the eval's choice wins):
     snapshot_step: int = 0  # the finetune snapshot to evaluate (one of finetune.run.snapshot_steps); 0: the final
     flow_steps: int = 0  # FM Euler steps at sampling; 0: the policy's own (finetune.flow_steps)
     noise: float = 1.0  # FM initial-noise scale: 1 samples, 0 integrates from zero noise (the mean action)
@@ -407,7 +407,7 @@ class EvalConfig:
     reach_distance: float = 0.03
     lift_height: float = 0.02
     # at each replan, ask the scripted expert for its action in the reached state and score the executed first
-    # action against it (`evals.bridge.ExpertQuery`); costs one expert step per replan
+    # action against it (`evals.closed_loop.ExpertQuery`); costs one expert step per replan
     expert_actions: bool = False
 
 

@@ -3,7 +3,7 @@
 mujoco-mjx's `mujoco/mjx/warp/__init__.py` runs `import warp` (and its bundled `mujoco_warp`) when `mujoco.mjx` is
 imported and prints `Failed to import warp: ...` and `Failed to import mujoco_warp: ...` to stdout where that
 fails: twice in every command. This project steps MJX with `impl="jax"` on CPU and GPU alike
-(`vipra_jax/envs/bridge.py`, `benchmarks/sim_throughput.py`), never the Warp backend, so the notice says nothing
+(`vipra_jax/envs/bridge_env.py`, `benchmarks/sim_throughput.py`), never the Warp backend, so the notice says nothing
 about a run. `install` (run by `vipra_jax/__init__.py`, so before any of our modules imports MJX or brax) wraps
 that one module's import: those two lines are dropped and anything else it prints passes through. Nothing is
 imported early: the hook acts only when something imports `mujoco.mjx`.

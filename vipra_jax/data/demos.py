@@ -11,9 +11,9 @@ import numpy as np
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episodes
-from vipra_jax.data.batch import Text
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import TokenWindows
+from vipra_jax.models.batch import Text
 
 
 def demo_files(demos: Artifact, num_demos: int) -> tuple[list[str], list[str]]:

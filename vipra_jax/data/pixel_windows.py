@@ -14,9 +14,9 @@ import jax
 import numpy as np
 from jaxtyping import Float, UInt8
 
-from vipra_jax.data.batch import Observation, Text
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.windows import pad_action_chunk
+from vipra_jax.models.batch import Observation, Text
 
 
 class PixelWindows:

@@ -11,7 +11,6 @@ import numpy as np
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
 from vipra_jax.data.mcap_io import episode_paths, read_episode_meta
-from vipra_jax.models.build_tokenizer import read_tokenizer_shape
 from vipra_jax.models.vq_tokenizer import TokenizerShape
 
 
@@ -19,7 +18,7 @@ def load_tokens(art: Artifact) -> tuple[TokenizerShape, dict[str, np.ndarray]]:
     """An `image_tokens` artifact: (tokenizer shape, {episode file relative to its dataset: int32 [T, N]})."""
     with np.load(art.file("tokens.npz")) as z:
         tokens = {k: z[k] for k in z.files}
-    return read_tokenizer_shape(art.file("tokenizer.json")), tokens
+    return TokenizerShape.from_json(art.file("tokenizer.json").read_text()), tokens
 
 
 def load_token_corpus(inputs: Mapping[str, Artifact], suffix: str = ""):

@@ -5,7 +5,7 @@ Built from three artifacts' payloads: per-episode image tokens [T, N] (`image_to
 (`labels`) and each episode's instruction (the `videos` metadata). Frame t-1 is clamped to 0 and t+H to the last
 frame, as `data.windows`. Text rows come from a table with one row per distinct instruction, so the frozen MiniLM
 runs once per instruction, not once per sample. The batch of step k is a pure function of (seed, k), so a resumed
-run reads the same batches. A batch is a `data.batch.TokenBatch` (numpy leaves).
+run reads the same batches. A batch is a `models.batch.TokenBatch` (numpy leaves).
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import jax
 import numpy as np
 from jaxtyping import Int32
 
-from vipra_jax.data.batch import Observation, Text, TokenBatch
 from vipra_jax.data.clips import mixture_counts, mixture_draws, step_indices
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.windows import pad_action_chunk
+from vipra_jax.models.batch import Observation, Text, TokenBatch
 
 
 class TokenWindows:

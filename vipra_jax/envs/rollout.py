@@ -16,7 +16,7 @@ from flax import struct
 from jaxtyping import Array, Float, Int
 
 from vipra_jax.envs import expert as expert_lib
-from vipra_jax.envs.bridge import BridgeEnv, State
+from vipra_jax.envs.bridge_env import BridgeEnv, State
 from vipra_jax.envs.native import NativeEnv, host_scan
 
 

@@ -6,7 +6,7 @@
 - BPE: a byte-level BPE trained on the dataset's instructions (`tokenizers`), embedded by the policy and trained with
   the next-token text loss, as the official model's LLaMA text tokens are.
 
-Both give `[B, L]` rows padded/truncated to a fixed length with a validity mask (`text_rows`: a `data.batch.Text`).
+Both give `[B, L]` rows padded/truncated to a fixed length with a validity mask (`text_rows`: a `models.batch.Text`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from vipra_jax.data.batch import Text
+from vipra_jax.models.batch import Text
 
 MINILM_WIDTH = 384
 _MINILM_LAYERS, _MINILM_HEADS = 6, 12

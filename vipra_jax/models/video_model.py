@@ -9,7 +9,7 @@ The future frame (the "latent state") reuses the image vocabulary, embedding and
 is the LAM codebook plus the separator. Segment positions are static, so each head runs only on the positions that
 predict its tokens (position p predicts token p + 1). Ablations drop segments: no future frame (-SP2), no latents
 (-LA), K = 1 (-AC). Text is either BPE ids (own embedding and head, next-token loss) or frozen MiniLM features
-projected to the width (inputs only). Inputs are typed (`data.batch`): an `Observation` and the latent chunk.
+projected to the width (inputs only). Inputs are typed (`models.batch`): an `Observation` and the latent chunk.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
-from vipra_jax.data.batch import Observation, Text, TokenBatch, spec
+from vipra_jax.models.batch import Observation, Text, TokenBatch, spec
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import Transformer, TransformerShape
 

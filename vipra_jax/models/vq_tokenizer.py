@@ -15,6 +15,7 @@ detokenizing for display.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -47,6 +48,15 @@ class TokenizerShape:
             )
         if not self.levels or any(lv < 2 for lv in self.levels):
             raise ValueError(f"tokenizer: levels must be >= 2 each, got {self.levels}")
+
+    def to_json(self) -> bytes:
+        """`tokenizer.json`, the shape file of a `tokenizer` artifact (and of the `image_tokens` made with it)."""
+        return json.dumps({**self.__dict__, "levels": list(self.levels)}, indent=1, sort_keys=True).encode()
+
+    @classmethod
+    def from_json(cls, text: str) -> TokenizerShape:
+        d = json.loads(text)
+        return cls(**{**d, "levels": tuple(d["levels"])})
 
     @property
     def grid(self) -> int:

@@ -1,1 +1,2 @@
-"""The policy: action normalisation, action heads over the video model, Euler/AR sampling, and `Policy.act`."""
+"""The runtime policy: `Policy.act(obs) -> actions`, a trained head with its tokenizer, action statistics and text
+rows (the heads, decoding loops and action bins are in `models`; building one from an artifact is `loaders`)."""

@@ -4,7 +4,7 @@ One object for evaluation, benchmarks and serving. The jitted function takes eve
 tokenizer) and does, on device: tokenise frames t-1 and t, then the model's `sample_actions` (the prefix once, then
 the 10-step Euler integrator over its KV cache for FM, greedy decoding of the action bins for AR), and un-normalise.
 A token policy built with `finetune.model.pixel_encoder resnet` gets the frames beside their tokens. A pixel policy
-(the visuomotor baseline, models/visuomotor.py) has no tokenizer: its `sample_actions` reads the frames themselves
+(the visuomotor baseline, models/visuomotor_head.py) has no tokenizer: its `sample_actions` reads the frames themselves
 and, where it was built to, the proprio vector. Instructions become text rows on the host, once per distinct
 instruction (MiniLM features or BPE ids).
 """
@@ -20,12 +20,12 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float, UInt8
 
-from vipra_jax.data.batch import Observation, Text
-from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.models.action_norm import ActionStats
+from vipra_jax.models.batch import Observation, Text
 from vipra_jax.models.text import BPETokenizer, MiniLM, text_rows
-from vipra_jax.models.visuomotor import VisuomotorPolicy
+from vipra_jax.models.video_action_head import VideoActionHead
+from vipra_jax.models.visuomotor_head import VisuomotorHead
 from vipra_jax.models.vq_tokenizer import VQTokenizer
-from vipra_jax.policy.normalize import ActionStats
 
 
 @dataclass
@@ -55,7 +55,7 @@ class Policy:
 
     def __init__(
         self,
-        model: PolicyModel | VisuomotorPolicy,
+        model: VideoActionHead | VisuomotorHead,
         tokenizer: VQTokenizer | None,
         stats: ActionStats,
         text: TextRows,
@@ -84,7 +84,7 @@ class Policy:
     def chunk(self, weights, obs: Observation, rng: Array) -> Float[Array, "B H A"]:
         """Pure and jittable: un-normalised action chunks for an observation of pixels (`obs.images`, frames t-1, t;
         and `obs.proprio` for a policy that reads it); `rng` is one key, or one per example
-        (`PolicyModel.sample_actions`)."""
+        (`VideoActionHead.sample_actions`)."""
         model_state, tok_state = weights
         model = nnx.merge(self._model[0], model_state)
         if self._tokenizer is None:  # a pixel policy reads the frames itself

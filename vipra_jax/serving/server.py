@@ -37,7 +37,7 @@ import numpy as np
 import websockets
 import websockets.asyncio.server as ws_server
 
-from vipra_jax.data.batch import Observation, Text
+from vipra_jax.models.batch import Observation, Text
 from vipra_jax.policy.policy import Policy
 from vipra_jax.serving import request as request_lib
 from vipra_jax.serving.request import Request, RequestError

@@ -1,6 +1,6 @@
 """The finetuning objective for `train.state.make_train_step`: the policy model's own `compute_loss`.
 
-Batches are (`Observation`, `Actions`) pairs (`data.batch`); the head (flow matching or action bins, + SP3) defines
+Batches are (`Observation`, `Actions`) pairs (`models.batch`); the head (flow matching or action bins, + SP3) defines
 the loss. `with_augmented_frames` wraps it for `finetune.augment`: the observation then carries pixels, augmented
 and tokenised by the frozen image tokenizer inside the step (and kept, augmented, for a policy whose
 `finetune.model.pixel_encoder` reads them).
@@ -13,12 +13,12 @@ import jax.numpy as jnp
 from flax import nnx
 
 from vipra_jax.data.augment import AugmentConfig, augment_images
-from vipra_jax.data.batch import Actions, Observation
-from vipra_jax.models.policy_model import PolicyModel
+from vipra_jax.models.batch import Actions, Observation
+from vipra_jax.models.video_action_head import VideoActionHead
 
 
 def make_loss_fn():
-    def loss_fn(model: PolicyModel, batch: tuple[Observation, Actions], step, key, frozen):
+    def loss_fn(model: VideoActionHead, batch: tuple[Observation, Actions], step, key, frozen):
         del step, frozen
         obs, actions = batch
         return model.compute_loss(key, obs, actions)
@@ -32,7 +32,7 @@ def with_augmented_frames(loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: Augmen
     tokenizer, whose weights come as the step's `frozen` argument (never optimised), into `frames` / `future`."""
     cfg = cfg or AugmentConfig()
 
-    def wrapped(model: PolicyModel, batch: tuple[Observation, Actions], step, key, frozen):
+    def wrapped(model: VideoActionHead, batch: tuple[Observation, Actions], step, key, frozen):
         obs, actions = batch
         k_aug, k_loss = jax.random.split(key)
         tokenizer = nnx.merge(tokenizer_graphdef, frozen)

@@ -21,7 +21,7 @@ from brax.training.agents.ppo import train as ppo_train
 
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.brax_wrappers import ScaledActions, action_scale, wrap_for_brax_training
-from vipra_jax.envs.bridge import BridgeEnv, EnvConfig
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 
 
 @dataclass(frozen=True)

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
-from vipra_jax.data.batch import TokenBatch
+from vipra_jax.models.batch import TokenBatch
+from vipra_jax.models.losses import cross_entropy
 from vipra_jax.models.video_model import VideoModel
 
 
@@ -21,18 +20,6 @@ class PretrainWeights:
     latent_action: float = 0.48
     latent_state: float = 0.48
     text: float = 0.02
-
-
-def cross_entropy(
-    logits: Float[Array, "... V"], targets: Int[Array, "..."], mask: Array | None = None
-) -> tuple[Float[Array, ""], Float[Array, ""]]:
-    """Mean token cross-entropy and accuracy over the (masked) positions."""
-    logp = jax.nn.log_softmax(logits, axis=-1)
-    nll = -jnp.take_along_axis(logp, targets[..., None].astype(jnp.int32), axis=-1)[..., 0]
-    hit = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
-    m = jnp.ones_like(nll) if mask is None else mask.astype(jnp.float32)
-    denom = jnp.maximum(m.sum(), 1.0)
-    return (nll * m).sum() / denom, (hit * m).sum() / denom
 
 
 def pretrain_losses(model: VideoModel, batch: TokenBatch) -> dict[str, Array]:

@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 
 from vipra_jax.data.augment import augment_images, random_shift
-from vipra_jax.data.batch import Actions, Observation
+from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.pixel_encoder import to_unit
-from vipra_jax.models.visuomotor import VisuomotorPolicy
+from vipra_jax.models.visuomotor_head import VisuomotorHead
 
 AUGMENTS = ("none", "shift", "official")
 
@@ -33,7 +33,7 @@ def augment_pair(key, x, augment: str, shift_pad: int):
 
 
 def make_loss_fn(augment: str, shift_pad: int):
-    def loss_fn(model: VisuomotorPolicy, batch: tuple[Observation, Actions], step, key, frozen):
+    def loss_fn(model: VisuomotorHead, batch: tuple[Observation, Actions], step, key, frozen):
         del step, frozen
         obs, actions = batch
         k_aug, k_loss = jax.random.split(key)

@@ -9,7 +9,7 @@ features or BPE ids, as the ViPRA policies get them) are mean-pooled over their 
 MLP makes the observation feature that conditions, with the flow time, every FiLM residual block of a 1D-conv
 denoiser over the whole action chunk.
 
-The flow matching is ViPRA-FM's (models/fm_policy.py), so the comparison is of the path from pixels to actions
+The flow matching is ViPRA-FM's (models/fm_head.py), so the comparison is of the path from pixels to actions
 only: t ~ (1 - sigma)(1 - Beta(a, b)), x_t = (1 - (1 - sigma) t) eps + t a, target a - (1 - sigma) eps, the mean
 squared velocity error over the chunk, and the same Euler integrator from noise at t = 0 to the chunk at t = 1,
 over actions normalised by `ActionStats`.
@@ -26,14 +26,14 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 
-from vipra_jax.data.batch import Actions, Observation, Text
-from vipra_jax.models.fm_policy import FlowMatching, sample_time, standard_normal, time_embedding
+from vipra_jax.models import sampling
+from vipra_jax.models.batch import Actions, Observation, Text
+from vipra_jax.models.fm_head import FlowMatching, sample_time, standard_normal, time_embedding
 from vipra_jax.models.pixel_encoder import ImageEncoder, PixelEncoderShape, to_unit
-from vipra_jax.models.policy_model import ActionShape
 from vipra_jax.models.text import MINILM_WIDTH
-from vipra_jax.policy import sampling
+from vipra_jax.models.video_action_head import ActionShape
 
-PROPRIO_DIM = 8  # TCP xyz, quaternion wxyz, gripper opening (envs/bridge.py, the demos' /proprio)
+PROPRIO_DIM = 8  # TCP xyz, quaternion wxyz, gripper opening (envs/bridge_env.py, the demos' /proprio)
 
 
 class ShapeError(ValueError):
@@ -117,10 +117,10 @@ class FiLMBlock(nnx.Module):
         return x + h
 
 
-class VisuomotorPolicy(nnx.Module):
+class VisuomotorHead(nnx.Module):
     """`compute_loss(rng, obs, actions)` and `sample_actions(rng, obs)` over observations of pixels (`obs.images`
     uint8 [B, 2, H, W, 3]), text rows and, where the shape reads it, `obs.proprio` [B, 8]: the interface of the
-    ViPRA heads (models/policy_model.py), so training, the closed loop and `Policy` treat it alike."""
+    ViPRA heads (models/video_action_head.py), so training, the closed loop and `Policy` treat it alike."""
 
     def __init__(self, shape: VisuomotorShape, *, flow: FlowMatching | None = None, rngs: nnx.Rngs):
         self.shape = shape

@@ -1,6 +1,6 @@
 """ViPRA-AR: the autoregressive head over per-dimension action bins.
 
-H x A tokens, one per action dimension, from per-dimension quantile bins (`policy.normalize.ActionBins`, fitted on
+H x A tokens, one per action dimension, from per-dimension quantile bins (`models.action_norm.ActionBins`, fitted on
 the training demos); embedding = bin + dimension embeddings; a linear head over the bins; causal. Training is the
 bins' cross-entropy, token j predicted from the position before it (the first from the context's last position);
 sampling decodes greedily, one token per step against the context's KV cache, and decodes each bin to its value.
@@ -14,15 +14,15 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
-from vipra_jax.data.batch import Actions, Observation, spec
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models import sampling
+from vipra_jax.models.action_norm import ActionBins
+from vipra_jax.models.batch import Actions, Observation, spec
+from vipra_jax.models.losses import cross_entropy
+from vipra_jax.models.video_action_head import ActionShape, VideoActionHead
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy import sampling
-from vipra_jax.policy.normalize import ActionBins
-from vipra_jax.train.pretrain_objective import cross_entropy
 
 
-class BinnedPolicy(PolicyModel):
+class BinnedHead(VideoActionHead):
     """`bins` (static, not a parameter) decode sampled tokens to actions; a model built before they are fitted can
     train (its targets are the batch's tokens) but not sample."""
 

@@ -19,11 +19,11 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 
-from vipra_jax.data.batch import Actions, Observation, spec
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.models import sampling
+from vipra_jax.models.batch import Actions, Observation, spec
 from vipra_jax.models.transformer import KVCache
+from vipra_jax.models.video_action_head import ActionShape, VideoActionHead
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.policy import sampling
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ def standard_normal(rng: Array, shape: tuple[int, ...]) -> Float[Array, "B ..."]
     return jax.random.normal(rng, shape)
 
 
-class FlowMatchingPolicy(PolicyModel):
+class FlowMatchingHead(VideoActionHead):
     def __init__(
         self,
         video_shape: VideoModelShape,

@@ -11,7 +11,7 @@
 Fields a config does not use are None (an empty pytree node), so jit, `jax.tree.map` and sharding see only the
 arrays that exist. The leaves are numpy arrays on the host and jax arrays on device, the same classes. Specs (the
 same structs with `jax.ShapeDtypeStruct` leaves) come from the models' shapes (`VideoModelShape.inputs_spec`,
-`PolicyModel.inputs_spec`); `fake` fills one with zeros, `check` compares a batch with one.
+`VideoActionHead.inputs_spec`); `fake` fills one with zeros, `check` compares a batch with one.
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
-"""Policies from the config and from artifacts: the one place the action head's class is chosen.
+"""Policy heads from the config, and runtime policies from artifacts: the one place the head's class is chosen.
 
 - `action_shape(cfg)`: the head `finetune.model` describes (its kind, chunk, bins, attention, +SP3, dropout);
-- `make_policy_model(video, action, ...)`: `FlowMatchingPolicy` or `BinnedPolicy` by `action.kind` (`HEADS`), with
-  the section's training settings (`policy_model(cfg, video, ...)` reads them from a config); `fit_bins`: what the
+- `make_head(video, action, ...)`: `FlowMatchingHead` or `BinnedHead` by `action.kind` (`HEADS`), with the
+  section's training settings (`head_from_config(cfg, video, ...)` reads them from a config); `fit_bins`: what the
   head fits on the training actions before it is built (AR's bins);
 - `policy_files(model, stats, bpe)`: the model's part of a `finetune` artifact (`params.npz`, `model.json`,
   `action.json`, `action_stats.json`, the head's own files such as AR's `bins.json`, BPE's `text_tokenizer.json`);
-- `visuomotor_shape(cfg, image_size, text_vocab)` / `visuomotor_model(...)` / `visuomotor_files(...)`: the same
-  for the pixel baseline (`finetune_visuomotor`, models/visuomotor.py);
+- `visuomotor_shape(cfg, image_size, text_vocab)` / `visuomotor_head_from_config(...)` / `visuomotor_files(...)`:
+  the same for the pixel baseline (`finetune_visuomotor`, models/visuomotor_head.py);
 - `load_policy(store, art, ...)`: the `Policy` of such an artifact (its final weights or a snapshot's), with the
   eval-time sampling knobs (`eval.flow_steps`, `eval.noise`) winning over the artifact's training settings.
 """
@@ -24,15 +24,15 @@ from jaxtyping import Float
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
-from vipra_jax.models.ar_policy import BinnedPolicy
-from vipra_jax.models.build_tokenizer import load_tokenizer
-from vipra_jax.models.build_video import video_shape_from_json, video_shape_to_json
-from vipra_jax.models.fm_policy import FlowMatching, FlowMatchingPolicy
-from vipra_jax.models.policy_model import ActionShape, PolicyModel
+from vipra_jax.loaders.tokenizer import load_tokenizer
+from vipra_jax.loaders.video_model import video_shape_from_json, video_shape_to_json
+from vipra_jax.models.action_norm import ActionBins, ActionStats
+from vipra_jax.models.ar_head import BinnedHead
+from vipra_jax.models.fm_head import FlowMatching, FlowMatchingHead
 from vipra_jax.models.text import BPETokenizer
+from vipra_jax.models.video_action_head import ActionShape, VideoActionHead
 from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.models.visuomotor import PROPRIO_DIM, ShapeError, VisuomotorPolicy, VisuomotorShape
-from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.models.visuomotor_head import PROPRIO_DIM, ShapeError, VisuomotorHead, VisuomotorShape
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.params_io import load_npz_model, state_to_npz
 from vipra_jax.train.snapshots import weights_name
@@ -55,17 +55,17 @@ def action_shape(cfg: Config) -> ActionShape:
     return ActionShape(kind=m.pop("head"), horizon=m.pop("action_chunk"), action_dim=cfg.data.action_dim, **m)
 
 
-HEADS: dict[str, type[PolicyModel]] = {"fm": FlowMatchingPolicy, "ar": BinnedPolicy}
+HEADS: dict[str, type[VideoActionHead]] = {"fm": FlowMatchingHead, "ar": BinnedHead}
 
 
-def head_class(action: ActionShape) -> type[PolicyModel]:
+def head_class(action: ActionShape) -> type[VideoActionHead]:
     """The class of the head `action.kind` names (the one place FM vs AR is decided)."""
     if action.kind not in HEADS:
         raise ConfigError(f"finetune.model.head: expected one of {sorted(HEADS)}, got {action.kind!r}")
     return HEADS[action.kind]
 
 
-def make_policy_model(
+def make_head(
     video: VideoModelShape,
     action: ActionShape,
     *,
@@ -73,7 +73,7 @@ def make_policy_model(
     flow: FlowMatching | None = None,
     bins: ActionBins | None = None,
     future_frame_weight: float = 1.0,
-) -> PolicyModel:
+) -> VideoActionHead:
     """The head `action.kind` names over the video model: FM takes `flow` (its time distribution and Euler steps),
     AR its fitted `bins` (None: it can train but not sample)."""
     return head_class(action).create(
@@ -94,12 +94,12 @@ def training_settings(cfg: Config) -> dict:
     return {"flow": flow, "future_frame_weight": c.future_frame_weight}
 
 
-def policy_model(cfg: Config, video: VideoModelShape, seed: int, bins: ActionBins | None = None) -> PolicyModel:
+def head_from_config(cfg: Config, video: VideoModelShape, seed: int, bins: ActionBins | None = None) -> VideoActionHead:
     """The config's policy over `video`, its parameters initialised from `seed`."""
-    return make_policy_model(video, action_shape(cfg), rngs=nnx.Rngs(seed), bins=bins, **training_settings(cfg))
+    return make_head(video, action_shape(cfg), rngs=nnx.Rngs(seed), bins=bins, **training_settings(cfg))
 
 
-def policy_files(model: PolicyModel, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
+def policy_files(model: VideoActionHead, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
     files = {
         "params.npz": state_to_npz(nnx.state(model)),
         "model.json": video_shape_to_json(model.video.shape),
@@ -139,11 +139,11 @@ def visuomotor_shape(cfg: Config, image_size: int, text_vocab: int) -> Visuomoto
         raise ConfigError(str(e)) from None
 
 
-def visuomotor_model(cfg: Config, shape: VisuomotorShape, seed: int) -> VisuomotorPolicy:
-    return VisuomotorPolicy(shape, flow=training_settings(cfg)["flow"], rngs=nnx.Rngs(seed))
+def visuomotor_head_from_config(cfg: Config, shape: VisuomotorShape, seed: int) -> VisuomotorHead:
+    return VisuomotorHead(shape, flow=training_settings(cfg)["flow"], rngs=nnx.Rngs(seed))
 
 
-def visuomotor_files(model: VisuomotorPolicy, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
+def visuomotor_files(model: VisuomotorHead, stats: ActionStats, bpe: BPETokenizer | None) -> dict[str, bytes]:
     """The model's part of a `finetune_visuomotor` artifact: weights (with the proprio statistics), shape, chunk,
     action statistics, and the BPE where the instruction is read through one."""
     files = {
@@ -162,7 +162,7 @@ def _load_visuomotor(art: Artifact, snapshot_step: int, flow_steps: int, noise: 
     trained = training_settings(config_lib.from_dict(art.manifest["config"]))
     flow = inference_settings(trained, flow_steps, noise)["flow"]
     model = load_npz_model(
-        lambda: VisuomotorPolicy(shape, flow=flow, rngs=nnx.Rngs(0)),
+        lambda: VisuomotorHead(shape, flow=flow, rngs=nnx.Rngs(0)),
         art.file(weights_name(art, snapshot_step, "eval.snapshot_step")),
     )
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
@@ -185,7 +185,7 @@ def load_policy(
     trained = training_settings(config_lib.from_dict(art.manifest["config"]))
     settings = inference_settings(trained, flow_steps, noise)
     model = load_npz_model(
-        lambda: make_policy_model(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings),
+        lambda: make_head(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings),
         art.file(weights_name(art, snapshot_step, "eval.snapshot_step")),
     )
     tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))

@@ -1,13 +1,11 @@
 """The image tokenizer (`tokenizer`) from the config and from artifacts: `tokenizer_shape` from `tokenizer.model`
-(and `data.image_size`), the `tokenizer.json` shape file (`tokenizer_shape_dict` / `read_tokenizer_shape`) and
-`load_tokenizer`, the trained tokenizer of an artifact.
+(and `data.image_size`) and `load_tokenizer`, the trained tokenizer of an artifact (its shape file `tokenizer.json`
+is `TokenizerShape.to_json` / `from_json`, models/vq_tokenizer.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 
 from flax import nnx
 
@@ -24,16 +22,7 @@ def tokenizer_shape(cfg: Config) -> TokenizerShape:
         raise ConfigError(str(e)) from None
 
 
-def tokenizer_shape_dict(shape: TokenizerShape) -> dict:
-    return {**shape.__dict__, "levels": list(shape.levels)}
-
-
-def read_tokenizer_shape(path: Path) -> TokenizerShape:
-    d = json.loads(path.read_text())
-    return TokenizerShape(**{**d, "levels": tuple(d["levels"])})
-
-
 def load_tokenizer(art: Artifact) -> VQTokenizer:
     """The trained tokenizer of a `tokenizer` artifact."""
-    shape = read_tokenizer_shape(art.file("tokenizer.json"))
+    shape = TokenizerShape.from_json(art.file("tokenizer.json").read_text())
     return load_npz_model(lambda: VQTokenizer(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))

@@ -5,7 +5,7 @@ greedily token by token over the prefix cache before any action (the official `g
 The context cache is an argument of every suffix pass and is never written (FM), or is copied once into a
 fixed-size buffer that each decoding step fills at its own slot (AR actions, future-frame tokens), so every loop is a
 single compiled `lax` loop with static shapes. t = 0 is noise and t = 1 the action chunk (ViPRA's convention).
-The heads (models/fm_policy.py, models/ar_policy.py) call these with their own fields, logits and embeddings.
+The heads (models/fm_head.py, models/ar_head.py) call these with their own fields, logits and embeddings.
 """
 
 from __future__ import annotations

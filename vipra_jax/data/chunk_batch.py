@@ -1,12 +1,12 @@
-"""Training and scoring windows as the policy reads them: an `Observation` and its normalised `Actions`."""
+"""Training and scoring windows as the policy heads read them: an `Observation` and its normalised `Actions`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from vipra_jax.data.batch import Actions, Observation
 from vipra_jax.data.token_windows import TokenWindows
-from vipra_jax.policy.normalize import ActionBins, ActionStats
+from vipra_jax.models.action_norm import ActionBins, ActionStats
+from vipra_jax.models.batch import Actions, Observation
 
 
 def chunk_batch(

@@ -1,8 +1,8 @@
-"""The policy network: the pretrained video model plus an action head, behind one interface.
+"""The token policies' network: the pretrained video model plus an action head, behind one interface.
 
-`PolicyModel` is the base: `compute_loss(rng, obs, actions)` for finetuning and `sample_actions(rng, obs)` for
-inference, both over typed batches (`data.batch`). Its heads are siblings: `FlowMatchingPolicy` (ViPRA-FM,
-models/fm_policy.py) and `BinnedPolicy` (ViPRA-AR, models/ar_policy.py); `policy.build` picks one from the config.
+`VideoActionHead` is the base: `compute_loss(rng, obs, actions)` for finetuning and `sample_actions(rng, obs)` for
+inference, both over typed batches (`models.batch`). Its heads are siblings: `FlowMatchingHead` (ViPRA-FM,
+models/fm_head.py) and `BinnedHead` (ViPRA-AR, models/ar_head.py); `loaders.policy` picks one from the config.
 
 Training sequence: [prefix: text, frame t-1, frame t, (pixel tokens)] [frame t+H: +SP3 only] [actions]. The prefix
 is causal, as in pretraining, so its KV cache is the pretrained model's; with `pixel_encoder resnet` a few tokens of
@@ -28,13 +28,13 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from vipra_jax.data.batch import Actions, Observation, spec
+from vipra_jax.models import sampling
+from vipra_jax.models.action_norm import ActionBins
+from vipra_jax.models.batch import Actions, Observation, spec
+from vipra_jax.models.losses import cross_entropy
 from vipra_jax.models.pixel_encoder import PixelEncoderShape, PixelTokens
 from vipra_jax.models.transformer import KVCache, extend_cache
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
-from vipra_jax.policy import sampling
-from vipra_jax.policy.normalize import ActionBins
-from vipra_jax.train.pretrain_objective import cross_entropy
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class ActionShape:
         return json.dumps(d, indent=1, sort_keys=True).encode()
 
 
-class PolicyModel(nnx.Module, abc.ABC):
+class VideoActionHead(nnx.Module, abc.ABC):
     """The video model and an action head. A head's parameters are created after the video model's, from the same
     `rngs`. `future_frame_weight` weighs +SP3's future-frame CE in the loss."""
 
@@ -113,7 +113,7 @@ class PolicyModel(nnx.Module, abc.ABC):
         flow=None,
         bins: ActionBins | None = None,
         future_frame_weight: float = 1.0,
-    ) -> PolicyModel:
+    ) -> VideoActionHead:
         """The head from the settings every head is offered (FM's `flow`, AR's `bins`); each takes its own."""
 
     @classmethod

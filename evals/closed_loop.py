@@ -32,20 +32,21 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Float, Int, UInt8
 
-from vipra_jax.data import batch as batch_lib
 from vipra_jax.envs import expert as expert_lib
 from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
+from vipra_jax.envs.bridge_env import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
 from vipra_jax.envs.metrics import funnel_step
 from vipra_jax.envs.native import NativeEnv, check_backend, host_scan
+from vipra_jax.models import batch as batch_lib
 
 STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong", "diverged")
 FUNNEL_STEPS = ("reach", "lift")  # the funnel's own per-step tests (`vipra_jax.envs.metrics.funnel_step`)
 
 
 @struct.dataclass
-class Observation:
-    """What a policy sees at a replanning step (batched over episodes)."""
+class LoopObservation:
+    """What a chunk policy sees at a replanning step (batched over episodes): the loop's view, with the privileged
+    state; a model reads `vipra_jax.models.batch.Observation`, which `PolicyAdapter` makes from it."""
 
     frames: UInt8[Array, "B 2 H W 3"] | None  # frames t-1 and t (t-1 = t at the first step); None without pixels
     proprio: Float[Array, "B 8"]
@@ -69,7 +70,7 @@ class ChunkPolicy(Protocol):
     def init(self, keys: Array, states: State) -> Any:
         """The policy's own carry for a batch of freshly reset episodes."""
 
-    def __call__(self, weights: Any, obs: Observation, carry: Any) -> tuple[Float[Array, "B horizon 7"], Any]:
+    def __call__(self, weights: Any, obs: LoopObservation, carry: Any) -> tuple[Float[Array, "B horizon 7"], Any]:
         """An action chunk per episode and the new carry."""
 
 
@@ -210,7 +211,7 @@ class ClosedLoop:
         def replan(ls):
             frames = None if image is None else jnp.stack([ls.prev_image, image], axis=1)
             keys = jax.vmap(lambda k: jax.random.fold_in(k, ls.step))(ls.keys)
-            obs = Observation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
+            obs = LoopObservation(frames, ls.env.obs["proprio"], ls.text, ls.step, keys, ls.env)
             chunk, carry = policy(weights, obs, ls.carry)
             return chunk.astype(jnp.float32), carry, self._expert_action(ls.env)
 
@@ -423,9 +424,9 @@ def record_first(n: int, record: int) -> list[int]:
 
 
 # ---------------------------------------------------------------------------------------------- policies
-class VipraPolicy:
-    """A `vipra_jax.policy.Policy` (ViPRA-FM/AR, Scratch, the visuomotor baseline) as a chunk policy: pixels and
-    instruction in (and the proprio, for a policy that reads it)."""
+class PolicyAdapter:
+    """Adapts a runtime `vipra_jax.policy.policy.Policy` (ViPRA-FM/AR, Scratch, the visuomotor baseline) to the
+    loop's `ChunkPolicy`: pixels and instruction in (and the proprio, for a policy that reads it)."""
 
     def __init__(self, policy):
         self.policy = policy
@@ -440,7 +441,7 @@ class VipraPolicy:
     def init(self, keys, states):
         return ()
 
-    def __call__(self, weights, obs: Observation, carry):
+    def __call__(self, weights, obs: LoopObservation, carry):
         if obs.frames is None:
             raise ValueError("eval: this policy needs pixels; the env was built with render=False")
         # one key per episode, so an episode's sample does not depend on the batch it runs in; the proprio only
@@ -467,7 +468,7 @@ class ExpertPolicy:
     def init(self, keys, states):
         return jax.vmap(lambda k: expert_lib.init(k, self.noise))(keys)
 
-    def __call__(self, weights, obs: Observation, carry):
+    def __call__(self, weights, obs: LoopObservation, carry):
         action, carry = jax.vmap(lambda s, e: expert_lib.act(s, e, self.body, self.tcp))(obs.state, carry)
         return action[:, None], carry
 
@@ -488,7 +489,7 @@ class ReplayPolicy:
     def init(self, keys, states):
         return ()
 
-    def __call__(self, table, obs: Observation, carry):
+    def __call__(self, table, obs: LoopObservation, carry):
         rows = jnp.minimum(obs.step + jnp.arange(self.horizon), table.shape[0] - 1)
         b = obs.proprio.shape[0]
         return jnp.broadcast_to(table[rows], (b, self.horizon, ACTION_DIM)), carry
