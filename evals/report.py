@@ -17,13 +17,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from vipra_jax.envs import tasks as T  # noqa: E402
+from vipra_jax.registry.tasks import TASKS as TASK_REGISTRY  # noqa: E402
 
-TASK_LABELS = {  # the paper's names
-    "stack_cube": "StackG2Y",
-    "carrot_on_plate": "Carrot2Plate",
-    "spoon_on_towel": "Spoon2Cloth",
-    "eggplant_in_basket": "Eggplant2Bask",
-}
+# The paper's names, in the paper's row order (the task registry's `label`, `report_order`).
+TASK_LABELS = {t.name: t.label for t in sorted(TASK_REGISTRY, key=lambda t: t.report_order)}
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 TABLE_METRICS = (("success", "Success"), ("grasp", "Grasp"))
 

@@ -29,32 +29,12 @@ from vipra_jax.data.token_windows import TokenWindows
 from vipra_jax.loaders.video_model import load_pretrained
 from vipra_jax.models.batch import Text
 from vipra_jax.models.text import text_rows
+from vipra_jax.registry.tasks import TASKS as TASK_REGISTRY
 from vipra_jax.store_env import store_from_arg
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
-# Held-out wordings (never seen in training) of the four SIMPLER instructions.
-PARAPHRASES = {
-    "put the spoon on the towel": [
-        "place the spoon onto the towel",
-        "move the spoon to the towel",
-        "set the spoon down on the cloth",
-    ],
-    "put carrot on plate": [
-        "place the carrot onto the plate",
-        "move the carrot to the plate",
-        "put the carrot on the dish",
-    ],
-    "stack the green block on the yellow block": [
-        "put the green cube on top of the yellow cube",
-        "place the green block onto the yellow one",
-        "stack green on yellow",
-    ],
-    "put eggplant into yellow basket": [
-        "place the eggplant in the yellow basket",
-        "move the eggplant into the basket",
-        "drop the aubergine into the yellow basket",
-    ],
-}
+# Held-out wordings (never seen in training) of each task's instruction: the task registry's `paraphrases`.
+PARAPHRASES = {t.instruction: list(t.paraphrases) for t in TASK_REGISTRY}
 TASKS = list(PARAPHRASES)
 
 
@@ -111,13 +91,14 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
     ids = np.random.default_rng(0).permutation(len(base))[:windows_per_case]
     b = cfg.pretrain.run.batch_size
     cases = {"own": _mean_terms(model, _windows_with(base, texts, own, cfg, bpe), ids, b)}
-    for k in range(3):
+    n_para = min(len(v) for v in PARAPHRASES.values())  # every task's first n_para wordings
+    for k in range(n_para):
         cases[f"paraphrase_{k}"] = _mean_terms(
             model, _windows_with(base, texts, [PARAPHRASES[s][k] for s in own], cfg, bpe), ids, b
         )
     wrong = [TASKS[(TASKS.index(s) + 1) % len(TASKS)] for s in own]
     cases["wrong_task"] = _mean_terms(model, _windows_with(base, texts, wrong, cfg, bpe), ids, b)
-    para = {k: float(np.mean([cases[f"paraphrase_{i}"][k] for i in range(3)])) for k in cases["own"]}
+    para = {k: float(np.mean([cases[f"paraphrase_{i}"][k] for i in range(n_para)])) for k in cases["own"]}
     # retrieval: is each paraphrase's text representation nearest its own instruction's?
     rep = text_representation(model, _text(cfg, texts, bpe))
     task_rep = rep[[texts.index(t) for t in TASKS]]

@@ -18,6 +18,7 @@ touch (`make ablations` retrains only what each variant changes).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import subprocess
 import sys
@@ -28,12 +29,15 @@ from pathlib import Path
 
 from evals import report as R
 from evals.report_html import write_report_html
-from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor
-from stages.runner import build, seed_arg
+from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor  # noqa: F401 (the registry's)
+from stages.runner import Stage, build, seed_arg
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import MANIFEST, Artifact, ArtifactError, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
+from vipra_jax.registry import stages as stage_registry
+from vipra_jax.registry.stages import STAGES as STAGE_REGISTRY
+from vipra_jax.registry.stages import StageEntry
 
 Log = Callable[[str], None]
 
@@ -42,34 +46,30 @@ def _stderr(s: str) -> None:
     print(s, file=sys.stderr)
 
 
-def build_chain(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> dict[str, Artifact]:
-    """collect -> latent -> tokenizer -> pretrain -> finetune (per `cfg.finetune`) -> eval, each input explicit;
-    with `finetune.init visuomotor`, demos -> finetune_visuomotor -> eval_visuomotor."""
-    a: dict[str, Artifact] = {}
+def registered_stages(entries: tuple[StageEntry, ...] = STAGE_REGISTRY) -> tuple[Stage, ...]:
+    """The `Stage` of each registry entry (vipra_jax/registry/stages.py), in pipeline order."""
+    return tuple(getattr(importlib.import_module(e.module), e.attr) for e in entries)
 
-    def b(name, stage, **inputs):
-        a[name] = build(stage, cfg, seed, store, inputs, log=log)
-        return a[name]
 
-    if cfg.finetune.init == "visuomotor":  # the pixel baseline reads the demos and nothing else upstream
-        policy = b("policy", visuomotor.FINETUNE_VISUOMOTOR, demos=b("demos", collect.DEMOS))
-        b("eval", evaluate.EVAL_VISUOMOTOR, policy=policy)
-        return a
-    videos, demos = b("videos", collect.VIDEOS), b("demos", collect.DEMOS)
-    lam = b("latent", latent.LATENT, videos=videos)
-    labels = b("labels", latent.LABELS, lam=lam, videos=videos)
-    tok = b("tokenizer", tokenizer.TOKENIZER, videos=videos)
-    image_tokens = b("image_tokens", tokenizer.IMAGE_TOKENS, tokenizer=tok, videos=videos)
-    demo_tokens = b("demo_image_tokens", tokenizer.DEMO_IMAGE_TOKENS, tokenizer=tok, demos=demos)
-    common = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
-    if cfg.finetune.init == "pretrained":
-        pre = b("pretrain", pretrain.PRETRAIN, videos=videos, labels=labels, image_tokens=image_tokens, tokenizer=tok)
-        policy = b("policy", finetune.FINETUNE, pretrain=pre, **common)
-        b("eval", evaluate.EVAL, policy=policy)
-    else:
-        policy = b("policy", finetune.FINETUNE_SCRATCH, **common)
-        b("eval", evaluate.EVAL_SCRATCH, policy=policy)
-    return a
+def build_chain(
+    cfg: Config, seed: int, store: Store, log: Log = _stderr, entries: tuple[StageEntry, ...] = STAGE_REGISTRY
+) -> dict[str, Artifact]:
+    """The registry's chain for `cfg.finetune.init`, in pipeline order, each input explicit: pretrained, collect ->
+    latent -> tokenizer -> pretrain -> finetune -> eval; scratch, the same without pretrain; visuomotor, demos ->
+    finetune_visuomotor -> eval_visuomotor. A stage's input of role r is the artifact just built of the stage its
+    `Stage.inputs[r]` names (optional roles are left out). Keys: each entry's role (`policy`, `eval`) or name."""
+    chain = stage_registry.chain(cfg.finetune.init, entries)
+    built: dict[str, Artifact] = {}
+    out: dict[str, Artifact] = {}
+    for entry, stage in zip(chain, registered_stages(chain), strict=True):
+        missing = [f"{r} <- {p}" for r, p in stage.inputs.items() if r not in stage.optional and p not in built]
+        if missing:
+            raise ConfigError(
+                f"stage registry: {stage.name} needs {missing}, which no earlier stage of its chain builds"
+            )
+        inputs = {r: built[p] for r, p in stage.inputs.items() if r not in stage.optional}
+        built[stage.name] = out[entry.role or entry.name] = build(stage, cfg, seed, store, inputs, log=log)
+    return out
 
 
 def variant(cfg: Config, keys: Mapping[str, object]) -> Config:

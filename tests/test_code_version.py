@@ -153,7 +153,7 @@ def test_versions_do_not_depend_on_the_install_path_and_change_only_with_what_a_
     assert all(d.startswith("+") for d in diff[1:])
 
     # Editing the config module (presets, schema) moves no code version.
-    _edit(root / "vipra_jax" / "config.py", "SIMPLER_TASKS = (", "UNUSED = 1\nSIMPLER_TASKS = (")
+    _edit(root / "vipra_jax" / "config.py", "SIMPLER_TASKS = ", "UNUSED = 1\nSIMPLER_TASKS = ")
     _edit(root / "vipra_jax" / "presets.py", '"latent.flow_levels": 2', '"latent.flow_levels": 3')
     assert cv.code_version("stages.tokenizer", root=root).version == before["stages.tokenizer"].version
     assert cv.code_version("stages.latent", root=root).version == after["stages.latent"].version

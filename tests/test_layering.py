@@ -20,7 +20,7 @@ TOP_MODULES = {
     "vipra_jax.code_version": "store",
     "vipra_jax.store_env": "store",
 }
-SUBPACKAGES = ("models", "envs", "data", "train", "policy", "serving", "loaders")
+SUBPACKAGES = ("registry", "models", "envs", "data", "train", "policy", "serving", "loaders")
 LAYER_ROW = re.compile(r"^\|\s*`(\w+)`\s*\|.*\|\s*([^|]*?)\s*\|\s*$")
 
 
@@ -107,7 +107,8 @@ def test_the_layer_table_names_every_layer_once():
     layers = {"root", "config", "store", *SUBPACKAGES, "stages", "evals", "benchmarks"}
     assert set(allowed) == layers
     assert all(deps <= layers for deps in allowed.values())
-    assert allowed["models"] == allowed["envs"] == {"root"} and allowed["policy"] == {"root", "models"}
+    assert allowed["models"] == allowed["registry"] == {"root"} and allowed["policy"] == {"root", "models"}
+    assert allowed["envs"] == {"root", "registry"} and "registry" in allowed["config"] & allowed["store"]
     assert "stages" not in allowed["evals"] | allowed["benchmarks"]
 
 

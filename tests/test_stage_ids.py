@@ -2,28 +2,11 @@
 
 import pytest
 
-from stages import collect, evaluate, finetune, latent, pretrain, tokenizer, visuomotor
+from stages import finetune
+from stages.pipeline import registered_stages
 from vipra_jax import config as C
 
-STAGES = (
-    collect.VIDEOS,
-    collect.DEMOS,
-    latent.LATENT,
-    latent.LABELS,
-    latent.DEMO_LABELS,
-    tokenizer.TOKENIZER,
-    tokenizer.IMAGE_TOKENS,
-    tokenizer.DEMO_IMAGE_TOKENS,
-    pretrain.PRETRAIN,
-    finetune.FINETUNE,
-    finetune.FINETUNE_SCRATCH,
-    visuomotor.FINETUNE_VISUOMOTOR,
-    evaluate.EVAL,
-    evaluate.EVAL_SCRATCH,
-    evaluate.EVAL_VISUOMOTOR,
-    evaluate.REPORT,
-    evaluate.ABLATIONS,
-)
+STAGES = registered_stages()  # every stage of the registry (vipra_jax/registry/stages.py)
 TINY = C.preset("tiny")
 
 

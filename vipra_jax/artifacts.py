@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from vipra_jax.code_version import CodeVersion, CodeVersionError
+from vipra_jax.registry.stages import make_targets
 
 _STORE_ENV = "VIPRA_ARTIFACTS"  # named in messages; store_env.py reads it
 
@@ -65,14 +66,7 @@ _TMP_ENTRY = re.compile(rf"(replaced-)?([a-z][a-z0-9_]*)-([0-9a-f]{{{ID_LEN}}})-
 
 
 # The make target that builds each stage's artifacts, for error messages.
-MAKE_TARGET = {
-    "videos": "data",
-    "demos": "data",
-    "labels": "latent",
-    "demo_labels": "latent",
-    "finetune_visuomotor": "finetune ARGS='--finetune.init visuomotor'",
-    "eval_visuomotor": "eval ARGS='--finetune.init visuomotor'",
-}
+MAKE_TARGET = make_targets()  # stage -> the make command that builds it (the stage registry's)
 
 
 class ArtifactError(RuntimeError):

@@ -27,7 +27,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-SIMPLER_TASKS = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
+from vipra_jax.registry.tasks import task_names
+
+SIMPLER_TASKS = task_names()  # the task registry's (vipra_jax/registry/tasks.py), in its order
 EVAL_VARIANTS = ("grid", "random", "held_out")  # vipra_jax.envs.tasks.VARIANTS (tests/test_config.py checks)
 
 

@@ -17,7 +17,14 @@ from vipra_jax.envs.scene import OBJECTS
 
 APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 _HALF = jnp.asarray([o.half_extents for o in OBJECTS])
-_ELONGATED = jnp.asarray([o.name in ("spoon", "carrot", "eggplant") for o in OBJECTS])
+_ELONGATED = jnp.asarray([o.elongated for o in OBJECTS])
+# The target's place behaviour (`ObjectSpec`): carry height, extra height over the place point, place noise scale,
+# and whether its support is a floor inside it (a tray) rather than its top face.
+_CARRY_Z = jnp.asarray([o.carry_height for o in OBJECTS], jnp.float32)
+_PLACE_ABOVE = jnp.asarray([o.place_above for o in OBJECTS], jnp.float32)
+_PLACE_SPREAD = jnp.asarray([o.place_spread for o in OBJECTS], jnp.float32)
+_INSIDE = jnp.asarray([o.support is not None for o in OBJECTS])
+FLOOR_TOP = 0.012  # a tray's floor top above its bottom (two wall half thicknesses)
 PAD_HALF_LENGTH = 0.022  # finger pads reach this far below the TCP
 
 
@@ -62,6 +69,14 @@ def grasp_yaw(object_yaw: Float[Array, ""], elongated: Array, current_yaw: Float
     return current_yaw + (object_yaw - current_yaw + period / 2) % period - period / 2
 
 
+def _heights(src, tgt, src_pos, tgt_pos, half_src, half_tgt) -> tuple[Array, Array, Array]:
+    """The grasp, carry and place heights of the TCP for source `src` onto target `tgt` (their spec's behaviour)."""
+    grasp_z = jnp.maximum(src_pos[2], PAD_HALF_LENGTH + 0.004)
+    support_top = jnp.where(_INSIDE[tgt], tgt_pos[2] - half_tgt[2] + FLOOR_TOP, tgt_pos[2] + half_tgt[2])
+    place_z = jnp.maximum(support_top + half_src[2] + 0.012, PAD_HALF_LENGTH + 0.006) + _PLACE_ABOVE[tgt]
+    return grasp_z, _CARRY_Z[tgt], place_z
+
+
 def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[Array, "7"], ExpertState]:
     """The next action and expert state (`body_ids`, `tcp_site`: `BridgeEnv.object_body`, `BridgeEnv.tcp_site`)."""
     data, info = env_state.data, env_state.info
@@ -72,15 +87,10 @@ def act(env_state, expert: ExpertState, body_ids, tcp_site: int) -> tuple[Float[
     src_com = data.xipos[bodies[src]]  # grasp at the centre of mass (the spoon's is off its frame origin)
     src_yaw = _yaw_of(data.xquat[bodies[src]])
     half_src, half_tgt = _HALF[src], _HALF[tgt]
-    is_basket = tgt == T.TARGET[T.TASK_INDEX["eggplant_in_basket"]]
-
-    grasp_z = jnp.maximum(src_pos[2], PAD_HALF_LENGTH + 0.004)
+    grasp_z, lift_z, place_z = _heights(src, tgt, src_pos, tgt_pos, half_src, half_tgt)
     hover = 0.10
-    lift_z = jnp.where(is_basket, 0.16, 0.12)
-    support_top = jnp.where(is_basket, tgt_pos[2] - half_tgt[2] + 0.012, tgt_pos[2] + half_tgt[2])
-    place_z = jnp.maximum(support_top + half_src[2] + 0.012, PAD_HALF_LENGTH + 0.006) + jnp.where(is_basket, 0.03, 0.0)
     grasp_xy = src_com[:2] + expert.offset
-    place_xy = tgt_pos[:2] + expert.place_offset * jnp.where(is_basket, 1.5, 0.5)
+    place_xy = tgt_pos[:2] + expert.place_offset * _PLACE_SPREAD[tgt]
 
     pos = info["target_pos"]
     waypoints = jnp.array(
@@ -140,11 +150,7 @@ def phase_in(env_state, body_ids) -> Int[Array, ""]:
     bodies = jnp.asarray(body_ids)
     src_pos, tgt_pos, src_com = data.xpos[bodies[src]], data.xpos[bodies[tgt]], data.xipos[bodies[src]]
     half_src, half_tgt = _HALF[src], _HALF[tgt]
-    is_basket = tgt == T.TARGET[T.TASK_INDEX["eggplant_in_basket"]]
-    grasp_z = jnp.maximum(src_pos[2], PAD_HALF_LENGTH + 0.004)
-    lift_z = jnp.where(is_basket, 0.16, 0.12)
-    support_top = jnp.where(is_basket, tgt_pos[2] - half_tgt[2] + 0.012, tgt_pos[2] + half_tgt[2])
-    place_z = jnp.maximum(support_top + half_src[2] + 0.012, PAD_HALF_LENGTH + 0.006) + jnp.where(is_basket, 0.03, 0.0)
+    grasp_z, lift_z, place_z = _heights(src, tgt, src_pos, tgt_pos, half_src, half_tgt)
     pos, rot = info["target_pos"], info["target_rot"]
     cur_yaw = jnp.arctan2(-rot[0, 1], rot[1, 1])
     aligned = jnp.abs(_wrap(grasp_yaw(_yaw_of(data.xquat[bodies[src]]), _ELONGATED[src], cur_yaw) - cur_yaw)) < 0.05

@@ -8,7 +8,8 @@
   object with its tip, is no grasp.
 - consecutive_grasp: grasp held for >= 5 consecutive steps.
 - src_on_target: |dxy| <= |target half extents xy| + 3 mm and 0 < dz, dz - h_target - h_source <= 2 cm (6 cm for
-  the eggplant, whose target is the basket's floor); for carrot and cube the source must also not touch the table.
+  the eggplant, whose target is the basket's floor: `ObjectSpec.support`); where the task says
+  `source_clear_of_table` (carrot, cube) the source must also not touch the table.
 - success: src_on_target at this step; the episode's success is its value at the final step.
 
 The closed loop's funnel adds two per-step tests (`funnel_step`; `evals.scoring.funnel` chains them per episode):
@@ -37,9 +38,6 @@ CONTACT_DIST = 5e-4
 # and at most 60 degrees between a finger's contact impulse and its opening direction.
 GRASP_MIN_FORCE = 1e-6 * 500.0
 GRASP_MAX_ANGLE = 60.0
-# The basket's support is its floor: reference height 4 cm - 1.2 cm below its centre, zero thickness (SIMPLER uses an
-# invisible plane inside the sink basket the same way).
-SUPPORT_OFFSET = {"basket": (-0.028, 0.0)}
 
 
 @dataclass(frozen=True)
@@ -57,10 +55,9 @@ class MetricTables:
     @staticmethod
     def build(m: mujoco.MjModel, geom_object: np.ndarray, object_body: np.ndarray) -> MetricTables:
         half = np.array([o.half_extents for o in OBJECTS], np.float32)
-        offset = np.array([SUPPORT_OFFSET.get(o.name, (0.0, 0.0))[0] for o in OBJECTS], np.float32)
-        half_z = np.array(
-            [SUPPORT_OFFSET.get(o.name, (0.0, h[2]))[1] for o, h in zip(OBJECTS, half, strict=True)], np.float32
-        )
+        # a target's support surface: its top face, or the one its spec names (a tray's floor: `ObjectSpec.support`)
+        offset = np.array([(o.support or (0.0, 0.0))[0] for o in OBJECTS], np.float32)
+        half_z = np.array([(o.support or (0.0, h[2]))[1] for o, h in zip(OBJECTS, half, strict=True)], np.float32)
         return MetricTables(
             geom_object=geom_object,
             finger_geoms=np.array(

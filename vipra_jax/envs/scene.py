@@ -1,7 +1,8 @@
-"""The Bridge tabletop as one MJCF model: a primitive WidowX 250s, a table and every object of the four tasks.
+"""The Bridge tabletop as one MJCF model: a primitive WidowX 250s, a table and every object of the registry's tasks.
 
-One model structure serves all four SIMPLER tasks: objects a task does not use are parked on the table far outside
-the workspace, so one compiled step runs every task and one batch can hold a whole evaluation.
+Each object is built from its spec's `shape` (`vipra_jax/registry/tasks.py`). One model structure serves every
+task: objects a task does not use are parked on the table far outside the workspace, so one compiled step runs
+every task and one batch can hold a whole evaluation.
 
 Robot: kinematic tree, joint axes and ranges, inertials and actuator gains copied from MuJoCo Menagerie's
 `trossen_wx250s/wx250s.xml` (BSD-3-Clause, derived from Trossen Robotics' Interbotix URDF); every mesh is replaced by
@@ -22,6 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vipra_jax.registry import tasks as R
+from vipra_jax.registry.tasks import ObjectSpec
+
 TCP_OFFSET = 0.096  # gripper_link -> midpoint of the finger pads, along the gripper's x axis (m)
 FINGER_RANGE = (0.015, 0.037)  # left finger slide (m); the right one mirrors it
 TABLE_HALF = (0.6, 0.6)
@@ -30,29 +34,8 @@ GRIP_CLOSED = 0.014  # closing command (m): 1 mm past the finger joint limit, so
 RENDER_GROUPS = (0, 2)  # geom groups the ray caster draws; group 3 holds collision-only stand-ins
 
 
-@dataclass(frozen=True)
-class ObjectSpec:
-    """A free object. `half_extents` is the axis-aligned half size in its own frame (SIMPLER's bbox rule)."""
-
-    name: str
-    half_extents: tuple[float, float, float]
-    mass: float
-    rgba: tuple[float, float, float, float]
-    graspable: bool
-
-
-# Sizes follow the SIMPLER assets approximately (spoon ~15 cm, carrot ~11 cm, 3 cm cubes, eggplant ~12 cm,
-# plate ~18 cm, towel ~20x16 cm, basket ~22x17x8 cm); masses are plausible for the real objects.
-OBJECTS: tuple[ObjectSpec, ...] = (
-    ObjectSpec("spoon", (0.075, 0.018, 0.008), 0.04, (0.75, 0.75, 0.78, 1), True),
-    ObjectSpec("towel", (0.10, 0.08, 0.003), 0.08, (0.25, 0.35, 0.75, 1), False),
-    ObjectSpec("carrot", (0.056, 0.016, 0.016), 0.05, (0.95, 0.45, 0.08, 1), True),
-    ObjectSpec("plate", (0.09, 0.09, 0.006), 0.20, (0.92, 0.92, 0.88, 1), False),
-    ObjectSpec("green_cube", (0.015, 0.015, 0.015), 0.03, (0.10, 0.75, 0.15, 1), True),
-    ObjectSpec("yellow_cube", (0.015, 0.015, 0.015), 0.03, (0.95, 0.85, 0.10, 1), False),
-    ObjectSpec("eggplant", (0.060, 0.022, 0.022), 0.06, (0.35, 0.12, 0.45, 1), True),
-    ObjectSpec("basket", (0.11, 0.085, 0.04), 0.30, (0.95, 0.80, 0.15, 1), False),
-)
+OBJECTS = R.OBJECTS  # every object of the registry's tasks, in the model's body order
+R.check(R.TASKS, OBJECTS)
 OBJECT_NAMES = tuple(o.name for o in OBJECTS)
 OBJECT_INDEX = {o.name: i for i, o in enumerate(OBJECTS)}
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
@@ -84,16 +67,17 @@ def park_position(index: int) -> np.ndarray:
 
 
 def _object_geoms(o: ObjectSpec) -> str:
-    """Geoms of one object body; collision geoms are named `<name>` or `<name>_<part>`."""
+    """Geoms of one object body, by its shape; collision geoms are named `<name>` or `<name>_<part>`."""
     c = " ".join(f"{v:g}" for v in o.rgba)
     hx, hy, hz = o.half_extents
-    if o.name == "spoon":  # a flat handle (two flat faces for the pads) + a wider, thicker bowl
+    if o.shape == "spoon":  # a flat handle (two flat faces for the pads) + a wider, thicker bowl
         return (
-            f'<geom name="spoon" type="box" size="0.055 0.008 0.005" pos="-0.02 0 -0.003" rgba="{c}" mass="0.025"/>'
-            f'<geom name="spoon_bowl" type="box" size="0.022 0.018 0.008" pos="0.053 0 0" rgba="{c}"'
+            f'<geom name="{o.name}" type="box" size="0.055 0.008 0.005" pos="-0.02 0 -0.003" rgba="{c}"'
+            ' mass="0.025"/>'
+            f'<geom name="{o.name}_bowl" type="box" size="0.022 0.018 0.008" pos="0.053 0 0" rgba="{c}"'
             ' mass="0.015"/>'
         )
-    if o.name in ("carrot", "eggplant"):  # a capsule along x
+    if o.shape == "capsule":  # a capsule along x
         r = hy
         tip = (  # leaves / stem: drawn, never collided
             f'<geom type="sphere" size="{0.6 * r:g}" pos="{-hx + 0.3 * r:g} 0 0" rgba="0.2 0.6 0.15 1" group="2"'
@@ -103,14 +87,14 @@ def _object_geoms(o: ObjectSpec) -> str:
             f'<geom name="{o.name}" type="capsule" size="{r:g}" fromto="{-(hx - r):g} 0 0 {hx - r:g} 0 0"'
             f' rgba="{c}" mass="{o.mass:g}"/>{tip}'
         )
-    if o.name == "plate":  # round to the eye, a box to the collider
+    if o.shape == "disc":  # round to the eye, a box to the collider
         return (
             f'<geom type="cylinder" size="{hx:g} {hz:g}" rgba="{c}" group="2" contype="0" conaffinity="0" mass="0"/>'
-            f'<geom name="plate" type="box" size="{hx * 0.8:g} {hy * 0.8:g} {hz:g}" rgba="{c}" group="3"'
+            f'<geom name="{o.name}" type="box" size="{hx * 0.8:g} {hy * 0.8:g} {hz:g}" rgba="{c}" group="3"'
             f' mass="{o.mass:g}"/>'
         )
-    if o.name == "basket":  # floor + four walls
-        t = 0.006
+    if o.shape == "tray":  # floor + four walls
+        t = TRAY_WALL
         walls = [
             ("floor", (hx, hy, t), (0, 0, -hz + t)),
             ("wall_px", (t, hy, hz), (hx - t, 0, 0)),
@@ -120,22 +104,33 @@ def _object_geoms(o: ObjectSpec) -> str:
         ]
         m = o.mass / len(walls)
         return "".join(
-            f'<geom name="basket_{n}" type="box" size="{s[0]:g} {s[1]:g} {s[2]:g}" pos="{p[0]:g} {p[1]:g} {p[2]:g}"'
+            f'<geom name="{o.name}_{n}" type="box" size="{s[0]:g} {s[1]:g} {s[2]:g}" pos="{p[0]:g} {p[1]:g} {p[2]:g}"'
             f' rgba="{c}" mass="{m:g}"/>'
             for n, s, p in walls
         )
     return f'<geom name="{o.name}" type="box" size="{hx:g} {hy:g} {hz:g}" rgba="{c}" mass="{o.mass:g}"/>'
 
 
+TRAY_WALL = 0.006  # a tray's wall and floor half thickness (m)
+_TRAY_PARTS = ("floor", "wall_px", "wall_nx", "wall_py", "wall_ny")
+
+
 def object_collision_geoms(name: str) -> tuple[str, ...]:
-    return {
-        "spoon": ("spoon", "spoon_bowl"),
-        "basket": ("basket_floor", "basket_wall_px", "basket_wall_nx", "basket_wall_py", "basket_wall_ny"),
-    }.get(name, (name,))
+    shape = OBJECTS[OBJECT_INDEX[name]].shape
+    if shape == "spoon":
+        return (name, f"{name}_bowl")
+    if shape == "tray":
+        return tuple(f"{name}_{part}" for part in _TRAY_PARTS)
+    return (name,)
 
 
-# Which collision pairs exist besides robot/table contacts: the source-target pairs of the four tasks.
-TASK_PAIRS = (("spoon", "towel"), ("carrot", "plate"), ("green_cube", "yellow_cube"), ("eggplant", "basket"))
+def _touches_table(name: str, geom: str) -> bool:
+    """A tray's walls never touch the table; its floor does (so does every other collision geom)."""
+    return not (OBJECTS[OBJECT_INDEX[name]].shape == "tray" and geom.startswith(f"{name}_wall"))
+
+
+# Which collision pairs exist besides robot/table contacts: the source-target pairs of the tasks, in task order.
+TASK_PAIRS = tuple(dict.fromkeys((t.source, t.target) for t in R.TASKS))
 
 _ARM = """
     <body name="base_link" childclass="wx250s">
@@ -222,7 +217,7 @@ class PhysicsConfig:
 # when its separating axis is an edge pair, which a slightly tilted 1 cm handle between two pads can give; the handle
 # then pivots about that point. Two spheres per pad, 2 cm apart along the pad's width and flush with its inner face,
 # always give two contacts a side (sphere-box is exact in MJX) and are cheaper than box-box.
-SPHERE_GRIPPED = ("spoon",)
+SPHERE_GRIPPED = tuple(o.name for o in OBJECTS if o.pad_spheres)  # the main geom of each (`ObjectSpec.pad_spheres`)
 # The sphere contacts are stiffer and harder than MuJoCo's default (solref 0.02, solimp 0.9 0.95): soft friction lets
 # a light object creep in the grip under sustained load; with impedance near 1 the regulariser that allows it
 # shrinks. Only these pairs: on the box pads (carrot, cubes) the same setting made MJX unstable (NaN, 0 % cube stack).
@@ -266,9 +261,9 @@ def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
             for s in pad_spheres(side)
         ]
     out += [f'<pair geom1="palm" geom2="{g}"/>' for g in graspable_geoms]
-    for o in objects:  # basket walls never touch the table; its floor does
+    for o in objects:
         for g in object_collision_geoms(o.name):
-            if not g.startswith("basket_wall"):
+            if _touches_table(o.name, g):
                 out.append(f'<pair geom1="{g}" geom2="table" {_rolling(o.name)}/>')
     for src, tgt in [p for p in TASK_PAIRS if set(p) <= names]:
         out += [
@@ -281,7 +276,7 @@ def _pairs(objects: tuple[ObjectSpec, ...]) -> list[str]:
 
 # Capsules (carrot, eggplant) roll without rolling friction: released onto the plate, a carrot rolled off it and on
 # across the (infinite) table plane. condim 6 adds rolling and torsional friction on their resting contacts.
-ROLLING = ("carrot", "eggplant")
+ROLLING = tuple(o.name for o in OBJECTS if o.rolling)
 ROLLING_FRICTION = "1 1 0.005 0.003 0.003"  # slide, slide, torsion (m), roll, roll (m)
 
 

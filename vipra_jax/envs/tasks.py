@@ -1,4 +1,5 @@
-"""The four SIMPLER Bridge tasks: instructions, objects, 24-episode grids, randomised and held-out variants.
+"""The Bridge tasks of the registry (`vipra_jax/registry/tasks.py`) as arrays: 24-episode grids, randomised and
+held-out variants.
 
 Positions are in the robot's frame (base at the origin, facing +x). SIMPLER's Bridge robot stands at (0.147, 0.028)
 facing -x in its world, so a SIMPLER world point (x, y) is (0.147 - x, 0.028 - y) here and yaws gain pi
@@ -15,8 +16,6 @@ Variants (`variant` argument):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,29 +23,14 @@ from flax import struct
 from jaxtyping import Array, Float, Int
 
 from vipra_jax.envs.scene import CAMERA_POS, CAMERA_TARGET, OBJECT_INDEX, OBJECTS
+from vipra_jax.registry import tasks as R
 
 GRID, RANDOM, HELD_OUT = 0, 1, 2
 VARIANTS = {"grid": GRID, "random": RANDOM, "held_out": HELD_OUT}
 EPISODES_PER_GRID = 24
 
 
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    instruction: str
-    source: str
-    target: str
-    max_steps: int
-    z_tolerance: float  # SIMPLER's z_flag_required_offset
-    source_clear_of_table: bool  # SIMPLER's contact check: the source must rest on the target alone
-
-
-TASKS: tuple[TaskSpec, ...] = (
-    TaskSpec("spoon_on_towel", "put the spoon on the towel", "spoon", "towel", 60, 0.02, False),
-    TaskSpec("carrot_on_plate", "put carrot on plate", "carrot", "plate", 60, 0.02, True),
-    TaskSpec("stack_cube", "stack the green block on the yellow block", "green_cube", "yellow_cube", 60, 0.02, True),
-    TaskSpec("eggplant_in_basket", "put eggplant into yellow basket", "eggplant", "basket", 120, 0.06, False),
-)
+TASKS = R.TASKS
 TASK_INDEX = {t.name: i for i, t in enumerate(TASKS)}
 
 
@@ -78,29 +62,24 @@ def _corner_pairs(center, half_edge):
     return [(corners[i], corners[j]) for i in range(4) for j in range(4) if i != j]
 
 
-def _grid(task: TaskSpec) -> np.ndarray:
-    """[24, 6]: source (x, y, yaw), target (x, y, yaw) of SIMPLER's episode grid (episode id order preserved)."""
+def _grid(task: R.TaskSpec) -> np.ndarray:
+    """[24, 6]: source (x, y, yaw), target (x, y, yaw) of the task's SIMPLER episode grid (episode id order kept)."""
     rows = []
-    if task.name in ("spoon_on_towel", "carrot_on_plate", "stack_cube"):
-        center = (-0.16, 0.00)
-        if task.name == "stack_cube":
-            pairs = _corner_pairs(center, 0.05) + _corner_pairs(center, 0.10)
-            yaws = [0.0]
-        else:
-            pairs = _corner_pairs(center, 0.075)
-            yaws = [0.0, np.pi / 2] if task.name == "spoon_on_towel" else [np.pi, -np.pi / 2]
+    grid = task.grid
+    if isinstance(grid, R.CornerGrid):
+        pairs = [p for half_edge in grid.half_edges for p in _corner_pairs(grid.center, half_edge)]
+        yaws = list(grid.yaws)
         # SIMPLER: xy = xy_configs[(id mod N) // n_quat], quat = quat_configs[id mod n_quat]
         for episode in range(EPISODES_PER_GRID):
             (sx, sy), (tx, ty) = pairs[(episode % (len(pairs) * len(yaws))) // len(yaws)]
             yaw = yaws[episode % len(yaws)]
-            sx, sy = to_robot_frame(sx, sy)
-            tx, ty = to_robot_frame(tx, ty)
+            sx, sy = to_robot_frame(sx, sy, grid.robot_xy)
+            tx, ty = to_robot_frame(tx, ty, grid.robot_xy)
             rows.append([sx, sy, yaw + np.pi, tx, ty, 0.0])
-    else:  # eggplant, sink setup: a 2x4 source grid around (-0.105, 0.206) x 3 yaws; basket fixed
-        robot = (0.127, 0.06)
-        sources = [(-0.105 + dx, 0.206 + dy) for dx in (-0.01, 0.01) for dy in (-0.015, -0.005, 0.005, 0.015)]
-        yaws = [0.0, np.pi / 4, -np.pi / 4]
-        bx, by = to_robot_frame(-0.125, 0.025, robot)
+    else:  # a grid of source points (the eggplant's sink setup: 2x4 points x 3 yaws), the target fixed
+        (cx, cy), robot, yaws = grid.source_center, grid.robot_xy, grid.yaws
+        sources = [(cx + dx, cy + dy) for dx in grid.source_dx for dy in grid.source_dy]
+        bx, by = to_robot_frame(*grid.target, robot)
         for episode in range(EPISODES_PER_GRID):
             sx, sy = to_robot_frame(*sources[episode // len(yaws)], robot)
             rows.append([sx, sy, yaws[episode % len(yaws)] + np.pi, bx, by, 0.0])
@@ -113,7 +92,11 @@ TARGET = np.array([OBJECT_INDEX[t.target] for t in TASKS], np.int32)
 TASK_MAX_STEPS = np.array([t.max_steps for t in TASKS], np.int32)
 Z_TOLERANCE = np.array([t.z_tolerance for t in TASKS], np.float32)
 SOURCE_CLEAR = np.array([t.source_clear_of_table for t in TASKS], bool)
-EGGPLANT_CAMERA = ((0.62, -0.38, 0.40), (0.25, -0.05, 0.02))  # the sink setup has its own camera
+# Each task's nominal camera (position, look-at point): the scene's unless the task brings its own (the sink's).
+CAMERA = np.array([t.camera or (CAMERA_POS, CAMERA_TARGET) for t in TASKS], np.float32)  # [task, 2, 3]
+# The random variants of a fixed setup: around the grid's first episode, by these half widths, the target yaw 0.
+AROUND_GRID = np.array([t.random_jitter is not None for t in TASKS], bool)
+JITTER = np.array([t.random_jitter or (0.0, 0.0) for t in TASKS], np.float32)  # [task, (source, target)]
 
 
 @struct.dataclass
@@ -131,10 +114,8 @@ class Layout:
 
 
 def nominal_camera(task: Int[Array, ""]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
-    is_sink = task == TASK_INDEX["eggplant_in_basket"]
-    pos = jnp.where(is_sink, jnp.asarray(EGGPLANT_CAMERA[0]), jnp.asarray(CAMERA_POS))
-    tgt = jnp.where(is_sink, jnp.asarray(EGGPLANT_CAMERA[1]), jnp.asarray(CAMERA_TARGET))
-    return pos, tgt
+    camera = jnp.asarray(CAMERA)[task]
+    return camera[0], camera[1]
 
 
 def _light(elevation_deg: Float[Array, ""], azimuth: Float[Array, ""]) -> Float[Array, "3"]:
@@ -142,7 +123,7 @@ def _light(elevation_deg: Float[Array, ""], azimuth: Float[Array, ""]) -> Float[
     return -jnp.array([jnp.cos(el) * jnp.cos(azimuth), jnp.cos(el) * jnp.sin(azimuth), jnp.sin(el)])
 
 
-_ROUND = np.array([o.name == "plate" for o in OBJECTS])  # a disc: its footprint is a circle of radius half_extents[0]
+_ROUND = np.array([o.shape == "disc" for o in OBJECTS])  # a disc: its footprint is a circle of radius half_extents[0]
 
 
 def footprint_reach(obj: Int[Array, ""], yaw: Float[Array, ""], direction: Float[Array, "2"]) -> Float[Array, ""]:
@@ -180,14 +161,14 @@ _CLEARANCE = 0.01  # m between source and target footprints at reset
 
 def _random_positions(key, task, src_yaw, tgt_yaw):
     """Source and target anywhere in the workspace, 12-20 cm apart or, for large pairs, 1-6 cm between their
-    footprints (eggplant: around its sink-side region).
+    footprints (a task with `random_jitter`, the eggplant: around its grid's first episode).
 
     Footprints never overlap at reset: an interpenetrating pair is pushed apart by the solver, and a capsule (the
     carrot) then rolls away across the table for the whole episode. Of `_CANDIDATES` draws of the direction and
     distance, the first that clears the target by `_CLEARANCE` inside the workspace box is kept.
     """
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-    is_egg = task == TASK_INDEX["eggplant_in_basket"]
+    around_grid = jnp.asarray(AROUND_GRID)[task]
     src, tgt = jnp.asarray(SOURCE)[task], jnp.asarray(TARGET)[task]
     tgt_xy = jax.random.uniform(k1, (2,), minval=jnp.array([0.24, -0.08]), maxval=jnp.array([0.36, 0.12]))
     k2a, k2b = jax.random.split(k2)
@@ -211,12 +192,12 @@ def _random_positions(key, task, src_yaw, tgt_yaw):
     # smallest clearing distance, unclipped; the centre line then separates the two footprints.
     fallback = tgt_xy + (reach[0] + 2 * _CLEARANCE) * direction[0]
     src_xy = jnp.where(clear.any(), candidates[jnp.argmax(clear)], fallback)
-    grid_src = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, :2])
-    grid_tgt = jnp.asarray(GRIDS[TASK_INDEX["eggplant_in_basket"], 0, 3:5])
-    egg_src = grid_src + jax.random.uniform(k4, (2,), minval=-0.04, maxval=0.04)
-    egg_tgt = grid_tgt + jax.random.uniform(k5, (2,), minval=-0.02, maxval=0.02)
-    src_xy = jnp.where(is_egg, egg_src, src_xy)
-    tgt_xy = jnp.where(is_egg, egg_tgt, tgt_xy)
+    first = jnp.asarray(GRIDS)[task, 0]
+    jitter = jnp.asarray(JITTER)[task]
+    near_src = first[:2] + jax.random.uniform(k4, (2,), minval=-jitter[0], maxval=jitter[0])
+    near_tgt = first[3:5] + jax.random.uniform(k5, (2,), minval=-jitter[1], maxval=jitter[1])
+    src_xy = jnp.where(around_grid, near_src, src_xy)
+    tgt_xy = jnp.where(around_grid, near_tgt, tgt_xy)
     return src_xy, tgt_xy
 
 
@@ -248,7 +229,7 @@ def sample_layout(
     )
     keys = jax.random.split(key, 8)
     src_yaw = jax.random.uniform(keys[1], (), minval=-jnp.pi, maxval=jnp.pi)
-    tgt_yaw = jax.random.uniform(keys[2], (), minval=-0.3, maxval=0.3) * (task != TASK_INDEX["eggplant_in_basket"])
+    tgt_yaw = jax.random.uniform(keys[2], (), minval=-0.3, maxval=0.3) * ~jnp.asarray(AROUND_GRID)[task]
     src_xy, tgt_xy = _random_positions(keys[0], task, src_yaw, tgt_yaw)
     held = variant == HELD_OUT  # look ranges: RANDOM (training) vs HELD_OUT (never trained on)
     pick = lambda r, h: jnp.where(held, jnp.float32(h), jnp.float32(r))  # noqa: E731
