@@ -43,7 +43,7 @@ from flax import nnx
 from jaxtyping import Int, UInt8
 
 from vipra_jax import config as C
-from vipra_jax.loaders.lam import build_lam
+from vipra_jax.loaders.lam import build_trained_module
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS
@@ -254,11 +254,20 @@ def bench_config(preset: str, size: int, steps: int, overrides: Mapping[str, obj
 
 
 def train_lam(
-    cfg: C.Config, clips: UInt8[np.ndarray, "N T S S 3"], seed: int
+    cfg: C.Config,
+    clips: UInt8[np.ndarray, "N T S S 3"],
+    seed: int,
+    labelled: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[LatentActionModel, dict[str, float]]:
-    """The `latent` stage's training step (same model, loss, optimiser and NSVQ bookkeeping) on `clips`."""
+    """The `latent` stage's training step (same model, loss, optimiser and NSVQ bookkeeping) on `clips`.
+
+    With `latent.action_weight` > 0, `labelled` is (clips uint8 [L, T, S, S, 3], normalised actions [L, T-1, A]):
+    every step adds `latent.action_batch_size` of them to the batch, as the stage does with its demos, and the
+    returned model is the `SupervisedLAM` (its `.lam` the LAM)."""
     c = cfg.latent
-    model = build_lam(cfg, seed)
+    if (c.action_weight > 0) != (labelled is not None):
+        raise ValueError(f"latent.action_weight {c.action_weight}: labelled clips are needed exactly when it is > 0")
+    model = build_trained_module(cfg, seed, labelled[1].shape[-1] if labelled is not None else 0)
     tx = build_optimizer(c.optim, nnx.state(model, nnx.Param))
     graphdef, state = init_state(model, tx, seed)
     lpips_graphdef, lpips_state = nnx.split(LPIPS(c.lpips_net)) if c.lpips_weight > 0 else (None, None)
@@ -266,17 +275,21 @@ def train_lam(
         make_train_step(
             graphdef,
             tx,
-            make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
+            make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef, c.action_weight),
             make_post_update(c.discard_threshold, c.max_codebook_update_step, c.code_restart),
         )
     )
     rng = np.random.default_rng([seed, 3])
     metrics = {}
     for _ in range(c.run.steps):
-        batch = {"frames": jnp.asarray(clips[rng.choice(len(clips), c.run.batch_size, replace=False)])}
-        state, metrics = step(state, batch, lpips_state)
+        batch = {"frames": clips[rng.choice(len(clips), c.run.batch_size, replace=False)]}
+        if labelled is not None:
+            pick = rng.choice(len(labelled[0]), c.action_batch_size, replace=len(labelled[0]) < c.action_batch_size)
+            batch = {"frames": np.concatenate([batch["frames"], labelled[0][pick]]), "actions": labelled[1][pick]}
+        state, metrics = step(state, jax.tree.map(jnp.asarray, batch), lpips_state)
     model = nnx.merge(graphdef, state.params, state.buffers)
-    return model, {k: float(np.asarray(v)) for k, v in metrics.items() if k in ("loss", "l1")}
+    keep = ("loss", "l1", "action_loss")
+    return model, {k: float(np.asarray(v)) for k, v in metrics.items() if k in keep}
 
 
 def run_variant(

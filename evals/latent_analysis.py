@@ -132,6 +132,22 @@ def ridge_probe(x_train, y_train, x_test, y_test, l2: float = 1.0) -> float:
     return float((((xe @ w) - (y_test - my) / sy) ** 2).mean())
 
 
+def code_features(ids: np.ndarray, k: int) -> np.ndarray:
+    """[N, C * K] one-hot of each transition's hard codes [N, C] (one block per token position): a ridge probe on
+    these predicts the action from the codes alone, what pretraining's latent targets can carry."""
+    return np.eye(k, dtype=np.float64)[ids].reshape(len(ids), -1)
+
+
+def selected_ridge_probe(x_train, y_train, x_test, y_test, val_fraction: float = 0.25) -> dict:
+    """`ridge_probe` with its weight chosen on the last `val_fraction` of the training rows, then refit on all the
+    training rows; the test rows (other episodes) never choose anything."""
+    n_val = max(1, int(round(val_fraction * len(x_train))))
+    fit, held = slice(None, -n_val), slice(-n_val, None)
+    val = {l2: ridge_probe(x_train[fit], y_train[fit], x_train[held], y_train[held], l2) for l2 in L2_GRID}
+    best = min(val, key=val.get)
+    return {"test_mse": ridge_probe(x_train, y_train, x_test, y_test, best), "l2": best}
+
+
 def probe_mse(model: LatentActionModel, demos, test_fraction: float = 0.25, feats: list | None = None) -> dict:
     """Ridge probe on whole held-out episodes; the ridge weight is chosen on the last training episodes.
 

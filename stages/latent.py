@@ -13,6 +13,7 @@ Usage:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import io
 import json
@@ -31,12 +32,14 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
-from vipra_jax.data.clips import ClipDataset, MixtureClips, Prefetcher, StreamingClips
+from vipra_jax.data.clips import ClipDataset, LabelledClips, MixtureClips, Prefetcher, StreamingClips
 from vipra_jax.data.episode import holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
-from vipra_jax.loaders.lam import build_lam, lam_shape, load_lam
+from vipra_jax.loaders.lam import ACTION_HEAD_SEED, build_trained_module, lam_shape, load_lam
 from vipra_jax.models import nsvq
+from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.lam import LatentActionModel
+from vipra_jax.models.lam_action_head import SupervisedLAM
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS
 from vipra_jax.models.vit import load_dinov2
@@ -152,22 +155,82 @@ def decoder_findings(l1s: dict, max_l1_over_copy: float, min_shuffled_l1_ratio: 
     return out
 
 
+def labelled_demos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> dict | None:
+    """The labelled clips of action supervision (None when `latent.action_weight` is 0): the first
+    `latent.action_demos` of the demos' training episodes in a seeded order (every `holdout_every`-th held out, as
+    for the videos), their action statistics, and clips of the held-out episodes for the head's held-out score."""
+    c = cfg.latent
+    if c.action_weight <= 0:
+        if "demos" in inputs:
+            raise ConfigError("--input demos: given, but latent.action_weight is 0 (the demos are only read for it)")
+        return None
+    if "demos" not in inputs:
+        raise ConfigError(
+            f"latent.action_weight: {c.action_weight} needs labelled clips: --input demos=ID (a `demos` artifact)"
+        )
+    episodes = read_episodes(episode_paths(inputs["demos"].path / "episodes"))
+    train_ids, held_ids = holdout_split(len(episodes), c.holdout_every)
+    order = np.random.default_rng([seed, 13]).permutation(len(train_ids))
+    n = max(1, round(c.action_demos * len(train_ids)))
+    chosen = sorted(train_ids[i] for i in order[:n])
+    clips = LabelledClips([episodes[i] for i in chosen], c.frames, c.frame_stride)
+    if clips.image_hw != (cfg.data.image_size,) * 2:
+        raise ConfigError(f"data.image_size: {cfg.data.image_size}, but --input demos has {clips.image_hw} frames")
+    held = LabelledClips([episodes[i] for i in held_ids], c.frames, c.frame_stride) if held_ids else None
+    if c.action_batch_size % jax.device_count():
+        raise ConfigError(f"latent.action_batch_size: {c.action_batch_size} is not divisible by the devices")
+    return {
+        "clips": clips,
+        "held": held,
+        "stats": ActionStats.fit(clips.all_actions()),
+        "episodes": chosen,
+        "of": len(train_ids),
+    }
+
+
+def head_scores(model: SupervisedLAM, held: LabelledClips, stats: ActionStats, seed: int) -> dict:
+    """The head's MSE on held-out labelled clips (normalised actions; the mean scores about 1 a dimension) and the
+    mean Pearson r of its predictions with the actions over the dimensions that vary."""
+    ids = np.random.default_rng([seed, 7]).permutation(len(held))[: min(EVAL_CLIPS, len(held))]
+    clips = jnp.asarray(np.stack([held.clip(int(i)) for i in ids]), jnp.float32) / 255
+    target = stats.normalize(np.stack([held.actions(int(i)) for i in ids])).reshape(-1, len(stats.mean))
+    pred = np.asarray(jax.jit(lambda m, x: m.head(m.lam.encode(x)))(model, clips)).reshape(target.shape)
+    vary = target.std(0) > 1e-6
+    r = [np.corrcoef(pred[:, d], target[:, d])[0, 1] for d in np.flatnonzero(vary)]
+    return {"heldout_mse": float(((pred - target) ** 2).mean()), "heldout_corr": float(np.mean(r)) if r else 0.0}
+
+
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c = cfg.latent
     data, heldout, sources = corpus(cfg, inputs)
+    labelled = labelled_demos(cfg, inputs, seed)
+
+    action_dim = len(labelled["stats"].mean) if labelled is not None else 0
+    fresh = lambda: build_trained_module(cfg, seed, action_dim)  # noqa: E731
+
     if c.pretrained_encoder:  # outside weights: built eagerly, then loaded
-        model = build_lam(cfg, seed)
-        load_dinov2(model.encoder_vit, c.pretrained_encoder)
+        model = fresh()
+        load_dinov2((model.lam if labelled else model).encoder_vit, c.pretrained_encoder)
     else:  # fresh weights: built sharded inside train_model's jit
-        model = lambda: build_lam(cfg, seed)  # noqa: E731
+        model = fresh
     lpips = LPIPS(c.lpips_net) if c.lpips_weight > 0 else None
     lpips_graphdef, lpips_state = nnx.split(lpips) if lpips is not None else (None, None)
     batch = c.run.batch_size
+
+    def batches(step: int) -> dict:
+        if labelled is None:
+            return {"frames": data.batch(step, batch, seed)}
+        lab = labelled["clips"]
+        ids = lab.indices(step, c.action_batch_size, seed + ACTION_HEAD_SEED)
+        frames = np.stack([lab.clip(int(i)) for i in ids])
+        actions = labelled["stats"].normalize(np.stack([lab.actions(int(i)) for i in ids]))
+        return {"frames": np.concatenate([data.batch(step, batch, seed), frames]), "actions": actions}
+
     trained, last = train_model(
         model,
         c.optim,
-        make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef),
-        Prefetcher(lambda step: {"frames": data.batch(step, batch, seed)}, depth=c.runtime.prefetch),
+        make_loss_fn(loss_weights(cfg), flow_config(cfg), lpips_graphdef, c.action_weight),
+        Prefetcher(batches, depth=c.runtime.prefetch),
         c.run,
         c.runtime,
         work_dir,
@@ -177,6 +240,7 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         post_update=make_post_update(c.discard_threshold, c.max_codebook_update_step, c.code_restart),
         frozen=lpips_state,
     )
+    supervised, trained = (trained, trained.lam) if labelled is not None else (None, trained)
     stats_data = heldout if heldout is not None else data  # one episode cannot be split: its own clips
     eval_ids = np.random.default_rng([seed, 7]).permutation(len(stats_data))[: min(EVAL_CLIPS, len(stats_data))]
     eval_clips = np.stack([stats_data.clip(int(i)) for i in eval_ids])
@@ -204,6 +268,25 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         "metrics.jsonl": (work_dir / "metrics.jsonl").read_bytes(),
         "codes.json": json.dumps(stats, indent=1).encode(),
     }
+    action_metrics = {}
+    if labelled is not None:
+        head_info = {
+            "shape": dataclasses.asdict(supervised.head.shape),
+            "stats": {"mean": labelled["stats"].mean, "std": labelled["stats"].std},
+            "frame_stride": c.frame_stride,
+            "episodes": labelled["episodes"],
+        }
+        files["action_head.npz"] = state_to_npz(nnx.state(supervised.head))
+        files["action_head.json"] = json.dumps(head_info, indent=1).encode()
+        action_metrics = {
+            "action/labelled_episodes": len(labelled["episodes"]),
+            "action/train_episodes": labelled["of"],
+            "action/labelled_clips": len(labelled["clips"]),
+            "action/loss": float(np.asarray(last["action_loss"])),
+        }
+        if labelled["held"] is not None:
+            scores = head_scores(supervised, labelled["held"], labelled["stats"], seed)
+            action_metrics.update({f"action/{k}": v for k, v in scores.items()})
     if isinstance(data, MixtureClips):
         for row, n in zip(sources, data.counts(c.run.steps, batch, seed), strict=True):
             row["samples"] = int(n)
@@ -224,24 +307,26 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
         **{f"decoder/{k}": v for k, v in stats["decoder"].items()},
         "decoder/failed": bool(dec_findings),
         "decoder/findings": dec_findings,
+        **action_metrics,
     }
     return Payload(files=files, metrics=metrics)
 
 
-def label_windows(num_steps: int, horizon: int) -> np.ndarray:
-    """[T, horizon + 2] frame indices: the window [t-1 .. t+horizon] for every t, clamped to the episode."""
-    t = np.arange(num_steps)[:, None] + np.arange(-HISTORY, horizon + 1)[None]
+def label_windows(num_steps: int, horizon: int, stride: int = 1) -> np.ndarray:
+    """[T, horizon + 2] frame indices: the window [t-k, t, t+k .. t+horizon*k] for every t (k the LAM's frame
+    stride), clamped to the episode."""
+    t = np.arange(num_steps)[:, None] + stride * np.arange(-HISTORY, horizon + 1)[None]
     return np.clip(t, 0, num_steps - 1)
 
 
-def _window_batches(episodes, horizon: int, batch: int):
+def _window_batches(episodes, horizon: int, batch: int, stride: int = 1):
     """Fixed-size labelling batches over the windows of all `episodes` (consumed one by one), in order.
 
-    Yields (frames uint8 [batch + horizon + 1, H, W, 3], idx int32 [batch, horizon + 2], valid): the windows of
-    `batch` consecutive steps of the concatenated episodes all lie in one span of frames, so a batch ships each
-    frame about once (not horizon + 2 times) and the device gathers the windows; rows past `valid` are padding.
+    Yields (frames uint8 [batch + (horizon + 1) * stride, H, W, 3], idx int32 [batch, horizon + 2], valid): the
+    windows of `batch` consecutive steps of the concatenated episodes all lie in one span of frames, so a batch ships
+    each frame about once (not horizon + 2 times) and the device gathers the windows; rows past `valid` are padding.
     """
-    span = batch + HISTORY + horizon
+    span = batch + (HISTORY + horizon) * stride
     frames, base, step = None, 0, 0  # the decoded frames from global frame `base` on; the next step to label
     windows = []  # global frame ids of the windows not yet labelled
     it = iter(episodes)
@@ -252,25 +337,28 @@ def _window_batches(episodes, horizon: int, batch: int):
             if ep is None:
                 done = True
                 break
-            windows.append(base + (0 if frames is None else len(frames)) + label_windows(ep.num_steps, horizon))
+            offset = base + (0 if frames is None else len(frames))
+            windows.append(offset + label_windows(ep.num_steps, horizon, stride))
             frames = ep.frames if frames is None else np.concatenate([frames, ep.frames])
         if not windows:
             return
         pending = np.concatenate(windows)
         chunk, rest = pending[:batch], pending[batch:]
-        # base == max(step - HISTORY, 0): the windows of steps step .. step+batch-1 read frames [base, base + span)
+        # base == max(step - HISTORY * stride, 0): the windows of steps step .. step+batch-1 read frames
+        # [base, base + span)
         local = frames[:span]
         local = np.concatenate([local, np.zeros((span - len(local), *local.shape[1:]), local.dtype)])
         idx = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)]) - base  # one compiled shape
         yield local, idx.astype(np.int32), len(chunk)
         step += len(chunk)
         windows = [rest] if len(rest) else []
-        keep = max(step - HISTORY, 0)
+        keep = max(step - HISTORY * stride, 0)
         frames, base = frames[keep - base :], keep
 
 
-def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int) -> list[np.ndarray]:
-    """Per episode uint8 [T, horizon, C]: codes of transitions t -> t+1 ... t+horizon-1 -> t+horizon.
+def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int, stride: int = 1) -> list[np.ndarray]:
+    """Per episode uint8 [T, horizon, C]: codes of transitions t -> t+k ... t+(horizon-1)k -> t+horizon*k, k the
+    frame stride the LAM was trained at (1: consecutive frames; the windows are clamped to the episode's end).
 
     The windows of all episodes go through one compiled shape in fixed-size batches (no compile per episode
     length, no padding per episode); the device gathers each batch's windows from its frame span, and batch k+1
@@ -288,7 +376,7 @@ def label_episodes(model: LatentActionModel, episodes, horizon: int, batch: int)
     graphdef, state = nnx.split(model)
     infer = _infer_windows(graphdef)
     codes, inflight = [], deque()
-    for frames, idx, valid in _window_batches(counted(), horizon, batch):
+    for frames, idx, valid in _window_batches(counted(), horizon, batch, stride):
         inflight.append((infer(state, jnp.asarray(frames), jnp.asarray(idx)), valid))
         if len(inflight) > 1:
             ids, n = inflight.popleft()
@@ -321,7 +409,9 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
         )
     paths = episode_paths(inputs[role].path / "episodes")
     episodes = iter_episodes(paths)  # decoded ahead on threads; a few episodes in memory at a time
-    labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch)
+    # the LAM's clips' frame stride, from its manifest: a gap-k LAM labels gap-k transitions (docs/latent_actions.md)
+    stride = int(inputs["lam"].config.get("latent", {}).get("frame_stride", 1))
+    labels = label_episodes(model, episodes, cfg.data.horizon, cfg.latent.label_batch, stride)
     root = inputs[role].path
     names = [str(p.relative_to(root)) for p in paths]
     buf = io.BytesIO()
@@ -336,6 +426,7 @@ def _run_labels(role: str, cfg: Config, inputs: Mapping[str, Artifact], seed: in
             "horizon": cfg.data.horizon,
             "codes_per_transition": model.shape.codes_per_transition,
             "codebook_size": model.shape.codebook_size,
+            "frame_stride": stride,
             "perplexity": float(nsvq.perplexity(jnp.asarray(counts))),
         },
     )
@@ -353,11 +444,13 @@ LATENT = Stage(
     "latent",
     SCHEMA_VERSION,
     ("data.image_size", "latent"),
-    {r: "videos" for r in SOURCES},
+    {**{r: "videos" for r in SOURCES}, "demos": "demos"},
     run_latent,
     "Train the latent action model (ST-transformer IDM + NSVQ + causal FiLM decoder) on the videos.",
     resumable=True,
-    optional=SOURCES[1:],  # --input videos_2=ID [--input videos_3=ID] with --latent.mix_weights W1,W2[,W3]
+    # --input videos_2=ID [--input videos_3=ID] with --latent.mix_weights W1,W2[,W3]; --input demos=ID with
+    # --latent.action_weight W (action supervision)
+    optional=(*SOURCES[1:], "demos"),
     excludes=("latent.label_batch",),
 )
 LABELS = Stage(

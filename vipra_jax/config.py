@@ -322,6 +322,16 @@ class LatentConfig:
     pretrained_encoder: str = ""  # a DINOv2 checkpoint (.safetensors/.npz, DINOv2 key layout) for the per-frame ViT
     pretrained_lr_mult: float = 0.1  # learning-rate multiplier of a pretrained encoder (official)
     label_batch: int = 16  # windows per labelling call
+    # LAOM-style action supervision (docs/latent_actions.md, "A little action supervision"): with `action_weight`
+    # > 0 the stage takes the optional `demos` input, and every step adds `action_batch_size` clips of the first
+    # `action_demos` (a fraction) of its training episodes, seeded, to the batch: they go through the same LAM loss,
+    # plus `action_weight` times the MSE of a head (linear, or one hidden layer of `action_hidden` units) from each
+    # transition's continuous latent to its normalised action (for a frame stride k, the sum of the k actions
+    # between the two frames, the gripper the last command). While the weight is 0 these keys stay out of ids.
+    action_weight: float = 0.0
+    action_demos: float = 1.0
+    action_batch_size: int = 4
+    action_hidden: int = 0
 
 
 @dataclass(frozen=True)
@@ -653,10 +663,13 @@ _KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
     "eval.lift_height": (0.0, math.inf, "greater than 0"),
     "collect.max_steps": (1, INT_MAX, "from 1 to 2**31 - 1"),  # eval.max_steps 0 means SIMPLER's lengths
     "collect.demo_episodes": _AT_LEAST_1,
+    "latent.action_demos": (0.0, 1.0, "a fraction in (0, 1] of the demos' training episodes"),
+    "latent.action_batch_size": _BATCH,
 }
 _OPEN_HIGH = {"b1", "b2", "dropout", "sigma_min"}  # high end excluded
 _OPEN_LOW = {
     "lr",
+    "action_demos",
     "berhu_threshold",
     "fps",
     "rope_theta",
@@ -775,7 +788,10 @@ def hashed(cfg: Config, paths: Sequence[str], exclude: Sequence[str] = ()) -> di
 # Options added after artifacts were built without them: (switch key, its "off" value, the prefix of the option's
 # fields beside it). While the switch is off, the switch and those fields stay out of every id, so a config that
 # never sets them has the id it had before the option existed.
-_OFF_SWITCHES: tuple[tuple[str, Any, str], ...] = (("finetune.model.pixel_encoder", "none", "pixel_"),)
+_OFF_SWITCHES: tuple[tuple[str, Any, str], ...] = (
+    ("finetune.model.pixel_encoder", "none", "pixel_"),
+    ("latent.action_weight", 0.0, "action_"),
+)
 
 
 def _switched_off(cfg: Config) -> list[str]:

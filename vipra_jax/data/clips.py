@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from jaxtyping import UInt8
+from jaxtyping import Float, UInt8
 
 from vipra_jax.data.episode import Episode, EpisodeError, require_same_frame_size
 
@@ -64,6 +64,35 @@ class ClipDataset:
 
     def batch(self, step: int, batch_size: int, seed: int) -> UInt8[np.ndarray, "B T H W 3"]:
         return np.stack([self.clip(int(i)) for i in self.indices(step, batch_size, seed)])
+
+
+def gap_actions(actions: Float[np.ndarray, "N A"], starts: np.ndarray, stride: int) -> Float[np.ndarray, "S A"]:
+    """The action of each transition from frame t to frame t + `stride`, for t in `starts`: the sum of the
+    `stride` actions in between (the arm's commands are deltas, so their sum is the whole move), the last
+    dimension, the gripper's absolute command, taken from the last of them (where the gripper is at frame t+k)."""
+    steps = starts[:, None] + np.arange(stride)[None]  # [S, k]
+    out = actions[steps].sum(1)
+    out[:, -1] = actions[steps[:, -1], -1]
+    return out.astype(np.float32)
+
+
+class LabelledClips(ClipDataset):
+    """Clips of episodes that record actions, with each clip's per-transition action (`gap_actions`)."""
+
+    def __init__(self, episodes: Sequence[Episode], frames: int, stride: int = 1):
+        missing = [i for i, ep in enumerate(episodes) if ep.actions is None]
+        if missing:
+            raise EpisodeError(f"labelled clips: episode {missing[0]} has no actions")
+        super().__init__(episodes, frames, stride)
+
+    def actions(self, i: int) -> Float[np.ndarray, "T1 A"]:
+        e, t = self.index[i]
+        starts = t + self.stride * np.arange(self.frames - 1)
+        return gap_actions(self.episodes[e].actions, starts, self.stride)
+
+    def all_actions(self) -> Float[np.ndarray, "N A"]:
+        """Every clip transition's action, for the normalisation statistics."""
+        return np.concatenate([self.actions(i) for i in range(len(self))])
 
 
 def mixture_draws(

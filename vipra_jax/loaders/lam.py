@@ -1,5 +1,6 @@
 """The latent action model (`latent`) from the config and from artifacts: `lam_shape` from `latent.model` (and
-`data.image_size`), `build_lam` (random init) and `load_lam`, the trained LAM of an artifact (shape from `lam.json`).
+`data.image_size`), `build_lam` (random init), `build_trained_module` (the LAM, or with action supervision the LAM
+and its action head) and `load_lam`, the trained LAM of an artifact (shape from `lam.json`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from flax import nnx
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.models.lam import LAMShape, LatentActionModel
+from vipra_jax.models.lam_action_head import ActionHead, ActionHeadShape, SupervisedLAM
 from vipra_jax.train.params_io import load_npz_model
 
 
@@ -24,6 +26,23 @@ def build_lam(cfg: Config, seed: int) -> LatentActionModel:
         return LatentActionModel(lam_shape(cfg), rngs=nnx.Rngs(seed))
     except ValueError as e:
         raise ConfigError(str(e)) from None
+
+
+ACTION_HEAD_SEED = 1_000_003  # offsets the seed of the action head's init (and of the stage's labelled clips)
+
+
+def build_trained_module(cfg: Config, seed: int, action_dim: int) -> LatentActionModel | SupervisedLAM:
+    """What the latent stage trains: the LAM (`build_lam`, the same weights), and with `latent.action_weight` > 0
+    a `SupervisedLAM` with an action head of `action_dim` outputs beside it."""
+    lam = build_lam(cfg, seed)
+    if cfg.latent.action_weight <= 0:
+        return lam
+    s = lam.shape
+    try:
+        shape = ActionHeadShape(s.codes_per_transition * s.quant_dim, action_dim, cfg.latent.action_hidden)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return SupervisedLAM(lam, ActionHead(shape, rngs=nnx.Rngs(seed + ACTION_HEAD_SEED)))
 
 
 def load_lam(art: Artifact) -> LatentActionModel:

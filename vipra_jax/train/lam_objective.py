@@ -20,6 +20,7 @@ from flax import nnx
 from vipra_jax.config import Config
 from vipra_jax.models import nsvq
 from vipra_jax.models.lam import LatentActionModel, LossWeights, reconstruction_loss
+from vipra_jax.models.lam_action_head import SupervisedLAM, action_loss
 from vipra_jax.models.optical_flow import FlowConfig
 
 # ------------------------------------------------------------ the `latent` section's settings
@@ -44,18 +45,29 @@ def flow_config(cfg: Config) -> FlowConfig:
 
 
 def lr_multipliers(cfg: Config) -> tuple[tuple[str, float], ...]:
-    """A pretrained encoder trains at `latent.pretrained_lr_mult` times the learning rate (official)."""
+    """A pretrained encoder trains at `latent.pretrained_lr_mult` times the learning rate (official); with action
+    supervision the LAM sits under `lam/` of the `SupervisedLAM`."""
     c = cfg.latent
-    return (("encoder_vit", c.pretrained_lr_mult),) if c.pretrained_encoder else ()
+    where = "lam/encoder_vit" if c.action_weight > 0 else "encoder_vit"
+    return ((where, c.pretrained_lr_mult),) if c.pretrained_encoder else ()
 
 
 # ------------------------------------------------------------ the objective
 
 
-def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx.GraphDef | None):
-    """Batches are {"frames": uint8 [B, T, H, W, 3], optional "mask": [B, T]}; `frozen` is the LPIPS state."""
+def make_loss_fn(
+    weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx.GraphDef | None, action_weight: float = 0.0
+):
+    """Batches are {"frames": uint8 [B, T, H, W, 3], optional "mask": [B, T]}; `frozen` is the LPIPS state.
 
-    def loss_fn(model: LatentActionModel, batch, step, key, frozen):
+    With `action_weight` > 0 the model is a `SupervisedLAM` and the batch also holds "actions" [L, T-1, A], the
+    normalised actions of the transitions of its last L clips (the labelled ones): every clip goes through the
+    reconstruction loss, and the labelled ones add `action_weight` times the head's MSE on their continuous
+    latents (LAOM's supervision, docs/latent_actions.md)."""
+
+    def loss_fn(model: LatentActionModel | SupervisedLAM, batch, step, key, frozen):
+        supervised = isinstance(model, SupervisedLAM)
+        head, model = (model.head, model.lam) if supervised else (None, model)
         frames = batch["frames"].astype(jnp.float32) / 255.0
         mask = batch.get("mask")
         mask = jnp.ones(frames.shape[:2]) if mask is None else mask.astype(jnp.float32)
@@ -74,13 +86,20 @@ def make_loss_fn(weights: LossWeights, flow_cfg: FlowConfig, lpips_graphdef: nnx
         model.usage[...] = model.usage[...] + counts
         metrics["batch_perplexity"] = nsvq.perplexity(counts)
         metrics["unique_codes"] = jnp.sum(counts > 0).astype(jnp.float32)
+        if supervised:
+            target = batch["actions"].astype(jnp.float32)
+            labelled = z[-target.shape[0] :]
+            act = action_loss(head(labelled), target, pair_mask[-target.shape[0] :])
+            loss = loss + action_weight * act
+            metrics["loss"], metrics["action_loss"] = loss, act
         return loss, metrics
 
     return loss_fn
 
 
 def make_post_update(threshold: float, max_update_step: int, restart: Literal["copy", "latent"] = "copy"):
-    def post_update(model: LatentActionModel, step, key):
+    def post_update(model: LatentActionModel | SupervisedLAM, step, key):
+        model = model.lam if isinstance(model, SupervisedLAM) else model
         counts = model.usage[...]
         due = nsvq.replacement_due(step, max_update_step)
         candidates = model.restart_pool[...] if restart == "latent" else None
