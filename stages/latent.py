@@ -196,7 +196,8 @@ def head_scores(model: SupervisedLAM, held: LabelledClips, stats: ActionStats, s
     target = stats.normalize(np.stack([held.actions(int(i)) for i in ids])).reshape(-1, len(stats.mean))
     pred = np.asarray(jax.jit(lambda m, x: m.head(m.lam.encode(x)))(model, clips)).reshape(target.shape)
     vary = target.std(0) > 1e-6
-    r = [np.corrcoef(pred[:, d], target[:, d])[0, 1] for d in np.flatnonzero(vary)]
+    # a constant prediction correlates 0 (corrcoef would give nan)
+    r = [np.corrcoef(pred[:, d], target[:, d])[0, 1] if pred[:, d].std() > 1e-9 else 0.0 for d in np.flatnonzero(vary)]
     return {"heldout_mse": float(((pred - target) ** 2).mean()), "heldout_corr": float(np.mean(r)) if r else 0.0}
 
 
