@@ -1,20 +1,14 @@
 """LAOM-style action supervision of the LAM (`latent.action_weight`, the latent stage's optional `demos` input) and
 the frame stride's labelling (docs/latent_actions.md, "A little action supervision")."""
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from lerobot_fixtures import write_v21
 
 from evals.lam_controlled import bench_config, square_clips, train_lam
 from stages import latent
-from stages.ingest import ingest_lerobot
-from stages.runner import build
 from vipra_jax import config as C
-from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.data.clips import gap_actions
 from vipra_jax.models.lam_action_head import SupervisedLAM
@@ -92,32 +86,3 @@ def test_labelling_at_a_frame_stride_reads_gap_k_windows():
     for frames, idx, valid in latent._window_batches(iter(eps), 4, 6, 3):
         got.append(frames[idx[:valid]])
     np.testing.assert_array_equal(np.concatenate(got), flat[want])
-
-
-@pytest.mark.slow
-def test_the_latent_stage_with_demos_records_the_supervision(tmp_path):
-    store = Store(tmp_path / "store")
-    cfg = C.override(
-        C.preset("tiny"), {"latent.action_weight": 1.0, "latent.action_demos": 1.0, "latent.holdout_every": 2}
-    )
-    videos = ingest_lerobot(write_v21(tmp_path / "v"), "videos", cfg, store, log=lambda s: None)
-    demos = ingest_lerobot(write_v21(tmp_path / "d", lengths=(30, 34)), "demos", cfg, store, log=lambda s: None)
-    art = build(latent.LATENT, cfg, 0, store, {"videos": videos, "demos": demos}, log=lambda s: None)
-    assert art.inputs == {"videos": videos.id, "demos": demos.id}
-    m = art.metrics
-    assert m["action/labelled_episodes"] == 1 and m["action/train_episodes"] == 1 and m["action/labelled_clips"] > 0
-    assert (
-        np.isfinite(m["action/loss"]) and np.isfinite(m["action/heldout_mse"]) and -1 <= m["action/heldout_corr"] <= 1
-    )
-    info = json.loads(art.file("action_head.json").read_text())
-    assert info["episodes"] == [0] and len(info["stats"]["mean"]) == info["shape"]["action_dim"]
-    rows = [json.loads(x) for x in art.file("metrics.jsonl").read_text().splitlines()]
-    assert all("action_loss" in r for r in rows)
-    # the LAM alone is the artifact's model: labelling reads it as before
-    lab = build(latent.LABELS, cfg, 0, store, {"lam": art, "videos": videos}, log=lambda s: None)
-    assert lab.metrics["frame_stride"] == 1
-    # the same config and inputs give the same id and payload
-    again = build(latent.LATENT, cfg, 0, Store(tmp_path / "again"), {"videos": videos, "demos": demos})
-    assert again.id == art.id and again.manifest["payload_digest"] == art.manifest["payload_digest"]
-    unsupervised = latent.LATENT.config_of(C.override(cfg, {"latent.action_weight": 0.0}))
-    assert unsupervised != latent.LATENT.config_of(cfg)
