@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jaxtyping import Float
 
 from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
@@ -33,11 +34,11 @@ from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data import episode_paths, read_episodes
 from vipra_jax.data.clips import ClipDataset, LabelledClips, MixtureClips, Prefetcher, StreamingClips
-from vipra_jax.data.episode import holdout_split
+from vipra_jax.data.episode import EpisodeError, holdout_split
 from vipra_jax.data.mcap_io import iter_episodes
 from vipra_jax.loaders.lam import ACTION_HEAD_SEED, build_trained_module, lam_shape, load_lam
 from vipra_jax.models import nsvq
-from vipra_jax.models.action_norm import ActionStats
+from vipra_jax.models.action_norm import STD_FLOOR, ActionStats
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_action_head import SupervisedLAM
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
@@ -158,7 +159,8 @@ def decoder_findings(l1s: dict, max_l1_over_copy: float, min_shuffled_l1_ratio: 
 def labelled_demos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> dict | None:
     """The labelled clips of action supervision (None when `latent.action_weight` is 0): the first
     `latent.action_demos` of the demos' training episodes in a seeded order (every `holdout_every`-th held out, as
-    for the videos), their action statistics, and clips of the held-out episodes for the head's held-out score."""
+    for the videos), their action statistics, the action dimensions that vary over them (the held-out score's), and
+    clips of the held-out episodes for that score (None when no held-out episode is long enough for a clip)."""
     c = cfg.latent
     if c.action_weight <= 0:
         if "demos" in inputs:
@@ -173,32 +175,64 @@ def labelled_demos(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> di
     order = np.random.default_rng([seed, 13]).permutation(len(train_ids))
     n = max(1, round(c.action_demos * len(train_ids)))
     chosen = sorted(train_ids[i] for i in order[:n])
-    clips = LabelledClips([episodes[i] for i in chosen], c.frames, c.frame_stride)
+    try:
+        clips = LabelledClips([episodes[i] for i in chosen], c.frames, c.frame_stride)
+    except EpisodeError as e:
+        raise ConfigError(f"--input demos: labelled episodes {chosen}: {e}") from None
     if clips.image_hw != (cfg.data.image_size,) * 2:
         raise ConfigError(f"data.image_size: {cfg.data.image_size}, but --input demos has {clips.image_hw} frames")
-    held = LabelledClips([episodes[i] for i in held_ids], c.frames, c.frame_stride) if held_ids else None
+    actions = clips.all_actions()
+    # a dimension (all but) constant over the labelled clips (a joint never commanded) has no spread to z-score by:
+    # its training targets are ~0 and a held-out value off by more than ActionStats' 1e-6 floor would score in the
+    # thousands, so the held-out score leaves it out; with none varying there is nothing to supervise
+    varying = [int(d) for d in np.flatnonzero(actions.astype(np.float64).std(0) > STD_FLOOR)]
+    if not varying:
+        raise ConfigError(
+            f"--input demos: the actions of labelled episodes {chosen} are constant (std <= {STD_FLOOR:g}) in all "
+            f"{actions.shape[1]} dimensions: nothing for latent.action_weight to supervise"
+        )
+    span = (c.frames - 1) * c.frame_stride + 1
+    held_eps = [episodes[i] for i in held_ids if episodes[i].num_steps >= span]
+    held = LabelledClips(held_eps, c.frames, c.frame_stride) if held_eps else None
     if c.action_batch_size % jax.device_count():
         raise ConfigError(f"latent.action_batch_size: {c.action_batch_size} is not divisible by the devices")
     return {
         "clips": clips,
         "held": held,
-        "stats": ActionStats.fit(clips.all_actions()),
+        "stats": ActionStats.fit(actions),
+        "varying_dims": varying,
         "episodes": chosen,
         "of": len(train_ids),
     }
 
 
-def head_scores(model: SupervisedLAM, held: LabelledClips, stats: ActionStats, seed: int) -> dict:
-    """The head's MSE on held-out labelled clips (normalised actions; the mean scores about 1 a dimension) and the
-    mean Pearson r of its predictions with the actions over the dimensions that vary."""
+def mean_correlation(pred: Float[np.ndarray, "N D"], target: Float[np.ndarray, "N D"]) -> float:
+    """The mean over the dimensions where `target` is not constant of the Pearson r of `pred` with it (0 where
+    there are none); a constant prediction carries no linear information and scores r = 0, not the 0/0 of r."""
+    pred, target = pred.astype(np.float64), target.astype(np.float64)
+    dims = np.flatnonzero(np.ptp(target, 0) > 0)
+    if not len(dims):
+        return 0.0
+    p, t = pred[:, dims] - pred[:, dims].mean(0), target[:, dims] - target[:, dims].mean(0)
+    scale = np.sqrt((p**2).sum(0) * (t**2).sum(0))
+    r = np.where(scale > 0, (p * t).sum(0) / np.where(scale > 0, scale, 1.0), 0.0)
+    return float(np.clip(r, -1.0, 1.0).mean())
+
+
+def head_scores(model: SupervisedLAM, held: LabelledClips, stats: ActionStats, dims: list[int], seed: int) -> dict:
+    """The head's MSE on held-out labelled clips over the action dimensions `dims` that vary in the labelled
+    training clips (std above ActionStats' floor; normalised actions: predicting the training mean scores about 1
+    a dimension), and the mean Pearson r of its predictions with the actions (`mean_correlation`)."""
     ids = np.random.default_rng([seed, 7]).permutation(len(held))[: min(EVAL_CLIPS, len(held))]
     clips = jnp.asarray(np.stack([held.clip(int(i)) for i in ids]), jnp.float32) / 255
-    target = stats.normalize(np.stack([held.actions(int(i)) for i in ids])).reshape(-1, len(stats.mean))
-    pred = np.asarray(jax.jit(lambda m, x: m.head(m.lam.encode(x)))(model, clips)).reshape(target.shape)
-    vary = target.std(0) > 1e-6
-    # a constant prediction correlates 0 (corrcoef would give nan)
-    r = [np.corrcoef(pred[:, d], target[:, d])[0, 1] if pred[:, d].std() > 1e-9 else 0.0 for d in np.flatnonzero(vary)]
-    return {"heldout_mse": float(((pred - target) ** 2).mean()), "heldout_corr": float(np.mean(r)) if r else 0.0}
+    target = stats.normalize(np.stack([held.actions(int(i)) for i in ids])).reshape(-1, len(stats.mean))[:, dims]
+    pred = np.asarray(jax.jit(lambda m, x: m.head(m.lam.encode(x)))(model, clips)).reshape(-1, len(stats.mean))
+    pred = pred[:, dims]
+    return {
+        "heldout_clips": len(ids),
+        "heldout_mse": float(((pred - target) ** 2).mean()),
+        "heldout_corr": mean_correlation(pred, target),
+    }
 
 
 def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
@@ -276,6 +310,7 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
             "stats": {"mean": labelled["stats"].mean, "std": labelled["stats"].std},
             "frame_stride": c.frame_stride,
             "episodes": labelled["episodes"],
+            "varying_dims": labelled["varying_dims"],
         }
         files["action_head.npz"] = state_to_npz(nnx.state(supervised.head))
         files["action_head.json"] = json.dumps(head_info, indent=1).encode()
@@ -283,11 +318,14 @@ def run_latent(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_d
             "action/labelled_episodes": len(labelled["episodes"]),
             "action/train_episodes": labelled["of"],
             "action/labelled_clips": len(labelled["clips"]),
+            "action/varying_dims": len(labelled["varying_dims"]),
             "action/loss": float(np.asarray(last["action_loss"])),
         }
         if labelled["held"] is not None:
-            scores = head_scores(supervised, labelled["held"], labelled["stats"], seed)
+            scores = head_scores(supervised, labelled["held"], labelled["stats"], labelled["varying_dims"], seed)
             action_metrics.update({f"action/{k}": v for k, v in scores.items()})
+        else:  # no held-out episode (holdout_every 0, one demo) or none long enough for a clip: no held-out score
+            action_metrics["action/heldout_clips"] = 0
     if isinstance(data, MixtureClips):
         for row, n in zip(sources, data.counts(c.run.steps, batch, seed), strict=True):
             row["samples"] = int(n)

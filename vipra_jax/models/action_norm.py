@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 GRIPPER = -1
+STD_FLOOR = 1e-6  # added to every std: a constant dimension normalises to 0, not 0/0
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,7 @@ class ActionStats:
     @classmethod
     def fit(cls, actions: Float[np.ndarray, "N A"]) -> ActionStats:
         mean = actions.mean(0).astype(np.float64)
-        std = actions.std(0).astype(np.float64) + 1e-6
+        std = actions.std(0).astype(np.float64) + STD_FLOOR
         mean[GRIPPER], std[GRIPPER] = 0.0, 1.0  # the gripper command (+1 open / -1 close) stays raw
         return cls(tuple(float(x) for x in mean), tuple(float(x) for x in std))
 
