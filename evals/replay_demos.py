@@ -72,9 +72,10 @@ class DemoReplayLoop(ClosedLoop):
     """
 
     def _reset(self, keys, task, variant, episode, text):
-        loop = super()._reset(keys, task, variant, episode, text)
+        # one reset, with the world key itself (tracing the base class's reset too would double the program)
+        _, k_pol, k_run = self._keys(keys)
         states = jax.vmap(lambda k, t, v: self.env.reset_to(k, t, v, 0, 0))(keys, task, variant)
-        return loop.replace(env=states, prev_image=states.obs.get("image"), carry=episode)
+        return self._loop(states, k_pol, k_run, text).replace(carry=episode)
 
     def _native_initial(self, keys, task, variant, episode):
         # as `collect` resets under native physics: the world key itself, episode 0, the first embodiment

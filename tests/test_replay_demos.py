@@ -152,8 +152,12 @@ def test_demos_recorded_in_native_physics_replay_in_native_physics(tmp_path):
     """Demos collected with `physics.backend native` are replayed in MuJoCo C too (the backend they name), from the
     same resets: the recorded frames, actions and TCP path come back exactly, and so do the outcomes."""
     # the module fixture's demo counts: 4 demos in 4 worlds, so the MJX replay below runs the fixture's loop (one
-    # compiled program, `replay_demos._replay_loop` keeps it) instead of compiling its own
-    cfg = C.override(C.preset("tiny"), {**DEMOS, "physics.backend": "native"})
+    # compiled program, `replay_demos._replay_loop` keeps it) instead of compiling its own; collected in one batch of
+    # the tiny preset's 8 worlds, so collect's native programs are those of the session's tiny collect (the compile
+    # cache holds them) and the replay's 4 worlds are another batch size
+    tiny_worlds = C.preset("tiny").collect.num_envs
+    cfg = C.override(C.preset("tiny"), {**DEMOS, "physics.backend": "native", "collect.num_envs": tiny_worlds})
+    assert tiny_worlds not in (4, DEMOS["collect.num_envs"])
     demos = build(collect.DEMOS, cfg, 0, Store(tmp_path / "store"))
     result = R.replay(demos, num_envs=4)
     assert result["backend"] == "native"
@@ -162,7 +166,7 @@ def test_demos_recorded_in_native_physics_replay_in_native_physics(tmp_path):
     assert any(r["recorded_success"] for r in rows)
     for r in rows:
         assert r["reset_frame_equal"] and r["executed_equals_table"] and r["agree"], r
-        # the same C physics in another batch size (4 worlds, collect ran 2): the motion repeats to well under a
+        # the same C physics in another batch size (4 worlds, collect ran 8): the motion repeats to well under a
         # micrometre; the ray caster's batched matmuls may round one channel of an edge pixel by one level
         assert r["tcp_max_deviation_mm"] < 1e-3 and r["frame_max_diff"] <= 2, r
     assert R.verdict(result)[0]
