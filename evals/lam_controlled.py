@@ -185,11 +185,20 @@ def mutual_information_bits(codes: Int[np.ndarray, "N C"], labels: np.ndarray) -
     return mi, float(-(pl * np.log2(pl)).sum())
 
 
+@jax.jit
+def _infer_uint8(model: LatentActionModel, clips: jax.Array) -> jax.Array:
+    return model.infer_codes(clips.astype(jnp.float32) / 255)
+
+
 def transition_codes(model: LatentActionModel, clips: np.ndarray, batch: int = 64) -> Int[np.ndarray, "B T1 C"]:
-    infer = jax.jit(lambda m, x: m.infer_codes(x.astype(jnp.float32) / 255))
-    return np.concatenate(
-        [np.asarray(infer(model, jnp.asarray(clips[i : i + batch]))) for i in range(0, len(clips), batch)]
-    )
+    """Hard codes of `clips`, `batch` clips a call: the last batch is padded with copies of its last clip (a clip's
+    codes are its own), so one compiled program serves every number of clips."""
+    out = []
+    for i in range(0, len(clips), batch):
+        part = clips[i : i + batch]
+        padded = np.concatenate([part, np.repeat(part[-1:], batch - len(part), axis=0)])
+        out.append(np.asarray(_infer_uint8(model, jnp.asarray(padded)))[: len(part)])
+    return np.concatenate(out)
 
 
 def evaluate(model: LatentActionModel, train: tuple, held: tuple, seed: int = 0) -> dict[str, float | int | list]:
