@@ -58,12 +58,16 @@ def test_the_residual_decoder_outputs_the_copy_of_frame_t_at_init(context):
     shape = dataclasses.replace(SHAPE, residual_decoder=True, decoder_context=context)
     model = LatentActionModel(shape, rngs=nnx.Rngs(0))
     frames = jax.random.uniform(jax.random.key(3), (2, 4, 32, 32, 3))
-    recon, idx, _ = model(frames)
+    # jitted: run eagerly, every primitive of the forward and backward pass would be a program of its own
+    reconstruct = nnx.jit(lambda m, f: m(f)[0])
+    recon = reconstruct(model, frames)
     np.testing.assert_array_equal(np.asarray(recon), np.asarray(frames[:, :-1]))
     official = LatentActionModel(dataclasses.replace(shape, residual_decoder=False), rngs=nnx.Rngs(0))
-    assert float(jnp.abs(official(frames)[0] - frames[:, :-1]).mean()) > 0.05
-    # ... and it is no constant: the correction head gets gradient at once
-    grads = nnx.grad(lambda m: jnp.abs(m(frames)[0] - frames[:, 1:]).mean())(model)
+    assert float(jnp.abs(reconstruct(official, frames) - frames[:, :-1]).mean()) > 0.05
+    # ... and it is no constant: the correction head gets gradient at once (differentiated alone: the backward pass
+    # stops at the head instead of running through the whole network)
+    head = nnx.DiffState(0, nnx.All(nnx.Param, nnx.PathContains("to_pixels")))
+    grads = nnx.jit(nnx.grad(lambda m, f: jnp.abs(m(f)[0] - f[:, 1:]).mean(), argnums=head))(model, frames)
     assert float(jnp.abs(grads.to_pixels.kernel[...]).max()) > 0
 
 
