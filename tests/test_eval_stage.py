@@ -99,7 +99,11 @@ def test_the_eval_time_knobs_reach_the_closed_loop(evaluated):
     layouts are fixed), sampled noise does not; 20 Euler steps move the actions."""
     store, art = evaluated
     policy = store.find(f"finetune/{art.inputs['policy']}")
-    tiny = C.preset("tiny")
+    # 14-step episodes in 14-step segments: the native loop's programs are per control step, so they are `make eval`'s
+    # (the compile cache holds them) and each run steps half of tiny's 30
+    tiny = C.override(C.preset("tiny"), {"eval.max_steps": 14, "eval.segment_steps": 14})
+    assert tiny.physics.backend == "native"
+    steps = tiny.eval.max_steps
 
     def run(seed=0, **keys):
         cfg = C.override(tiny, {f"eval.{k}": v for k, v in keys.items()})
@@ -116,8 +120,8 @@ def test_the_eval_time_knobs_reach_the_closed_loop(evaluated):
     _, mean1, _ = run(1, noise=0.0)
     np.testing.assert_array_equal(mean0, mean1)
     assert s0["policy"]["noise"] == 0.0
-    with np.load(art.file("actions.npz")) as z:  # `make eval`: sampled, seed 0
-        sampled0 = z["actions"]
+    with np.load(art.file("actions.npz")) as z:  # `make eval`: sampled, seed 0 (its first 14 steps)
+        sampled0 = z["actions"][:, :steps]
     _, sampled1, _ = run(1)
     assert np.abs(sampled0 - sampled1).max() > 1e-4 and np.abs(sampled0 - mean0).max() > 1e-4
     _, twenty, s20 = run(0, noise=0.0, flow_steps=20)
