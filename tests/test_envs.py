@@ -192,26 +192,27 @@ def test_metrics_on_constructed_states(env, forward_metrics):
 
     # Held: the cube between the pads at the TCP, fingers closed onto it (3 cm cube, pads 4 mm in from the joint).
     _, data = forward_metrics(base, layout)  # the compiled forward: eager MJX takes minutes here
+    cube_forces = jax.jit(lambda d: finger_forces(env.tables, d, OBJECT_INDEX["green_cube"]))  # eager: ~10 s more
     tcp_pos = np.asarray(data.site_xpos[env.tcp_site])
     held = _place(env, base, "green_cube", tuple(tcp_pos))
     held = held.at[env.finger_qpos].set(0.0235).at[env.finger_qpos + 1].set(-0.0235)
     grasped, data = forward_metrics(held, layout)
     assert grasped["grasp"] == 1
-    force = np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"]))
+    force = np.asarray(cube_forces(data))
     assert force[0, 1] > 1.0 and force[1, 1] < -1.0  # the cube pushes the left finger to +y, the right to -y
     open_ = held.at[env.finger_qpos].set(0.037).at[env.finger_qpos + 1].set(-0.037)
     assert forward_metrics(open_, layout)[0]["grasp"] == 0
     # Shifted 0.8 mm towards the left finger: it presses into the left pad and clears the right one.
     one_side = _place(env, held, "green_cube", tuple(tcp_pos + np.array([0.0, 0.0008, 0.0])))
     one, data = forward_metrics(one_side, layout)
-    force = np.linalg.norm(np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"])), axis=-1)
+    force = np.linalg.norm(np.asarray(cube_forces(data)), axis=-1)
     assert force[0] > 1.0 and force[1] == 0.0 and one["grasp"] == 0
     # Both pad tips pressed down onto the cube's top face: both fingers in contact with force, but the force is
     # along the approach axis, ~90 degrees from the opening direction, so not a grasp (it was, by contact alone).
     tips = _place(env, base, "green_cube", tuple(tcp_pos - np.array([0.0, 0.0, 0.022 + 0.015 - 0.0005])))
     tips = tips.at[env.finger_qpos].set(0.015).at[env.finger_qpos + 1].set(-0.015)
     pressed, data = forward_metrics(tips, layout)
-    force = np.linalg.norm(np.asarray(finger_forces(env.tables, data, OBJECT_INDEX["green_cube"])), axis=-1)
+    force = np.linalg.norm(np.asarray(cube_forces(data)), axis=-1)
     assert (force > 1.0).all() and pressed["grasp"] == 0
 
 
