@@ -10,9 +10,10 @@ Rows (each with `card`, `what`, `attention`, `kernel`, `ms`, `ratio_vs_baseline`
   the policy's suffix against its cached prefix, prefix-causal, padding with fully masked rows), the kernel's
   largest error against the float32 formula (`max_abs_err`), and its gradients' (of sum(out^2) in q, k, v) largest
   difference from XLA's gradients (`grad_max_abs_err`, beside their largest magnitude `grad_max_abs`);
-- `policy_chunk`: the `--policy-config` policy's batch-1 chunk (prefix + `finetune.flow_steps` Euler passes of the
-  action block against the prefix cache; `policy_latency.samplers`), median of `--repeats` calls, the two kernels'
-  calls interleaved (both compiled and warmed first) so that both see the same machine;
+- `policy_chunk`: the `--policy-config` policy's batch-1 chunk (prefix + `eval.flow_steps` Euler passes, 0: the
+  policy's own `finetune.val_flow_steps`, of the action block against the prefix cache;
+  `policy_latency.samplers`), median of `--repeats` calls, the two kernels' calls interleaved (both compiled and
+  warmed first) so that both see the same machine;
 - `pretrain_step`: the `pretrain` step of `--pretrain-config` (default `1b`: width 2048, 20 layers, 16 heads of 128,
   ~1.2B parameters with the heads) at each `--pretrain-batch` x `--remat`, bf16, median of `--steps` steps
   (`pretrain_mfu.time_pretrain_step`); tokens/s and MFU. FLOPs per step = batch x (6 x decoder matmul parameters
@@ -195,7 +196,7 @@ def main() -> None:
                     "params": n_params,
                     "prefix_tokens": prefix_len,
                     "action_tokens": action.horizon,
-                    "euler_steps": cfg.finetune.flow_steps,
+                    "euler_steps": cfg.eval.flow_steps or cfg.finetune.val_flow_steps,
                     "euler_unrolled": args.unroll_euler,
                     "repeats": args.repeats,
                     "compile_s": compile_s,

@@ -26,7 +26,7 @@ from pretrain_mfu import CONFIGS  # benchmarks/ is on sys.path when run as a scr
 from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 from vipra_jax import config as C
-from vipra_jax.loaders.policy import action_shape, head_from_config
+from vipra_jax.loaders.policy import action_shape, head_from_config, inference_flow
 from vipra_jax.loaders.video_model import transformer_shape
 from vipra_jax.models.batch import Observation
 from vipra_jax.models.video_model import VideoModelShape
@@ -71,6 +71,8 @@ def samplers(cfg: C.Config, shape: VideoModelShape, param_dtype: str, unroll_eul
     cfg = C.override(cfg, {"finetune.model.head": "fm"})  # the timed sampler is the flow-matching one
     action = action_shape(cfg)
     model = head_from_config(cfg, shape, 0)
+    # the eval's Euler steps (0: the policy's own, `finetune.val_flow_steps`), as `load_policy` would sample
+    model.flow = inference_flow(model.flow, cfg.eval.flow_steps, cfg.eval.noise)
     model.flow = dataclasses.replace(model.flow, unroll=unroll_euler)
     graphdef, state = nnx.split(model)
     del model
@@ -121,7 +123,7 @@ def main() -> None:
     args = ap.parse_args()
     cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len, args.attention)
     state, cached, uncached, n_params, action = samplers(cfg, shape, args.param_dtype, args.unroll_euler)
-    steps = cfg.finetune.flow_steps
+    steps = cfg.eval.flow_steps or cfg.finetune.val_flow_steps
 
     prefix_len = shape.text_len + 2 * (shape.image_tokens + 1)
     for b in args.batch:

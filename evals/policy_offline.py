@@ -15,6 +15,9 @@ Dimensions the demos never move (constant in the training split, normalised to z
 "live" averages.
 
     python -m evals.policy_offline --store artifacts [--policy finetune/ID ...] [--windows 256] [--out FILE]
+        [--eval.flow_steps N] [--eval.noise X]
+
+The chunks are sampled with the eval's inference knobs (`eval.flow_steps`, 0: the policy's own; `eval.noise`).
 """
 
 from __future__ import annotations
@@ -29,12 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
+from vipra_jax.config import ConfigError
 from vipra_jax.data.chunk_batch import chunk_batch
 from vipra_jax.data.demos import demo_files, demo_windows, load_demos
 from vipra_jax.data.token_windows import instruction_table
-from vipra_jax.loaders.policy import load_policy
+from vipra_jax.loaders.policy import load_policy, sampling_knobs
 from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.batch import Observation
 
@@ -59,19 +62,28 @@ def shuffled(obs: Observation, part: str) -> Observation:
 
 
 def chunk_errors(
-    store: Store, art: Artifact, windows: int = 256, batch: int = 32, seed: int = 0
+    store: Store,
+    art: Artifact,
+    windows: int = 256,
+    batch: int = 32,
+    seed: int = 0,
+    *,
+    flow_steps: int = 0,
+    noise: float = 1.0,
 ) -> dict[str, dict[str, Float[np.ndarray, "N H A"]]]:
-    """{split: {variant: squared errors [N, H, A]} | {"actions": the normalised targets [N, H, A]}}."""
-    cfg = config_lib.from_dict(art.manifest["config"])
-    c = cfg.finetune
-    if c.model.head != "fm":
+    """{split: {variant: squared errors [N, H, A]} | {"actions": the normalised targets [N, H, A]}}, the chunks
+    sampled with `flow_steps` Euler steps (0: the policy's own) from noise scaled by `noise`."""
+    policy = load_policy(store, art, flow_steps=flow_steps, noise=noise)
+    if policy.action.kind != "fm":
         raise ValueError(
-            f"{art.stage}/{art.id}: finetune.model.head {c.model.head!r}; the offline diagnostics sample FM chunks"
+            f"{art.stage}/{art.id}: finetune.model.head {policy.action.kind!r}; "
+            "the offline diagnostics sample FM chunks"
         )
+    # what the run trained on and its windows' horizon, as the policy's manifest records them
+    num_demos, horizon = int(art.config["finetune"]["num_demos"]), int(art.config["data"]["horizon"])
     inputs = _inputs(store, art)
-    train_files, val_files = demo_files(inputs["demos"], c.num_demos)
+    train_files, val_files = demo_files(inputs["demos"], num_demos)
     names = train_files[:TRAIN_DEMOS] + val_files
-    policy = load_policy(store, art)
     model = policy.model
     pixels = model.reads_pixels  # `finetune.model.pixel_encoder`: the windows carry their frames
     loaded = load_demos(inputs, names, names if pixels else ())
@@ -86,7 +98,7 @@ def chunk_errors(
         ids = list(ids)
         if not ids:
             continue
-        w = demo_windows(loaded, names, ids, rows, text, cfg.data.horizon, c.model.action_chunk, pixels)
+        w = demo_windows(loaded, names, ids, rows, text, horizon, policy.action.horizon, pixels)
         n = min(windows, len(w)) // batch * batch
         if n == 0:
             raise ValueError(f"{art.stage}/{art.id}: {len(w)} {split} windows, fewer than one batch of {batch}")
@@ -159,7 +171,13 @@ def main(argv=None) -> int:
     ap.add_argument("--windows", type=int, default=256, help="windows per split (whole batches of 32)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="", help="write the JSON summaries here")
-    args = ap.parse_args(argv)
+    ap.epilog = "--eval.flow_steps N (FM Euler steps; 0: the policy's own) and --eval.noise X (FM initial noise)."
+    try:
+        knobs, rest = sampling_knobs(sys.argv[1:] if argv is None else argv, ap.prog)
+    except ConfigError as e:
+        print(f"policy_offline: {e}", file=sys.stderr)
+        return 2
+    args = ap.parse_args(rest)
     store = Store(args.store)
     result = {}
     try:
@@ -171,7 +189,9 @@ def main(argv=None) -> int:
             raise ValueError(f"{args.store}: no finetune or finetune_scratch artifact")
         for art in arts:
             name = f"{art.stage}/{art.id}"
-            result[name] = summarise(chunk_errors(store, art, args.windows, seed=args.seed))
+            result[name] = summarise(
+                chunk_errors(store, art, args.windows, seed=args.seed, flow_steps=knobs.flow_steps, noise=knobs.noise)
+            )
             print(table(name, result[name]))
     except (ArtifactError, ValueError) as e:
         print(f"policy_offline: {e}", file=sys.stderr)

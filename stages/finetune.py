@@ -11,8 +11,9 @@ Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `acti
 raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log,
 `snapshots/step_NNNNN/params.npz` (the weights at each of `finetune.run.snapshot_steps`, for the budget curve),
 and `eval.json`: on the demos artifact's validation demos (never trained on), the MSE of sampled chunks
-(normalised units) against the demonstrated ones, and the demo files of either split. Training uses exactly the
-first `finetune.num_demos` training demos.
+(normalised units) against the demonstrated ones (sampled with `finetune.val_flow_steps` Euler steps: the only
+steps this stage integrates, so in its id; inference's are the eval's, `eval.flow_steps`), and the demo files of
+either split. Training uses exactly the first `finetune.num_demos` training demos.
 Usage:
     python -m stages.finetune --preset tiny --seed 0 [--finetune.model.head ar] [--finetune.init scratch]
 `--finetune.init visuomotor` builds the pixel baseline instead (`finetune_visuomotor`, stages/visuomotor.py).

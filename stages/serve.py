@@ -2,12 +2,14 @@
 evaluation driven through it (docs/serving.md).
 
 vipra serve --policy ID [--store DIR] [--host 127.0.0.1] [--port 8000] [--batch-sizes 1,2,4,8,16,32,64]
-            [--window-ms 2] [--api-key KEY] [--seed 0] [--max-message-mib 4]
+            [--window-ms 2] [--api-key KEY] [--seed 0] [--max-message-mib 4] [--eval.flow_steps N] [--eval.noise X]
 vipra eval-remote --server ws://HOST:PORT [--like eval/ID | --preset P --eval.key V ...] [--seed 0]
             [--clients N] [--api-key KEY] [--out DIR]
 
 `eval-remote --like ID` runs the plan of that eval artifact (its config and seed) through the server and compares
 its table with the artifact's: exit 0 when they are equal, 1 when they differ (both printed).
+The server samples with the eval's inference knobs (`--eval.flow_steps`, 0: the policy's own; `--eval.noise`),
+reports them in its metadata, and `eval-remote` refuses a plan whose knobs differ from the server's.
 """
 
 from __future__ import annotations
@@ -27,6 +29,15 @@ from vipra_jax.config import ConfigError
 
 API_KEY_ENV = "VIPRA_API_KEY"
 POLICY_STAGES = ("finetune", "finetune_scratch", "finetune_visuomotor")
+
+
+def control_hz(store: Store, art) -> float:
+    """The rate the policy's actions were recorded at: its demos artifact's `data.fps` (the policy's own manifest
+    does not hold it); the schema's default where that artifact is not in this store."""
+    demos = art.inputs.get("demos")
+    if demos and store.exists("demos", demos):
+        return float(store.load("demos", demos).config.get("data", {}).get("fps", config_lib.DataConfig().fps))
+    return config_lib.DataConfig().fps
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -50,7 +61,7 @@ def _port(text: str) -> int:
 
 
 def serve_main(argv: Sequence[str]) -> int:
-    from vipra_jax.loaders.policy import load_policy  # noqa: PLC0415 (JAX loads only when serving)
+    from vipra_jax.loaders.policy import load_policy, recorded_flow  # noqa: PLC0415 (JAX loads only when serving)
     from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
 
     p = argparse.ArgumentParser(prog="vipra serve", description="Serve a finetune artifact over websockets.")
@@ -63,7 +74,15 @@ def serve_main(argv: Sequence[str]) -> int:
     p.add_argument("--api-key", default=os.environ.get(API_KEY_ENV), help=f"required key (default ${API_KEY_ENV})")
     p.add_argument("--seed", type=seed_arg, default=0, help="noise keys of requests that bring no rng/seed")
     p.add_argument("--max-message-mib", type=float, default=4.0, help="larger messages close their connection")
-    args = p.parse_args(argv)
+    p.epilog = "--eval.flow_steps N (FM Euler steps; 0: the policy's own) and --eval.noise X (FM initial noise)."
+    from vipra_jax.loaders.policy import sampling_knobs  # noqa: PLC0415
+
+    try:
+        knobs, rest = sampling_knobs(argv, "vipra serve")
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args = p.parse_args(rest)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
         store = Store(args.store) if args.store else default_store()
@@ -79,18 +98,23 @@ def serve_main(argv: Sequence[str]) -> int:
             api_key=args.api_key or None,
             max_message_bytes=int(args.max_message_mib * 2**20),
         )
-        policy = load_policy(store, art)
+        policy = load_policy(store, art, flow_steps=knobs.flow_steps, noise=knobs.noise)
+        own_steps = recorded_flow(art).steps
     except (ArtifactError, ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg = config_lib.from_dict(art.manifest["config"])
+    fm = policy.action.kind == "fm"
     server = PolicyServer(
         policy,
         {
             "artifact": f"{art.stage}/{art.id}",
             "code_version": art.code.version,
-            "control_hz": cfg.data.fps,
+            "control_hz": control_hz(store, art),
             "text_encoder": policy.text.encoder,
+            # the inference knobs it samples with, and the policy's own steps (what eval.flow_steps 0 means)
+            "flow_steps": policy.model.flow.steps if fm else None,
+            "noise": policy.model.flow.noise_scale if fm else None,
+            "own_flow_steps": own_steps if fm else None,
         },
         config,
     )
@@ -166,6 +190,7 @@ def _eval_remote(cfg, seed: int, args, like) -> int:
             )
         if not 1 <= cfg.eval.execute_steps <= policy.horizon:
             raise ConfigError(f"eval.execute_steps: {cfg.eval.execute_steps}, expected 1..{policy.horizon}")
+        check_sampling(cfg.eval, meta)
         specs, out = closed_loop(cfg, policy, seed, log=lambda s: print(s, file=sys.stderr))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -200,6 +225,19 @@ def _eval_remote(cfg, seed: int, args, like) -> int:
         return 0
     print(f"the table DIFFERS from {like.stage}/{like.id}'s (in-process):\n" + R.policy_table({"table": theirs}))
     return 1
+
+
+def check_sampling(c: config_lib.EvalConfig, meta: dict) -> None:
+    """Refuse a plan whose inference knobs are not the ones the server samples with (the server applies them)."""
+    if meta.get("flow_steps") is None:  # an AR policy: greedy decoding reads neither knob
+        return
+    want = c.flow_steps or meta.get("own_flow_steps")
+    if want != meta["flow_steps"] or c.noise != meta.get("noise"):
+        raise ConfigError(
+            f"eval.flow_steps {c.flow_steps}, eval.noise {c.noise}: the server samples with {meta['flow_steps']} "
+            f"Euler steps and noise {meta.get('noise')}; start it with --eval.flow_steps {c.flow_steps} "
+            f"--eval.noise {c.noise}"
+        )
 
 
 def _timing_summary(timings: list[dict]) -> dict:

@@ -133,7 +133,7 @@ def test_finetune_stores_its_snapshots_and_eval_loads_one(budget_policy, finetun
     # the eval's knobs reach the loaded policy: zero noise is one chunk for any seed, and the snapshot acts otherwise
     mean10 = load_policy(store, art, snapshot_step=10, noise=0.0, flow_steps=3)
     assert mean10.model.flow.steps == 3 and mean10.model.flow.noise_scale == 0.0
-    assert load_policy(store, art).model.flow.steps == 10  # the trained policy's own (finetune.flow_steps)
+    assert load_policy(store, art).model.flow.steps == 10  # the policy's own (finetune.val_flow_steps)
     px = mean10.image_size
     frames = np.random.default_rng(0).integers(0, 256, (2, 2, px, px, 3), dtype=np.uint8)
     text = ["put the spoon on the towel"] * 2

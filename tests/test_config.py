@@ -43,7 +43,13 @@ def test_paper_preset_carries_published_hyperparameters():
         0.02,
     )
     ft = C.preset("paper").finetune
-    assert (ft.optim.lr, ft.run.batch_size, ft.flow_steps, ft.time_beta_a, ft.time_beta_b) == (4e-4, 512, 10, 1.5, 1.0)
+    assert (ft.optim.lr, ft.run.batch_size, ft.val_flow_steps, ft.time_beta_a, ft.time_beta_b) == (
+        4e-4,
+        512,
+        10,
+        1.5,
+        1.0,
+    )
     assert (ft.run.steps, ft.num_demos, C.preset("paper").collect.demo_episodes) == (12_000, 100, 100)  # SIMPLER
     assert C.preset("paper").data.horizon == 14
 
@@ -100,6 +106,14 @@ def test_int_accepts_underscores_and_float_accepts_ints():
         ("latent.stream", "1", "latent.stream: unknown key (did you mean latent.runtime.stream?)"),
         ("finetune.head", "ar", "finetune.head: unknown key (did you mean finetune.model.head?)"),
         ("pretrain.model.dpth", "1", "pretrain.model.dpth: unknown key (did you mean pretrain.model.depth?)"),
+        # a key that left the schema names where its job went (issue 40: inference steps are the eval's)
+        (
+            "finetune.flow_steps",
+            "20",
+            "finetune.flow_steps: no longer a key; it became eval.flow_steps (Euler steps at inference: the eval's, "
+            "the server's) and finetune.val_flow_steps (the finetune validation's)",
+        ),
+        ("finetune.val_flow_steps", "0", "finetune.val_flow_steps: 0; expected at least 1"),
         (
             "latent.frames.x",
             "1",
@@ -326,7 +340,13 @@ CHANGED = {
 }
 
 
+# Flat keys renamed since: the inference steps became the eval's (issue 40); the finetune keeps its validation's.
+RENAMED = {"finetune.flow_steps": "finetune.val_flow_steps"}
+
+
 def _new_key(section: str, name: str) -> str:
+    if f"{section}.{name}" in RENAMED:
+        return RENAMED[f"{section}.{name}"]
     part = next((p for p, names in MOVED.get(section, {}).items() if name in names.split()), None)
     return f"{section}.{part}.{name}" if part else f"{section}.{name}"
 

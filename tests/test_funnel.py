@@ -13,7 +13,7 @@ from evals import scoring
 from evals.closed_loop import EpisodeSpec, ExpertPolicy, LoopConfig, evaluate, hold_still
 from vipra_jax import config as C
 from vipra_jax.envs import tasks as T
-from vipra_jax.loaders.policy import inference_settings, make_head
+from vipra_jax.loaders.policy import inference_flow, make_head
 from vipra_jax.models.fm_head import FlowMatching
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_action_head import ActionShape
@@ -226,9 +226,9 @@ def test_the_euler_step_count_changes_the_chunk():
 
 
 def test_the_eval_choice_wins_over_the_trained_settings():
-    trained = {"flow": FlowMatching(steps=10), "future_frame_weight": 1.0}
-    assert inference_settings(trained)["flow"] == FlowMatching(steps=10)
-    assert inference_settings(trained, 20, 0.0)["flow"] == FlowMatching(steps=20, noise_scale=0.0)
+    trained = FlowMatching(beta_a=2.0, steps=7)
+    assert inference_flow(trained) == trained  # 0: the policy's own steps
+    assert inference_flow(trained, 20, 0.0) == FlowMatching(beta_a=2.0, steps=20, noise_scale=0.0)
     cfg = C.override(C.preset("tiny"), {"eval.flow_steps": 0, "eval.noise": 0.0, "eval.execute_steps": 14})
     assert (cfg.eval.flow_steps, cfg.eval.noise) == (0, 0.0)
     with pytest.raises(C.ConfigError, match="eval.flow_steps: -1"):

@@ -64,7 +64,11 @@ def test_no_runtime_key_reaches_any_id():
         # what every FM policy shares: the demos, the chunk, the flow
         ("finetune.num_demos", 2, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
         ("finetune.model.action_chunk", 7, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
-        ("finetune.flow_steps", 20, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
+        # the validation's Euler steps are the policy artifact's (its eval.json); inference's are the eval's only
+        ("finetune.val_flow_steps", 20, {"finetune", "finetune_scratch", "finetune_visuomotor"}),
+        ("eval.flow_steps", 4, {"eval", "eval_scratch", "eval_visuomotor"}),
+        ("eval.noise", 0.0, {"eval", "eval_scratch", "eval_visuomotor"}),
+        ("eval.execute_steps", 14, {"eval", "eval_scratch", "eval_visuomotor"}),
         # the baseline's own part reaches its id only
         ("finetune.visuomotor.proprio", True, {"finetune_visuomotor"}),
         ("finetune.visuomotor.widths", (8, 16, 32), {"finetune_visuomotor"}),

@@ -371,7 +371,10 @@ class FinetuneConfig:
     runtime: TrainRuntime = _part(TrainRuntime)
     future_frame_weight: float = 1.0
     num_demos: int = 4  # training demos used (the first n of the artifact's training split), 0 = all
-    flow_steps: int = 10  # Euler steps at inference
+    # Euler steps of the chunks the stage's own validation samples (`eval.json`, `val/*` metrics: the artifact's,
+    # so in its id). Inference is the eval's choice (`eval.flow_steps`, `vipra serve --eval.flow_steps`); this is
+    # only its default there ("the policy's own"). Training never integrates
+    val_flow_steps: int = 10
     # start from the pretrain artifact's snapshot at this step (pretrain.run.snapshot_steps); 0: its final weights.
     # The pretraining budget curve: one pretrain run, a finetune from each snapshot
     pretrain_step: int = 0
@@ -402,7 +405,9 @@ class EvalConfig:
     smoothness_episodes: int = 16  # executed action sequences kept in `actions.npz` for the smoothness figure
     # Eval-time knobs, never retraining (`vipra_jax.loaders.policy.load_policy`; the eval's choice wins):
     snapshot_step: int = 0  # the finetune snapshot to evaluate (one of finetune.run.snapshot_steps); 0: the final
-    flow_steps: int = 0  # FM Euler steps at sampling; 0: the policy's own (finetune.flow_steps)
+    # FM Euler steps at sampling; 0: the policy's own, the steps its validation used (`finetune.val_flow_steps`;
+    # `finetune.flow_steps` in the manifest of a policy built before that field was renamed)
+    flow_steps: int = 0
     noise: float = 1.0  # FM initial-noise scale: 1 samples, 0 integrates from zero noise (the mean action)
     # The funnel (`vipra_jax.envs.metrics.funnel_step`): reached = TCP within `reach_distance` m of the source's
     # centre of mass; lifted = grasped with the source `lift_height` m above where it settled
@@ -510,7 +515,16 @@ def _suggestion(key: str) -> str | None:
     return None
 
 
+# Keys that left the schema, and where their job went (a command line or script of before gets the answer).
+_MOVED = {
+    "finetune.flow_steps": "eval.flow_steps (Euler steps at inference: the eval's, the server's) and "
+    "finetune.val_flow_steps (the finetune validation's)",
+}
+
+
 def _unknown(key: str, level: str, cls: type) -> ConfigError:
+    if key in _MOVED:
+        return ConfigError(f"{key}: no longer a key; it became {_MOVED[key]}")
     best = _suggestion(key)
     hint = f" (did you mean {best}?)" if best else ""
     names = ", ".join(f"{n}.*" if _is_part(tp) else n for n, tp in _fields(cls).items() if n != "preset")
@@ -651,6 +665,7 @@ _LEAF_BOUNDS: dict[str, tuple[float, float, str]] = {
 }
 _KEY_BOUNDS: dict[str, tuple[float, float, str]] = {
     "eval.flow_steps": (0, INT_MAX, "0 (the policy's own) or more"),
+    "finetune.val_flow_steps": _AT_LEAST_1,
     "eval.reach_distance": (0.0, math.inf, "greater than 0"),
     "eval.lift_height": (0.0, math.inf, "greater than 0"),
     "collect.max_steps": (1, INT_MAX, "from 1 to 2**31 - 1"),  # eval.max_steps 0 means SIMPLER's lengths

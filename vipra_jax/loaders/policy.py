@@ -8,14 +8,19 @@
   `action.json`, `action_stats.json`, the head's own files such as AR's `bins.json`, BPE's `text_tokenizer.json`);
 - `visuomotor_shape(cfg, image_size, text_vocab)` / `visuomotor_head_from_config(...)` / `visuomotor_files(...)`:
   the same for the pixel baseline (`finetune_visuomotor`, models/visuomotor_head.py);
-- `load_policy(store, art, ...)`: the `Policy` of such an artifact (its final weights or a snapshot's), with the
-  eval-time sampling knobs (`eval.flow_steps`, `eval.noise`) winning over the artifact's training settings.
+- `load_policy(store, art, ...)`: the `Policy` of such an artifact (its final weights or a snapshot's), sampled
+  with the eval's knobs (`eval.flow_steps`, `eval.noise`: the eval's, the server's or the offline diagnostics'
+  settings, never the finetune id's); what it reads of the artifact's own config it reads from the manifest's
+  recorded keys (`recorded_flow`), never by rebuilding a whole `Config`;
+- `sampling_knobs(argv, prog)`: those two knobs from a command line that has no plan (`vipra serve`,
+  `python -m evals.policy_offline`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 
 import numpy as np
 from flax import nnx
@@ -88,10 +93,28 @@ def fit_bins(cfg: Config, actions: Float[np.ndarray, "N A"]) -> ActionBins | Non
 
 
 def training_settings(cfg: Config) -> dict:
-    """The `finetune` section's settings that are not architecture (not in `action.json`)."""
+    """The `finetune` section's settings that are not architecture (not in `action.json`): the flow's time
+    distribution (training) and the Euler steps the stage's validation samples with (`finetune.val_flow_steps`)."""
     c = cfg.finetune
-    flow = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min, c.flow_steps)
+    flow = FlowMatching(c.time_beta_a, c.time_beta_b, c.sigma_min, c.val_flow_steps)
     return {"flow": flow, "future_frame_weight": c.future_frame_weight}
+
+
+def recorded_flow(art: Artifact) -> FlowMatching:
+    """The flow settings a policy artifact's manifest records (its `finetune` keys): the time distribution it was
+    trained with and its own Euler steps, `finetune.val_flow_steps` (`finetune.flow_steps` in a manifest written
+    before the rename: the same steps, then also the default at inference)."""
+    ft = art.config.get("finetune", {})
+    steps = ft.get("val_flow_steps", ft.get("flow_steps"))
+    if steps is None:
+        raise ConfigError(
+            f"{art.stage}/{art.id}: its manifest's config records neither finetune.val_flow_steps nor "
+            "finetune.flow_steps; expected a policy artifact (finetune, finetune_scratch, finetune_visuomotor)"
+        )
+    d = FlowMatching()
+    return FlowMatching(
+        ft.get("time_beta_a", d.beta_a), ft.get("time_beta_b", d.beta_b), ft.get("sigma_min", d.sigma_min), int(steps)
+    )
 
 
 def head_from_config(cfg: Config, video: VideoModelShape, seed: int, bins: ActionBins | None = None) -> VideoActionHead:
@@ -112,11 +135,12 @@ def policy_files(model: VideoActionHead, stats: ActionStats, bpe: BPETokenizer |
     return files
 
 
-def inference_settings(settings: dict, flow_steps: int = 0, noise: float = 1.0) -> dict:
-    """`training_settings` with the eval's sampling choices: `flow_steps` Euler steps (0: the trained policy's own)
-    and initial-noise scale `noise` (FM; the AR head decodes greedily and reads neither)."""
-    flow = settings["flow"]
-    return {**settings, "flow": dataclasses.replace(flow, steps=flow_steps or flow.steps, noise_scale=noise)}
+def inference_flow(flow: FlowMatching, flow_steps: int = 0, noise: float = 1.0) -> FlowMatching:
+    """`flow` with the eval's sampling choices: `flow_steps` Euler steps (0: the policy's own, `flow.steps`) and
+    initial-noise scale `noise` (FM; the AR head decodes greedily and reads neither)."""
+    if flow_steps < 0:
+        raise ConfigError(f"eval.flow_steps: {flow_steps}; expected 0 (the policy's own) or more")
+    return dataclasses.replace(flow, steps=flow_steps or flow.steps, noise_scale=noise)
 
 
 def visuomotor_shape(cfg: Config, image_size: int, text_vocab: int) -> VisuomotorShape:
@@ -159,8 +183,7 @@ def visuomotor_files(model: VisuomotorHead, stats: ActionStats, bpe: BPETokenize
 
 def _load_visuomotor(art: Artifact, snapshot_step: int, flow_steps: int, noise: float) -> Policy:
     shape = VisuomotorShape.from_json(art.file("visuomotor.json").read_text())
-    trained = training_settings(config_lib.from_dict(art.manifest["config"]))
-    flow = inference_settings(trained, flow_steps, noise)["flow"]
+    flow = inference_flow(recorded_flow(art), flow_steps, noise)
     model = load_npz_model(
         lambda: VisuomotorHead(shape, flow=flow, rngs=nnx.Rngs(0)),
         art.file(weights_name(art, snapshot_step, "eval.snapshot_step")),
@@ -174,21 +197,39 @@ def load_policy(
     store: Store, art: Artifact, *, snapshot_step: int = 0, flow_steps: int = 0, noise: float = 1.0
 ) -> Policy:
     """The `Policy` of a `finetune`/`finetune_scratch` artifact (its tokenizer is found through its inputs): its
-    weights at `snapshot_step` (0: final), sampled with `flow_steps` Euler steps (0: as trained) from initial
-    noise scaled by `noise` (`inference_settings`); a `finetune_visuomotor` artifact is the pixel baseline (no
-    tokenizer)."""
+    weights at `snapshot_step` (0: final), sampled with `flow_steps` Euler steps (0: the policy's own,
+    `recorded_flow`) from initial noise scaled by `noise` (`inference_flow`); a `finetune_visuomotor` artifact is the
+    pixel baseline (no tokenizer)."""
     if "visuomotor.json" in art.files:
         return _load_visuomotor(art, snapshot_step, flow_steps, noise)
     shape = video_shape_from_json(art.file("model.json").read_text())
     action = ActionShape(**json.loads(art.file("action.json").read_text()))
     bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None
-    trained = training_settings(config_lib.from_dict(art.manifest["config"]))
-    settings = inference_settings(trained, flow_steps, noise)
+    flow = inference_flow(recorded_flow(art), flow_steps, noise)
+    # a training-only weight, kept as recorded so the loaded head is the trained one in every setting
+    future_frame_weight = float(art.config.get("finetune", {}).get("future_frame_weight", 1.0))
     model = load_npz_model(
-        lambda: make_head(shape, action, rngs=nnx.Rngs(0), bins=bins, **settings),
+        lambda: make_head(
+            shape, action, rngs=nnx.Rngs(0), bins=bins, flow=flow, future_frame_weight=future_frame_weight
+        ),
         art.file(weights_name(art, snapshot_step, "eval.snapshot_step")),
     )
     tokenizer = load_tokenizer(store.find(f"tokenizer/{art.manifest['inputs']['tokenizer']}"))
     bpe = BPETokenizer(art.file("text_tokenizer.json").read_text()) if shape.text_encoder == "bpe" else None
     stats = ActionStats.from_json(art.file("action_stats.json").read_text())
     return Policy(model, tokenizer, stats, TextRows(shape.text_encoder, shape.text_len, bpe))
+
+
+# the config keys a server or a diagnostic takes: the eval's inference knobs
+SAMPLING_KEYS = ("eval.flow_steps", "eval.noise")
+
+
+def sampling_knobs(argv: Sequence[str], prog: str) -> tuple[config_lib.EvalConfig, list[str]]:
+    """(the `eval` section with `--eval.flow_steps` / `--eval.noise` applied, the other arguments); any other
+    config key is refused (a server or a diagnostic has no plan, so only the sampling knobs mean anything)."""
+    for arg in argv:
+        key = arg[2:].partition("=")[0] if arg.startswith("--") else ""
+        if key == "preset" or ("." in key and key not in SAMPLING_KEYS):
+            raise ConfigError(f"{prog}: --{key}: expected only the inference knobs {', '.join(SAMPLING_KEYS)}")
+    cfg, rest = config_lib.parse_args(argv)
+    return cfg.eval, rest

@@ -31,7 +31,7 @@ class FlowMatching:
     beta_a: float = 1.5
     beta_b: float = 1.0
     sigma_min: float = 0.001
-    steps: int = 10  # Euler steps at inference (`finetune.flow_steps`; `eval.flow_steps` overrides it)
+    steps: int = 10  # Euler steps at sampling (`eval.flow_steps`; the validation's: `finetune.val_flow_steps`)
     # Scale of the initial noise x_0 at inference (`eval.noise`): 1 samples the chunk, 0 integrates from x_0 = 0,
     # the deterministic chunk at the centre of the noise distribution ("the mean action")
     noise_scale: float = 1.0
