@@ -14,6 +14,7 @@ PACKAGES = ("vipra_jax", "stages", "evals", "benchmarks")
 TOP_MODULES = {
     "vipra_jax": "root",
     "vipra_jax.warp_notice": "root",
+    "vipra_jax.weights": "root",
     "vipra_jax.config": "config",
     "vipra_jax.presets": "config",
     "vipra_jax.artifacts": "store",

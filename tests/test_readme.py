@@ -155,7 +155,7 @@ def test_make_clean_names_the_caches_it_leaves(tmp_path):
     )
     assert lpips.exists() and xla.exists()  # outside the checkout: named, not removed
     assert f"clean: left JAX's compile cache {xla}" in out.stdout
-    assert f"clean: left the LPIPS weights in {lpips}" in out.stdout
+    assert f"clean: left the LPIPS and MiniLM weights in {lpips}" in out.stdout
     inside = {**env, "JAX_COMPILATION_CACHE_DIR": str(work / ".xla_cache")}
     out = subprocess.run(args, cwd=work, env=inside, capture_output=True, text=True, timeout=60)
     assert "compile cache" not in out.stdout  # the checkout's own cache is simply emptied
