@@ -246,7 +246,7 @@ def test_a_one_step_policy_returns_chunks_of_one_and_replans_every_step():
         codes_per_transition=4,
         latent_chunk=1,
     )
-    model = make_head(video, ActionShape(horizon=1), rngs=nnx.Rngs(0), flow=FlowMatching(steps=2))
+    model = make_head(video, ActionShape(action_chunk=1), rngs=nnx.Rngs(0), flow=FlowMatching(steps=2))
     tok = VQTokenizer(TokenizerShape(image_size=16, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
     stats = ActionStats((0.0,) * 6 + (0.0,), (0.01,) * 6 + (1.0,))
     policy = Policy(model, tok, stats, TextRows("bpe", 6, bpe))

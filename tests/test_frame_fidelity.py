@@ -31,7 +31,9 @@ def renders():
 
 @pytest.fixture(scope="module")
 def tokenizer():
-    return VQTokenizer(TokenizerShape(SIZE, 8, 4, (4, 4, 4), 1), rngs=nnx.Rngs(0))
+    return VQTokenizer(
+        TokenizerShape(image_size=SIZE, channels=8, downsample=4, levels=(4, 4, 4), res_blocks=1), rngs=nnx.Rngs(0)
+    )
 
 
 def _through_episode(tmp_path, frames, fmt):

@@ -14,7 +14,10 @@ PACKAGES = ("vipra_jax", "stages", "evals", "benchmarks")
 TOP_MODULES = {
     "vipra_jax": "root",
     "vipra_jax.warp_notice": "root",
+    "vipra_jax.fields": "fields",
+    "vipra_jax.architecture": "fields",
     "vipra_jax.config": "config",
+    "vipra_jax.config_cli": "config",
     "vipra_jax.presets": "config",
     "vipra_jax.artifacts": "store",
     "vipra_jax.code_version": "store",
@@ -104,10 +107,11 @@ def layering_violations(root: Path, allowed: dict[str, set[str]]) -> list[str]:
 
 def test_the_layer_table_names_every_layer_once():
     allowed = allowed_imports(ROOT / "docs" / "architecture.md")
-    layers = {"root", "config", "store", *SUBPACKAGES, "stages", "evals", "benchmarks"}
+    layers = {"root", "fields", "config", "store", *SUBPACKAGES, "stages", "evals", "benchmarks"}
     assert set(allowed) == layers
     assert all(deps <= layers for deps in allowed.values())
-    assert allowed["models"] == allowed["registry"] == {"root"} and allowed["policy"] == {"root", "models"}
+    assert allowed["registry"] == allowed["fields"] == {"root"} and allowed["models"] == {"root", "fields"}
+    assert allowed["policy"] == {"root", "models"}
     assert allowed["envs"] == {"root", "registry"} and "registry" in allowed["config"] & allowed["store"]
     assert "stages" not in allowed["evals"] | allowed["benchmarks"]
 

@@ -59,8 +59,8 @@ def test_the_pixels_change_the_chunk_when_the_tokens_are_fixed_and_only_with_the
 
     bins = ActionBins.fit(np.random.default_rng(0).normal(size=(500, 7)), 256) if kind == "ar" else None
     obs, key = _obs(), jax.random.key(3)
-    with_pixels = make_head(VIDEO, ActionShape(kind=kind, **PIXELS), rngs=nnx.Rngs(0), bins=bins)
-    without = make_head(VIDEO, ActionShape(kind=kind), rngs=nnx.Rngs(0), bins=bins)
+    with_pixels = make_head(VIDEO, ActionShape(head=kind, **PIXELS), rngs=nnx.Rngs(0), bins=bins)
+    without = make_head(VIDEO, ActionShape(head=kind), rngs=nnx.Rngs(0), bins=bins)
     sample = jax.jit(lambda m, o: m.sample_actions(key, o))
     a, b = sample(with_pixels, obs), sample(with_pixels, _other_images(obs))
     assert a.shape == (2, 14, 7) and np.isfinite(np.asarray(a)).all()
@@ -170,7 +170,7 @@ def test_without_the_encoder_no_pixel_key_reaches_an_id_or_action_json():
     old = {"action_attention", "action_dim", "bins", "dropout", "future_frame_loss", "horizon", "kind"}
     assert set(json.loads(ActionShape().to_json())) == old
     shape = ActionShape(**PIXELS)
-    assert ActionShape(**json.loads(shape.to_json())) == shape
+    assert ActionShape.from_json(shape.to_json()) == shape
 
 
 # ------------------------------------------------------------------------------------------------ the stage

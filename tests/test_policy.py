@@ -49,7 +49,7 @@ def _model(**action) -> VideoActionHead:
 
 
 def test_the_factory_picks_the_head_and_both_share_the_interface():
-    fm, ar = _model(), _model(kind="ar")
+    fm, ar = _model(), _model(head="ar")
     assert type(fm) is FlowMatchingHead and type(ar) is BinnedHead
     assert (fm.action_tokens, ar.action_tokens) == (14, 98)
     # the video model's parameters come first from the same rngs: both heads start from the same video weights
@@ -60,13 +60,13 @@ def test_the_factory_picks_the_head_and_both_share_the_interface():
         loss, m = model.compute_loss(jax.random.key(0), obs.replace(future=None), actions)
         assert term in m and float(loss) == float(m["loss"]) and np.isfinite(float(loss))
     with pytest.raises(Exception, match="finetune.model.head"):
-        make_head(VIDEO, ActionShape(kind="diffusion"), rngs=nnx.Rngs(0))
+        make_head(VIDEO, ActionShape(head="diffusion"), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="needs its action bins"):
         ar.sample_actions(jax.random.key(0), obs)
 
 
 def test_specs_describe_the_batches_the_models_read():
-    for model in (_model(), _model(kind="ar", future_frame_loss=True)):
+    for model in (_model(), _model(head="ar", future_frame_loss=True)):
         spec_obs, spec_act = model.inputs_spec(3)
         obs, actions = fake(spec_obs), fake(spec_act)
         check((obs, actions), (spec_obs, spec_act))
@@ -140,14 +140,14 @@ def test_action_block_masks():
     assert np.array_equal(m[8:, 8:], np.tril(np.ones((14, 14), bool)))
     bidir = _model(action_attention="bidirectional")
     assert np.asarray(bidir.training_mask(1, 5, 0)[0])[5:, 5:].all()
-    ar = _model(kind="ar", action_attention="bidirectional")  # AR decodes left to right whatever the setting
+    ar = _model(head="ar", action_attention="bidirectional")  # AR decodes left to right whatever the setting
     assert np.array_equal(np.asarray(ar.training_mask(1, 5, 0)[0])[5:, 5:], np.tril(np.ones((98, 98), bool)))
 
 
 def test_ar_decoding_equals_teacher_forced_argmax_and_samples_the_bin_values():
     r = np.random.default_rng(0)
     bins = ActionBins.fit(r.normal(size=(500, 7)), 256)
-    model = make_head(VIDEO, ActionShape(kind="ar"), rngs=nnx.Rngs(0), bins=bins)
+    model = make_head(VIDEO, ActionShape(head="ar"), rngs=nnx.Rngs(0), bins=bins)
     obs = _obs()
     tokens = jax.jit(lambda m, o: m.decode(o))(model, obs)
     assert tokens.shape == (2, 98)
@@ -158,11 +158,11 @@ def test_ar_decoding_equals_teacher_forced_argmax_and_samples_the_bin_values():
     np.testing.assert_array_equal(np.asarray(a), bins.decode(np.asarray(tokens).reshape(2, 14, 7)))
     assert model.head_files() == {"bins.json": bins.to_json()}
     with pytest.raises(ValueError, match="action bins: 7 dimensions x 256 bins, the head has 7 x 64"):
-        make_head(VIDEO, ActionShape(kind="ar", bins=64), rngs=nnx.Rngs(0), bins=bins)
+        make_head(VIDEO, ActionShape(head="ar", bins=64), rngs=nnx.Rngs(0), bins=bins)
 
 
 def _sp3(kind="fm"):
-    return _model(kind=kind, future_frame_loss=True)
+    return _model(head=kind, future_frame_loss=True)
 
 
 def test_sp3_generates_the_future_frame_greedily_before_the_actions():
@@ -221,7 +221,7 @@ def test_fm_time_sampling_and_loss_terms():
     heavy = make_head(VIDEO, ActionShape(future_frame_loss=True), rngs=nnx.Rngs(0), future_frame_weight=3.0)
     _, m3 = make_loss_fn()(heavy, _batch(), 0, jax.random.key(0), None)
     np.testing.assert_allclose(float(m3["loss"]), float(m["fm"] + 3 * m["ce/future"]), rtol=1e-6)
-    ar = _model(kind="ar")
+    ar = _model(head="ar")
     _, m = make_loss_fn()(ar, _batch(), 0, jax.random.key(0), None)
     assert set(m) == {"ce/actions", "acc/actions", "loss"} and abs(float(m["loss"]) - np.log(256)) < 0.5
 

@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from vipra_jax.config import Config, override
+from vipra_jax.config import Config
+from vipra_jax.config_cli import override
 
 
 def _preset(name: str, keys: Mapping[str, Any]) -> Config:

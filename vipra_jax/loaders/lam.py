@@ -28,5 +28,5 @@ def build_lam(cfg: Config, seed: int) -> LatentActionModel:
 
 def load_lam(art: Artifact) -> LatentActionModel:
     """The trained model of a `latent` artifact."""
-    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))
+    shape = LAMShape(**json.loads(art.file("lam.json").read_text()))  # its keys are the shape's fields
     return load_npz_model(lambda: LatentActionModel(shape, rngs=nnx.Rngs(0)), art.file("params.npz"))

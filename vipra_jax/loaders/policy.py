@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import numpy as np
 from flax import nnx
@@ -51,8 +50,7 @@ def action_shape(cfg: Config) -> ActionShape:
                 f"finetune.model.pixel_groups: {m['pixel_groups']} does not divide pixel_widths entry {bad[0]} "
                 "(every entry of pixel_widths must be a multiple of it)"
             )
-    # the shape's names: its kind is the head, its horizon the chunk (`action.json` of every artifact keeps them)
-    return ActionShape(kind=m.pop("head"), horizon=m.pop("action_chunk"), action_dim=cfg.data.action_dim, **m)
+    return ActionShape(action_dim=cfg.data.action_dim, **m)
 
 
 HEADS: dict[str, type[VideoActionHead]] = {"fm": FlowMatchingHead, "ar": BinnedHead}
@@ -180,7 +178,7 @@ def load_policy(
     if "visuomotor.json" in art.files:
         return _load_visuomotor(art, snapshot_step, flow_steps, noise)
     shape = video_shape_from_json(art.file("model.json").read_text())
-    action = ActionShape(**json.loads(art.file("action.json").read_text()))
+    action = ActionShape.from_json(art.file("action.json").read_text())
     bins = ActionBins.from_json(art.file("bins.json").read_text()) if "bins.json" in art.files else None
     trained = training_settings(config_lib.from_dict(art.manifest["config"]))
     settings = inference_settings(trained, flow_steps, noise)

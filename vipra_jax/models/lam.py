@@ -22,6 +22,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
+from vipra_jax.architecture import LatentModelConfig
+from vipra_jax.fields import AtLeast1, check_fields
 from vipra_jax.models import nsvq
 from vipra_jax.models.layers import GEGLU
 from vipra_jax.models.optical_flow import FlowConfig, flow_consistency_loss
@@ -41,29 +43,10 @@ RESTART_POOL_PER_CODE = 4  # latents kept per code for data-dependent restarts
 
 
 @dataclass(frozen=True)
-class LAMShape:
-    """`config.LatentModelConfig`'s fields (the `latent.model` part) plus the frame size, field for field, so models/
-    does not import config."""
+class LAMShape(LatentModelConfig):
+    """The `latent.model` part (`vipra_jax.architecture`, where each field is declared) plus the frame size."""
 
-    image_size: int = 64
-    patch_size: int = 8
-    dim: int = 64
-    vit_depth: int = 1
-    vit_heads: int = 2
-    vit_registers: int = 0
-    enc_depth: int = 1
-    dec_depth: int = 1
-    heads: int = 4
-    dim_head: int = 16
-    quant_dim: int = 32
-    codebook_size: int = 8
-    code_grid: int = 2
-    peg: bool = True
-    decoder_context: str = "clip"  # "clip": causal over frames 0..t; "previous": frame t alone
-    time_padding: str = "zeros"  # PEG and code-grid convs along time: "zeros" (official), "replicate", "none" (1x3x3)
-    quantize_delta: bool = False  # quantise the encoder's token change t -> t+1 (LAPA) instead of frame t+1's tokens
-    residual_decoder: bool = False  # predict frame t+1 as frame t + a zero-initialised correction
-    attention: str = "xla"  # the ST-transformers' attention kernel (vipra_jax.models.attention)
+    image_size: AtLeast1 = 64  # data.image_size
 
     @property
     def grid(self) -> int:
@@ -74,10 +57,7 @@ class LAMShape:
         return self.code_grid**2
 
     def __post_init__(self):
-        if self.decoder_context not in ("clip", "previous"):
-            raise ValueError(f"latent.model.decoder_context: 'clip' or 'previous', got {self.decoder_context!r}")
-        if self.time_padding not in ("zeros", "replicate", "none"):
-            raise ValueError(f"latent.model.time_padding: 'zeros', 'replicate' or 'none', got {self.time_padding!r}")
+        check_fields(self, "latent.model")  # the rules its fields carry, for a shape read from lam.json
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"latent.model.patch_size: data.image_size {self.image_size} is not a multiple of {self.patch_size}"

@@ -21,13 +21,14 @@ import abc
 import dataclasses
 import json
 from dataclasses import dataclass
-from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
+from vipra_jax.architecture import ActionModelConfig
+from vipra_jax.fields import AtLeast1, check_fields
 from vipra_jax.models import sampling
 from vipra_jax.models.action_norm import ActionBins
 from vipra_jax.models.batch import Actions, Observation, spec
@@ -36,32 +37,29 @@ from vipra_jax.models.pixel_encoder import PixelEncoderShape, PixelTokens
 from vipra_jax.models.transformer import KVCache, extend_cache
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
 
+# `action.json` predates the config part's names: its head is `kind`, its chunk `horizon` (every artifact keeps them)
+_FILE_NAMES = {"head": "kind", "action_chunk": "horizon"}
+
 
 @dataclass(frozen=True)
-class ActionShape:
-    kind: Literal["fm", "ar"] = "fm"  # the head: flow matching or autoregressive bins
-    horizon: int = 14  # actions per chunk (`finetune.model.action_chunk`; 1 is the -AC ablation)
-    action_dim: int = 7
-    bins: int = 256  # AR only
-    action_attention: Literal["causal", "bidirectional"] = "causal"  # FM only; AR decodes left to right
-    future_frame_loss: bool = (
-        False  # +SP3: the future frame before the actions (CE in training, generated at inference)
-    )
-    dropout: float = 0.1
-    # pixels beside the tokens (`finetune.model.pixel_*`, models/pixel_encoder.py): "resnet" adds `pixel_tokens`
-    # prefix tokens after frame t's, read from `Observation.images`; "none" is the token-only prefix
-    pixel_encoder: Literal["none", "resnet"] = "none"
-    pixel_tokens: int = 4
-    pixel_widths: tuple[int, ...] = (8, 16)
-    pixel_blocks: int = 1
-    pixel_groups: int = 4
-    pixel_stem_stride: int = 1
-    pixel_keypoints: int = 16
+class ActionShape(ActionModelConfig):
+    """The `finetune.model` part (`vipra_jax.architecture`, where each field is declared) plus the action size."""
+
+    action_dim: AtLeast1 = 7  # data.action_dim
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pixel_widths", tuple(self.pixel_widths))  # JSON gives a list; a shape is hashable
-        if self.pixel_encoder not in ("none", "resnet"):
-            raise ValueError(f"action shape: pixel_encoder {self.pixel_encoder!r}; expected 'none' or 'resnet'")
+        check_fields(self, "finetune.model")
+
+    @property
+    def kind(self) -> str:
+        """The head (`head`), as `action.json` and the heads' registry name it."""
+        return self.head
+
+    @property
+    def horizon(self) -> int:
+        """Actions per chunk (`action_chunk`), as `action.json` and the closed loop name it."""
+        return self.action_chunk
 
     @property
     def pixels(self) -> PixelEncoderShape | None:
@@ -74,10 +72,16 @@ class ActionShape:
 
     def to_json(self) -> bytes:
         """`action.json`: without the pixel fields when there is no pixel encoder (the file it was before them)."""
-        d = dataclasses.asdict(self)
+        d = {_FILE_NAMES.get(k, k): v for k, v in dataclasses.asdict(self).items()}
         if self.pixel_encoder == "none":
             d = {k: v for k, v in d.items() if not k.startswith("pixel_")}
         return json.dumps(d, indent=1, sort_keys=True).encode()
+
+    @classmethod
+    def from_json(cls, text: str) -> ActionShape:
+        """The shape of an `action.json` (`to_json`'s, old or new: the file's names are the same)."""
+        inverse = {v: k for k, v in _FILE_NAMES.items()}
+        return cls(**{inverse.get(k, k): v for k, v in json.loads(text).items()})
 
 
 class VideoActionHead(nnx.Module, abc.ABC):

@@ -90,7 +90,11 @@ class VisuomotorShape:
     def action(self) -> ActionShape:
         """The chunk as the loop and the reports read it: an FM chunk whose actions all see each other, no dropout."""
         return ActionShape(
-            kind="fm", horizon=self.horizon, action_dim=self.action_dim, action_attention="bidirectional", dropout=0.0
+            head="fm",
+            action_chunk=self.horizon,
+            action_dim=self.action_dim,
+            action_attention="bidirectional",
+            dropout=0.0,
         )
 
 

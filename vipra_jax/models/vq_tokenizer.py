@@ -25,17 +25,18 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
+from vipra_jax.architecture import TokenizerModelConfig
+from vipra_jax.fields import AtLeast1, check_fields
+
 
 @dataclass(frozen=True)
-class TokenizerShape:
-    image_size: int = 64
-    channels: int = 32
-    downsample: int = 8  # image_size / downsample tokens per side
-    levels: tuple[int, ...] = (4, 4, 4)  # FSQ levels per latent channel; codebook = prod(levels)
-    res_blocks: int = 1  # residual blocks per resolution
-    patch: int = 1  # pixels folded into channels per side before the first conv (1: none); divides downsample
+class TokenizerShape(TokenizerModelConfig):
+    """The `tokenizer.model` part (`vipra_jax.architecture`, where each field is declared) plus the frame size."""
+
+    image_size: AtLeast1 = 64  # data.image_size
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "levels", tuple(self.levels))  # JSON gives a list; a shape is hashable
         if self.downsample < 1 or self.downsample & (self.downsample - 1):
             raise ValueError(f"tokenizer: downsample must be a power of 2, got {self.downsample}")
         if self.patch < 1 or self.patch & (self.patch - 1) or self.downsample % self.patch:
@@ -46,8 +47,9 @@ class TokenizerShape:
             raise ValueError(
                 f"tokenizer: image_size {self.image_size} is not divisible by downsample {self.downsample}"
             )
-        if not self.levels or any(lv < 2 for lv in self.levels):
-            raise ValueError(f"tokenizer: levels must be >= 2 each, got {self.levels}")
+        if not self.levels:
+            raise ValueError("tokenizer.model.levels: expected at least one FSQ level")
+        check_fields(self, "tokenizer.model")
 
     def to_json(self) -> bytes:
         """`tokenizer.json`, the shape file of a `tokenizer` artifact (and of the `image_tokens` made with it)."""
@@ -55,8 +57,7 @@ class TokenizerShape:
 
     @classmethod
     def from_json(cls, text: str) -> TokenizerShape:
-        d = json.loads(text)
-        return cls(**{**d, "levels": tuple(d["levels"])})
+        return cls(**json.loads(text))
 
     @property
     def grid(self) -> int:
