@@ -27,6 +27,7 @@ from pathlib import Path
 
 from evals.report import ACTION_NAMES, TABLE_METRICS, TASK_LABELS
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
+from vipra_jax.store_env import add_store_arg
 
 HANDLED = ("table", "policy", "jerk")  # summary keys with a section of their own
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
@@ -459,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m evals.report_html", description=__doc__.split("\n\n")[0])
     p.add_argument("id", nargs="?", default=None, help="report or ablations id (prefix); default: the newest report")
-    p.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
+    add_store_arg(p)
     p.add_argument("--out", default=None, help="the page's path (default reports/<stage>/<id>/report.html)")
     args = p.parse_args(argv)
     try:  # an empty --store or $VIPRA_ARTIFACTS, a missing or damaged store: one line

@@ -30,7 +30,7 @@ from vipra_jax.loaders.video_model import load_pretrained
 from vipra_jax.models.batch import Text
 from vipra_jax.models.text import text_rows
 from vipra_jax.registry.tasks import TASKS as TASK_REGISTRY
-from vipra_jax.store_env import store_from_arg
+from vipra_jax.store_env import add_store_arg, store_from_arg
 from vipra_jax.train.pretrain_objective import pretrain_losses
 
 # Held-out wordings (never seen in training) of each task's instruction: the task registry's `paraphrases`.
@@ -118,7 +118,7 @@ def probe(store: Store, pretrain_id: str, windows_per_case: int = 256) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrain", nargs="+", required=True, help="pretrain artifact ids (e.g. one per text encoder)")
-    ap.add_argument("--store", default=None)
+    add_store_arg(ap)
     ap.add_argument("--windows", type=int, default=256)
     ap.add_argument("--out", default="reports/text_probe.json")
     args = ap.parse_args(argv)

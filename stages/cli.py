@@ -1,4 +1,10 @@
-"""`vipra`: manage the artifact store and check episode files.
+"""`vipra`: one command for the whole project: every stage, evaluation, analysis and benchmark, the store, episodes.
+
+vipra <stage module> [ARGS]             a stage (`vipra latent --help` lists its config keys): the modules of the
+                                        stage registry (vipra_jax/registry/stages.py) and `pipeline`; the same as
+                                        `python -m stages.<module> ARGS`
+vipra <evaluation> [ARGS]               an evaluation or analysis: `python -m evals.<name> ARGS`
+vipra bench <benchmark> [ARGS]          a benchmark script of a checkout: `python benchmarks/<name>.py ARGS`
 
 vipra artifacts ls [--stage S]          one line per artifact, oldest first, with its code version
 vipra artifacts show ID                 the manifest (ID may be a prefix or stage/prefix)
@@ -17,6 +23,8 @@ vipra eval-remote --server ws://H:P      the closed-loop Bridge evaluation throu
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.util
 import json
 import sys
 from collections.abc import Sequence
@@ -28,12 +36,13 @@ from vipra_jax.artifacts import (
     STORE_MARKER,
     Artifact,
     ArtifactCorrupted,
-    ArtifactError,
     GcFailed,
     Store,
 )
 from vipra_jax.code_version import CodeVersion
-from vipra_jax.store_env import DEFAULT_STORE_ENV, store_from_arg
+from vipra_jax.registry.commands import BENCHMARKS, EVALS
+from vipra_jax.registry.stages import STAGES
+from vipra_jax.store_env import add_store_arg, run_command, store_from_arg
 
 LEGACY_NOTE = (
     "built before code versions entered artifact ids: the code that built them is unknown, so no build uses them; "
@@ -264,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="group", required=True)
 
     arts = sub.add_parser("artifacts", help="manage the artifact store")
-    arts.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    add_store_arg(arts)
     asub = arts.add_subparsers(dest="cmd", required=True)
     p = asub.add_parser("ls", help="list artifacts")
     p.add_argument("--stage", default=None)
@@ -291,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("id", help="artifact id (prefix, or stage/prefix)")
     p.add_argument("out", help="output directory (must not exist, or be empty)")
     p.add_argument("--version", choices=("v3.0", "v2.1"), default="v3.0")
-    p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    add_store_arg(p)
     p.set_defaults(fn=_cmd_export)
     sub.add_parser("serve", help="serve a policy over websockets (see `vipra serve --help`)")
     sub.add_parser("eval-remote", help="evaluate a served policy closed-loop (see `vipra eval-remote --help`)")
@@ -309,22 +318,94 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def stage_commands() -> dict[str, str]:
+    """Subcommand -> stage module: one per module of the stage registry with a command line (in pipeline order),
+    and the pipeline."""
+    out = {e.module.rpartition(".")[2]: e.module for e in STAGES if _has_main(e.module)}
+    return {**out, "pipeline": "stages.pipeline"}
+
+
+@functools.cache
+def _has_main(module: str) -> bool:
+    """Whether a module has a command line (`def main`), read from its source so that nothing heavy is imported:
+    `stages.evaluate`'s stages are built through `pipeline` and the make targets, not a `main` of their own."""
+    spec = importlib.util.find_spec(module)
+    return spec is not None and spec.origin is not None and "\ndef main(" in Path(spec.origin).read_text()
+
+
+def _stage_help(module: str) -> str:
+    names = [e.name for e in STAGES if e.module == module]
+    return f"build {', '.join(names)} (`python -m {module}`)" if names else f"`python -m {module}`"
+
+
+def _run_module_main(module: str, prog: str, args: list[str]) -> int:
+    """A module's `main`, as `python -m module args` runs it (with `prog` in its usage line)."""
+    import inspect  # noqa: PLC0415
+
+    saved = sys.argv
+    sys.argv = [prog, *args]
+    try:
+        fn = importlib.import_module(module).main
+        takes_argv = bool(inspect.signature(fn).parameters)  # else it reads sys.argv itself
+        return (fn(args) if takes_argv else fn()) or 0
+    finally:
+        sys.argv = saved
+
+
+def _run_benchmark(name: str, args: list[str]) -> int:
+    """`python benchmarks/<name>.py args`, from this checkout (benchmarks are not installed with the package)."""
+    import runpy  # noqa: PLC0415
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    if not script.is_file():
+        print(f"error: bench {name}: {script} not found (benchmarks run from a checkout)", file=sys.stderr)
+        return 2
+    saved, saved_path = sys.argv, list(sys.path)
+    sys.argv, sys.path = [str(script), *args], [str(script.parent), *sys.path]  # as `python benchmarks/X.py`
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv, sys.path = saved, saved_path
+    return 0
+
+
+def build_command_parser() -> argparse.ArgumentParser:
+    """The top level as `vipra --help` shows it: the store and episode commands and every subcommand that runs
+    another command line (a stage, an evaluation, a benchmark), each with its one line."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, module in stage_commands().items():
+        sub.add_parser(name, help=_stage_help(module), add_help=False)
+    for name, line in EVALS:
+        sub.add_parser(name, help=f"{line} (`python -m evals.{name}`)", add_help=False)
+    bench = sub.add_parser(
+        "bench", help="a benchmark script (`python benchmarks/<name>.py`): " + ", ".join(n for n, _ in BENCHMARKS)
+    )
+    bench.add_argument("name", choices=[n for n, _ in BENCHMARKS])
+    return parser
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["ingest"]:  # its own parser: it takes config overrides (--ingest.camera KEY, --preset P)
+    head, rest = (argv[0], argv[1:]) if argv else ("", [])
+    if head == "ingest":  # its own parser: it takes config overrides (--ingest.camera KEY, --preset P)
         from stages import ingest  # noqa: PLC0415 (pyarrow and OpenCV load only for ingesting)
 
-        return ingest.main(argv[1:])
-    if argv[:1] in (["serve"], ["eval-remote"]):
+        return ingest.main(rest)
+    if head in ("serve", "eval-remote"):
         from stages import serve  # noqa: PLC0415 (JAX and websockets load only for these)
 
-        return (serve.serve_main if argv[0] == "serve" else serve.eval_remote_main)(argv[1:])
-    args = build_parser().parse_args(argv)
-    try:
-        return args.fn(args)
-    except ArtifactError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return (serve.serve_main if head == "serve" else serve.eval_remote_main)(rest)
+    if head in stage_commands():
+        return _run_module_main(stage_commands()[head], f"vipra {head}", rest)
+    if head in dict(EVALS):
+        return _run_module_main(f"evals.{head}", f"vipra {head}", rest)
+    if head == "bench" and rest and rest[0] in dict(BENCHMARKS):
+        return _run_benchmark(rest[0], rest[1:])
+    args = build_command_parser().parse_args(argv)
+    return run_command(lambda: args.fn(args))
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from flax import nnx
 
 from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
-from vipra_jax import config as config_lib
+from vipra_jax import config_cli
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.chunk_batch import chunk_batch
@@ -48,6 +48,7 @@ from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.video_action_head import VideoActionHead
 from vipra_jax.policy.policy import TextRows
+from vipra_jax.store_env import run_command
 from vipra_jax.train.finetune_objective import make_loss_fn, with_augmented_frames
 from vipra_jax.train.run import train_model
 from vipra_jax.train.snapshots import snapshot_name
@@ -241,12 +242,9 @@ def stage_for(cfg: Config) -> Stage:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        cfg, _ = config_lib.parse_args(argv)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return runner_main([stage_for(cfg)], argv, prog="python -m stages.finetune")
+    return run_command(
+        lambda: runner_main([stage_for(config_cli.parse_args(argv)[0])], argv, prog="python -m stages.finetune")
+    )
 
 
 if __name__ == "__main__":

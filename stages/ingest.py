@@ -28,7 +28,7 @@ from vipra_jax.data.lerobot import LeRobotDataset
 from vipra_jax.data.mcap_folder import mcap_episodes, mcap_files
 from vipra_jax.data.video_folder import clips, read_labels
 from vipra_jax.data.video_io import IngestError
-from vipra_jax.store_env import DEFAULT_STORE_ENV, store_from_arg
+from vipra_jax.store_env import add_store_arg, store_from_arg
 
 # The code an ingested artifact is built by: this module and everything it imports (the source readers included).
 CODE = code_lib.of_module(__name__)
@@ -109,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("path")
     p.add_argument("--kind", choices=("videos", "demos"), default="videos")
     for p in sub.choices.values():
-        p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+        add_store_arg(p)
         p.add_argument("--force", action="store_true", help="rebuild even if the store holds this ingest")
     try:
         cfg, rest = config_lib.parse_args(argv)

@@ -38,6 +38,7 @@ from vipra_jax.data.episode import EpisodeError
 from vipra_jax.registry import stages as stage_registry
 from vipra_jax.registry.stages import STAGES as STAGE_REGISTRY
 from vipra_jax.registry.stages import StageEntry
+from vipra_jax.store_env import add_store_arg
 
 Log = Callable[[str], None]
 
@@ -250,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("command", choices=("eval", "report", "ablations", "demo", "repro", "budget"))
     parser.add_argument("--seed", type=seed_arg, default=0)
-    parser.add_argument("--store", default=None, help="artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)")
+    add_store_arg(parser)
     parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
     parser.add_argument("--roles", default="vipra_fm,scratch_fm", help="budget: the policies (report roles)")
     parser.add_argument("--out", default="budget", help="budget: the directory for budget.md/json/png")

@@ -20,11 +20,18 @@ from typing import Any
 
 from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
+from vipra_jax import config_cli
 from vipra_jax.artifacts import MAKE_TARGET, MANIFEST, MANIFEST_DIGEST, Artifact, ArtifactError, Store, artifact_id
 from vipra_jax.code_version import CodeVersion
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import EpisodeError
-from vipra_jax.store_env import DEFAULT_STORE_ENV, default_store, store_from_arg  # noqa: F401 (stages' CLIs use them)
+from vipra_jax.store_env import (  # noqa: F401 (stages' CLIs use them)
+    DEFAULT_STORE_ENV,
+    add_store_arg,
+    default_store,
+    run_command,
+    store_from_arg,
+)
 
 FileContent = bytes | Callable[[Path], None]
 
@@ -241,37 +248,39 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
     names = ", ".join(s.name for s in stages)
     reads = sorted({key for s in stages for key in s.reads})
     roles = sorted({r for s in stages for r in s.inputs})
-    parser = argparse.ArgumentParser(
-        prog=prog or f"python -m stages.{stages[0].name}",
-        description=" ".join(s.doc for s in stages if s.doc) or f"Build the {names} artifact(s).",
-        epilog="Config: --preset {tiny,cpu,small,paper} and dotted overrides at any depth, e.g. --latent.optim.lr 3e-4 "
-        f"or --pretrain.model.depth 12. Config read: {', '.join(reads)}.",
-    )
-    parser.add_argument("--seed", type=seed_arg, default=0, help="PRNG seed (part of the artifact id); default 0")
-    parser.add_argument(
-        "--store", default=None, help=f"artifact store root (default ${DEFAULT_STORE_ENV} or ./artifacts)"
-    )
-    parser.add_argument("--force", action="store_true", help="rebuild even if the artifact exists")
-    parser.add_argument(
-        "--input",
-        action="append",
-        default=[],
-        metavar="ROLE=ID",
-        help=f"input artifact by id (default: latest); roles: {', '.join(roles) or 'none'}",
-    )
-    parser.add_argument(
-        "--lock-timeout",
-        type=float,
-        default=None,
-        metavar="S",
-        help="give up after S seconds waiting for another process's build of the same artifact (default: wait)",
-    )
-    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    parser.add_argument(
-        "--print-code", action="store_true", help="print the code version and the modules it covers, and exit"
-    )
-    try:
-        cfg, rest = config_lib.parse_args(argv)
+
+    def body() -> int:
+        cfg, rest = config_cli.parse_args(argv)
+        sections = sorted({key.partition(".")[0] for key in reads}, key=config_lib.SECTIONS.index)
+        parser = argparse.ArgumentParser(
+            prog=prog or f"python -m stages.{stages[0].name}",
+            description=" ".join(s.doc for s in stages if s.doc) or f"Build the {names} artifact(s).",
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+            epilog="Config: --preset {tiny,cpu,small,paper} and dotted overrides at any depth, e.g. --latent.optim.lr "
+            f"3e-4. Config read: {', '.join(reads)}. The keys of those sections, with the defaults of preset "
+            f"{cfg.preset} (--preset P --help shows P's):\n" + config_cli.key_help(cfg, sections),
+        )
+        parser.add_argument("--seed", type=seed_arg, default=0, help="PRNG seed (part of the artifact id); default 0")
+        add_store_arg(parser)
+        parser.add_argument("--force", action="store_true", help="rebuild even if the artifact exists")
+        parser.add_argument(
+            "--input",
+            action="append",
+            default=[],
+            metavar="ROLE=ID",
+            help=f"input artifact by id (default: latest); roles: {', '.join(roles) or 'none'}",
+        )
+        parser.add_argument(
+            "--lock-timeout",
+            type=float,
+            default=None,
+            metavar="S",
+            help="give up after S seconds waiting for another process's build of the same artifact (default: wait)",
+        )
+        parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+        parser.add_argument(
+            "--print-code", action="store_true", help="print the code version and the modules it covers, and exit"
+        )
         args = parser.parse_args(rest)
         if args.print_config:
             import json  # noqa: PLC0415
@@ -297,9 +306,8 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
             build(s, cfg, args.seed, store, {r: chosen[r] for r in s.inputs if r in chosen}, force=args.force)
             for s in stages
         ]
-    except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    for art in arts:
-        print(art.path)
-    return 0
+        for art in arts:
+            print(art.path)
+        return 0
+
+    return run_command(body, EpisodeError)

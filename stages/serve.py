@@ -24,6 +24,7 @@ from stages.runner import DEFAULT_STORE_ENV, default_store, seed_arg
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import ArtifactError, Store
 from vipra_jax.config import ConfigError
+from vipra_jax.store_env import add_store_arg
 
 API_KEY_ENV = "VIPRA_API_KEY"
 POLICY_STAGES = ("finetune", "finetune_scratch", "finetune_visuomotor")
@@ -55,7 +56,7 @@ def serve_main(argv: Sequence[str]) -> int:
 
     p = argparse.ArgumentParser(prog="vipra serve", description="Serve a finetune artifact over websockets.")
     p.add_argument("--policy", required=True, metavar="ID", help="a finetune or finetune_scratch artifact (prefix)")
-    p.add_argument("--store", default=None, help=f"store root (default ${DEFAULT_STORE_ENV} or ./artifacts)")
+    add_store_arg(p)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: every interface)")
     p.add_argument("--port", type=_port, default=8000)
     p.add_argument("--batch-sizes", type=_sizes, default=(1, 2, 4, 8, 16, 32, 64), help="compiled batch shapes")

@@ -1,4 +1,5 @@
-"""Where the artifact store is when no `--store` is given: `$VIPRA_ARTIFACTS`, else `./artifacts`.
+"""Where the artifact store is when no `--store` is given: `$VIPRA_ARTIFACTS`, else `./artifacts`; and what every
+command line shares: the `--store` option (`add_store_arg`) and the one error handler (`run_command`).
 
 A variable that is set but empty (or only blanks) is an error, never the current directory: `Path('')` is `.`,
 and a store guessed that way would make `gc` act on whatever the working directory holds.
@@ -6,9 +7,13 @@ and a store guessed that way would make `gc` act on whatever the working directo
 
 from __future__ import annotations
 
+import argparse
 import os
+import sys
+from collections.abc import Callable
 
 from vipra_jax.artifacts import ArtifactError, Store
+from vipra_jax.fields import ConfigError
 
 DEFAULT_STORE_ENV = "VIPRA_ARTIFACTS"
 DEFAULT_STORE_DIR = "artifacts"
@@ -33,3 +38,25 @@ def default_store(*, lock_timeout: float | None = None) -> Store:
 def store_from_arg(arg: str | None, *, lock_timeout: float | None = None) -> Store:
     """`--store DIR` if given (an empty one is an error, not the current directory), else the default store."""
     return Store(arg, lock_timeout=lock_timeout) if arg is not None else default_store(lock_timeout=lock_timeout)
+
+
+STORE_HELP = f"artifact store root (default ${DEFAULT_STORE_ENV} or ./{DEFAULT_STORE_DIR})"
+
+
+def add_store_arg(parser: argparse.ArgumentParser, *, what: str = "") -> None:
+    """`--store DIR` as every command takes it (None: the default store; `store_from_arg` resolves it)."""
+    parser.add_argument("--store", default=None, metavar="DIR", help=STORE_HELP + (f"; {what}" if what else ""))
+
+
+# What a command refuses with one line: a config key or value, a missing or bad artifact, a build that is there.
+COMMAND_ERRORS: tuple[type[Exception], ...] = (ConfigError, ArtifactError, FileExistsError)
+
+
+def run_command(body: Callable[[], int | None], *errors: type[Exception]) -> int:
+    """Run a command's body; a refusal (`COMMAND_ERRORS`, plus the command's own `errors`) is one line
+    `error: ...` on stderr and exit status 2, never a traceback."""
+    try:
+        return body() or 0
+    except (*COMMAND_ERRORS, *errors) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
