@@ -15,7 +15,7 @@ from vipra_jax import config as C
 from vipra_jax.loaders.lam import lam_shape
 from vipra_jax.loaders.policy import make_head
 from vipra_jax.loaders.video_model import transformer_shape
-from vipra_jax.models.attention import attend, cudnn_fallback, reference_attention
+from vipra_jax.models.attention import attend, cudnn_fallback, on_even_lengths, reference_attention
 from vipra_jax.models.batch import Observation
 from vipra_jax.models.st_transformer import STTransformer
 from vipra_jax.models.transformer import Transformer, TransformerShape, attention_mask
@@ -102,8 +102,9 @@ def test_cudnn_fallback_rule():
     assert cudnn_fallback((1, 8, 4, 64), 8, bf16, True, on_cuda=False) == "not a CUDA backend"
     assert cudnn_fallback((1, 8, 4, 64), 8, bf16, False) == "not a CUDA backend"  # this machine: CPU
     assert cudnn_fallback((1, 8, 4, 64), 8, bf16, True, on_cuda=True) == ""
-    assert cudnn_fallback((1, 7, 4, 64), 7, bf16, False, on_cuda=True) == ""  # causal, no bias: odd lengths are fine
-    assert "even" in cudnn_fallback((1, 7, 4, 64), 19, bf16, True, on_cuda=True)
+    # odd lengths: padded to even ones by `on_even_lengths`, not a fallback
+    assert cudnn_fallback((1, 7, 4, 64), 7, bf16, False, on_cuda=True) == ""
+    assert cudnn_fallback((1, 7, 4, 64), 19, bf16, True, on_cuda=True) == ""
     assert "float32" in cudnn_fallback((1, 8, 4, 64), 8, f32, False, on_cuda=True)
     assert "head_dim 12" in cudnn_fallback((1, 8, 4, 12), 8, bf16, False, on_cuda=True)
     assert cudnn_fallback((1, 8, 4, 256), 8, bf16, False, on_cuda=True) == ""
@@ -188,3 +189,37 @@ def test_st_transformer_kernels_agree():
     np.testing.assert_array_equal(outs[0], outs[1])
     np.testing.assert_array_equal(outs[2], outs[3])
     assert np.abs(outs[0] - outs[2]).max() > 1e-3  # causal in time changes the encoder's output
+
+
+@pytest.mark.parametrize(
+    ("t", "s", "masked", "causal"),
+    [(7, 7, False, True), (7, 19, True, False), (8, 19, False, False), (7, 8, True, False), (9, 9, True, True)],
+)
+def test_odd_lengths_padded_to_even_give_the_same_attention_and_gradients(t, s, masked, causal):
+    """What the cuDNN path runs: the kernel sees even lengths only, and every real query's output and every input's
+    gradient equal the unpadded call's (here with XLA's kernel, so on the CPU)."""
+    seen = []
+
+    def xla(q, k, v, mask, causal):
+        seen.append((q.shape[1], k.shape[1], None if mask is None else mask.shape[2:]))
+        return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal)
+
+    rng = np.random.default_rng([t, s])
+    q = jnp.asarray(rng.normal(size=(2, t, 4, 16)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(2, s, 2, 16)), jnp.float32) for _ in range(2))
+    mask = jnp.asarray(rng.random((2, 1, t, s)) < 0.7).at[..., 0].set(True) if masked else None
+    padded = on_even_lengths(xla)
+
+    def loss(fn, q, k, v):
+        out = fn(q, k, v, mask, causal)
+        return (out * jnp.arange(out.size, dtype=out.dtype).reshape(out.shape) / out.size).sum(), out
+
+    (_, want), gwant = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2), has_aux=True)(q, k, v)
+    seen.clear()
+    (_, got), ggot = jax.value_and_grad(lambda *a: loss(padded, *a), argnums=(0, 1, 2), has_aux=True)(q, k, v)
+    assert got.shape == (2, t, 4, 16)
+    assert all(a % 2 == 0 and b % 2 == 0 for a, b, _ in seen), seen
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    for g, w in zip(ggot, gwant, strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_allclose(g, w, atol=1e-5)

@@ -11,11 +11,14 @@ prefix and padding.
   reaches the kernel as an additive bias (0 / a large negative), a causal call as the kernel's own causal mask.
 
 `cudnn_fallback` states the rule (docs/design.md, "Attention kernels"): cuDNN runs only on a CUDA backend, with
-bf16/fp16 inputs (an f32 model keeps XLA's path rather than being rounded to bf16 behind its back), a head
-dimension that is a multiple of 8 and at most 256 on Hopper (128 before), and with a mask only when T and S are even
-(cuDNN's backward pass with a bias needs even lengths). A fully masked query row gets the mean of the values from
-XLA (every logit is replaced by the same large negative); cuDNN adds that large negative to logits that are tiny
-beside it, so the row's logits should again be all equal in float32 and give the same mean (benchmarks/
+bf16/fp16 inputs (an f32 model keeps XLA's path rather than being rounded to bf16 behind its back), a head dimension
+that is a multiple of 8 and at most 256 on Hopper (128 before). cuDNN's backward pass refuses odd query or key lengths,
+with a mask or without one (on an H200 a causal 1B pretraining step at 905 tokens raised "Unsupported sequence length Q
+905, KV 905"), so `on_even_lengths` pads an odd length by one: a zero query row sliced off the output, a zero key that
+the mask hides (for a causal call the extra key comes after every real query, which the causal mask already hides).
+Every real query attends to exactly the keys it had, forward and backward. A fully masked query row gets the mean of the
+values from XLA (every logit is replaced by the same large negative); cuDNN adds that large negative to logits that are
+tiny beside it, so the row's logits should again be all equal in float32 and give the same mean (benchmarks/
 attention_kernels.py's `numerics/padding` row checks it on a GPU). The models produce such rows only for padding
 queries, whose outputs nothing reads.
 """
@@ -58,9 +61,32 @@ def cudnn_fallback(
     head_dim, max_dim = q_shape[-1], 256 if hopper else 128
     if head_dim % 8 or head_dim > max_dim:
         return f"head_dim {head_dim} (cuDNN: a multiple of 8, <= {max_dim})"
-    if has_mask and (q_shape[1] % 2 or kv_len % 2):
-        return f"a mask with odd lengths T={q_shape[1]}, S={kv_len} (cuDNN's biased backward needs even ones)"
     return ""
+
+
+def on_even_lengths(kernel):
+    """`kernel(q, k, v, mask, causal)` called with the query and key lengths padded to even ones (cuDNN's backward
+    takes no odd length), its output sliced back to the real queries: the same attention for every real query."""
+
+    def call(q, k, v, mask, causal):
+        t, s = q.shape[1], k.shape[1]
+        pt, ps = t % 2, (t % 2 if causal else s % 2)
+        if not (pt or ps):
+            return kernel(q, k, v, mask, causal)
+        rows = ((0, 0), (0, pt), (0, 0), (0, 0))
+        keys = ((0, 0), (0, ps), (0, 0), (0, 0))
+        q, k, v = jnp.pad(q, rows), jnp.pad(k, keys), jnp.pad(v, keys)
+        if not causal and ps and mask is None:
+            mask = jnp.ones((q.shape[0], 1, t, s), bool)
+        if mask is not None:  # the padded key hidden from every query; the padded query row is never read
+            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pt), (0, ps)), constant_values=False)
+        return kernel(q, k, v, mask, causal)[:, :t]
+
+    return call
+
+
+def _cudnn_kernel(q, k, v, mask, causal):
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="cudnn")
 
 
 def attend(
@@ -76,7 +102,7 @@ def attend(
         on_cuda = _is_cuda()
         hopper = on_cuda and _compute_capability() >= (9, 0)
         if not cudnn_fallback(q.shape, k.shape[1], q.dtype, mask is not None, on_cuda=on_cuda, hopper=hopper):
-            return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="cudnn")
+            return on_even_lengths(_cudnn_kernel)(q, k, v, mask, causal)
     elif implementation != "xla":
         raise ValueError(f"attention: implementation must be one of {IMPLEMENTATIONS}, got {implementation!r}")
     return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal)
