@@ -598,6 +598,10 @@ def _names(value: str) -> list[str]:
     return [v for v in value.split(",") if v]
 
 
+# Not the shared `--store` (vipra_jax/store_env.py): its default is the run's own store, never $VIPRA_ARTIFACTS.
+PACK_STORE_HELP = "the artifact store to pack (default: the plan's $STORE, where its steps wrote)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="benchmarks/gpu_run.py", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -611,7 +615,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, required=True)
     p.add_argument("--poll", type=float, default=15.0)
     p.add_argument("--pack", type=Path, default=None, help="pack the results into this folder afterwards")
-    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--store", type=Path, default=None, metavar="DIR", help=PACK_STORE_HELP)
     p.add_argument("--max-mib", type=float, default=16.0)
     p.add_argument("--max-files", type=int, default=8)
     p = sub.add_parser("status")
@@ -619,7 +623,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("pack")
     p.add_argument("run_dir", type=Path)
     p.add_argument("out", type=Path)
-    p.add_argument("--store", type=Path, default=None)
+    p.add_argument("--store", type=Path, default=None, metavar="DIR", help=PACK_STORE_HELP)
     p.add_argument("--max-mib", type=float, default=16.0)
     p.add_argument("--max-files", type=int, default=8)
     p = sub.add_parser("_work")  # the detached worker (started by `start`)

@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from vipra_jax.artifacts import Artifact, ArtifactError, Store  # noqa: E402
+from vipra_jax.store_env import add_store_arg  # noqa: E402
 
 
 def _json_file(art: Artifact, name: str):
@@ -106,7 +107,7 @@ def gaps(tables: dict, a: str = "ViPRA-FM", b: str = "Scratch-FM") -> dict[str, 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--store", type=Path, required=True)
+    add_store_arg(ap, what="the chain's store", required=True)
     ap.add_argument("--report", default=None, help="report artifact id (default: the newest)")
     ap.add_argument("--card", default="2-core CPU")
     ap.add_argument("--preset", required=True, help="the preset the chain ran (recorded; manifests hold sections only)")

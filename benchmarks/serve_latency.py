@@ -32,6 +32,8 @@ from rows import emit  # benchmarks/ is on sys.path when run as a script
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from vipra_jax.store_env import add_store_arg, store_from_arg  # noqa: E402
+
 INSTRUCTIONS = (
     "put the spoon on the towel",
     "put carrot on plate",
@@ -84,10 +86,9 @@ def _serve(args) -> None:
 
     logging.basicConfig(level=logging.WARNING)
     if args.policy:
-        from vipra_jax.artifacts import Store  # noqa: PLC0415
         from vipra_jax.loaders.policy import load_policy  # noqa: PLC0415
 
-        store = Store(args.store)
+        store = store_from_arg(args.store)
         art = store.find(args.policy)
         policy, name = load_policy(store, art), f"{art.stage}/{art.id}"
     else:
@@ -198,7 +199,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="tiny", help="preset of the random-weight policy (tiny, cpu, small)")
     p.add_argument("--policy", default=None, help="a finetune artifact instead (with --store)")
-    p.add_argument("--store", default="artifacts")
+    add_store_arg(p, what="where --policy's artifact is")
     p.add_argument("--server", default=None, help="measure a running server instead of starting one")
     p.add_argument("--clients", type=int, nargs="*", default=[1, 8, 64], help="none: no server (with --breakdown)")
     p.add_argument("--requests", type=int, default=50, help="per client")
@@ -220,7 +221,8 @@ def main() -> None:
     proc = None
     uri = args.server
     if uri is None:
-        cmd = [sys.executable, __file__, "--_serve", "--config", args.config, "--store", args.store]
+        cmd = [sys.executable, __file__, "--_serve", "--config", args.config]
+        cmd += ["--store", args.store] if args.store is not None else []
         cmd += ["--port", str(args.port), "--batch-sizes", *map(str, args.batch_sizes)]
         cmd += ["--policy", args.policy] if args.policy else []
         proc = subprocess.Popen(cmd)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 import jax
@@ -40,6 +39,7 @@ from vipra_jax.data.token_windows import instruction_table
 from vipra_jax.loaders.policy import load_policy, sampling_knobs
 from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.batch import Observation
+from vipra_jax.store_env import add_store_arg, store_from_arg
 
 VARIANTS = ("true", "shuffled_images", "shuffled_text")
 TRAIN_DEMOS = 20  # training demos scored (the first ones): enough windows, a fraction of the run's time
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m evals.policy_offline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--store", default=os.environ.get("VIPRA_ARTIFACTS", "artifacts"))
+    add_store_arg(ap)
     ap.add_argument("--policy", nargs="*", default=None, help="finetune/ID ... (default: the latest of each stage)")
     ap.add_argument("--windows", type=int, default=256, help="windows per split (whole batches of 32)")
     ap.add_argument("--seed", type=int, default=0)
@@ -178,15 +178,15 @@ def main(argv=None) -> int:
         print(f"policy_offline: {e}", file=sys.stderr)
         return 2
     args = ap.parse_args(rest)
-    store = Store(args.store)
     result = {}
     try:
+        store = store_from_arg(args.store)
         if args.policy:
             arts = [store.find(p) for p in args.policy]
         else:
             arts = [store.latest(s) for s in ("finetune", "finetune_scratch") if store.list(s)]
         if not arts:
-            raise ValueError(f"{args.store}: no finetune or finetune_scratch artifact")
+            raise ValueError(f"{store.root}: no finetune or finetune_scratch artifact")
         for art in arts:
             name = f"{art.stage}/{art.id}"
             result[name] = summarise(

@@ -38,11 +38,12 @@ from jaxtyping import Array, Float, Int  # noqa: E402
 from evals import scoring  # noqa: E402
 from evals.closed_loop import ClosedLoop, EpisodeSpec, LoopConfig, LoopObservation, ReplayPolicy, evaluate  # noqa: E402
 from vipra_jax import config as config_lib  # noqa: E402
-from vipra_jax.artifacts import Artifact, ArtifactError, Store  # noqa: E402
+from vipra_jax.artifacts import Artifact, ArtifactError  # noqa: E402
 from vipra_jax.data import Episode, collect_plan, read_episode  # noqa: E402
 from vipra_jax.data.mcap_io import encode_frame  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
+from vipra_jax.store_env import add_store_arg, store_from_arg  # noqa: E402
 
 CHUNK = 14  # actions per chunk, as the policies' (the evaluation executes `execute` of them, then asks again)
 
@@ -367,7 +368,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m evals.replay_demos", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--store", default=os.environ.get("VIPRA_ARTIFACTS", "artifacts"))
+    add_store_arg(ap)
     ap.add_argument("--demos", default="", help="demos artifact id (prefix, or demos/ID); default: the latest")
     ap.add_argument("--max", type=int, default=0, help="replay only the first N demos (0: all)")
     ap.add_argument("--num-envs", type=int, default=8, help="demos simulated at once")
@@ -378,8 +379,8 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--out", default="", help="write the JSON summary here")
     args = ap.parse_args(argv)
-    store = Store(args.store)
     try:
+        store = store_from_arg(args.store)
         ref = args.demos if "/" in args.demos else f"demos/{args.demos}"
         art = store.find(ref) if args.demos else store.latest("demos")
         result = replay(

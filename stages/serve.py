@@ -22,14 +22,18 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from stages.runner import DEFAULT_STORE_ENV, default_store, seed_arg
+from stages.runner import seed_arg
 from vipra_jax import config as config_lib
 from vipra_jax.artifacts import ArtifactError, Store
 from vipra_jax.config import ConfigError
-from vipra_jax.store_env import add_store_arg
+from vipra_jax.store_env import add_store_arg, run_command, store_from_arg
 
 API_KEY_ENV = "VIPRA_API_KEY"
 POLICY_STAGES = ("finetune", "finetune_scratch", "finetune_visuomotor")
+
+
+class ServerError(Exception):
+    """The server cannot listen where it was told, or `eval-remote` cannot reach it (one line, exit 2)."""
 
 
 def control_hz(store: Store, art) -> float:
@@ -62,9 +66,6 @@ def _port(text: str) -> int:
 
 
 def serve_main(argv: Sequence[str]) -> int:
-    from vipra_jax.loaders.policy import load_policy, recorded_flow  # noqa: PLC0415 (JAX loads only when serving)
-    from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
-
     p = argparse.ArgumentParser(prog="vipra serve", description="Serve a finetune artifact over websockets.")
     p.add_argument("--policy", required=True, metavar="ID", help="a finetune or finetune_scratch artifact (prefix)")
     add_store_arg(p)
@@ -76,34 +77,31 @@ def serve_main(argv: Sequence[str]) -> int:
     p.add_argument("--seed", type=seed_arg, default=0, help="noise keys of requests that bring no rng/seed")
     p.add_argument("--max-message-mib", type=float, default=4.0, help="larger messages close their connection")
     p.epilog = "--eval.flow_steps N (FM Euler steps; 0: the policy's own) and --eval.noise X (FM initial noise)."
-    from vipra_jax.loaders.policy import sampling_knobs  # noqa: PLC0415
+    return run_command(lambda: _serve(p, argv), ValueError, ServerError)
 
-    try:
-        knobs, rest = sampling_knobs(argv, "vipra serve")
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+
+def _serve(p: argparse.ArgumentParser, argv: Sequence[str]) -> int:
+    from vipra_jax.loaders.policy import load_policy, recorded_flow, sampling_knobs  # noqa: PLC0415
+    from vipra_jax.serving.server import PolicyServer, ServeConfig  # noqa: PLC0415
+
+    knobs, rest = sampling_knobs(argv, "vipra serve")
     args = p.parse_args(rest)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
-    try:
-        store = Store(args.store) if args.store else default_store()
-        art = store.find(args.policy)
-        if art.stage not in POLICY_STAGES:
-            raise ArtifactError(
-                f"--policy {args.policy}: {art.stage}/{art.id} is not a policy ({', '.join(POLICY_STAGES)})"
-            )
-        config = ServeConfig(
-            batch_sizes=args.batch_sizes,
-            window_ms=args.window_ms,
-            seed=args.seed,
-            api_key=args.api_key or None,
-            max_message_bytes=int(args.max_message_mib * 2**20),
+    store = store_from_arg(args.store)
+    art = store.find(args.policy)
+    if art.stage not in POLICY_STAGES:
+        raise ArtifactError(
+            f"--policy {args.policy}: {art.stage}/{art.id} is not a policy ({', '.join(POLICY_STAGES)})"
         )
-        policy = load_policy(store, art, flow_steps=knobs.flow_steps, noise=knobs.noise)
-        own_steps = recorded_flow(art).steps
-    except (ArtifactError, ConfigError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    config = ServeConfig(
+        batch_sizes=args.batch_sizes,
+        window_ms=args.window_ms,
+        seed=args.seed,
+        api_key=args.api_key or None,
+        max_message_bytes=int(args.max_message_mib * 2**20),
+    )
+    policy = load_policy(store, art, flow_steps=knobs.flow_steps, noise=knobs.noise)
+    own_steps = recorded_flow(art).steps
     fm = policy.action.kind == "fm"
     server = PolicyServer(
         policy,
@@ -130,8 +128,7 @@ def serve_main(argv: Sequence[str]) -> int:
     except KeyboardInterrupt:
         pass
     except OSError as e:  # the port is taken, or the address is not this machine's
-        print(f"error: --host {args.host} --port {args.port}: {e.strerror or e}", file=sys.stderr)
-        return 2
+        raise ServerError(f"--host {args.host} --port {args.port}: {e.strerror or e}") from e
     return 0
 
 
@@ -143,27 +140,26 @@ def eval_remote_main(argv: Sequence[str]) -> int:
     )
     p.add_argument("--server", required=True, help="ws://HOST:PORT")
     p.add_argument("--like", default=None, metavar="ID", help="an eval artifact: run its plan, compare its table")
-    p.add_argument("--store", default=None, help=f"store root for --like (default ${DEFAULT_STORE_ENV})")
+    add_store_arg(p, what="where --like's artifact is")
     p.add_argument("--seed", type=seed_arg, default=None, help="the eval seed (default: --like's, else 0)")
     p.add_argument("--clients", type=int, default=1, help="concurrent connections ('robots'), >= 1")
     p.add_argument("--api-key", default=os.environ.get(API_KEY_ENV))
     p.add_argument("--out", default=None, help="write summary.json and episodes.jsonl here")
-    try:
-        cfg, rest = config_lib.parse_args(argv)
-        args = p.parse_args(rest)
-        if args.clients < 1:
-            raise ConfigError(f"--clients: expected >= 1, got {args.clients}")
-        like = None
-        if args.like:
-            store = Store(args.store) if args.store else default_store()
-            like = store.find(args.like)
-            if like.stage not in ("eval", "eval_scratch"):
-                raise ArtifactError(f"--like {args.like}: {like.stage}/{like.id} is not an eval artifact")
-            cfg = config_lib.from_dict(like.manifest["config"])
-        seed = args.seed if args.seed is not None else (like.seed if like else 0)
-    except (ConfigError, ArtifactError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_command(lambda: _eval_remote_plan(p, argv), ServerError)
+
+
+def _eval_remote_plan(p: argparse.ArgumentParser, argv: Sequence[str]) -> int:
+    cfg, rest = config_lib.parse_args(argv)
+    args = p.parse_args(rest)
+    if args.clients < 1:
+        raise ConfigError(f"--clients: expected >= 1, got {args.clients}")
+    like = None
+    if args.like:
+        like = store_from_arg(args.store).find(args.like)
+        if like.stage not in ("eval", "eval_scratch"):
+            raise ArtifactError(f"--like {args.like}: {like.stage}/{like.id} is not an eval artifact")
+        cfg = config_lib.from_dict(like.manifest["config"])
+    seed = args.seed if args.seed is not None else (like.seed if like else 0)
     return _eval_remote(cfg, seed, args, like)
 
 
@@ -177,11 +173,9 @@ def _eval_remote(cfg, seed: int, args, like) -> int:
     try:
         policy = RemotePolicyAdapter(args.server, args.clients, args.api_key or None)
     except (OSError, TimeoutError) as e:
-        print(f"error: --server {args.server}: cannot connect ({e})", file=sys.stderr)
-        return 2
+        raise ServerError(f"--server {args.server}: cannot connect ({e})") from e
     except Exception as e:  # websockets' handshake errors (401: a missing or wrong API key)
-        print(f"error: --server {args.server}: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+        raise ServerError(f"--server {args.server}: {type(e).__name__}: {e}") from e
     try:
         meta = policy.metadata
         if policy.image_size != cfg.data.image_size:
@@ -193,9 +187,6 @@ def _eval_remote(cfg, seed: int, args, like) -> int:
             raise ConfigError(f"eval.execute_steps: {cfg.eval.execute_steps}, expected 1..{policy.horizon}")
         check_sampling(cfg.eval, meta)
         specs, out = closed_loop(cfg, policy, seed, log=lambda s: print(s, file=sys.stderr))
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     finally:
         policy.close()
     m, table = score(specs, out)

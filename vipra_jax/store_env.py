@@ -43,9 +43,15 @@ def store_from_arg(arg: str | None, *, lock_timeout: float | None = None) -> Sto
 STORE_HELP = f"artifact store root (default ${DEFAULT_STORE_ENV} or ./{DEFAULT_STORE_DIR})"
 
 
-def add_store_arg(parser: argparse.ArgumentParser, *, what: str = "") -> None:
-    """`--store DIR` as every command takes it (None: the default store; `store_from_arg` resolves it)."""
-    parser.add_argument("--store", default=None, metavar="DIR", help=STORE_HELP + (f"; {what}" if what else ""))
+def add_store_arg(parser: argparse.ArgumentParser, *, what: str = "", required: bool = False) -> None:
+    """`--store DIR` as every command takes it (None: the default store; `store_from_arg` resolves it).
+    `required`: a command that must be told which store (a report about one run's store) has no default."""
+    help_ = (
+        f"artifact store root{'' if not what else '; ' + what}"
+        if required
+        else STORE_HELP + (f"; {what}" if what else "")
+    )
+    parser.add_argument("--store", default=None, required=required, metavar="DIR", help=help_)
 
 
 # What a command refuses with one line: a config key or value, a missing or bad artifact, a build that is there.
