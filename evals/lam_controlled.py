@@ -47,6 +47,7 @@ from vipra_jax.loaders.lam import build_trained_module
 from vipra_jax.models.lam import LatentActionModel
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
 from vipra_jax.models.lpips import LPIPS
+from vipra_jax.store_env import command_prog
 from vipra_jax.train.lam_objective import flow_config, loss_weights, make_loss_fn, make_post_update
 from vipra_jax.train.optim import build_optimizer
 from vipra_jax.train.state import init_state, make_train_step
@@ -403,7 +404,9 @@ def _parse_variant(text: str) -> tuple[str, dict[str, object]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m evals.lam_controlled", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog=command_prog("python -m evals.lam_controlled"), description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--preset", default="tiny", help="whose LAM (model and optimiser) to train")
     ap.add_argument("--size", type=int, default=64, help="frame side in pixels (32 or 64)")
     ap.add_argument("--steps", type=int, default=600)

@@ -39,6 +39,7 @@ from vipra_jax.data.episode import holdout_split
 from vipra_jax.loaders.lam import build_lam
 from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.lam_stats import code_statistics, decoder_l1s
+from vipra_jax.store_env import command_prog
 
 EVAL_CLIPS = 256
 LABELLED_ORDER_SALT = 13  # the stage's seeded order of the demos' training episodes (stages/latent.py)
@@ -115,7 +116,7 @@ def _encode(model, frames):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m evals.lam_videos", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog=command_prog("python -m evals.lam_videos"), description=__doc__.split("\n")[0])
     ap.add_argument("episodes", type=Path, help="an artifact's episodes/ directory (videos or demos)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=300)

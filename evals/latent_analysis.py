@@ -32,7 +32,7 @@ from vipra_jax.artifacts import ArtifactError, Store  # noqa: E402
 from vipra_jax.data import episode_paths, read_episodes  # noqa: E402
 from vipra_jax.loaders.lam import load_lam  # noqa: E402
 from vipra_jax.models.lam import LatentActionModel  # noqa: E402
-from vipra_jax.store_env import add_store_arg, store_from_arg  # noqa: E402
+from vipra_jax.store_env import add_store_arg, command_prog, store_from_arg  # noqa: E402
 
 DIRECTIONS = {"up": (2, 1), "down": (2, -1), "left": (1, 1), "right": (1, -1)}  # (action dim, sign); +y is left
 MOTION_THRESHOLD = 0.005  # m per step: smaller commanded motions count as still
@@ -209,7 +209,9 @@ def analyse(store: Store, latent_id: str | None, demos_id: str | None, compare: 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m evals.latent_analysis", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog=command_prog("python -m evals.latent_analysis"), description=__doc__.split("\n")[0]
+    )
     add_store_arg(ap)
     ap.add_argument("--latent", default=None, help="latent artifact id (default: the latest)")
     ap.add_argument("--demos", default=None, help="demos artifact id (default: the latest)")

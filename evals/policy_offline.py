@@ -39,7 +39,7 @@ from vipra_jax.data.token_windows import instruction_table
 from vipra_jax.loaders.policy import load_policy, sampling_knobs
 from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.batch import Observation
-from vipra_jax.store_env import add_store_arg, store_from_arg
+from vipra_jax.store_env import add_store_arg, command_prog, store_from_arg
 
 VARIANTS = ("true", "shuffled_images", "shuffled_text")
 TRAIN_DEMOS = 20  # training demos scored (the first ones): enough windows, a fraction of the run's time
@@ -164,7 +164,9 @@ def table(name: str, summary: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m evals.policy_offline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog=command_prog("python -m evals.policy_offline"),
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_store_arg(ap)
     ap.add_argument("--policy", nargs="*", default=None, help="finetune/ID ... (default: the latest of each stage)")

@@ -43,7 +43,7 @@ from vipra_jax.data import Episode, collect_plan, read_episode  # noqa: E402
 from vipra_jax.data.mcap_io import encode_frame  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
-from vipra_jax.store_env import add_store_arg, store_from_arg  # noqa: E402
+from vipra_jax.store_env import add_store_arg, command_prog, store_from_arg  # noqa: E402
 
 CHUNK = 14  # actions per chunk, as the policies' (the evaluation executes `execute` of them, then asks again)
 
@@ -366,7 +366,9 @@ def verdict(result: dict) -> tuple[bool, str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m evals.replay_demos", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog=command_prog("python -m evals.replay_demos"),
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_store_arg(ap)
     ap.add_argument("--demos", default="", help="demos artifact id (prefix, or demos/ID); default: the latest")

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from evals.report import ACTION_NAMES, TABLE_METRICS, TASK_LABELS
 from vipra_jax.artifacts import Artifact, ArtifactError, Store
-from vipra_jax.store_env import add_store_arg
+from vipra_jax.store_env import add_store_arg, command_prog
 
 HANDLED = ("table", "policy", "jerk")  # summary keys with a section of their own
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f")
@@ -458,7 +458,7 @@ def write_report_html(store: Store, report: Artifact, out: str | Path | None = N
 def main(argv: Sequence[str] | None = None) -> int:
     from vipra_jax.store_env import store_from_arg  # noqa: PLC0415
 
-    p = argparse.ArgumentParser(prog="python -m evals.report_html", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=command_prog("python -m evals.report_html"), description=__doc__.split("\n\n")[0])
     p.add_argument("id", nargs="?", default=None, help="report or ablations id (prefix); default: the newest report")
     add_store_arg(p)
     p.add_argument("--out", default=None, help="the page's path (default reports/<stage>/<id>/report.html)")

@@ -20,15 +20,14 @@ from pathlib import Path
 
 from vipra_jax import code_version as code_lib
 from vipra_jax import config as config_lib
-from vipra_jax.artifacts import ArtifactError, Store
-from vipra_jax.config import ConfigError
+from vipra_jax.artifacts import Store
 from vipra_jax.data.episode import EpisodeError
 from vipra_jax.data.ingest import fingerprint, ingest
 from vipra_jax.data.lerobot import LeRobotDataset
 from vipra_jax.data.mcap_folder import mcap_episodes, mcap_files
 from vipra_jax.data.video_folder import clips, read_labels
 from vipra_jax.data.video_io import IngestError
-from vipra_jax.store_env import add_store_arg, store_from_arg
+from vipra_jax.store_env import add_store_arg, run_command, store_from_arg
 
 # The code an ingested artifact is built by: this module and everything it imports (the source readers included).
 CODE = code_lib.of_module(__name__)
@@ -111,7 +110,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for p in sub.choices.values():
         add_store_arg(p)
         p.add_argument("--force", action="store_true", help="rebuild even if the store holds this ingest")
-    try:
+
+    def body() -> int:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
         store = store_from_arg(args.store)
@@ -121,11 +121,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             art = ingest_mcap(args.path, args.kind, cfg, store, force=args.force)
         else:
             art = ingest_videos(args.path, args.labels, cfg, store, force=args.force)
-    except (ConfigError, ArtifactError, EpisodeError, IngestError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(art.path)
-    return 0
+        print(art.path)
+        return 0
+
+    return run_command(body, EpisodeError, IngestError)
 
 
 if __name__ == "__main__":

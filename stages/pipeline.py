@@ -38,7 +38,7 @@ from vipra_jax.data.episode import EpisodeError
 from vipra_jax.registry import stages as stage_registry
 from vipra_jax.registry.stages import STAGES as STAGE_REGISTRY
 from vipra_jax.registry.stages import StageEntry
-from vipra_jax.store_env import add_store_arg
+from vipra_jax.store_env import add_store_arg, command_prog, run_command, store_from_arg
 
 Log = Callable[[str], None]
 
@@ -245,7 +245,7 @@ def _strip(argv: Sequence[str], flags: Sequence[str]) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
-        prog="python -m stages.pipeline",
+        prog=command_prog("python -m stages.pipeline"),
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -255,12 +255,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
     parser.add_argument("--roles", default="vipra_fm,scratch_fm", help="budget: the policies (report roles)")
     parser.add_argument("--out", default="budget", help="budget: the directory for budget.md/json/png")
-    try:
+
+    def body() -> int:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
-        from stages.runner import default_store  # noqa: PLC0415
-
-        store = Store(args.store) if args.store else default_store()
+        store = store_from_arg(args.store)
         if args.command == "eval":
             _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
         elif args.command == "report":
@@ -295,10 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return 1
             print(f"repro: ok, {n} artifacts identical across two fresh builds (preset {cfg.preset}): every payload")
             print("file by sha256, every manifest field but created, host and timings")
-    except (ConfigError, ArtifactError, EpisodeError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return run_command(body, EpisodeError)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from vipra_jax.data.episode import EpisodeError
 from vipra_jax.store_env import (  # noqa: F401 (stages' CLIs use them)
     DEFAULT_STORE_ENV,
     add_store_arg,
+    command_prog,
     default_store,
     run_command,
     store_from_arg,
@@ -253,7 +254,7 @@ def main(stages: Sequence[Stage], argv: Sequence[str] | None = None, prog: str |
         cfg, rest = config_cli.parse_args(argv)
         sections = sorted({key.partition(".")[0] for key in reads}, key=config_lib.SECTIONS.index)
         parser = argparse.ArgumentParser(
-            prog=prog or f"python -m stages.{stages[0].name}",
+            prog=command_prog(prog or f"python -m stages.{stages[0].name}"),
             description=" ".join(s.doc for s in stages if s.doc) or f"Build the {names} artifact(s).",
             formatter_class=argparse.RawDescriptionHelpFormatter,
             epilog="Config: --preset {tiny,cpu,small,paper} and dotted overrides at any depth, e.g. --latent.optim.lr "

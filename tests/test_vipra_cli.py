@@ -47,7 +47,10 @@ def test_the_lists_hold_every_evaluation_and_benchmark_with_a_command_line():
 def test_a_stage_help_lists_its_config_keys_with_the_presets_defaults_in_both_forms(capsys):
     rc, via_vipra, _ = _run(capsys, cli.main, ["latent", "--preset", "small", "--help"])
     rc2, via_module, _ = _run(capsys, latent.main, ["--preset", "small", "--help"])
-    assert rc == rc2 == 0 and via_vipra == via_module
+    assert rc == rc2 == 0
+    # the same help, each under the name it was invoked by
+    assert via_vipra.startswith("usage: vipra latent ") and via_module.startswith("usage: python -m stages.latent ")
+    assert via_vipra.partition("\n\n")[2] == via_module.partition("\n\n")[2]  # after the usage lines (wrapped)
     small = C.preset("small")
     assert f"--latent.run.steps int (default {small.latent.run.steps})" in via_vipra
     assert "--latent.model.code_grid int (default 2): code_grid**2 codes per transition" in via_vipra
@@ -89,3 +92,48 @@ def test_store_is_the_same_option_in_both_forms(capsys, tmp_path, monkeypatch):
     rc, out, _ = _run(capsys, cli.main, ["artifacts", "--help"])
     flat = " ".join(out.split())
     assert "--store DIR artifact store root (default $VIPRA_ARTIFACTS or ./artifacts)" in flat
+
+
+@pytest.mark.parametrize(
+    ("command", "module_form"),
+    [("pipeline", "python -m stages.pipeline"), ("policy_offline", "python -m evals.policy_offline")],
+)
+def test_vipra_names_itself_in_the_usage_line(capsys, command, module_form):
+    rc, out, _ = _run(capsys, cli.main, [command, "--help"])
+    usage = out.partition("\n\n")[0]
+    assert rc == 0 and usage.startswith(f"usage: vipra {command} ") and module_form not in usage
+
+
+def test_serve_eval_remote_ingest_and_pipeline_refuse_with_one_line(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("VIPRA_ARTIFACTS", raising=False)
+    store = tmp_path / "store"
+    store.mkdir()
+    port = _free_port()
+    cases = [
+        (["serve", "--policy", "0123abcd", "--store", str(store)], "error: 0123abcd: no artifact id starts with"),
+        (["serve", "--policy", "x", "--eval.noise", "-1"], "error: eval.noise"),
+        (["eval-remote", "--server", "ws://h:1", "--clients", "0"], "error: --clients: expected >= 1, got 0"),
+        (["eval-remote", "--server", "ws://h:1", "--like", "eval/0123", "--store", str(store)], "error: eval/0123"),
+        (["eval-remote", "--server", f"ws://127.0.0.1:{port}"], f"error: --server ws://127.0.0.1:{port}: cannot"),
+        (["ingest", "mcap", str(tmp_path / "nothing"), "--store", str(store)], "error: "),
+        (["pipeline", "eval", "--latent.lr", "3"], "error: latent.lr: unknown key"),
+    ]
+    for argv, message in cases:
+        rc, out, err = _run(capsys, cli.main, argv)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith(message), (argv, err)
+    # the evaluations take the shared --store: $VIPRA_ARTIFACTS when none is given, an empty one refused
+    monkeypatch.setenv("VIPRA_ARTIFACTS", " ")
+    for argv in (["policy_offline"], ["replay_demos"]):
+        rc, _, err = _run(capsys, cli.main, argv)
+        assert rc == 2 and "$VIPRA_ARTIFACTS is set but empty" in err and "\n" not in err.strip(), err
+    monkeypatch.setenv("VIPRA_ARTIFACTS", str(store))
+    rc, _, err = _run(capsys, cli.main, ["policy_offline"])
+    assert rc == 2 and err.strip() == f"policy_offline: {store}: no finetune or finetune_scratch artifact", err
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -1,5 +1,6 @@
 """Where the artifact store is when no `--store` is given: `$VIPRA_ARTIFACTS`, else `./artifacts`; and what every
-command line shares: the `--store` option (`add_store_arg`) and the one error handler (`run_command`).
+command line shares: the `--store` option (`add_store_arg`), the one error handler (`run_command`) and the program
+name in usage lines (`command_prog`).
 
 A variable that is set but empty (or only blanks) is an error, never the current directory: `Path('')` is `.`,
 and a store guessed that way would make `gc` act on whatever the working directory holds.
@@ -52,6 +53,12 @@ def add_store_arg(parser: argparse.ArgumentParser, *, what: str = "", required: 
         else STORE_HELP + (f"; {what}" if what else "")
     )
     parser.add_argument("--store", default=None, required=required, metavar="DIR", help=help_)
+
+
+def command_prog(module_form: str) -> str:
+    """The program name a command's usage line shows: `vipra X` when the `vipra` entry point runs it (it sets
+    `sys.argv[0]` to that, stages/cli.py), else the command's own form (`python -m stages.X`)."""
+    return sys.argv[0] if sys.argv and sys.argv[0].startswith("vipra ") else module_form
 
 
 # What a command refuses with one line: a config key or value, a missing or bad artifact, a build that is there.
