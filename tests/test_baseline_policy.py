@@ -45,7 +45,9 @@ def _obs(b: int, seed: int = 0, proprio: bool = False) -> Observation:
 
 
 def _model(proprio_dim: int = 0) -> VisuomotorHead:
-    shape = VisuomotorShape(32, 14, 7, widths=(8, 16), keypoints=4, feature_dim=16, proprio_dim=proprio_dim)
+    shape = VisuomotorShape(
+        image_size=32, horizon=14, action_dim=7, widths=(8, 16), keypoints=4, feature_dim=16, proprio_dim=proprio_dim
+    )
     return VisuomotorHead(shape, rngs=nnx.Rngs(0))
 
 
@@ -71,7 +73,16 @@ def test_the_model_maps_pixels_text_and_proprio_to_chunks_of_the_configured_shap
 
 
 def test_the_instruction_can_come_as_bpe_ids():
-    shape = VisuomotorShape(32, 14, 7, widths=(8,), keypoints=4, feature_dim=16, text_encoder="bpe", text_vocab=40)
+    shape = VisuomotorShape(
+        image_size=32,
+        horizon=14,
+        action_dim=7,
+        widths=(8,),
+        keypoints=4,
+        feature_dim=16,
+        text_encoder="bpe",
+        text_vocab=40,
+    )
     model = VisuomotorHead(shape, rngs=nnx.Rngs(0))
     obs = _obs(2)
     ids = jnp.asarray(np.random.default_rng(0).integers(1, 40, (2, 16)), jnp.int32)
@@ -82,7 +93,7 @@ def test_the_instruction_can_come_as_bpe_ids():
     padded = obs.replace(text=Text(obs.text.valid, ids=ids.at[:, 10:].set(3)))
     np.testing.assert_allclose(model.sample_actions(jax.random.PRNGKey(0), padded), a, atol=1e-6)
     with pytest.raises(ValueError, match="text_encoder bpe needs text_vocab"):
-        VisuomotorShape(32, 14, 7, text_encoder="bpe")
+        VisuomotorShape(image_size=32, horizon=14, action_dim=7, text_encoder="bpe")
 
 
 def test_proprio_is_read_only_by_a_model_built_to_read_it():
@@ -272,9 +283,9 @@ def test_the_server_passes_the_request_state_to_a_policy_that_reads_proprio():
 
     bpe = BPETokenizer.train(["put carrot on plate"], 300)
     shape = VisuomotorShape(
-        32,
-        14,
-        7,
+        image_size=32,
+        horizon=14,
+        action_dim=7,
         widths=(8,),
         keypoints=4,
         feature_dim=16,

@@ -11,10 +11,11 @@ from vipra_jax import architecture, fields
 from vipra_jax import config as C
 from vipra_jax.config_cli import key_help, override
 from vipra_jax.loaders.lam import lam_shape
-from vipra_jax.loaders.policy import action_shape
+from vipra_jax.loaders.policy import action_shape, visuomotor_shape
 from vipra_jax.loaders.tokenizer import tokenizer_shape
 from vipra_jax.models.lam import LAMShape
 from vipra_jax.models.video_action_head import ActionShape
+from vipra_jax.models.visuomotor_head import VisuomotorShape
 from vipra_jax.models.vq_tokenizer import TokenizerShape
 
 # shape files as the code before `vipra_jax.architecture` wrote them (the tiny preset's, 2026-12)
@@ -60,6 +61,28 @@ OLD_TOKENIZER_JSON = """{
  "patch": 1,
  "res_blocks": 1
 }"""
+# visuomotor.json as the code before VisuomotorModelConfig wrote it (tiny, BPE instruction, proprio read)
+OLD_VISUOMOTOR_JSON = """{
+ "action_dim": 7,
+ "blocks": 1,
+ "denoiser_blocks": 2,
+ "denoiser_kernel": 5,
+ "denoiser_width": 64,
+ "feature_dim": 64,
+ "groups": 4,
+ "horizon": 14,
+ "image_size": 32,
+ "keypoints": 16,
+ "proprio_dim": 8,
+ "stem_stride": 1,
+ "text_encoder": "bpe",
+ "text_len": 16,
+ "text_vocab": 50,
+ "widths": [
+  8,
+  16
+ ]
+}"""
 
 
 @pytest.mark.parametrize(
@@ -68,6 +91,11 @@ OLD_TOKENIZER_JSON = """{
         (LAMShape, architecture.LatentModelConfig, {"image_size"}),
         (TokenizerShape, architecture.TokenizerModelConfig, {"image_size"}),
         (ActionShape, architecture.ActionModelConfig, {"action_dim"}),
+        (
+            VisuomotorShape,
+            architecture.VisuomotorModelConfig,
+            {"image_size", "horizon", "action_dim", "text_vocab", "proprio_dim"},
+        ),
     ],
 )
 def test_a_shape_is_its_config_part_plus_what_another_section_gives(shape, part, extra):
@@ -78,6 +106,9 @@ def test_a_shape_is_its_config_part_plus_what_another_section_gives(shape, part,
     # the config's parts are these classes: one declaration for the config key and the shape
     assert C.field_types(C.LatentConfig)["model"] is architecture.LatentModelConfig
     assert C.field_types(C.FinetuneConfig)["model"] is architecture.ActionModelConfig
+    # finetune.visuomotor keeps its flat keys: its config is the architecture part plus the training fields
+    assert C.field_types(C.FinetuneConfig)["visuomotor"] is C.VisuomotorConfig
+    assert issubclass(C.VisuomotorConfig, architecture.VisuomotorModelConfig)
 
 
 def test_old_shape_files_load_and_are_written_back_byte_for_byte():
@@ -90,6 +121,9 @@ def test_old_shape_files_load_and_are_written_back_byte_for_byte():
     tok = TokenizerShape.from_json(OLD_TOKENIZER_JSON)
     assert (tok.levels, tok.grid, tok.codebook_size) == ((4, 4, 4), 8, 64)
     assert tok.to_json().decode() == OLD_TOKENIZER_JSON
+    vm = VisuomotorShape.from_json(OLD_VISUOMOTOR_JSON)
+    assert (vm.widths, vm.text_encoder, vm.text_vocab, vm.proprio_dim, vm.image_size) == ((8, 16), "bpe", 50, 8, 32)
+    assert vm.to_json().decode() == OLD_VISUOMOTOR_JSON
 
 
 def test_the_config_builds_the_shapes_the_old_files_hold():
@@ -106,6 +140,8 @@ def test_the_config_builds_the_shapes_the_old_files_hold():
     assert lam_shape(cfg) == LAMShape(**json.loads(OLD_LAM_JSON))
     assert action_shape(cfg).to_json().decode() == OLD_ACTION_JSON
     assert tokenizer_shape(override(cfg, {"tokenizer.model.levels": "4,4,4"})).to_json().decode() == OLD_TOKENIZER_JSON
+    baseline = override(cfg, {"finetune.visuomotor.text_encoder": "bpe", "finetune.visuomotor.proprio": "true"})
+    assert visuomotor_shape(baseline, 32, 50).to_json().decode() == OLD_VISUOMOTOR_JSON
 
 
 def test_a_bound_on_a_field_holds_for_an_override_and_a_shape_file_alike():
@@ -119,6 +155,10 @@ def test_a_bound_on_a_field_holds_for_an_override_and_a_shape_file_alike():
         ActionShape.from_json(json.dumps({**json.loads(OLD_ACTION_JSON), "kind": "dit"}))
     with pytest.raises(C.ConfigError, match=r"^tokenizer\.model\.levels: \[4, 1\]; expected FSQ levels of at least 2"):
         TokenizerShape(levels=(4, 1))
+    with pytest.raises(C.ConfigError, match=r"^finetune\.visuomotor\.blocks: 0; expected at least 1$"):
+        VisuomotorShape.from_json(json.dumps({**json.loads(OLD_VISUOMOTOR_JSON), "blocks": 0}))
+    with pytest.raises(C.ConfigError, match=r"^finetune\.visuomotor\.blocks: 0; expected at least 1$"):
+        override(C.preset("tiny"), {"finetune.visuomotor.blocks": "0"})
     # the bound is the annotation's: one place to read it
     _, meta = fields.split(C.field_types(architecture.LatentModelConfig)["dim"])
     assert meta == (fields.Bounds(1, fields.INT_MAX, "at least 1"),)

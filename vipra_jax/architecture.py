@@ -1,7 +1,8 @@
 """The networks' architecture fields, declared once: each class is a config part (`latent.model`,
-`tokenizer.model`, `finetune.model`) and the base of its model's shape (`LAMShape`, `TokenizerShape`,
-`ActionShape` in `vipra_jax.models`), which adds only what comes from elsewhere (the frame size from
-`data.image_size`, the action size from `data.action_dim`). A field's bound is on its annotation
+`tokenizer.model`, `finetune.model`, the architecture of `finetune.visuomotor`) and the base of its model's shape
+(`LAMShape`, `TokenizerShape`, `ActionShape`, `VisuomotorShape` in `vipra_jax.models`), which adds only what comes
+from elsewhere (the frame size from `data.image_size`, the action size from `data.action_dim`, vocabulary sizes
+from the input artifacts). A field's bound is on its annotation
 (`vipra_jax.fields`), so a preset, an override and a shape file read from an artifact meet the same rule.
 
 Data only (no numpy, no jax): the config schema and the models both read it (docs/architecture.md).
@@ -92,3 +93,22 @@ class ActionModelConfig:
     pixel_groups: AtLeast1 = 4  # GroupNorm groups (every width a multiple of it)
     pixel_stem_stride: AtLeast1 = 1
     pixel_keypoints: AtLeast1 = 16  # spatial-softmax keypoints per frame
+
+
+@dataclass(frozen=True)
+class VisuomotorModelConfig:
+    """The pixel baseline's architecture (docs/baseline.md): the fields of `finetune.visuomotor` that
+    `VisuomotorShape` (vipra_jax/models/visuomotor_head.py) is built from as they are; `VisuomotorConfig` adds the
+    training fields, the shape the frame size, the chunk and the vocabulary and proprio sizes."""
+
+    widths: Counts = (8, 16)  # channels per ResNet stage; every stage after the first halves the size
+    blocks: AtLeast1 = 1  # basic residual blocks per stage (2 with 4 stages: ResNet-18's layout)
+    groups: AtLeast1 = 4  # GroupNorm groups (every width a multiple of it)
+    stem_stride: AtLeast1 = 1  # the first conv's stride (64 px frames keep their resolution for the small objects)
+    keypoints: AtLeast1 = 16  # spatial-softmax keypoints per frame (Diffusion Policy's pooling): 2 numbers each
+    feature_dim: AtLeast1 = 64  # the observation feature that conditions the denoiser
+    text_encoder: Literal["minilm", "bpe"] = "minilm"  # the instruction as the other policies get it
+    text_len: AtLeast1 = 16
+    denoiser_width: AtLeast1 = 64
+    denoiser_blocks: AtLeast1 = 2  # FiLM residual 1D-conv blocks over the chunk's time axis
+    denoiser_kernel: AtLeast1 = 5

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from vipra_jax.architecture import ActionModelConfig, LatentModelConfig, TokenizerModelConfig
+from vipra_jax.architecture import ActionModelConfig, LatentModelConfig, TokenizerModelConfig, VisuomotorModelConfig
 from vipra_jax.fields import (
     INT_MAX,
     AtLeast1,
@@ -160,25 +160,15 @@ def _part(cls: type) -> Any:
 
 
 @dataclass(frozen=True)
-class VisuomotorConfig:
+class VisuomotorConfig(VisuomotorModelConfig):
     """The calibrating baseline (`finetune.init visuomotor`, docs/baseline.md): raw pixels through a GroupNorm ResNet,
     the instruction pooled, optionally the proprio vector, and a FiLM 1D-conv flow-matching head over the chunk
-    (`vipra_jax.models.visuomotor_head`). Its flow settings, chunk, demos and validation windows are the `finetune`
-    section's, as ViPRA-FM's; its optimiser and run are its own."""
+    (`vipra_jax.models.visuomotor_head`). Its architecture fields are `VisuomotorModelConfig`'s
+    (vipra_jax/architecture.py); its flow settings, chunk, demos and validation windows are the `finetune` section's,
+    as ViPRA-FM's; its optimiser and run are its own."""
 
-    widths: Counts = (8, 16)  # channels per ResNet stage; every stage after the first halves the size
-    blocks: AtLeast1 = 1  # basic residual blocks per stage (2 with 4 stages: ResNet-18's layout)
-    groups: AtLeast1 = 4  # GroupNorm groups (every width a multiple of it)
-    stem_stride: AtLeast1 = 1  # the first conv's stride (64 px frames keep their resolution for the small objects)
-    keypoints: AtLeast1 = 16  # spatial-softmax keypoints per frame (Diffusion Policy's pooling): 2 numbers each
-    feature_dim: AtLeast1 = 64  # the observation feature that conditions the denoiser
     proprio: bool = False  # read the 8-D proprio (TCP xyz, quaternion, gripper); ViPRA's policies never do
-    text_encoder: Literal["minilm", "bpe"] = "minilm"  # the instruction as the other policies get it
-    text_len: AtLeast1 = 16
     bpe_vocab: BpeVocab = 384
-    denoiser_width: AtLeast1 = 64
-    denoiser_blocks: AtLeast1 = 2  # FiLM residual 1D-conv blocks over the chunk's time axis
-    denoiser_kernel: AtLeast1 = 5
     # training-frame augmentation: "shift" (pad by shift_pad, random crop back; the same shift for frames t-1 and
     # t), "official" (finetune.augment's crop-resize + colour jitter, each image on its own), or "none"
     augment: Literal["none", "shift", "official"] = "shift"

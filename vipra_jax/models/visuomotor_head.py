@@ -26,6 +26,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float
 
+from vipra_jax.architecture import VisuomotorModelConfig
+from vipra_jax.fields import check_fields
 from vipra_jax.models import sampling
 from vipra_jax.models.batch import Actions, Observation, Text
 from vipra_jax.models.fm_head import FlowMatching, sample_time, standard_normal, time_embedding
@@ -40,28 +42,20 @@ class ShapeError(ValueError):
     """A visuomotor shape that cannot be built; the message names the `finetune.visuomotor` field."""
 
 
-@dataclass(frozen=True)
-class VisuomotorShape:
-    """Everything the architecture is built from (`visuomotor.json` of a `finetune_visuomotor` artifact)."""
+@dataclass(frozen=True, kw_only=True)
+class VisuomotorShape(VisuomotorModelConfig):
+    """Everything the architecture is built from (`visuomotor.json` of a `finetune_visuomotor` artifact): the
+    architecture part of `finetune.visuomotor` (`vipra_jax.architecture`, where each field is declared) plus what
+    comes from elsewhere."""
 
-    image_size: int  # square frames the policy was trained on (the loop must render these)
+    image_size: int  # square frames the policy was trained on (data.image_size; the loop must render these)
     horizon: int  # actions per chunk (`finetune.model.action_chunk`)
-    action_dim: int
-    widths: tuple[int, ...] = (8, 16)
-    blocks: int = 1
-    groups: int = 4
-    stem_stride: int = 1
-    keypoints: int = 16
-    feature_dim: int = 64
-    text_encoder: str = "minilm"
-    text_len: int = 16
-    text_vocab: int = 0  # BPE vocabulary size (0 with MiniLM)
-    proprio_dim: int = 0  # 0: the proprio vector is not read
-    denoiser_width: int = 64
-    denoiser_blocks: int = 2
-    denoiser_kernel: int = 5
+    action_dim: int  # data.action_dim
+    text_vocab: int = 0  # BPE vocabulary size of the demos' tokenizer (0 with MiniLM)
+    proprio_dim: int = 0  # 0: the proprio vector is not read (finetune.visuomotor.proprio false)
 
     def __post_init__(self) -> None:
+        check_fields(self, "finetune.visuomotor")  # the rules its fields carry, for a shape read from visuomotor.json
         bad = [w for w in (*self.widths, self.denoiser_width) if w % self.groups]
         if not self.widths:
             raise ShapeError("finetune.visuomotor.widths: expected at least one stage width")
