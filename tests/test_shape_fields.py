@@ -13,7 +13,9 @@ from vipra_jax.config_cli import key_help, override
 from vipra_jax.loaders.lam import lam_shape
 from vipra_jax.loaders.policy import action_shape, visuomotor_shape
 from vipra_jax.loaders.tokenizer import tokenizer_shape
+from vipra_jax.loaders.video_model import video_shape, video_shape_from_json, video_shape_to_json
 from vipra_jax.models.lam import LAMShape
+from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.visuomotor_head import VisuomotorShape
 from vipra_jax.models.vq_tokenizer import TokenizerShape
@@ -61,6 +63,33 @@ OLD_TOKENIZER_JSON = """{
  "patch": 1,
  "res_blocks": 1
 }"""
+# model.json of a video model as the code before TransformerModelConfig wrote it (tiny; vocabularies made up)
+OLD_VIDEO_MODEL_JSON = """{
+ "codes_per_transition": 4,
+ "future_frame": true,
+ "image_codes": 66,
+ "image_tokens": 64,
+ "latent_actions": true,
+ "latent_chunk": 14,
+ "latent_codes": 8,
+ "text_encoder": "minilm",
+ "text_len": 16,
+ "text_vocab": 50,
+ "transformer": {
+  "attention": "xla",
+  "depth": 2,
+  "dtype": "float32",
+  "head_dim": 0,
+  "heads": 4,
+  "kv_heads": 4,
+  "mlp_dim": 128,
+  "norm_eps": 1e-05,
+  "remat": "none",
+  "rope_theta": 10000.0,
+  "scan_layers": true,
+  "width": 64
+ }
+}"""
 # visuomotor.json as the code before VisuomotorModelConfig wrote it (tiny, BPE instruction, proprio read)
 OLD_VISUOMOTOR_JSON = """{
  "action_dim": 7,
@@ -91,6 +120,7 @@ OLD_VISUOMOTOR_JSON = """{
         (LAMShape, architecture.LatentModelConfig, {"image_size"}),
         (TokenizerShape, architecture.TokenizerModelConfig, {"image_size"}),
         (ActionShape, architecture.ActionModelConfig, {"action_dim"}),
+        (TransformerShape, architecture.TransformerModelConfig, set()),
         (
             VisuomotorShape,
             architecture.VisuomotorModelConfig,
@@ -106,7 +136,9 @@ def test_a_shape_is_its_config_part_plus_what_another_section_gives(shape, part,
     # the config's parts are these classes: one declaration for the config key and the shape
     assert C.field_types(C.LatentConfig)["model"] is architecture.LatentModelConfig
     assert C.field_types(C.FinetuneConfig)["model"] is architecture.ActionModelConfig
-    # finetune.visuomotor keeps its flat keys: its config is the architecture part plus the training fields
+    # pretrain.model and finetune.visuomotor keep their flat keys: each config is the part plus its other fields
+    assert C.field_types(C.PretrainConfig)["model"] is C.VideoModelConfig
+    assert issubclass(C.VideoModelConfig, architecture.TransformerModelConfig)
     assert C.field_types(C.FinetuneConfig)["visuomotor"] is C.VisuomotorConfig
     assert issubclass(C.VisuomotorConfig, architecture.VisuomotorModelConfig)
 
@@ -121,6 +153,9 @@ def test_old_shape_files_load_and_are_written_back_byte_for_byte():
     tok = TokenizerShape.from_json(OLD_TOKENIZER_JSON)
     assert (tok.levels, tok.grid, tok.codebook_size) == ((4, 4, 4), 8, 64)
     assert tok.to_json().decode() == OLD_TOKENIZER_JSON
+    video = video_shape_from_json(OLD_VIDEO_MODEL_JSON)
+    assert (video.transformer.width, video.transformer.norm_eps, video.text_vocab, video.seq_len) == (64, 1e-5, 50, 281)
+    assert video_shape_to_json(video).decode() == OLD_VIDEO_MODEL_JSON
     vm = VisuomotorShape.from_json(OLD_VISUOMOTOR_JSON)
     assert (vm.widths, vm.text_encoder, vm.text_vocab, vm.proprio_dim, vm.image_size) == ((8, 16), "bpe", 50, 8, 32)
     assert vm.to_json().decode() == OLD_VISUOMOTOR_JSON
@@ -140,6 +175,7 @@ def test_the_config_builds_the_shapes_the_old_files_hold():
     assert lam_shape(cfg) == LAMShape(**json.loads(OLD_LAM_JSON))
     assert action_shape(cfg).to_json().decode() == OLD_ACTION_JSON
     assert tokenizer_shape(override(cfg, {"tokenizer.model.levels": "4,4,4"})).to_json().decode() == OLD_TOKENIZER_JSON
+    assert video_shape_to_json(video_shape(cfg, 50, 66, 64, 8, 4)).decode() == OLD_VIDEO_MODEL_JSON
     baseline = override(cfg, {"finetune.visuomotor.text_encoder": "bpe", "finetune.visuomotor.proprio": "true"})
     assert visuomotor_shape(baseline, 32, 50).to_json().decode() == OLD_VISUOMOTOR_JSON
 
@@ -155,6 +191,8 @@ def test_a_bound_on_a_field_holds_for_an_override_and_a_shape_file_alike():
         ActionShape.from_json(json.dumps({**json.loads(OLD_ACTION_JSON), "kind": "dit"}))
     with pytest.raises(C.ConfigError, match=r"^tokenizer\.model\.levels: \[4, 1\]; expected FSQ levels of at least 2"):
         TokenizerShape(levels=(4, 1))
+    with pytest.raises(C.ConfigError, match=r"^pretrain\.model\.rope_theta: 0\.0; expected greater than 0$"):
+        video_shape_from_json(OLD_VIDEO_MODEL_JSON.replace('"rope_theta": 10000.0', '"rope_theta": 0.0'))
     with pytest.raises(C.ConfigError, match=r"^finetune\.visuomotor\.blocks: 0; expected at least 1$"):
         VisuomotorShape.from_json(json.dumps({**json.loads(OLD_VISUOMOTOR_JSON), "blocks": 0}))
     with pytest.raises(C.ConfigError, match=r"^finetune\.visuomotor\.blocks: 0; expected at least 1$"):

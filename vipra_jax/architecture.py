@@ -1,6 +1,7 @@
 """The networks' architecture fields, declared once: each class is a config part (`latent.model`,
-`tokenizer.model`, `finetune.model`, the architecture of `finetune.visuomotor`) and the base of its model's shape
-(`LAMShape`, `TokenizerShape`, `ActionShape`, `VisuomotorShape` in `vipra_jax.models`), which adds only what comes
+`tokenizer.model`, `finetune.model`, the decoder of `pretrain.model`, the architecture of `finetune.visuomotor`) and
+the base of its model's shape (`LAMShape`, `TokenizerShape`, `ActionShape`, `TransformerShape`, `VisuomotorShape` in
+`vipra_jax.models`), which adds only what comes
 from elsewhere (the frame size from `data.image_size`, the action size from `data.action_dim`, vocabulary sizes
 from the input artifacts). A field's bound is on its annotation
 (`vipra_jax.fields`), so a preset, an override and a shape file read from an artifact meet the same rule.
@@ -13,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vipra_jax.fields import INT_MAX, AtLeast1, Bounds, Check, Counts, Fraction
+from vipra_jax.fields import INT_MAX, AtLeast1, Bounds, Check, Counts, Fraction, Positive
 
 AtLeast2 = Annotated[int, Bounds(2, INT_MAX, "at least 2")]
 
@@ -93,6 +94,27 @@ class ActionModelConfig:
     pixel_groups: AtLeast1 = 4  # GroupNorm groups (every width a multiple of it)
     pixel_stem_stride: AtLeast1 = 1
     pixel_keypoints: AtLeast1 = 16  # spatial-softmax keypoints per frame
+
+
+@dataclass(frozen=True)
+class TransformerModelConfig:
+    """The video model's decoder: the first fields of `pretrain.model` (`VideoModelConfig` adds the text and chunk
+    fields), and `TransformerShape` (vipra_jax/models/transformer.py) field for field."""
+
+    width: AtLeast1 = 64
+    depth: AtLeast1 = 2
+    heads: AtLeast1 = 4
+    kv_heads: AtLeast1 = 4  # < heads: grouped-query attention
+    mlp_dim: AtLeast1 = 128
+    head_dim: int = 0  # 0: width // heads
+    rope_theta: Positive = 10_000.0
+    norm_eps: Positive = 1e-5
+    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
+    scan_layers: bool = True
+    remat: Literal["none", "full", "dots"] = "none"
+    # The attention kernel (docs/design.md, "Attention kernels"): "xla" einsum-softmax-einsum, or "cudnn" fused flash
+    # attention where cuDNN takes the call (CUDA, bf16/fp16), XLA's elsewhere. The policy inherits it via model.json.
+    attention: Literal["xla", "cudnn"] = "xla"
 
 
 @dataclass(frozen=True)

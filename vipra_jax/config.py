@@ -25,7 +25,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from vipra_jax.architecture import ActionModelConfig, LatentModelConfig, TokenizerModelConfig, VisuomotorModelConfig
+from vipra_jax.architecture import (
+    ActionModelConfig,
+    LatentModelConfig,
+    TokenizerModelConfig,
+    TransformerModelConfig,
+    VisuomotorModelConfig,
+)
 from vipra_jax.fields import (
     INT_MAX,
     AtLeast1,
@@ -121,24 +127,11 @@ class IngestRuntime(Runtime):
 
 
 @dataclass(frozen=True)
-class VideoModelConfig:
-    """The video model's architecture: the `TransformerShape` fields, the `VideoModelShape` fields that are not
-    vocabulary sizes (those come from the input artifacts), and the BPE vocabulary to train (text_encoder=bpe)."""
+class VideoModelConfig(TransformerModelConfig):
+    """The video model's architecture: the decoder's fields (`TransformerModelConfig`, vipra_jax/architecture.py:
+    `TransformerShape` is exactly those), the `VideoModelShape` fields that are not vocabulary sizes (those come
+    from the input artifacts), and the BPE vocabulary to train (text_encoder=bpe)."""
 
-    width: AtLeast1 = 64
-    depth: AtLeast1 = 2
-    heads: AtLeast1 = 4
-    kv_heads: AtLeast1 = 4  # < heads: grouped-query attention
-    mlp_dim: AtLeast1 = 128
-    head_dim: int = 0  # 0: width // heads
-    rope_theta: Positive = 10_000.0
-    norm_eps: Positive = 1e-5
-    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (bf16 on GPU); parameters stay f32
-    scan_layers: bool = True
-    remat: Literal["none", "full", "dots"] = "none"
-    # The attention kernel (docs/design.md, "Attention kernels"): "xla" einsum-softmax-einsum, or "cudnn" fused flash
-    # attention where cuDNN takes the call (CUDA, bf16/fp16), XLA's elsewhere. The policy inherits it via model.json.
-    attention: Literal["xla", "cudnn"] = "xla"
     text_encoder: Literal["minilm", "bpe"] = "minilm"
     text_len: AtLeast1 = 16  # text positions (padded/truncated)
     bpe_vocab: BpeVocab = 384  # BPE vocabulary trained on the instructions (text_encoder=bpe)

@@ -34,6 +34,8 @@ def _split_video_model(cfg: Config) -> tuple[dict, dict]:
 def transformer_shape(cfg: Config) -> TransformerShape:
     try:
         return TransformerShape(**_split_video_model(cfg)[0])
+    except ConfigError:
+        raise
     except ValueError as e:
         raise ConfigError(f"pretrain.model: {e}") from None
 

@@ -24,26 +24,19 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from vipra_jax.models.attention import IMPLEMENTATIONS, AttentionImpl, attend
+from vipra_jax.architecture import TransformerModelConfig
+from vipra_jax.fields import check_fields
+from vipra_jax.models.attention import IMPLEMENTATIONS, attend
 
 Remat = Literal["none", "full", "dots"]
 Dtype = Literal["float32", "bfloat16"]
 
 
 @dataclass(frozen=True)
-class TransformerShape:
-    width: int
-    depth: int
-    heads: int
-    kv_heads: int  # = heads for multi-head attention, fewer for grouped-query attention
-    mlp_dim: int
-    head_dim: int = 0  # 0: width // heads
-    rope_theta: float = 10_000.0
-    norm_eps: float = 1e-5
-    dtype: Dtype = "float32"  # compute dtype; parameters stay float32
-    scan_layers: bool = True
-    remat: Remat = "none"
-    attention: AttentionImpl = "xla"  # the attention kernel (vipra_jax.models.attention): "xla" or "cudnn"
+class TransformerShape(TransformerModelConfig):
+    """The decoder's shape: `pretrain.model`'s decoder part (`vipra_jax.architecture`, where each field is declared)
+    as it is. kv_heads = heads is multi-head attention, fewer grouped-query; dtype is the compute dtype (parameters
+    stay float32); attention the kernel (vipra_jax.models.attention)."""
 
     def __post_init__(self) -> None:
         if self.attention not in IMPLEMENTATIONS:
@@ -54,6 +47,7 @@ class TransformerShape:
             raise ValueError(f"transformer: width ({self.width}) is not divisible by heads ({self.heads})")
         if self.dim_head % 2:
             raise ValueError(f"transformer: head_dim must be even for RoPE, got {self.dim_head}")
+        check_fields(self, "pretrain.model")  # the bounds its fields carry, for a shape read from model.json
 
     @property
     def dim_head(self) -> int:
