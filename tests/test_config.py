@@ -268,6 +268,11 @@ ADDED = {
     **{
         f"finetune.model.{k}": v for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items() if k.startswith("pixel_")
     },
+    # LAOM-style action supervision of the LAM (issue 36), off by default
+    "latent.action_weight": 0.0,
+    "latent.action_demos": 1.0,
+    "latent.action_batch_size": 4,
+    "latent.action_hidden": 0,
 }
 
 
