@@ -73,12 +73,13 @@ def chunk_errors(
 ) -> dict[str, dict[str, Float[np.ndarray, "N H A"]]]:
     """{split: {variant: squared errors [N, H, A]} | {"actions": the normalised targets [N, H, A]}}, the chunks
     sampled with `flow_steps` Euler steps (0: the policy's own) from noise scaled by `noise`."""
-    policy = load_policy(store, art, flow_steps=flow_steps, noise=noise)
-    if policy.action.kind != "fm":
+    # refused from the manifest, before any weight is read
+    head = art.config.get("finetune", {}).get("model", {}).get("head", "fm")
+    if head != "fm":
         raise ValueError(
-            f"{art.stage}/{art.id}: finetune.model.head {policy.action.kind!r}; "
-            "the offline diagnostics sample FM chunks"
+            f"{art.stage}/{art.id}: finetune.model.head {head!r}; the offline diagnostics sample FM chunks"
         )
+    policy = load_policy(store, art, flow_steps=flow_steps, noise=noise)
     # what the run trained on and its windows' horizon, as the policy's manifest records them
     num_demos, horizon = int(art.config["finetune"]["num_demos"]), int(art.config["data"]["horizon"])
     inputs = _inputs(store, art)
