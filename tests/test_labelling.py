@@ -83,7 +83,9 @@ def test_labelling_no_episodes_gives_no_labels():
 
 
 def test_tokens_across_episodes_equal_the_per_episode_tokeniser(episode_files):
-    model = VQTokenizer(TokenizerShape(32, 8, 4, (4, 4, 4), 1), rngs=nnx.Rngs(1))
+    model = VQTokenizer(
+        TokenizerShape(image_size=32, channels=8, downsample=4, levels=(4, 4, 4), res_blocks=1), rngs=nnx.Rngs(1)
+    )
     eps = list(iter_episodes(episode_files))
     got = tokenizer.tokenize_episodes(model, (e.frames for e in eps), batch=16)
     assert [g.shape for g in got] == [(n, 64) for n in LENGTHS] and all(g.dtype == np.int32 for g in got)
