@@ -2,11 +2,13 @@
 
 Two stages share one run function:
 - `finetune` (inputs: `pretrain`, `demos`, `demo_image_tokens`, `tokenizer`): the pretrained video model plus a
-  fresh action head, `--finetune.model.head fm|ar`.
+  fresh action head, `--finetune.model.head fm|ar`; with `--finetune.model.pixel_encoder resnet` over a model
+  pretrained with pixel tokens of the same layout (`pretrain.model.pixel_encoder resnet`), its pixel encoder too.
 - `finetune_scratch` (inputs: `demos`, `demo_image_tokens`, `tokenizer`; `--finetune.init scratch`): the same
   architecture, built from `pretrain.model` (and the LAM codebook's `latent.model.codebook_size` and `code_grid`),
   randomly initialised; it has no pretrain input, so it cannot read pretrained weights, and its id covers those
-  model parts only: `pretrain.optim` and the rest of `pretrain` are never read.
+  model parts only: `pretrain.optim` and the rest of `pretrain` are never read, nor `pretrain.model.pixel_*`
+  (its pixel tokens, if any, are `finetune.model`'s, fresh).
 Both write: weights (`params.npz`), `model.json` + `action.json` (shapes), `action_stats.json` (z-score, gripper
 raw), `bins.json` (AR: edges and the value each bin decodes to), `text_tokenizer.json` (BPE), the training log,
 `snapshots/step_NNNNN/params.npz` (the weights at each of `finetune.run.snapshot_steps`, for the budget curve),
@@ -21,6 +23,7 @@ Usage:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from collections.abc import Mapping
@@ -35,13 +38,13 @@ from stages.runner import Payload, Stage
 from stages.runner import main as runner_main
 from vipra_jax import config_cli
 from vipra_jax.artifacts import Artifact
-from vipra_jax.config import Config, ConfigError
+from vipra_jax.config import Config, ConfigError, VideoModelConfig
 from vipra_jax.data.chunk_batch import chunk_batch
 from vipra_jax.data.clips import step_indices
 from vipra_jax.data.demos import demo_files, demo_windows, load_demos
 from vipra_jax.data.token_corpus import load_tokens
 from vipra_jax.data.token_windows import instruction_table
-from vipra_jax.loaders.policy import fit_bins, head_from_config, policy_files
+from vipra_jax.loaders.policy import fit_bins, head_from_config, load_pretrained_weights, policy_files
 from vipra_jax.loaders.tokenizer import load_tokenizer
 from vipra_jax.loaders.video_model import load_pretrained, video_shape
 from vipra_jax.models.action_norm import ActionBins, ActionStats
@@ -91,7 +94,7 @@ def _base_model(
     if "pretrain" in inputs:
         video, bpe = load_pretrained(inputs["pretrain"], cfg.finetune.pretrain_step)
         model = head_from_config(cfg, video.shape, seed, bins)
-        nnx.update(model.video, nnx.state(video))
+        load_pretrained_weights(model, video, f"pretrain/{inputs['pretrain'].id}")
         return model, bpe
     tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
     video, lam = cfg.pretrain.model, cfg.latent.model  # exactly what FINETUNE_SCRATCH reads of these sections
@@ -202,6 +205,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
 
 
 _INPUTS = {"demos": "demos", "demo_image_tokens": "demo_image_tokens", "tokenizer": "tokenizer"}
+PRETRAIN_PIXEL_FIELDS = tuple(f.name for f in dataclasses.fields(VideoModelConfig) if f.name.startswith("pixel_"))
 FINETUNE = Stage(
     "finetune",
     SCHEMA_VERSION,
@@ -228,7 +232,8 @@ FINETUNE_SCRATCH = Stage(
     run_finetune,
     "The Scratch baseline: the same policy architecture from random init, trained on the demos.",
     resumable=True,
-    excludes=("finetune.visuomotor",),
+    # the baseline's part, and pretraining's pixel tokens: a policy's own are finetune.model's (`without_pixels`)
+    excludes=("finetune.visuomotor", *(f"pretrain.model.{f}" for f in PRETRAIN_PIXEL_FIELDS)),
 )
 
 

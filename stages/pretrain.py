@@ -1,6 +1,7 @@
 """pretrain: train the multimodal video model on the videos' image tokens, latent labels and instructions.
 
-Inputs: `videos` (instructions, from the episodes' metadata), `labels` (latent action chunks of the videos, from
+Inputs: `videos` (instructions, from the episodes' metadata; with `pretrain.model.pixel_encoder resnet` also the
+frames t-1, t of every window, for the pixel tokens), `labels` (latent action chunks of the videos, from
 `make latent`), `image_tokens` and the `tokenizer` that made them (from `make tokenizer`). Output `pretrain`: weights
 (`params.npz`), the model's shape (`model.json`), the text tokenizer (`text_tokenizer.json`, BPE only), the training
 log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also in the manifest),
@@ -8,7 +9,7 @@ log (`metrics.jsonl`), validation losses on held-out episodes (`eval.json`, also
 weights at each of `pretrain.run.snapshot_steps` (`snapshots/step_NNNNN/params.npz`: `finetune.pretrain_step`).
 Usage:
     python -m stages.pretrain --preset tiny --seed 0 [--pretrain.model.text_encoder bpe]
-        [--pretrain.model.future_frame false]
+        [--pretrain.model.future_frame false] [--pretrain.model.pixel_encoder resnet]
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from stages.runner import main as runner_main
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.data.episode import holdout_split
-from vipra_jax.data.token_corpus import load_token_corpus
+from vipra_jax.data.token_corpus import load_corpus_frames, load_token_corpus
 from vipra_jax.data.token_windows import MixtureWindows, TokenWindows, instruction_table
 from vipra_jax.loaders.tokenizer import load_tokenizer
 from vipra_jax.loaders.video_model import build_video_model, video_shape, video_shape_to_json
@@ -78,6 +79,21 @@ def prediction_picture(model: VideoModel, tok: VQTokenizer, batch: TokenBatch) -
     return png.tobytes()
 
 
+def _pixel_frames(
+    inputs: Mapping[str, Artifact], suffixes: list[str], names: list[str], tokens: list[np.ndarray], size: int
+) -> list[np.ndarray]:
+    """Every episode's frames (uint8 [T, size, size, 3], in the corpus order), checked against its tokens: the
+    pixel tokens see the frames the tokenizer saw, at the size the closed loop renders."""
+    frames = [f for x in suffixes for f in load_corpus_frames(inputs, x)]
+    for name, f, tok in zip(names, frames, tokens, strict=True):
+        if f.dtype != np.uint8 or f.shape != (len(tok), size, size, 3):
+            raise ConfigError(
+                f"pretrain.model.pixel_encoder: {name}: frames {f.dtype} {list(f.shape)}, expected uint8 "
+                f"[T={len(tok)}, {size}, {size}, 3] (its image tokens' steps, the tokenizer's frame size)"
+            )
+    return frames
+
+
 def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work_dir: Path) -> Payload:
     c, m = cfg.pretrain, cfg.pretrain.model
     suffixes = [x for x in SOURCES if f"videos{x}" in inputs]
@@ -88,6 +104,7 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     parts = [load_token_corpus(inputs, x) for x in suffixes]
     names, tokens, labels, instructions = ([y for p in parts for y in p[i]] for i in range(4))
     tok_shape, latent_codes = parts[0][4], parts[0][5]
+    frames = _pixel_frames(inputs, suffixes, names, tokens, tok_shape.image_size) if m.pixel_encoder != "none" else None
     source_of = np.concatenate([np.full(len(p[0]), i) for i, p in enumerate(parts)])
     train_ids, held_ids = [], []
     for i in range(len(parts)):  # every source gives its own held-out episodes
@@ -116,6 +133,8 @@ def run_pretrain(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             cfg.data.horizon,
             text,
             [names[i] for i in ids],
+            images=None if frames is None else [frames[i] for i in ids],  # the same arrays: frames held once
+            future_images=False,
         )
 
     if len(parts) == 1:

@@ -268,6 +268,8 @@ ADDED = {
     **{
         f"finetune.model.{k}": v for k, v in _leaves(C.to_dict(C.ActionModelConfig())).items() if k.startswith("pixel_")
     },
+    # pixel tokens in pretraining (issue 35), off by default; their layout fields at their schema defaults
+    **{f"pretrain.model.{k}": v for k, v in _leaves(C.to_dict(C.VideoModelConfig())).items() if k.startswith("pixel_")},
     # LAOM-style action supervision of the LAM (issue 36), off by default
     "latent.action_weight": 0.0,
     "latent.action_demos": 1.0,
@@ -286,11 +288,16 @@ _MOTION_LAM = {
     "latent.model.decoder_context": "previous",
     "latent.pixel_loss": "berhu",
 }
-_PIXEL_SMALL_SHAPE = {  # the token policies' pixel encoder in the baseline's layout (off: no id moves)
-    "finetune.model.pixel_widths": [32, 64, 128, 256],
-    "finetune.model.pixel_blocks": 2,
-    "finetune.model.pixel_groups": 8,
-    "finetune.model.pixel_keypoints": 32,
+# the token policies' (and pretraining's) pixel encoder in the baseline's layout (off: no id moves)
+_PIXEL_SMALL_SHAPE = {
+    f"{part}.model.{k}": v
+    for part in ("finetune", "pretrain")
+    for k, v in (
+        ("pixel_widths", [32, 64, 128, 256]),
+        ("pixel_blocks", 2),
+        ("pixel_groups", 8),
+        ("pixel_keypoints", 32),
+    )
 }
 _BASELINE_SMALL_SHAPE = {
     **_PIXEL_SMALL_SHAPE,
@@ -321,9 +328,11 @@ CHANGED = {
     },
     "cpu": {
         **_MOTION_LAM,
-        "finetune.model.pixel_widths": [16, 32, 64],
-        "finetune.model.pixel_stem_stride": 2,
-        "finetune.model.pixel_groups": 8,
+        **{
+            f"{part}.model.{k}": v
+            for part in ("finetune", "pretrain")
+            for k, v in (("pixel_widths", [16, 32, 64]), ("pixel_stem_stride", 2), ("pixel_groups", 8))
+        },
         "finetune.visuomotor.widths": [16, 32, 64],
         "finetune.visuomotor.stem_stride": 2,
         "finetune.visuomotor.groups": 8,

@@ -79,6 +79,11 @@ def test_no_runtime_key_reaches_any_id():
         ("finetune.model.pixel_encoder", "resnet", {"finetune", "finetune_scratch"}),
         ("finetune.model.pixel_widths", (8, 16, 32), set()),
         ("finetune.model.pixel_tokens", 2, set()),  # the baseline's stage is its one value
+        # pixel tokens in pretraining: on, the pretrain id moves (and, through it, the ViPRA chain's); Scratch never
+        # reads them; their layout, while off, moves no id
+        ("pretrain.model.pixel_encoder", "resnet", {"pretrain"}),
+        ("pretrain.model.pixel_widths", (8, 16, 32), set()),
+        ("pretrain.model.pixel_tokens", 2, set()),
         ("eval.episodes", 3, {"eval", "eval_scratch", "eval_visuomotor"}),
     ],
 )
@@ -89,7 +94,11 @@ def test_a_key_moves_exactly_the_ids_of_the_stages_that_read_it(key, value, move
 
 def test_the_scratch_id_holds_the_video_model_shape_and_not_pretrain_training():
     got = finetune.FINETUNE_SCRATCH.config_of(TINY)
-    assert set(got["pretrain"]) == {"model"} and got["pretrain"]["model"] == C.to_dict(TINY.pretrain.model)
+    # every video-model field but pretraining's pixel tokens (a Scratch policy's own are finetune.model's)
+    model = {k: v for k, v in C.to_dict(TINY.pretrain.model).items() if not k.startswith("pixel_")}
+    assert set(got["pretrain"]) == {"model"} and got["pretrain"]["model"] == model
+    on = C.override(TINY, {"pretrain.model.pixel_encoder": "resnet", "pretrain.model.pixel_widths": (8, 16, 32)})
+    assert finetune.FINETUNE_SCRATCH.config_of(on) == got
     assert got["latent"] == {"model": {"codebook_size": 8, "code_grid": 2}}
     assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f not in ("runtime", "visuomotor")}
     assert got["data"] == {"horizon": 14, "action_dim": 7}

@@ -138,6 +138,18 @@ class VideoModelConfig(TransformerModelConfig):
     latent_chunk: AtLeast1 = 14  # latent transitions in the chunk (1: the -AC ablation); <= data.horizon
     future_frame: bool = True  # False: the -SP2 ablation (no future frame tokens, no latent-state loss)
     latent_actions: bool = True  # False: the -LA ablation (no latent action tokens, no latent-action loss)
+    # Pixel tokens in pretraining (docs/differences.md, "The policy's pixel tokens"): "resnet" puts `pixel_tokens`
+    # tokens of frames t-1, t's pixels (models/pixel_encoder.py, `finetune.model.pixel_encoder`'s encoder) after
+    # frame t's image tokens, where the policy puts them, so a policy with the same layout starts from pretrained
+    # pixel weights; inputs only, no loss on them. The `pixel_*` fields mirror `finetune.model`'s; while this is
+    # "none" none of them enters an artifact id (`_OFF_SWITCHES`).
+    pixel_encoder: Literal["none", "resnet"] = "none"
+    pixel_tokens: AtLeast1 = 4
+    pixel_widths: Counts = (8, 16)
+    pixel_blocks: AtLeast1 = 1
+    pixel_groups: AtLeast1 = 4
+    pixel_stem_stride: AtLeast1 = 1
+    pixel_keypoints: AtLeast1 = 16
 
 
 def _optim(**kw: Any) -> Any:
@@ -483,6 +495,7 @@ def hashed(cfg: Config, paths: Sequence[str], exclude: Sequence[str] = ()) -> di
 # never sets them has the id it had before the option existed.
 _OFF_SWITCHES: tuple[tuple[str, Any, str], ...] = (
     ("finetune.model.pixel_encoder", "none", "pixel_"),
+    ("pretrain.model.pixel_encoder", "none", "pixel_"),
     ("latent.action_weight", 0.0, "action_"),
 )
 

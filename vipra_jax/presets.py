@@ -125,6 +125,12 @@ def small() -> Config:
             "finetune.model.pixel_blocks": 2,
             "finetune.model.pixel_groups": 8,
             "finetune.model.pixel_keypoints": 32,
+            # the same layout for pixel tokens in pretraining (pretrain.model.pixel_encoder resnet), so that a policy
+            # with both on loads the pretrained encoder
+            "pretrain.model.pixel_widths": (32, 64, 128, 256),
+            "pretrain.model.pixel_blocks": 2,
+            "pretrain.model.pixel_groups": 8,
+            "pretrain.model.pixel_keypoints": 32,
             # the visuomotor baseline (docs/baseline.md): ResNet-18's layout at 64 px, ~100 epochs of the 100 demos
             "finetune.visuomotor.widths": (32, 64, 128, 256),
             "finetune.visuomotor.blocks": 2,
@@ -227,6 +233,10 @@ def cpu() -> Config:
             "finetune.model.pixel_widths": (16, 32, 64),
             "finetune.model.pixel_stem_stride": 2,
             "finetune.model.pixel_groups": 8,
+            # the same layout for pixel tokens in pretraining (pretrain.model.pixel_encoder resnet)
+            "pretrain.model.pixel_widths": (16, 32, 64),
+            "pretrain.model.pixel_stem_stride": 2,
+            "pretrain.model.pixel_groups": 8,
             # the visuomotor baseline cut for 2 cores (stride-2 stem, three stages): 0.8-2.1 s a step of 32
             "finetune.visuomotor.widths": (16, 32, 64),
             "finetune.visuomotor.stem_stride": 2,
@@ -337,6 +347,12 @@ def paper() -> Config:
             "finetune.model.pixel_blocks": 2,
             "finetune.model.pixel_groups": 8,
             "finetune.model.pixel_keypoints": 32,
+            # the same layout for pixel tokens in pretraining (pretrain.model.pixel_encoder resnet), so that a policy
+            # with both on loads the pretrained encoder
+            "pretrain.model.pixel_widths": (32, 64, 128, 256),
+            "pretrain.model.pixel_blocks": 2,
+            "pretrain.model.pixel_groups": 8,
+            "pretrain.model.pixel_keypoints": 32,
             # the visuomotor baseline (not in the paper): small's architecture, the paper's finetune steps
             "finetune.visuomotor.widths": (32, 64, 128, 256),
             "finetune.visuomotor.blocks": 2,

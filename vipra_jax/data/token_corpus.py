@@ -1,5 +1,6 @@
 """Reading the token artifacts: an `image_tokens` artifact's per-episode tokens, and one pretraining source (its
-`videos`, `labels` and `image_tokens` artifacts) as aligned per-episode arrays, checked to belong together.
+`videos`, `labels` and `image_tokens` artifacts) as aligned per-episode arrays, checked to belong together; and, for
+pretraining with pixel tokens, the same episodes' frames.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import numpy as np
 
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import ConfigError
-from vipra_jax.data.mcap_io import episode_paths, read_episode_meta
+from vipra_jax.data.mcap_io import episode_paths, iter_episodes, read_episode_meta
 from vipra_jax.models.vq_tokenizer import TokenizerShape
 
 
@@ -66,3 +67,11 @@ def load_token_corpus(inputs: Mapping[str, Artifact], suffix: str = ""):
         )
     latent_codes = int(labels_art.metrics["codebook_size"])
     return names, tok, lab, instructions, tok_shape, latent_codes
+
+
+def load_corpus_frames(inputs: Mapping[str, Artifact], suffix: str = "") -> list[np.ndarray]:
+    """The frames of every video episode of one source (`videos` + `suffix`), uint8 [T, H, W, 3], in
+    `load_token_corpus`'s order: what `pretrain.model.pixel_encoder resnet` reads beside the tokens. Each episode's
+    frames are one array, held once (the windows index into it)."""
+    videos = inputs["videos" + suffix]
+    return [ep.frames for ep in iter_episodes(episode_paths(videos.path / "episodes"))]

@@ -34,11 +34,13 @@ class TokenWindows:
         actions: Sequence[np.ndarray] | None = None,
         action_chunk: int | None = None,
         images: Sequence[np.ndarray] | None = None,
+        future_images: bool = True,
     ):
         """`text`: one row per instruction id (BPE ids or MiniLM features, and the validity mask);
         `actions`: per episode [T, A] (demos), giving each window its padded chunk t..t+K-1, K = `action_chunk`
         (default: the horizon H); `images`: per episode uint8 [T, H, W, 3] frames, giving each window the pixels of
-        frames t-1, t (`images`) and t+H (`future_images`) as well, for augmentation before tokenising."""
+        frames t-1, t (`images`) and, with `future_images`, t+H (`future_images`) as well, for augmentation before
+        tokenising (pretraining's pixel tokens read frames t-1, t only)."""
         names = list(names or [f"episode {i}" for i in range(len(tokens))])
         if labels is not None and len(labels) != len(tokens):
             raise EpisodeError(f"token windows: {len(labels)} label arrays for {len(tokens)} token arrays")
@@ -66,6 +68,7 @@ class TokenWindows:
                         f"token windows: {names[i]}: frames {got}, expected uint8 [T={len(tok)}, H, W, 3]"
                     )
         self.images = None if images is None else list(images)
+        self.future_images = future_images
         self.names = names
         self.actions = None if actions is None else [np.asarray(a, np.float32) for a in actions]
         self.tokens = [np.asarray(t, np.int32) for t in tokens]
@@ -95,9 +98,13 @@ class TokenWindows:
             prev = [self.images[ei][max(ti - 1, 0)] for ei, ti in zip(e, t, strict=True)]
             cur = [self.images[ei][ti] for ei, ti in zip(e, t, strict=True)]
             images = np.stack([np.stack(prev), np.stack(cur)], axis=1)
-            future_images = np.stack(
-                [self.images[ei][min(ti + self.horizon, len(self.images[ei]) - 1)] for ei, ti in zip(e, t, strict=True)]
-            )
+            if self.future_images:
+                future_images = np.stack(
+                    [
+                        self.images[ei][min(ti + self.horizon, len(self.images[ei]) - 1)]
+                        for ei, ti in zip(e, t, strict=True)
+                    ]
+                )
         if self.labels is not None:
             latents = np.stack([self.labels[ei][ti] for ei, ti in zip(e, t, strict=True)])
         if self.actions is not None:

@@ -1,6 +1,8 @@
 """Policy heads from the config, and runtime policies from artifacts: the one place the head's class is chosen.
 
 - `action_shape(cfg)`: the head `finetune.model` describes (its kind, chunk, bins, attention, +SP3, dropout);
+- `load_pretrained_weights(model, video, source)`: a pretrained video model's weights (and its pixel encoder, where
+  the policy has one of the same layout) into a fresh policy;
 - `make_head(video, action, ...)`: `FlowMatchingHead` or `BinnedHead` by `action.kind` (`HEADS`), with the
   section's training settings (`head_from_config(cfg, video, ...)` reads them from a config); `fit_bins`: what the
   head fits on the training actions before it is built (AR's bins);
@@ -35,7 +37,7 @@ from vipra_jax.models.ar_head import BinnedHead
 from vipra_jax.models.fm_head import FlowMatching, FlowMatchingHead
 from vipra_jax.models.text import BPETokenizer
 from vipra_jax.models.video_action_head import ActionShape, VideoActionHead
-from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.models.video_model import VideoModel, VideoModelShape
 from vipra_jax.models.visuomotor_head import PROPRIO_DIM, ShapeError, VisuomotorHead, VisuomotorShape
 from vipra_jax.policy.policy import Policy, TextRows
 from vipra_jax.train.params_io import load_npz_model, state_to_npz
@@ -56,6 +58,35 @@ def action_shape(cfg: Config) -> ActionShape:
                 "(every entry of pixel_widths must be a multiple of it)"
             )
     return ActionShape(action_dim=cfg.data.action_dim, **m)
+
+
+# the pixel encoder's layout: a pretrained encoder loads into a policy's only where every one of these agrees
+PIXEL_LAYOUT = ("pixel_tokens", "pixel_widths", "pixel_blocks", "pixel_groups", "pixel_stem_stride", "pixel_keypoints")
+
+
+def load_pretrained_weights(model: VideoActionHead, video: VideoModel, source: str) -> bool:
+    """Copy a pretrained video model's weights into a fresh policy: the decoder, embeddings and heads into
+    `model.video`; its pixel encoder (`pretrain.model.pixel_encoder resnet`) into `model.pixel_tokens` where the
+    policy has one (`finetune.model.pixel_encoder resnet`) of the same layout, which a differing layout refuses,
+    naming both fields. A policy without pixel tokens leaves a pretrained encoder out; one with them over a video
+    model pretrained without keeps its fresh encoder. `source` names the artifact in errors. Returns whether the
+    pixel weights were loaded."""
+    state = nnx.state(video)
+    nnx.update(model.video, nnx.State({k: v for k, v in state.items() if k != "pixel_tokens"}))
+    pre, action = video.shape, model.action
+    if pre.pixels is None or action.pixels is None:
+        return False
+    for name in PIXEL_LAYOUT:
+        want, got = getattr(action, name), getattr(pre, name)
+        if want != got:
+            shown = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731
+            raise ConfigError(
+                f"finetune.model.{name}: {shown(want)}, but {source} was pretrained with pretrain.model.{name} "
+                f"{shown(got)}; expected the same pixel-encoder layout to load its weights (set them equal, or "
+                "pretrain with pretrain.model.pixel_encoder none)"
+            )
+    nnx.update(model.pixel_tokens, state["pixel_tokens"])
+    return True
 
 
 HEADS: dict[str, type[VideoActionHead]] = {"fm": FlowMatchingHead, "ar": BinnedHead}

@@ -51,6 +51,13 @@ def video_shape(
         )
     if m.text_len < 2:
         raise ConfigError(f"pretrain.model.text_len: expected >= 2, got {m.text_len}")
+    if m.pixel_encoder != "none":
+        bad = [w for w in m.pixel_widths if w % m.pixel_groups]
+        if bad:
+            raise ConfigError(
+                f"pretrain.model.pixel_groups: {m.pixel_groups} does not divide pixel_widths entry {bad[0]} "
+                "(every entry of pixel_widths must be a multiple of it)"
+            )
     return VideoModelShape(
         transformer=transformer_shape(cfg),
         **_split_video_model(cfg)[1],
@@ -63,10 +70,15 @@ def video_shape(
 
 
 def video_shape_to_json(shape: VideoModelShape) -> bytes:
-    return json.dumps(dataclasses.asdict(shape), indent=1, sort_keys=True).encode()
+    """`model.json`: without the pixel fields when there is no pixel encoder (the file it was before them)."""
+    d = dataclasses.asdict(shape)
+    if shape.pixels is None:
+        d = {k: v for k, v in d.items() if not k.startswith("pixel_")}
+    return json.dumps(d, indent=1, sort_keys=True).encode()
 
 
 def video_shape_from_json(text: str) -> VideoModelShape:
+    """The shape of a `model.json` (`video_shape_to_json`'s, with or without the pixel fields)."""
     d = json.loads(text)
     return VideoModelShape(**{**d, "transformer": TransformerShape(**d["transformer"])})
 

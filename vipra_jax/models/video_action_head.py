@@ -6,10 +6,11 @@ models/fm_head.py) and `BinnedHead` (ViPRA-AR, models/ar_head.py); `loaders.poli
 
 Training sequence: [prefix: text, frame t-1, frame t, (pixel tokens)] [frame t+H: +SP3 only] [actions]. The prefix
 is causal, as in pretraining, so its KV cache is the pretrained model's; with `pixel_encoder resnet` a few tokens of
-frames t-1, t's pixels (models/pixel_encoder.py, fresh weights) follow frame t's tokens inside it
-(docs/differences.md). The context the actions attend to is the prefix, and with +SP3 also the future frame: as the
-official `generate_latent_state_action_pred`, +SP3 inference first generates the future frame's tokens greedily over
-the prefix cache, then the actions attend to prefix + generated frame (so the actions are coupled to the predicted
+frames t-1, t's pixels (models/pixel_encoder.py) follow frame t's tokens inside it (docs/differences.md): fresh
+weights, or those of a video model pretrained with pixel tokens at the same positions (`pretrain.model.pixel_encoder`).
+The context the actions attend to is the prefix, and with +SP3 also the future frame: as the official
+`generate_latent_state_action_pred`, +SP3 inference first generates the future frame's tokens greedily over the
+prefix cache, then the actions attend to prefix + generated frame (so the actions are coupled to the predicted
 frame, and inference pays for generating it). Action positions follow the context in training and inference alike.
 Everything about the context (passes, masks, positions, caches) lives in the base; a head says how many tokens a
 chunk takes, whether its block is causal, how it embeds and reads them.
@@ -91,10 +92,12 @@ class VideoActionHead(nnx.Module, abc.ABC):
     def __init__(
         self, video_shape: VideoModelShape, action: ActionShape, *, future_frame_weight: float = 1.0, rngs: nnx.Rngs
     ):
-        self.video = VideoModel(video_shape, rngs=rngs)
+        # the pixel tokens are the policy's own (`finetune.model.pixel_*`), whatever the pretrained model had: a
+        # pretrained encoder of the same layout is loaded into them (`loaders.policy.load_pretrained_weights`)
+        self.video = VideoModel(video_shape.without_pixels(), rngs=rngs)
         self.action = action
         self.future_frame_weight = future_frame_weight
-        if action.pixels is not None:  # fresh weights: never part of the pretrained video model
+        if action.pixels is not None:  # fresh weights, or the pretrained encoder's once loaded
             self.pixel_tokens = PixelTokens(
                 action.pixels, action.pixel_tokens, video_shape.transformer.width, rngs=rngs
             )

@@ -2,18 +2,22 @@
 
 Pretraining sequence (the official layout, docs/sources.md §2), one causal stream:
 
-    [text x L] [frame t-1: N codes, <eof>] [frame t: N codes, <eov>] [frame t+H: N codes, <eov>]
-    [latent chunk: K x (C codes, <sep>)]
+    [text x L] [frame t-1: N codes, <eof>] [frame t: N codes, <eov>] ([pixel tokens x P])
+    [frame t+H: N codes, <eov>] [latent chunk: K x (C codes, <sep>)]
 
 The future frame (the "latent state") reuses the image vocabulary, embedding and head; the latent action vocabulary
 is the LAM codebook plus the separator. Segment positions are static, so each head runs only on the positions that
 predict its tokens (position p predicts token p + 1). Ablations drop segments: no future frame (-SP2), no latents
 (-LA), K = 1 (-AC). Text is either BPE ids (own embedding and head, next-token loss) or frozen MiniLM features
-projected to the width (inputs only). Inputs are typed (`models.batch`): an `Observation` and the latent chunk.
+projected to the width (inputs only). With `pixel_encoder resnet` (`pretrain.model.pixel_encoder`), P tokens of
+frames t-1, t's pixels (`models.pixel_encoder.PixelTokens`) follow frame t's tokens: inputs only, no loss, at the
+positions the policy's prefix gives them (models/video_action_head.py), so a policy's prefix is this model's.
+Inputs are typed (`models.batch`): an `Observation` and the latent chunk.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -22,6 +26,7 @@ from flax import nnx
 from jaxtyping import Array, Float, Int
 
 from vipra_jax.models.batch import Observation, Text, TokenBatch, spec
+from vipra_jax.models.pixel_encoder import PixelEncoderShape, PixelTokens
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import Transformer, TransformerShape
 
@@ -41,6 +46,32 @@ class VideoModelShape:
     latent_chunk: int  # K transitions
     future_frame: bool = True
     latent_actions: bool = True
+    # pixel tokens after frame t (`pretrain.model.pixel_*`); "none": the paper's token-only sequence
+    pixel_encoder: Literal["none", "resnet"] = "none"
+    pixel_tokens: int = 4
+    pixel_widths: tuple[int, ...] = (8, 16)
+    pixel_blocks: int = 1
+    pixel_groups: int = 4
+    pixel_stem_stride: int = 1
+    pixel_keypoints: int = 16
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pixel_widths", tuple(self.pixel_widths))  # JSON gives a list; a shape is hashable
+
+    @property
+    def pixels(self) -> PixelEncoderShape | None:
+        """The pixel encoder's layout, None without one."""
+        if self.pixel_encoder == "none":
+            return None
+        return PixelEncoderShape(
+            self.pixel_widths, self.pixel_blocks, self.pixel_groups, self.pixel_stem_stride, self.pixel_keypoints
+        )
+
+    def without_pixels(self) -> VideoModelShape:
+        """This shape with no pixel encoder (every `pixel_*` field at its default): a policy's video model, whose
+        pixel tokens are the policy's own (`VideoActionHead.pixel_tokens`)."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name.startswith("pixel_")}
+        return dataclasses.replace(self, **defaults)
 
     @property
     def eof(self) -> int:
@@ -65,6 +96,8 @@ class VideoModelShape:
     def spans(self) -> dict[str, tuple[int, int]]:
         """Segment name -> (start, length) in the pretraining sequence, in order."""
         lengths = {"text": self.text_len, "frame_prev": self.image_tokens + 1, "frame": self.image_tokens + 1}
+        if self.pixels is not None:
+            lengths["pixels"] = self.pixel_tokens
         if self.future_frame:
             lengths["future"] = self.image_tokens + 1
         if self.latent_actions:
@@ -89,9 +122,14 @@ class VideoModelShape:
             text = Text(spec((b, length), bool), features=spec((b, length, MINILM_WIDTH), "float32"))
         return Observation(text, spec((b, 2, n), "int32"), spec((b, n), "int32") if future else None)
 
-    def inputs_spec(self, batch_size: int) -> TokenBatch:
-        """Shapes and dtypes of a pretraining batch (what `pretrain_losses` reads)."""
+    def inputs_spec(self, batch_size: int, image_size: int | None = None) -> TokenBatch:
+        """Shapes and dtypes of a pretraining batch (what `pretrain_losses` reads); with a pixel encoder also frames
+        t-1, t's pixels, `image_size` square."""
         obs = self.observation_spec(batch_size, future=self.future_frame)
+        if self.pixels is not None:
+            if image_size is None:
+                raise ValueError("video model: inputs_spec of a model with a pixel encoder needs the image_size")
+            obs = obs.replace(images=spec((batch_size, 2, image_size, image_size, 3), "uint8"))
         latents = spec((batch_size, self.latent_chunk, self.codes_per_transition), "int32")
         return TokenBatch(obs, latents if self.latent_actions else None)
 
@@ -119,6 +157,8 @@ class VideoModel(nnx.Module):
         self.latent_embed = _embed(shape.latent_vocab, d, rngs)
         self.latent_head = head(shape.latent_vocab)
         self.transformer = Transformer(shape.transformer, rngs=rngs)
+        if shape.pixels is not None:  # last: the other parameters draw what they drew without it
+            self.pixel_tokens = PixelTokens(shape.pixels, shape.pixel_tokens, d, rngs=rngs)
 
     # ------------------------------------------------------------ embeddings
 
@@ -138,16 +178,19 @@ class VideoModel(nnx.Module):
         return self.latent_embed(jnp.concatenate([codes, sep], axis=2).reshape(b, -1))
 
     def embed_prefix(self, obs: Observation) -> Float[Array, "B Tp D"]:
-        """[text][frame t-1][frame t]: the conditioning every stage shares (the policy's prefix)."""
+        """[text][frame t-1][frame t]([pixel tokens of `obs.images`]): the conditioning every stage shares (the
+        policy's prefix)."""
         s = self.shape
-        return jnp.concatenate(
-            [
-                self.embed_text(obs.text),
-                self.embed_frame(obs.frames[:, 0], s.eof),
-                self.embed_frame(obs.frames[:, 1], s.eov),
-            ],
-            axis=1,
-        )
+        parts = [
+            self.embed_text(obs.text),
+            self.embed_frame(obs.frames[:, 0], s.eof),
+            self.embed_frame(obs.frames[:, 1], s.eov),
+        ]
+        if s.pixels is not None:
+            if obs.images is None:
+                raise ValueError("video model: pretrain.model.pixel_encoder resnet reads obs.images (frames t-1, t)")
+            parts.append(self.pixel_tokens(obs.images).astype(parts[0].dtype))
+        return jnp.concatenate(parts, axis=1)
 
     def embed(self, batch: TokenBatch) -> Float[Array, "B T D"]:
         s = self.shape
