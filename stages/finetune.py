@@ -99,8 +99,10 @@ def _base_model(
     tok_shape, _ = load_tokens(inputs["demo_image_tokens"])
     video, lam = cfg.pretrain.model, cfg.latent.model  # exactly what FINETUNE_SCRATCH reads of these sections
     bpe = BPETokenizer.train(instructions, video.bpe_vocab) if video.text_encoder == "bpe" else None
+    # pretraining's pixel tokens are not Scratch's (its own are finetune.model's): not read, not checked
+    no_pixels = config_cli.override(cfg, {"pretrain.model.pixel_encoder": "none"})
     shape = video_shape(
-        cfg,
+        no_pixels,
         bpe.vocab_size if bpe else 0,
         tok_shape.codebook_size,
         tok_shape.tokens_per_frame,

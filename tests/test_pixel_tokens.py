@@ -2,6 +2,7 @@
 ResNet as extra prefix tokens. Their effect on the output, the prefix cache, the config and ids, and a tiny Scratch-FM
 run with it: its loss falls, its validation and offline scores read the pixels, its Policy acts in the closed loop."""
 
+import dataclasses
 import json
 
 import jax
@@ -19,13 +20,14 @@ from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
-from vipra_jax.loaders.policy import action_shape, load_policy, make_head
-from vipra_jax.models.batch import Actions, Observation, Text, check, fake
+from vipra_jax.loaders.policy import action_shape, load_policy, load_pretrained_weights, make_head
+from vipra_jax.models.batch import Actions, Observation, Text, TokenBatch, check, fake
 from vipra_jax.models.pixel_encoder import PixelTokens
 from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_action_head import ActionShape
-from vipra_jax.models.video_model import VideoModelShape
+from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
 
 TRANSFORMER = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
 VIDEO = VideoModelShape(
@@ -135,6 +137,99 @@ def test_pixel_tokens_are_one_resnet_over_both_frames_projected_to_the_width():
     assert np.abs(np.asarray(out) - np.asarray(swapped)).max() > 1e-5
 
 
+# ------------------------------------------------------------------------------------------------ in pretraining
+
+PRE_VIDEO = dataclasses.replace(VIDEO, **PIXELS)  # pretrain.model.pixel_encoder resnet, the policy's layout
+
+
+def _token_batch(b: int = 2, seed: int = 0) -> TokenBatch:
+    r = np.random.default_rng(seed + 1)
+    obs = _obs(b, seed).replace(future=jnp.asarray(r.integers(0, 16, (b, 9)), jnp.int32))
+    return TokenBatch(obs, jnp.asarray(r.integers(0, 8, (b, 14, 4)), jnp.int32))
+
+
+def test_pretraining_pixel_tokens_follow_frame_t_and_only_later_segments_read_them():
+    spans = PRE_VIDEO.spans()
+    assert list(spans) == ["text", "frame_prev", "frame", "pixels", "future", "latents"]
+    assert spans["pixels"] == (spans["frame"][0] + 10, 3) and spans["future"][0] == spans["pixels"][0] + 3
+    assert PRE_VIDEO.seq_len == VIDEO.seq_len + 3
+    video, batch = VideoModel(PRE_VIDEO, rngs=nnx.Rngs(0)), _token_batch()
+    assert video.embed_prefix(batch.obs).shape == (2, 6 + 10 + 10 + 3, 32)
+    out, other = video(batch), video(batch.replace(obs=_other_images(batch.obs)))
+    assert out["future"].shape == (2, 9, 18) and out["latents"].shape == (2, 14, 4, 9)  # vocabularies + markers
+    # causal: frame t's logits come before the pixel tokens; the future frame and the latents read them
+    np.testing.assert_allclose(np.asarray(out["frame"]), np.asarray(other["frame"]), atol=1e-6)
+    assert np.abs(np.asarray(out["future"]) - np.asarray(other["future"])).max() > 1e-4
+    assert np.abs(np.asarray(out["latents"]) - np.asarray(other["latents"])).max() > 1e-4
+    # the encoder is trained by the pretraining loss (inputs only: no loss term of its own)
+    loss = make_loss_fn(PretrainWeights())
+    grads = nnx.grad(lambda m: loss(m, batch, 0, None, None)[0])(video)
+    assert sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(nnx.state(grads.pixel_tokens))) > 0
+    assert set(loss(video, batch, 0, None, None)[1]) == set(
+        loss(VideoModel(VIDEO, rngs=nnx.Rngs(0)), batch, 0, None, None)[1]
+    )
+    spec = PRE_VIDEO.inputs_spec(2, image_size=16)
+    assert spec.obs.images.shape == (2, 2, 16, 16, 3) and spec.obs.images.dtype == jnp.uint8
+    check(batch, spec, "batch")
+    with pytest.raises(ValueError, match="needs the image_size"):
+        PRE_VIDEO.inputs_spec(2)
+    with pytest.raises(ValueError, match="pixel_encoder resnet reads obs.images"):
+        video.embed_prefix(batch.obs.replace(images=None))
+    # without the encoder the model is the token-only one: same draws for every other parameter
+    plain = nnx.state(VideoModel(VIDEO, rngs=nnx.Rngs(0)))
+    with_px = nnx.state(video)
+    for (path, a), (path_b, b) in zip(
+        jax.tree.leaves_with_path(plain),
+        jax.tree.leaves_with_path(nnx.State({k: v for k, v in with_px.items() if k != "pixel_tokens"})),
+        strict=True,
+    ):
+        assert path == path_b
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_policy_of_the_same_layout_starts_from_the_pretrained_pixel_encoder():
+    video, obs = VideoModel(PRE_VIDEO, rngs=nnx.Rngs(5)), _obs()
+    policy = make_head(PRE_VIDEO, ActionShape(**PIXELS), rngs=nnx.Rngs(0))
+    assert load_pretrained_weights(policy, video, "pretrain/abc")
+    # the policy's prefix is the pretrained model's, pixel tokens included, at the same positions
+    np.testing.assert_allclose(np.asarray(policy.embed_prefix(obs)), np.asarray(video.embed_prefix(obs)), atol=1e-6)
+    for a, b in zip(
+        jax.tree.leaves(nnx.state(policy.pixel_tokens)), jax.tree.leaves(nnx.state(video.pixel_tokens)), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert policy.video.shape.pixels is None  # the encoder is the policy's own module, loaded
+
+    # a policy without pixel tokens takes everything else
+    plain = make_head(PRE_VIDEO, ActionShape(), rngs=nnx.Rngs(0))
+    assert not load_pretrained_weights(plain, video, "pretrain/abc")
+    base = plain.embed_prefix(obs).shape[1]
+    np.testing.assert_allclose(
+        np.asarray(plain.embed_prefix(obs)), np.asarray(video.embed_prefix(obs)[:, :base]), atol=1e-6
+    )
+
+    # a policy with pixel tokens over a model pretrained without keeps its fresh encoder
+    fresh = make_head(VIDEO, ActionShape(**PIXELS), rngs=nnx.Rngs(0))
+    before = [np.asarray(x) for x in jax.tree.leaves(nnx.state(fresh.pixel_tokens))]
+    assert not load_pretrained_weights(fresh, VideoModel(VIDEO, rngs=nnx.Rngs(5)), "pretrain/abc")
+    for a, b in zip(before, jax.tree.leaves(nnx.state(fresh.pixel_tokens)), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    "field, value, shown",
+    [("pixel_tokens", 2, "2"), ("pixel_widths", (8, 32), r"\[8, 32\]"), ("pixel_keypoints", 8, "8")],
+)
+def test_a_policy_of_another_pixel_layout_is_refused_in_one_line(field, value, shown):
+    video = VideoModel(PRE_VIDEO, rngs=nnx.Rngs(5))
+    policy = make_head(PRE_VIDEO, ActionShape(**{**PIXELS, field: value}), rngs=nnx.Rngs(0))
+    with pytest.raises(
+        ConfigError,
+        match=rf"^finetune\.model\.{field}: {shown}, but pretrain/abc was pretrained with pretrain\.model\.{field} ",
+    ) as e:
+        load_pretrained_weights(policy, video, "pretrain/abc")
+    assert "\n" not in str(e.value)
+
+
 # ------------------------------------------------------------------------------------------------ the config
 
 TINY = C.preset("tiny")
@@ -225,3 +320,70 @@ def test_a_scratch_fm_with_pixel_tokens_learns_and_its_policy_reads_the_frames(p
     out = evaluate(env, PolicyAdapter(policy), spec, seed=0, num_envs=1, loop=loop)
     assert out.actions.shape == (1, 8, 7) and np.isfinite(out.actions).all()
     assert int(out.policy_calls[0]) == 2  # steps 0 and 7
+
+
+# ------------------------------------------------------------------------------------------------ pretrain -> finetune
+
+PIXEL_PRETRAIN = C.override(
+    TINY, {"pretrain.model.pixel_encoder": "resnet", "pretrain.run.steps": 40, "pretrain.run.log_every": 1}
+)
+
+
+@pytest.mark.slow
+def test_pretraining_with_pixel_tokens_learns_and_a_vipra_policy_starts_from_its_encoder(trained, tokenized):
+    from stages import pretrain
+    from vipra_jax.loaders.video_model import load_pretrained
+
+    store, videos, _, _, labels, _ = trained
+    _, tok, image_tokens, demo_tokens = tokenized
+    inputs = {"videos": videos, "labels": labels, "image_tokens": image_tokens, "tokenizer": tok}
+    pre = build(pretrain.PRETRAIN, PIXEL_PRETRAIN, 0, store, inputs)
+    assert pretrain.PRETRAIN.config_of(PIXEL_PRETRAIN)["pretrain"]["model"]["pixel_encoder"] == "resnet"
+    shape = json.loads(pre.file("model.json").read_text())
+    assert shape["pixel_encoder"] == "resnet" and shape["pixel_widths"] == [8, 16] and shape["pixel_tokens"] == 4
+    rows = [json.loads(x) for x in pre.file("metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["loss"] for r in rows[:5]]), np.mean([r["loss"] for r in rows[-5:]])
+    assert last < 0.9 * first, (first, last)
+    assert np.isfinite(pre.manifest["metrics"]["val/ce/future"])
+    video, _ = load_pretrained(pre)
+    assert video.shape.pixels is not None
+
+    # a ViPRA policy with the same pixel layout starts from the pretrained encoder; the video weights are loaded too
+    both = C.override(PIXEL_PRETRAIN, {"finetune.model.pixel_encoder": "resnet"})
+    ft_inputs = {"pretrain": pre, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    policy, _ = finetune._base_model(both, ft_inputs, 0, [])
+    for a, b in zip(
+        jax.tree.leaves(nnx.state(policy.pixel_tokens)), jax.tree.leaves(nnx.state(video.pixel_tokens)), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(
+        np.asarray(policy.video.image_embed.embedding[...]), np.asarray(video.image_embed.embedding[...])
+    )
+    # another layout is one line naming both fields; Scratch never reads pretraining's pixel fields
+    other = C.override(both, {"finetune.model.pixel_tokens": 2})
+    with pytest.raises(
+        ConfigError,
+        match=r"^finetune\.model\.pixel_tokens: 2, but pretrain/\S+ was pretrained with "
+        r"pretrain\.model\.pixel_tokens 4\b",
+    ):
+        finetune._base_model(other, ft_inputs, 0, [])
+    scratch_inputs = {k: v for k, v in ft_inputs.items() if k != "pretrain"}
+    bad_pre_layout = C.override(PIXEL_PRETRAIN, {"pretrain.model.pixel_widths": (8, 10), "finetune.init": "scratch"})
+    scratch, _ = finetune._base_model(bad_pre_layout, scratch_inputs, 0, ["put the carrot on the plate"])
+    assert scratch.video.shape.pixels is None and not hasattr(scratch, "pixel_tokens")
+
+
+def test_pretraining_refuses_frames_that_do_not_match_their_tokens(monkeypatch):
+    from stages import pretrain
+
+    tokens = [np.zeros((5, 9), np.int32), np.zeros((4, 9), np.int32)]
+    good = [np.zeros((5, 16, 16, 3), np.uint8), np.zeros((4, 16, 16, 3), np.uint8)]
+    monkeypatch.setattr(pretrain, "load_corpus_frames", lambda inputs, x: good)
+    assert pretrain._pixel_frames({}, [""], ["a", "b"], tokens, 16) == good
+    monkeypatch.setattr(pretrain, "load_corpus_frames", lambda inputs, x: [good[0], np.zeros((4, 32, 32, 3), np.uint8)])
+    with pytest.raises(
+        ConfigError,
+        match=r"^pretrain\.model\.pixel_encoder: b: frames uint8 \[4, 32, 32, 3\], expected uint8 \[T=4, 16, 16, 3\]",
+    ) as e:
+        pretrain._pixel_frames({}, [""], ["a", "b"], tokens, 16)
+    assert "\n" not in str(e.value)
