@@ -7,6 +7,12 @@ A token policy built with `finetune.model.pixel_encoder resnet` gets the frames 
 (the visuomotor baseline, models/visuomotor_head.py) has no tokenizer: its `sample_actions` reads the frames themselves
 and, where it was built to, the proprio vector. Instructions become text rows on the host, once per distinct
 instruction (MiniLM features or BPE ids).
+
+Per call the host does as little as it can, since a small policy's chunk is a few ms on a GPU (docs/serving.md,
+"Where the time goes"): the weights are flattened to a list once at load (flattening the nnx state on every call
+cost more than the dispatch itself), the frames, key and proprio go into the one jitted call as numpy arrays (its
+C++ path copies them to the device; a separate `jnp.asarray` per array costs more), the key of an int seed is
+built on the host, and text rows are kept on the device per batch of instructions.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-from jaxtyping import Array, Float, UInt8
+from jaxtyping import Array, Float, UInt8, UInt32
 
 from vipra_jax.models.action_norm import ActionStats
 from vipra_jax.models.batch import Observation, Text
@@ -26,6 +32,18 @@ from vipra_jax.models.text import BPETokenizer, MiniLM, text_rows
 from vipra_jax.models.video_action_head import VideoActionHead
 from vipra_jax.models.visuomotor_head import VisuomotorHead
 from vipra_jax.models.vq_tokenizer import VQTokenizer
+
+# batches of instructions whose device text rows are kept: a lone robot repeats its instruction; bounded because a
+# batch of 64 MiniLM rows is 64 x text_len x 384 floats (2.4 MB at 24 positions)
+TEXT_CACHE = 64
+
+
+def seed_key(seed: int) -> UInt32[np.ndarray, "2"]:
+    """`jax.random.PRNGKey(seed)`'s data built on the host (no device op) for the default threefry key and
+    0 <= seed < 2**32, where the key is [0, seed]; any other seed goes through JAX."""
+    if jax.config.jax_default_prng_impl == "threefry2x32" and 0 <= seed < 2**32:
+        return np.array([0, seed], np.uint32)
+    return np.asarray(jax.random.PRNGKey(seed))
 
 
 @dataclass
@@ -70,7 +88,10 @@ class Policy:
         self.reads_proprio = bool(getattr(model, "reads_proprio", False))
         self._model = nnx.split(model)
         self._tokenizer = nnx.split(tokenizer) if tokenizer is not None else None
-        self._fn = jax.jit(self.chunk)
+        # flattened once: the jitted call's C++ path then reads a list of arrays, no nnx state, per call
+        self._leaves, treedef = jax.tree.flatten(self.weights)
+        self._fn = jax.jit(lambda leaves, obs, key: self.chunk(jax.tree.unflatten(treedef, leaves), obs, key))
+        self._device_text: dict[tuple[str, ...], Text] = {}
 
     @property
     def weights(self):
@@ -80,6 +101,20 @@ class Policy:
     def text_rows(self, instructions: Sequence[str]) -> Text:
         """Text inputs of the prefix for each instruction (host side, cached per distinct instruction)."""
         return self.text.rows(list(instructions))
+
+    def device_text_rows(self, instructions: Sequence[str]) -> Text:
+        """`text_rows` on the device, kept per batch of instructions (at most `TEXT_CACHE` batches)."""
+        key = tuple(instructions)
+        if key not in self._device_text:
+            if len(self._device_text) >= TEXT_CACHE:
+                self._device_text.clear()
+            self._device_text[key] = jax.device_put(self.text_rows(key))
+        return self._device_text[key]
+
+    def jitted_chunk(self, obs: Observation, key: UInt32[np.ndarray, "*B 2"]) -> Float[Array, "B H A"]:
+        """`chunk` over the weights flattened at load, jitted: one compiled call per batch shape, which `act` and the
+        server make; `obs` and `key` may be numpy arrays (copied to the device by the call)."""
+        return self._fn(self._leaves, obs, key)
 
     def chunk(self, weights, obs: Observation, rng: Array) -> Float[Array, "B H A"]:
         """Pure and jittable: un-normalised action chunks for an observation of pixels (`obs.images`, frames t-1, t;
@@ -102,7 +137,7 @@ class Policy:
         self,
         frames: UInt8[np.ndarray, "B 2 H W 3"],
         instructions: Sequence[str],
-        seed: int | jax.Array = 0,
+        seed: int | jax.Array | np.ndarray = 0,
         proprio: Float[np.ndarray, "B P"] | None = None,
     ) -> Float[np.ndarray, "B H A"]:
         """Action chunks for frames (t-1, t) and instructions; `seed` (or a key) draws the FM noise; `proprio` [B, 8]
@@ -129,8 +164,6 @@ class Policy:
                 got = "none" if proprio is None else f"{np.asarray(proprio).dtype} {np.shape(proprio)}"
                 want = f"finite float [{len(frames)}, 8]"
                 raise ValueError(f"policy: proprio: this policy reads it; expected {want}, got {got}")
-            state = jnp.asarray(state)
-        key = jax.random.PRNGKey(seed) if isinstance(seed, int) else seed
-        text = jax.tree.map(jnp.asarray, self.text_rows(instructions))
-        obs = Observation(text, images=jnp.asarray(frames), proprio=state)
-        return np.asarray(self._fn(self.weights, obs, key))
+        key = seed_key(int(seed)) if isinstance(seed, int | np.integer) else seed
+        obs = Observation(self.device_text_rows(instructions), images=frames, proprio=state)
+        return np.asarray(self.jitted_chunk(obs, key))

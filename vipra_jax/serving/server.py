@@ -12,9 +12,10 @@ serving: `start()` compiles every batch size before it reports ready. A connecti
 waiting (a client waits for its reply), so once every open connection has one, no other can join and the batch
 runs without waiting out the window: a lone client never waits for it.
 
-The call is `Policy.chunk` over the policy's weights flattened once at start: flattening the nnx weight state on
-every call costs the host more than a small policy's chunk computes (docs/serving.md, "Where the time goes").
-Text rows are kept on the device per batch of prompts. The policy runs on one worker thread, so the
+The call is `Policy.jitted_chunk`, the one compiled call `Policy.act` makes: the weights flattened once at load,
+frames, keys and proprio handed to it as numpy arrays, text rows kept on the device per batch of prompts (flattening
+the nnx weight state on every call cost the host more than the dispatch; docs/serving.md, "Where the time goes").
+The policy runs on one worker thread, so the
 event loop keeps reading and checking requests while a batch computes. Each request carries (or is given) its own
 PRNG key, so its chunk does not depend on the other requests of its batch.
 """
@@ -32,12 +33,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import websockets
 import websockets.asyncio.server as ws_server
 
 from vipra_jax.models.batch import Observation, Text
+from vipra_jax.policy.policy import TEXT_CACHE as TEXT_CACHE  # the bound on kept text rows, re-exported
 from vipra_jax.policy.policy import Policy
 from vipra_jax.serving import request as request_lib
 from vipra_jax.serving.request import Request, RequestError
@@ -48,9 +49,6 @@ log = logging.getLogger("vipra.serve")
 PROTOCOL = "openpi-websocket/msgpack-numpy"
 ACTION_MEANING = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 DEFAULT_BATCH_SIZES = (1, 2, 4, 8, 16, 32, 64)
-# batches of prompts whose device text rows are kept: a lone robot repeats its instruction; bounded because a batch
-# of 64 MiniLM rows is 64 x text_len x 384 floats (2.4 MB at 24 positions)
-TEXT_CACHE = 64
 
 
 @dataclass(frozen=True)
@@ -106,10 +104,6 @@ class PolicyServer:
             **metadata,
         }
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vipra-policy")
-        leaves, treedef = jax.tree.flatten(policy.weights)
-        self._weights = leaves
-        self._chunk = jax.jit(lambda w, obs, key: policy.chunk(jax.tree.unflatten(treedef, w), obs, key))
-        self._text: dict[tuple[str, ...], Text] = {}
         self._connections = 0  # open connections past the handshake: at most one waiting request each
         self._counter = 0
         self._queue: asyncio.Queue[_Pending] | None = None
@@ -120,27 +114,30 @@ class PolicyServer:
         self.stats = {"requests": 0, "errors": 0, "batches": 0}
 
     # ------------------------------------------------------------------ the policy, on its worker thread
+    @property
+    def _text(self) -> dict[tuple[str, ...], Text]:
+        """The device text rows kept per batch of prompts (the policy's, shared with `Policy.act`)."""
+        return self.policy._device_text
+
     def _text_rows(self, prompts: tuple[str, ...]) -> Text:
-        if prompts not in self._text:
-            if len(self._text) >= TEXT_CACHE:
-                self._text.clear()
-            self._text[prompts] = jax.device_put(self.policy.text_rows(prompts))
-        return self._text[prompts]
+        return self.policy.device_text_rows(prompts)
 
     def _act(self, frames: np.ndarray, prompts: Sequence[str], keys: np.ndarray, proprio: np.ndarray | None):
         """`Policy.act` on requests that `request.parse_request` has checked: the same chunk, bit for bit."""
         obs = Observation(
             self._text_rows(tuple(prompts)),
             images=frames,
-            proprio=None if proprio is None else jnp.asarray(proprio, jnp.float32),
+            proprio=None if proprio is None else np.asarray(proprio, np.float32),
         )
-        return np.asarray(self._chunk(self._weights, obs, keys))
+        return np.asarray(self.policy.jitted_chunk(obs, keys))
 
     def _infer(self, items: Sequence[_Pending]) -> tuple[np.ndarray, float, int]:
         n = len(items)
         size = next(b for b in self.config.batch_sizes if b >= n)
         pick = list(range(n)) + [n - 1] * (size - n)  # padding rows repeat the last request (results dropped)
-        frames = np.stack([np.stack([items[i].previous, items[i].request.image]) for i in pick])
+        frames = np.empty((size, 2, *items[0].request.image.shape), np.uint8)  # one copy of each frame
+        for row, i in enumerate(pick):
+            frames[row, 0], frames[row, 1] = items[i].previous, items[i].request.image
         keys = np.stack([items[i].key for i in pick])
         prompts = [items[i].request.prompt for i in pick]
         proprio = np.stack([items[i].request.state for i in pick]) if self.policy.reads_proprio else None
