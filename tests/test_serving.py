@@ -221,6 +221,28 @@ def test_a_lone_client_skips_the_window_and_a_second_connection_restores_it(poli
             assert c.infer(ask)["server_timing"]["queue_ms"] < 200
 
 
+def test_a_full_batch_runs_without_waiting_out_the_window(policy):
+    """Two requests fill the largest compiled batch (2): they run at once though a third connection is open."""
+    cfg = ServeConfig(batch_sizes=(1, 2), window_ms=600.0)
+    with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start() as srv:
+        clients = [PolicyClient(_uri(srv)) for _ in range(3)]  # the third stays silent
+        go, timings = threading.Barrier(2), {}
+
+        def robot(i):
+            go.wait()
+            timings[i] = clients[i].infer({"images": _frames(20 + i), "prompt": PROMPTS[i], "seed": i})["server_timing"]
+
+        threads = [threading.Thread(target=robot, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        for c in clients:
+            c.close()
+    both = [t for t in timings.values() if t["batch"] == 2]
+    assert both and all(t["queue_ms"] < 300 for t in both), timings  # not the 600 ms window
+
+
 def test_device_text_rows_are_the_policys_and_bounded(policy):
     from vipra_jax.serving import server as server_lib
 
