@@ -8,6 +8,20 @@ of 14 action tokens against its cache) or the uncached reference (`integrate_unc
 step), on random token inputs of the preset's layout (text + frames t-1, t) and random weights cast to
 `--param-dtype`.
 Jitted with the weights as an argument; `block_until_ready`; median of `--repeats` calls after warm-up.
+
+    python benchmarks/policy_latency.py --config small --act --batch 1 [--repeats 200] [--set KEY=VALUE ...]
+
+`--act` times the whole runtime `Policy` instead (pixels and an instruction in, un-normalised actions out, the
+VQ tokenizer included; random weights of the preset's shapes, BPE text, as `serve_latency.py` builds it) and splits
+a call into what the host adds and what the device computes, interleaving per repeat: `Policy.act` end to end; the
+same compiled chunk on inputs already on the device, its result copied back (`jitted_ms`, the floor: compute plus
+the least dispatch);
+their paired difference (`host_ms`); the tokenizer alone on the two frames; and the parts the host may do per call:
+`jax.random.PRNGKey` for an int seed, text rows to the device, frames to the device with `jnp.asarray`, flattening
+the nnx weight state, and a jitted call that computes nothing over the weight state, over the flat weights and over
+the flat weights with the inputs as numpy arrays. The parts run on the code imported, so run it at two commits for
+a before/after. With several `--batch` sizes a last row names the sizes that pay for a server's `--batch-sizes`
+(`pay`: a smaller compiled size only where its call is over 10 % faster than padding up to the next one).
 """
 
 from __future__ import annotations
@@ -107,6 +121,73 @@ def time_fn(fn, args, repeats: int, warmup: int = 3) -> tuple[float, float]:
     return statistics.median(times), compile_s
 
 
+def act_breakdown(config: str, b: int, repeats: int, overrides: dict[str, str]) -> dict:
+    """`--act`: `Policy.act` at batch `b` against its compiled chunk on device inputs, and the host parts (ms)."""
+    from serve_latency import INSTRUCTIONS, random_policy  # noqa: PLC0415
+
+    policy = random_policy(config, overrides)
+    s = policy.image_size
+    frames = np.random.default_rng(0).integers(0, 256, (b, 2, s, s, 3), dtype=np.uint8)
+    prompts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(b)]
+    weights = policy.weights
+    leaves, treedef = jax.tree.flatten(weights)
+    floor = jax.jit(lambda w, obs, k: policy.chunk(jax.tree.unflatten(treedef, w), obs, k))
+    key = jax.random.PRNGKey(3)
+    text = jax.tree.map(jnp.asarray, policy.text_rows(prompts))
+    dev_obs = Observation(text, images=jnp.asarray(frames))
+    host_obs = Observation(policy.text_rows(prompts), images=frames)
+    tok_graph, tok_state = policy._tokenizer  # the policy's VQ tokenizer, split at load
+    tokenize = jax.jit(
+        lambda st, im: nnx.merge(tok_graph, st).tokenize(im.reshape(-1, *im.shape[2:]).astype(jnp.float32) / 255.0)
+    )
+    nothing = jax.jit(lambda *a: 0)
+
+    def timed(fn) -> float:
+        jax.block_until_ready(fn())
+        jax.block_until_ready(fn())
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        return time.perf_counter() - t0
+
+    act = lambda: policy.act(frames, prompts, seed=3)  # noqa: E731
+    on_device = lambda: np.asarray(floor(leaves, dev_obs, key))  # noqa: E731 (the chunk comes back to the host)
+    np.testing.assert_allclose(act(), on_device(), atol=1e-5)  # the same chunk
+    pairs = [(timed(act), timed(on_device)) for _ in range(repeats)]
+    a, d = (np.array(x) * 1e3 for x in zip(*pairs, strict=True))
+    med = lambda fn: 1e3 * time_fn(fn, (), repeats)[0]  # noqa: E731
+    return {
+        "benchmark": "policy_act",
+        "config": config,
+        "device": jax.devices()[0].device_kind,
+        "batch": b,
+        "image_size": s,
+        "overrides": overrides,
+        "weight_arrays": len(leaves),
+        "act_ms": float(np.median(a)),
+        "jitted_ms": float(np.median(d)),
+        "host_ms": float(np.median(a - d)),
+        "tokenizer_ms": med(lambda: tokenize(tok_state, dev_obs.images)),
+        "prng_key_ms": med(lambda: jax.random.PRNGKey(3)),
+        "text_rows_to_device_ms": med(lambda: jax.tree.map(jnp.asarray, policy.text_rows(prompts))),
+        "frames_asarray_ms": med(lambda: jnp.asarray(frames)),
+        "flatten_weight_state_ms": med(lambda: jax.tree.flatten(weights)),
+        "dispatch_weight_state_ms": med(lambda: nothing(weights, dev_obs, key)),
+        "dispatch_flat_weights_ms": med(lambda: nothing(leaves, dev_obs, key)),
+        "dispatch_flat_weights_numpy_inputs_ms": med(lambda: nothing(leaves, host_obs, np.asarray(key))),
+        "repeats": repeats,
+    }
+
+
+def pay(ms_by_batch: dict[int, float], saving: float = 0.1) -> list[int]:
+    """The batch sizes worth compiling for a server: the largest, and each smaller one whose call is more than
+    `saving` faster than the next larger kept one's (else padding up to that one costs less than `saving`)."""
+    kept = [max(ms_by_batch)]
+    for b in sorted(ms_by_batch, reverse=True)[1:]:
+        if ms_by_batch[b] < (1 - saving) * ms_by_batch[kept[-1]]:
+            kept.append(b)
+    return sorted(kept)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="small", help="a preset or one of " + ", ".join(CONFIGS))
@@ -120,7 +201,18 @@ def main() -> None:
     ap.add_argument("--no-uncached", action="store_true", help="skip the uncached reference")
     ap.add_argument("--unroll-euler", action="store_true", help="the Euler loop unrolled (FlowMatching.unroll)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--act", action="store_true", help="time the runtime Policy (pixels in) and its host parts")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="--act: config overrides")
     args = ap.parse_args()
+    if args.act:
+        overrides = dict(kv.split("=", 1) for kv in args.set)
+        rows = [act_breakdown(args.config, b, args.repeats, overrides) for b in args.batch]
+        for row in rows:
+            emit(row, args.out)
+        if len(rows) > 1:
+            ms = {r["batch"]: r["act_ms"] for r in rows}
+            emit({"benchmark": "policy_act_batch_sizes", "config": args.config, "act_ms": ms, "pay": pay(ms)}, args.out)
+        return
     cfg, shape = build(args.config, args.dtype, args.image_tokens, args.text_len, args.attention)
     state, cached, uncached, n_params, action = samplers(cfg, shape, args.param_dtype, args.unroll_euler)
     steps = cfg.eval.flow_steps or cfg.finetune.val_flow_steps

@@ -42,11 +42,13 @@ INSTRUCTIONS = (
 )
 
 
-def random_policy(config: str):
-    """A `Policy` of the preset's shapes with random weights (BPE text over the four instructions)."""
+def random_policy(config: str, overrides: dict[str, str] | None = None):
+    """A `Policy` of the preset's shapes (with dotted-key `overrides`) with random weights (BPE text over the four
+    instructions)."""
     from flax import nnx  # noqa: PLC0415
 
     from vipra_jax import config as C  # noqa: PLC0415
+    from vipra_jax.config_cli import override  # noqa: PLC0415
     from vipra_jax.loaders.policy import head_from_config  # noqa: PLC0415
     from vipra_jax.loaders.tokenizer import tokenizer_shape  # noqa: PLC0415
     from vipra_jax.loaders.video_model import transformer_shape  # noqa: PLC0415
@@ -56,7 +58,7 @@ def random_policy(config: str):
     from vipra_jax.models.vq_tokenizer import VQTokenizer  # noqa: PLC0415
     from vipra_jax.policy.policy import Policy, TextRows  # noqa: PLC0415
 
-    cfg = C.preset(config)
+    cfg = override(C.preset(config), overrides or {})
     bpe = BPETokenizer.train(list(INSTRUCTIONS), 300)
     tshape = tokenizer_shape(cfg)
     grid = cfg.data.image_size // tshape.downsample
