@@ -20,6 +20,8 @@ FENCE = re.compile(r"^```.*?^```", re.M | re.S)
 CITED_SECTION = re.compile(r"(?:docs/([\w-]+\.md)`?|\]\(([\w./-]+\.md)\)),\s*\"([^\"]+)\"")
 SOURCES_SECTION = re.compile(r"docs/sources\.md\s*§\s*(\d+)")
 DOC_PATH = re.compile(r"\bdocs/([\w-]+\.md)\b")
+# `benchmarks/RESULTS.md`, "Section": a section cited by its heading or a part of it (a trailing "..." allowed)
+RESULTS_SECTION = re.compile(r"(?:benchmarks/)?RESULTS\.md`?\)?,\s*\"([^\"]+)\"")
 # Repository paths in code spans of the docs (`stages/runner.py`, `tests/test_train.py::test_x`).
 CODE_PATH = re.compile(r"`((?:vipra_jax|stages|evals|benchmarks|tests|docs|artifacts|\.ci)/[\w./-]+\.\w+)(?:::\w+)?`")
 # Files that live outside the repository and must never be cited from it (built from parts, so this file does
@@ -138,6 +140,41 @@ def test_every_cited_doc_and_section_exists():
     here = Path(__file__).resolve()  # this file's checker tests hold broken citations on purpose
     bad = [b for p in _tracked_text_files() if p.resolve() != here for b in broken_citations(p)]
     assert not bad, "\n".join(bad)
+
+
+def _plain(text: str) -> str:
+    return re.sub(r"\s+", " ", text.replace("`", "")).strip().rstrip(".…").strip().lower()
+
+
+def broken_results_citations(text: str, where: str, headings: list[str]) -> list[str]:
+    """`benchmarks/RESULTS.md`, "X" citations in `text` whose X is in no heading of RESULTS.md."""
+    return [
+        f'{where}: cites benchmarks/RESULTS.md, "{c}", which is in no heading of it'
+        for c in RESULTS_SECTION.findall(text)
+        if not any(_plain(c) in h for h in headings)
+    ]
+
+
+def test_every_cited_results_section_exists():
+    headings = [_plain(h) for h in _headings(ROOT / "benchmarks" / "RESULTS.md")]
+    here = Path(__file__).resolve()
+    cited = [c for p in _tracked_text_files() if p.resolve() != here for c in RESULTS_SECTION.findall(p.read_text())]
+    assert len(cited) >= 10  # the pattern still finds the citations
+    bad = [
+        b
+        for p in _tracked_text_files()
+        if p.resolve() != here
+        for b in broken_results_citations(p.read_text(), str(p.relative_to(ROOT)), headings)
+    ]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_results_citation_check_catches_a_wrong_heading():
+    headings = [_plain(h) for h in _headings(ROOT / "benchmarks" / "RESULTS.md")]
+    text = 'As `benchmarks/RESULTS.md`, "No such section anywhere" and RESULTS.md, "Policy latency and..." say.'
+    assert broken_results_citations(text, "docs/x.md", headings) == [
+        'docs/x.md: cites benchmarks/RESULTS.md, "No such section anywhere", which is in no heading of it'
+    ]
 
 
 def test_no_tracked_file_points_outside_the_repository():
