@@ -3,12 +3,20 @@
     python benchmarks/native_consistency.py --save /tmp/mjx.npz                       # MJX, scripted expert
     python benchmarks/native_consistency.py --backend native --actions /tmp/mjx.npz   # C, replaying its actions
     python benchmarks/native_consistency.py --x64 --actions /tmp/mjx.npz              # MJX in float64, replaying
+    python benchmarks/native_consistency.py --backend warp --actions /tmp/mjx.npz     # MJX's Warp impl, replaying
 
 Each task's first `--episodes` grid layouts run `--steps` control steps. Without `--actions` the scripted expert
 chooses the actions (closed loop); with it, the saved actions are replayed open loop from the same layouts, and the
 row gives the deviation from the saved run after each control step: TCP position, source and target object
 positions (mm, max over episodes), and whether the grasp metric agrees. `--x64` runs MJX in float64, which splits
 the MJX-vs-C gap into its float32 part and the rest (colliders, solver).
+
+`--backend warp` steps the physics with MJX's Warp implementation (`mjx.put_model(impl="warp")`, MuJoCo Warp
+kernels through XLA's FFI; needs `warp-lang`, on CPU or a CUDA GPU) and replays only: the env's metrics read
+MJX-JAX's per-pair contact arrays, which Warp's data holds as flat per-world lists (`contact__*`), so the expert
+(which reads the grasp metric) and `grasp_agree` are not available there; the TCP and objects are compared. The
+physics inputs of each control step (mocap target, finger) are the env's own `command`, so both impls follow the
+same targets from the same reset.
 """
 
 from __future__ import annotations
@@ -47,6 +55,57 @@ def observe(env: BridgeEnv, s) -> dict:
     }
 
 
+def run_warp(env: BridgeEnv, keys, task, episode, steps: int, actions) -> dict:
+    """`run` with MJX's Warp implementation stepping the physics (replay only: see the module docstring)."""
+    from mujoco import mjx  # noqa: PLC0415
+
+    b = task.shape[0]
+    zeros = jnp.zeros(b, jnp.int32)
+    mw = mjx.put_model(env.mj_model, impl="warp")
+    s = jax.jit(jax.vmap(env.reset_to))(keys, task, zeros + T.GRID, episode, zeros)  # layouts and targets
+
+    def to_warp(d):  # the reset's physics inputs, then a forward pass (the first step's own would do the same)
+        w = mjx.make_data(env.mj_model, impl="warp", naconmax=WARP_CONTACTS * b, njmax=WARP_CONSTRAINTS)
+        w = w.replace(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat)
+        return mjx.forward(mw, w)
+
+    def substeps(w, command):
+        w = w.replace(**command)
+        return jax.lax.scan(lambda d, _: (mjx.step(mw, d), None), w, None, length=env.n_substeps)[0]
+
+    @jax.jit
+    def control_step(s, w, a):
+        info, command = jax.vmap(env.command)(s, a)
+        return s.replace(info=info), jax.vmap(substeps)(w, command)
+
+    def look(s, w):
+        body = np.asarray(env.object_body)
+        t = np.asarray(s.info["layout"].task)
+        src, tgt = body[np.asarray(T.SOURCE)[t]], body[np.asarray(T.TARGET)[t]]
+        xpos, site = np.asarray(w.xpos), np.asarray(w.site_xpos)
+        nan = np.full(b, np.nan, np.float32)
+        return {
+            "tcp": site[:, env.tcp_site],
+            "source": xpos[np.arange(b), src],
+            "target": xpos[np.arange(b), tgt],
+            "grasp": nan,
+            "success": nan,
+        }
+
+    w = jax.jit(jax.vmap(to_warp))(s.data)
+    records = [look(s, w)]
+    for t in range(steps):
+        s, w = control_step(s, w, jnp.asarray(actions[t], jnp.float32))
+        records.append(look(s, w))
+    out = {k: np.stack([r[k] for r in records]) for k in records[0]}
+    return out | {"action": np.asarray(actions[:steps])}
+
+
+# Warp's buffers: contacts across all worlds (per world: the scene's pairs, with room), constraints per world
+WARP_CONTACTS = 96
+WARP_CONSTRAINTS = 512
+
+
 def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=None) -> dict:
     """Per-step observations [T + 1, B, ...] (index 0: after reset) and the actions [T, B, 7]."""
     b = task.shape[0]
@@ -54,6 +113,10 @@ def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=N
     experts = jax.vmap(lambda k: X.init(k, 1.0))(jax.random.split(jax.random.PRNGKey(1), b))
     act = jax.vmap(lambda s, e: X.act(s, e, env.object_body, env.tcp_site))
     look = jax.jit(lambda s: observe(env, s))
+    if backend == "warp":
+        if actions is None:
+            raise SystemExit("--backend warp: replays only; pass --actions FILE.npz (a saved MJX or native run)")
+        return run_warp(env, keys, task, episode, steps, actions)
     if backend == "native":
         native = NativeEnv(env, b, threads=0)
         s = native.reset_to(keys, task, zeros + T.GRID, episode, zeros)
@@ -90,7 +153,7 @@ def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=N
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backend", default="mjx", choices=["mjx", "native"])
+    ap.add_argument("--backend", default="mjx", choices=["mjx", "native", "warp"])
     ap.add_argument("--x64", action="store_true", help="MJX in float64 (JAX_ENABLE_X64)")
     ap.add_argument("--episodes", type=int, default=6, help="grid layouts per task (ids 0, 4, 8, ...)")
     ap.add_argument("--steps", type=int, default=10)
@@ -118,7 +181,8 @@ def main() -> None:
             d = 1000 * np.linalg.norm(out[k][t] - ref[k][t], axis=-1)  # [B] mm
             row[f"{k}_mm_max"] = float(d.max())
             row[f"{k}_mm_by_task"] = [float(d[np.asarray(task) == i].max()) for i in range(len(T.TASKS))]
-        row["grasp_agree"] = float((out["grasp"][t] == ref["grasp"][t]).mean())
+        if args.backend != "warp":  # Warp's data has no per-pair contacts for the grasp metric (module docstring)
+            row["grasp_agree"] = float((out["grasp"][t] == ref["grasp"][t]).mean())
         emit(row, args.out)
 
 

@@ -10,7 +10,9 @@
 Rows (one JSON object per line, printed and appended to --out):
   physics      jit(vmap(scan(mjx.step))) on the full four-task scene and on per-task scenes (one model vs per task);
                with --backend native, `NativePhysics.step` (40 mj_step per world on --threads threads, plus the
-               copy-out of the fields the JAX code reads) from the randomised layouts of all four tasks
+               copy-out of the fields the JAX code reads) from the randomised layouts of all four tasks; with
+               --backend warp, the same jitted scan over MJX's Warp implementation (`impl="warp"`, needs
+               `warp-lang`; physics only: the env's metrics do not read Warp's contact layout yet)
   render       the ray caster alone on N worlds
   solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
@@ -77,17 +79,27 @@ def device_name() -> str:
     return f"cpu:{model} x{os.cpu_count()}"
 
 
-def bench_physics(n, substeps, objects=None, repeats=3, physics=None):
+# MJX-Warp's buffers (`mjx.make_data(impl="warp")`): contacts across all worlds, per world; constraints per world
+WARP_CONTACTS_PER_WORLD = 96
+WARP_CONSTRAINTS = 512
+
+
+def bench_physics(n, substeps, objects=None, repeats=3, physics=None, impl="jax"):
     physics = physics or PhysicsConfig()
     m = mujoco.MjModel.from_xml_string(scene_xml(physics, objects))
-    mx = mjx.put_model(m, impl="jax")
+    mx = mjx.put_model(m, impl=impl)
     env = BridgeEnv(EnvConfig(render=False, physics=physics)) if objects is None else None
     qpos = jnp.asarray(env.home_qpos if env is not None else m.qpos0)
+
+    def fresh():
+        if impl == "warp":
+            return mjx.make_data(m, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * n, njmax=WARP_CONSTRAINTS)
+        return mjx.make_data(mx)
 
     @jax.jit
     def run(q):
         def one(q1):
-            d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=q1))
+            d = mjx.forward(mx, fresh().replace(qpos=q1))
             d = jax.lax.scan(lambda dd, _: (mjx.step(mx, dd), None), d, None, length=substeps)[0]
             return d.qpos
 
@@ -247,7 +259,7 @@ def bench_render(n, size, repeats=3):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backend", nargs="+", default=["mjx"], choices=["mjx", "native"], help="physics engine(s)")
+    ap.add_argument("--backend", nargs="+", default=["mjx"], choices=["mjx", "native", "warp"], help="physics")
     ap.add_argument("--threads", type=int, nargs="+", default=[0], help="native: worker threads (0: every core)")
     ap.add_argument("--physics-worlds", type=int, nargs="*", default=[1, 8], help="physics only, full scene")
     ap.add_argument("--per-task-worlds", type=int, nargs="*", default=[], help="physics only, per-task scenes")
@@ -285,6 +297,16 @@ def main() -> None:
     for n in args.physics_worlds if "mjx" in args.backend else ():
         emit(
             {"bench": "physics", "scene": "all_tasks", "worlds": n, **bench_physics(n, substeps, repeats=args.repeats)}
+        )
+    for n in args.physics_worlds if "warp" in args.backend else ():
+        emit(
+            {
+                "bench": "physics",
+                "backend": "warp",
+                "scene": "all_tasks",
+                "worlds": n,
+                "result": lambda n=n: bench_physics(n, substeps, repeats=args.repeats, impl="warp"),
+            }
         )
     for n in args.physics_worlds if "native" in args.backend else ():
         for threads in args.threads:
@@ -335,9 +357,10 @@ def main() -> None:
                     "result": lambda n=n, size=size: bench_render(n, size, args.repeats),
                 }
             )
+    env_backends = [b for b in args.backend if b != "warp"]  # Warp: physics rows only (the env reads JAX's contacts)
     for n in args.env_worlds:
         for size in args.sizes:
-            for backend in args.backend:
+            for backend in env_backends:
                 emit(
                     {
                         "bench": "env",
@@ -348,7 +371,7 @@ def main() -> None:
                     }
                 )
     for n in args.loop_worlds:
-        for backend in args.backend:
+        for backend in env_backends:
             for policy in ("no-op", "expert"):
                 emit(
                     {
