@@ -5,31 +5,15 @@ import sys
 import jax
 import numpy as np
 import pytest
-from flax import nnx
 
-from vipra_jax.loaders.policy import make_head
-from vipra_jax.models.action_norm import ActionStats
-from vipra_jax.models.fm_head import FlowMatching
-from vipra_jax.models.text import BPETokenizer
-from vipra_jax.models.transformer import TransformerShape
-from vipra_jax.models.video_action_head import ActionShape
-from vipra_jax.models.video_model import VideoModelShape
-from vipra_jax.models.vq_tokenizer import TokenizerShape, VQTokenizer
+from tests.tiny_policy import PROMPTS, S, tiny_policy
 from vipra_jax.policy import policy as policy_lib
-from vipra_jax.policy.policy import Policy, TextRows, seed_key
-
-S = 24
-PROMPTS = ["put carrot on plate", "stack the green block on the yellow block"]
+from vipra_jax.policy.policy import Policy, seed_key
 
 
 @pytest.fixture(scope="module")
 def policy() -> Policy:
-    bpe = BPETokenizer.train(PROMPTS, 300)
-    t = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
-    shape = VideoModelShape(t, "bpe", bpe.vocab_size, 6, 16, 9, 8, 4, 14)
-    model = make_head(shape, ActionShape(), rngs=nnx.Rngs(0), flow=FlowMatching(steps=3))
-    tok = VQTokenizer(TokenizerShape(image_size=S, channels=8, downsample=8, levels=(4, 4)), rngs=nnx.Rngs(0))
-    return Policy(model, tok, ActionStats((0.1,) * 6 + (0.0,), (2.0,) * 6 + (1.0,)), TextRows("bpe", 6, bpe))
+    return tiny_policy(flow_steps=3)
 
 
 def _frames(b: int, seed: int) -> np.ndarray:

@@ -29,6 +29,16 @@ class PixelEncoderShape:
         """Numbers per image: (x, y) of each keypoint and the mean of each last-stage channel."""
         return 2 * self.keypoints + self.widths[-1]
 
+    @classmethod
+    def of(cls, shape) -> PixelEncoderShape | None:
+        """The layout a model shape's `pixel_*` fields name (`ActionShape`, `VideoModelShape`); None for
+        `pixel_encoder` "none"."""
+        if shape.pixel_encoder == "none":
+            return None
+        return cls(
+            shape.pixel_widths, shape.pixel_blocks, shape.pixel_groups, shape.pixel_stem_stride, shape.pixel_keypoints
+        )
+
 
 class ResBlock(nnx.Module):
     """ResNet's basic block with GroupNorm (Diffusion Policy replaces BatchNorm so that EMA and small batches work)."""

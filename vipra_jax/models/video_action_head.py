@@ -65,11 +65,7 @@ class ActionShape(ActionModelConfig):
     @property
     def pixels(self) -> PixelEncoderShape | None:
         """The pixel encoder's layout, None without one."""
-        if self.pixel_encoder == "none":
-            return None
-        return PixelEncoderShape(
-            self.pixel_widths, self.pixel_blocks, self.pixel_groups, self.pixel_stem_stride, self.pixel_keypoints
-        )
+        return PixelEncoderShape.of(self)
 
     def to_json(self) -> bytes:
         """`action.json`: without the pixel fields when there is no pixel encoder (the file it was before them)."""

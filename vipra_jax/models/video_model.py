@@ -61,11 +61,7 @@ class VideoModelShape:
     @property
     def pixels(self) -> PixelEncoderShape | None:
         """The pixel encoder's layout, None without one."""
-        if self.pixel_encoder == "none":
-            return None
-        return PixelEncoderShape(
-            self.pixel_widths, self.pixel_blocks, self.pixel_groups, self.pixel_stem_stride, self.pixel_keypoints
-        )
+        return PixelEncoderShape.of(self)
 
     def without_pixels(self) -> VideoModelShape:
         """This shape with no pixel encoder (every `pixel_*` field at its default): a policy's video model, whose
