@@ -40,6 +40,22 @@ def _uri(srv) -> str:
     return f"ws://127.0.0.1:{srv.port}"
 
 
+def _at_once(n: int, call) -> dict[int, dict]:
+    """`call(i)` for i < n from n threads released together (a barrier), each reply under its i."""
+    go, replies = threading.Barrier(n), {}
+
+    def robot(i):
+        go.wait()
+        replies[i] = call(i)
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    return replies
+
+
 def test_wire_format_is_openpis_msgpack_numpy():
     a = np.arange(12, dtype=np.float32).reshape(3, 4)
     msg = {"images": a, "n": np.int64(3), "prompt": "x", "nested": {"b": np.array([True, False])}}
@@ -131,19 +147,8 @@ def test_image_mode_keeps_the_previous_frame_per_connection(server, policy):
 def test_concurrent_clients_are_batched_and_get_their_own_answers(server, policy):
     n = 6
     frames = [_frames(10 + i) for i in range(n)]
-    replies: dict[int, dict] = {}
     clients = [PolicyClient(_uri(server)) for _ in range(n)]
-    go = threading.Barrier(n)
-
-    def robot(i):
-        go.wait()
-        replies[i] = clients[i].infer({"images": frames[i], "prompt": PROMPTS[i % 2], "seed": 100 + i})
-
-    threads = [threading.Thread(target=robot, args=(i,)) for i in range(n)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(60)
+    replies = _at_once(n, lambda i: clients[i].infer({"images": frames[i], "prompt": PROMPTS[i % 2], "seed": 100 + i}))
     for c in clients:
         c.close()
     assert sorted(replies) == list(range(n))
@@ -210,17 +215,8 @@ def test_a_full_batch_runs_without_waiting_out_the_window(policy):
     cfg = ServeConfig(batch_sizes=(1, 2), window_ms=600.0)
     with PolicyServer(policy, {"artifact": "finetune/test"}, cfg).start() as srv:
         clients = [PolicyClient(_uri(srv)) for _ in range(3)]  # the third stays silent
-        go, timings = threading.Barrier(2), {}
-
-        def robot(i):
-            go.wait()
-            timings[i] = clients[i].infer({"images": _frames(20 + i), "prompt": PROMPTS[i], "seed": i})["server_timing"]
-
-        threads = [threading.Thread(target=robot, args=(i,)) for i in range(2)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(60)
+        replies = _at_once(2, lambda i: clients[i].infer({"images": _frames(20 + i), "prompt": PROMPTS[i], "seed": i}))
+        timings = {i: r["server_timing"] for i, r in replies.items()}
         for c in clients:
             c.close()
     both = [t for t in timings.values() if t["batch"] == 2]
