@@ -27,6 +27,7 @@ from vipra_jax.models.text import MINILM_WIDTH
 from vipra_jax.models.transformer import TransformerShape
 from vipra_jax.models.video_action_head import ActionShape
 from vipra_jax.models.video_model import VideoModel, VideoModelShape
+from vipra_jax.presets import PRESETS
 from vipra_jax.train.pretrain_objective import PretrainWeights, make_loss_fn
 
 TRANSFORMER = TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64)
@@ -387,3 +388,15 @@ def test_pretraining_refuses_frames_that_do_not_match_their_tokens(monkeypatch):
     ) as e:
         pretrain._pixel_frames({}, [""], ["a", "b"], tokens, 16)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_gives_pretraining_and_the_policy_one_pixel_layout(name):
+    """So a ViPRA chain with both switches on loads its pretrained encoder instead of stopping at the refusal."""
+    from vipra_jax.loaders.policy import PIXEL_LAYOUT
+
+    cfg = C.override(
+        C.preset(name), {"pretrain.model.pixel_encoder": "resnet", "finetune.model.pixel_encoder": "resnet"}
+    )
+    pre, pol = cfg.pretrain.model, cfg.finetune.model
+    assert {f: getattr(pre, f) for f in PIXEL_LAYOUT} == {f: getattr(pol, f) for f in PIXEL_LAYOUT}
