@@ -33,6 +33,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from rows import emit  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from warp_data import warp_data  # noqa: E402
 
 from vipra_jax.envs import expert as X  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
@@ -65,7 +66,7 @@ def run_warp(env: BridgeEnv, keys, task, episode, steps: int, actions) -> dict:
     s = jax.jit(jax.vmap(env.reset_to))(keys, task, zeros + T.GRID, episode, zeros)  # layouts and targets
 
     def to_warp(d):  # the reset's physics inputs, then a forward pass (the first step's own would do the same)
-        w = mjx.make_data(env.mj_model, impl="warp", naconmax=WARP_CONTACTS * b, njmax=WARP_CONSTRAINTS)
+        w = warp_data(env.mj_model, b)
         w = w.replace(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat)
         return mjx.forward(mw, w)
 
@@ -99,11 +100,6 @@ def run_warp(env: BridgeEnv, keys, task, episode, steps: int, actions) -> dict:
         records.append(look(s, w))
     out = {k: np.stack([r[k] for r in records]) for k in records[0]}
     return out | {"action": np.asarray(actions[:steps])}
-
-
-# Warp's buffers: contacts across all worlds (per world: the scene's pairs, with room), constraints per world
-WARP_CONTACTS = 96
-WARP_CONSTRAINTS = 512
 
 
 def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=None) -> dict:

@@ -42,6 +42,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
+from warp_data import warp_data  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from evals.closed_loop import ClosedLoop, ExpertPolicy, hold_still, plan_episodes  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
@@ -79,11 +80,6 @@ def device_name() -> str:
     return f"cpu:{model} x{os.cpu_count()}"
 
 
-# MJX-Warp's buffers (`mjx.make_data(impl="warp")`): contacts across all worlds, per world; constraints per world
-WARP_CONTACTS_PER_WORLD = 96
-WARP_CONSTRAINTS = 512
-
-
 def bench_physics(n, substeps, objects=None, repeats=3, physics=None, impl="jax"):
     physics = physics or PhysicsConfig()
     m = mujoco.MjModel.from_xml_string(scene_xml(physics, objects))
@@ -93,7 +89,7 @@ def bench_physics(n, substeps, objects=None, repeats=3, physics=None, impl="jax"
 
     def fresh():
         if impl == "warp":
-            return mjx.make_data(m, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * n, njmax=WARP_CONSTRAINTS)
+            return warp_data(m, n)
         return mjx.make_data(mx)
 
     @jax.jit

@@ -31,7 +31,7 @@ from vipra_jax import config as config_lib
 from vipra_jax.artifacts import Artifact, Store
 from vipra_jax.config import Config, ConfigError
 from vipra_jax.loaders.tokenizer import load_tokenizer
-from vipra_jax.loaders.video_model import video_shape_from_json, video_shape_to_json
+from vipra_jax.loaders.video_model import check_pixel_layout, video_shape_from_json, video_shape_to_json
 from vipra_jax.models.action_norm import ActionBins, ActionStats
 from vipra_jax.models.ar_head import BinnedHead
 from vipra_jax.models.fm_head import FlowMatching, FlowMatchingHead
@@ -51,12 +51,7 @@ def action_shape(cfg: Config) -> ActionShape:
             f"finetune.model.action_chunk: expected 1..data.horizon={cfg.data.horizon}, got {m['action_chunk']}"
         )
     if m["pixel_encoder"] != "none":
-        bad = [w for w in m["pixel_widths"] if w % m["pixel_groups"]]
-        if bad:
-            raise ConfigError(
-                f"finetune.model.pixel_groups: {m['pixel_groups']} does not divide pixel_widths entry {bad[0]} "
-                "(every entry of pixel_widths must be a multiple of it)"
-            )
+        check_pixel_layout("finetune.model", m["pixel_widths"], m["pixel_groups"])
     return ActionShape(action_dim=cfg.data.action_dim, **m)
 
 

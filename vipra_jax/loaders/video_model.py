@@ -40,6 +40,17 @@ def transformer_shape(cfg: Config) -> TransformerShape:
         raise ConfigError(f"pretrain.model: {e}") from None
 
 
+def check_pixel_layout(section: str, widths, groups: int) -> None:
+    """A pixel encoder's GroupNorm groups divide every stage width (`section`: `pretrain.model` or
+    `finetune.model`, named in the error)."""
+    bad = [w for w in widths if w % groups]
+    if bad:
+        raise ConfigError(
+            f"{section}.pixel_groups: {groups} does not divide pixel_widths entry {bad[0]} "
+            "(every entry of pixel_widths must be a multiple of it)"
+        )
+
+
 def video_shape(
     cfg: Config, text_vocab: int, image_codes: int, image_tokens: int, latent_codes: int, codes: int
 ) -> VideoModelShape:
@@ -52,12 +63,7 @@ def video_shape(
     if m.text_len < 2:
         raise ConfigError(f"pretrain.model.text_len: expected >= 2, got {m.text_len}")
     if m.pixel_encoder != "none":
-        bad = [w for w in m.pixel_widths if w % m.pixel_groups]
-        if bad:
-            raise ConfigError(
-                f"pretrain.model.pixel_groups: {m.pixel_groups} does not divide pixel_widths entry {bad[0]} "
-                "(every entry of pixel_widths must be a multiple of it)"
-            )
+        check_pixel_layout("pretrain.model", m.pixel_widths, m.pixel_groups)
     return VideoModelShape(
         transformer=transformer_shape(cfg),
         **_split_video_model(cfg)[1],
