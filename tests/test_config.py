@@ -325,6 +325,12 @@ CHANGED = {
         "finetune.visuomotor.run.batch_size": 128,
         "finetune.visuomotor.run.steps": 5000,
         "finetune.visuomotor.run.log_every": 100,
+        # re-sized for one lease (issue 35, item 4): 6000 finetune steps with budget snapshots, pixel tokens in
+        # the policy and in pretraining
+        "finetune.run.steps": 6000,
+        "finetune.run.snapshot_steps": [1000, 3000],
+        "finetune.model.pixel_encoder": "resnet",
+        "pretrain.model.pixel_encoder": "resnet",
     },
     "cpu": {
         **_MOTION_LAM,

@@ -44,8 +44,9 @@ def tiny() -> Config:
 
 def small() -> Config:
     # Sized so that collect -> latent -> tokenizer -> pretrain -> finetune (ViPRA-FM and Scratch-FM) -> both evals
-    # fit about 20 minutes of one H100/H200 (the GPU lease here is 30 minutes a session). An H200 run with steps
-    # cut to 600/500/600/500 took: videos 94 s, latent 167 s, tokenizer 42 s, pretrain 58 s, finetune 31 s.
+    # fit one 30-minute lease of one H100/H200. With three chains sharing an H100 (2026-12-25) the stages took:
+    # videos 116 s, LAM 300 s, tokenizer 67 s, pretrain 226 s, finetune 517 s (ViPRA-FM) / 693 s (Scratch-FM) at
+    # 6000 steps, an evaluation 255-297 s; alone on the card each is faster.
     return _preset(
         "small",
         {
@@ -115,18 +116,25 @@ def small() -> Config:
             "finetune.optim.lr": 1e-4,
             "finetune.optim.warmup_steps": 100,
             "finetune.run.batch_size": 64,
-            "finetune.run.steps": 1_000,
+            # 6000 steps with the 1000- and 3000-step snapshots kept for the budget curve: every policy was still
+            # rising at 1000 (benchmarks/RESULTS.md, "The token policies at 6000 steps, the budget curves...")
+            "finetune.run.steps": 6_000,
+            "finetune.run.snapshot_steps": (1_000, 3_000),
             "finetune.run.log_every": 100,
             "finetune.runtime.checkpoint_every": 500,
             "finetune.eval_windows": 256,
-            # the token policies' pixel encoder, when finetune.model.pixel_encoder resnet turns it on: the baseline's
-            # ResNet layout below (off, these keys reach no id)
+            # pixel tokens beside the image tokens (docs/differences.md, "The policy's pixel tokens"): both FM
+            # policies four to six times better than on 64 FSQ tokens alone
+            # (RESULTS.md, "Pixel tokens beside the image tokens"); the baseline's ResNet layout
+            "finetune.model.pixel_encoder": "resnet",
             "finetune.model.pixel_widths": (32, 64, 128, 256),
             "finetune.model.pixel_blocks": 2,
             "finetune.model.pixel_groups": 8,
             "finetune.model.pixel_keypoints": 32,
-            # the same layout for pixel tokens in pretraining (pretrain.model.pixel_encoder resnet), so that a policy
-            # with both on loads the pretrained encoder
+            # the same pixel tokens in pretraining (docs/differences.md, "Pixel tokens in pretraining"), so that
+            # ViPRA's policy starts from a pretrained encoder too: 23.1 against 19.5 % on the grid with a fresh one
+            # (RESULTS.md, "Pixel tokens at seed 1, and pixel tokens in pretraining...", one seed)
+            "pretrain.model.pixel_encoder": "resnet",
             "pretrain.model.pixel_widths": (32, 64, 128, 256),
             "pretrain.model.pixel_blocks": 2,
             "pretrain.model.pixel_groups": 8,
