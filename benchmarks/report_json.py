@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from vipra_jax.artifacts import Artifact, ArtifactError, Store  # noqa: E402
+from vipra_jax.artifacts import Artifact, ArtifactError, Store, _git_commit  # noqa: E402
 from vipra_jax.store_env import add_store_arg  # noqa: E402
 
 
@@ -47,12 +46,9 @@ def _upstream(store: Store, art: Artifact) -> dict[str, Artifact]:
 
 
 def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """The manifests' commit (`VIPRA_GIT_COMMIT` on a GPU copy whose .git is stale), short."""
+    full = _git_commit()
+    return full[:7] if full else "unknown"
 
 
 def assemble(store: Store, report: Artifact, card: str, preset: str) -> dict:

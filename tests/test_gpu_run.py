@@ -225,3 +225,50 @@ def test_the_builtin_gpu_plan_is_valid_and_puts_the_chain_first():
     names = [s["name"] for s in plan["steps"]]
     assert names.index("vipra_fm") < names.index("scratch_fm") < names.index("report") < names.index("latency_small")
     assert all("--preset small" in s["cmd"] for s in plan["steps"] if s["name"] in ("vipra_fm", "scratch_fm"))
+
+
+PIPELINE_FLAGS = {"--store", "--seed", "--roles", "--out", "--repro-dir", "--lock-timeout"}
+
+
+def _pipeline_args(cmd: str) -> list[list[str]]:
+    """The arguments after `python -m stages.pipeline COMMAND` of every such command in a step's shell line."""
+    import shlex
+
+    words = shlex.split(cmd.replace("&&", " && "))
+    out, i = [], 0
+    while i < len(words):
+        if words[i : i + 3] == ["python", "-m", "stages.pipeline"]:
+            j = i + 4
+            while j < len(words) and words[j] not in ("&&", ";", "|"):
+                j += 1
+            out.append(words[i + 4 : j])
+            i = j
+        else:
+            i += 1
+    return out
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "gpu_plans").glob("*.json")), ids=lambda p: p.stem)
+def test_every_committed_plan_loads_and_its_pipeline_configs_parse(path):
+    from vipra_jax import config as config_lib
+
+    plan = gpu_run.load_plan(str(path))
+    parsed = 0
+    for step in plan["steps"]:
+        for args in _pipeline_args(step["cmd"]):
+            cfg, rest = config_lib.parse_args(args)  # an unknown key or a wrong type raises, naming the key
+            flags = {a.split("=")[0] for a in rest if a.startswith("--")}
+            assert flags <= PIPELINE_FLAGS, f"{path.name} {step['name']}: unknown flags {flags - PIPELINE_FLAGS}"
+            assert cfg.preset in ("tiny", "cpu", "small", "paper")
+            parsed += 1
+    assert parsed or not any("stages.pipeline" in s["cmd"] for s in plan["steps"])
+
+
+def test_the_plan_check_catches_a_mistyped_key(tmp_path):
+    from vipra_jax import config as config_lib
+    from vipra_jax.config import ConfigError
+
+    path = _plan(tmp_path, [{"name": "a", "cmd": "python -m stages.pipeline eval --preset small --finetune.lr 3e-4"}])
+    (args,) = _pipeline_args(gpu_run.load_plan(str(path))["steps"][0]["cmd"])
+    with pytest.raises(ConfigError, match="finetune.lr"):
+        config_lib.parse_args(args)
