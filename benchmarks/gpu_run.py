@@ -54,8 +54,8 @@ def _chain(args: str, suffix: str = "") -> list[dict]:
     """ViPRA-FM (the whole chain through its evaluation), Scratch-FM and the report, for one set of stage args."""
     run = "python -m stages.pipeline"
     return [
-        # `small` finetunes 6000 steps (issue 35): 517-693 s a policy on an H100 shared three ways; the baseline's 5000 steps in
-        # the report step
+        # `small` finetunes 6000 steps (issue 35): 517-693 s a policy on an H100 shared three ways; the
+        # baseline's 5000 steps run in the report step
         {"name": f"vipra_fm{suffix}", "cmd": f"{run} eval {args}", "timeout": 1800},
         {"name": f"scratch_fm{suffix}", "cmd": f"{run} eval {args} --finetune.init scratch", "timeout": 1200},
         {"name": f"report{suffix}", "cmd": f"{run} demo {args}", "timeout": 900},
