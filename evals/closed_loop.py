@@ -5,7 +5,8 @@ over a batch of `num_envs` episodes at once (each episode one MJX world). A poli
 first `execute` of them are executed, then it is asked again (SIMPLER/ViPRA: execute 7 of 14; 14: open loop). The
 call is a `lax.cond` on the step counter, so a chunk is computed only on replanning steps. With native physics
 (`LoopConfig.backend="native"`, MuJoCo C on CPU threads) the scan becomes a host loop around the C substeps, with
-the policy, metrics and rendering in two jitted calls per control step (the same code as the scan's body).
+the policy, metrics and rendering in two jitted calls per control step (the same code as the scan's body). With
+`backend="warp"` the env is `warp.WarpEnv` (MuJoCo Warp's kernels) and the loop is the MJX one, one jitted scan.
 
 Episodes are described on the host (`plan_episodes`: SIMPLER's 24-episode grid per task x k seeds, plus the
 randomised and held-out variants), sorted by horizon (60 steps, 120 for the eggplant), cut into batches and run in
@@ -37,6 +38,7 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge_env import ACTION_DIM, PROPRIO_DIM, BridgeEnv, State
 from vipra_jax.envs.metrics import funnel_step
 from vipra_jax.envs.native import NativeEnv, check_backend, host_scan
+from vipra_jax.envs.warp import WarpEnv
 from vipra_jax.models import batch as batch_lib
 
 STEP_METRICS = ("success", "src_on_target", "grasp", "moved_correct", "moved_wrong", "diverged")
@@ -135,7 +137,8 @@ class LoopConfig:
     execute: int = 7  # actions executed per chunk before replanning (a traced argument: no recompile)
     segment: int = 60  # control steps per compiled call
     record: int = 2  # episodes per batch whose frames are returned
-    backend: str = "mjx"  # physics: "mjx" (inside the jitted scan) or "native" (MuJoCo C between jitted halves)
+    # physics: "mjx" or "warp" (MuJoCo Warp) inside the jitted scan, "native" (MuJoCo C between jitted halves)
+    backend: str = "mjx"
     threads: int = 0  # native: worker threads (0: every CPU core)
     reach_distance: float = 0.03  # funnel: TCP to the source's centre of mass, m (`eval.reach_distance`)
     lift_height: float = 0.02  # funnel: source above where it settled while grasped, m (`eval.lift_height`)
@@ -167,10 +170,12 @@ class ClosedLoop:
         if segment < 1 or record < 0:
             raise ValueError(f"eval: segment_steps ({segment}) must be >= 1 and record ({record}) >= 0")
         check_backend(backend, env.cfg.physics.controller)
+        if backend == "warp" and not isinstance(env, WarpEnv):
+            env = WarpEnv(env.cfg)  # the same env on MuJoCo Warp
         self.env, self.policy, self.length, self.record = env, policy, segment, record
         self.backend, self.threads = backend, threads
         self.funnel, self.expert = funnel, expert
-        if backend == "mjx":
+        if backend in ("mjx", "warp"):
             self.reset = jax.jit(self._reset)
             self.segment = jax.jit(self._segment)
         else:

@@ -202,7 +202,8 @@ def _replay_loop(
     """One env and compiled loop per shape: replays of other tables (other demos, a broken convention) reuse it."""
     env = BridgeEnv(EnvConfig(image_size=image_size))  # as collect and the eval stage build it
     policy = DemoReplayPolicy(np.zeros((1, 1, 7), np.float32), CHUNK)
-    return env, DemoReplayLoop(env, policy, segment, num_envs, backend, threads)
+    loop = DemoReplayLoop(env, policy, segment, num_envs, backend, threads)
+    return loop.env, loop  # the loop's env: a `WarpEnv` for backend warp
 
 
 def replay(
@@ -377,7 +378,10 @@ def main(argv=None) -> int:
     ap.add_argument("--execute", type=int, default=7, help="actions executed per 14-action chunk (1..14)")
     ap.add_argument("--to-horizon", action="store_true", help="hold still after the demo up to SIMPLER's horizon")
     ap.add_argument(
-        "--backend", choices=("mjx", "native"), default=None, help="physics (default: the one the demos were made in)"
+        "--backend",
+        choices=("mjx", "native", "warp"),
+        default=None,
+        help="physics (default: the one the demos were made in)",
     )
     ap.add_argument("--out", default="", help="write the JSON summary here")
     args = ap.parse_args(argv)

@@ -46,6 +46,7 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 from vipra_jax.envs.native import NativeEnv
 from vipra_jax.envs.rollout import NativeRollout, policy_rollout
+from vipra_jax.envs.warp import WarpEnv
 
 SCHEMA_VERSION = 2  # 2: frames stored as data.frame_format (png by default; 1 was always jpeg)
 # demos: 2 added validation demos after the training ones, each index row with its split; 3: png frames
@@ -56,9 +57,10 @@ DEMOS_SCHEMA_VERSION = 3
 def _rollout_fn(image_size: int, num_envs: int, num_steps: int, noise: float, backend: str = "mjx", threads: int = 0):
     """One compiled batched rollout per shape (shared by the videos and demos builds of one process).
 
-    `backend` "native": the same keys, layouts and policy with the physics in MuJoCo C (`envs/native.py`).
+    `backend` "native": the same keys, layouts and policy with the physics in MuJoCo C (`envs/native.py`); "warp":
+    the MJX rollout on MuJoCo Warp (`envs/warp.py`).
     """
-    env = BridgeEnv(EnvConfig(image_size=image_size))
+    env = (WarpEnv if backend == "warp" else BridgeEnv)(EnvConfig(image_size=image_size))
     if backend == "native":
         return _native_rollout_fn(env, num_envs, num_steps, noise, threads)
 

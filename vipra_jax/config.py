@@ -380,9 +380,10 @@ class SimConfig:
     """The engine that steps the Bridge physics in `collect` and `eval` (both read this section)."""
 
     # mjx: MJX, jitted with the rest (GPU); native: MuJoCo C on CPU threads between jitted JAX halves, for machines
-    # without a GPU (`vipra_jax/envs/native.py`). The same tasks, controller and metrics; trajectories differ by
-    # float32-vs-float64 and collider details (benchmarks/RESULTS.md, "Native physics").
-    backend: Literal["mjx", "native"] = "mjx"
+    # without a GPU (`vipra_jax/envs/native.py`); warp: MuJoCo Warp's kernels inside the same jit as mjx (CPU or CUDA
+    # GPU; needs warp-lang: `vipra_jax/envs/warp.py`). The same tasks, controller and metrics; trajectories differ by
+    # float32-vs-float64 and collider details (benchmarks/RESULTS.md, "Native physics"; docs/simulation.md).
+    backend: Literal["mjx", "native", "warp"] = "mjx"
     threads: int = 0  # native: worker threads, 0 = every CPU core; results are bit-identical at any count
 
 

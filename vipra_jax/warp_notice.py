@@ -2,8 +2,8 @@
 
 mujoco-mjx's `mujoco/mjx/warp/__init__.py` runs `import warp` (and its bundled `mujoco_warp`) when `mujoco.mjx` is
 imported and prints `Failed to import warp: ...` and `Failed to import mujoco_warp: ...` to stdout where that
-fails: twice in every command. This project steps MJX with `impl="jax"` on CPU and GPU alike
-(`vipra_jax/envs/bridge_env.py`, `benchmarks/sim_throughput.py`), never the Warp backend, so the notice says nothing
+fails: twice in every command. Without warp-lang the project steps MJX with `impl="jax"` only: the one backend that
+needs Warp (`physics.backend warp`, `vipra_jax/envs/warp.py`) refuses in its own line, so the notice says nothing
 about a run. `install` (run by `vipra_jax/__init__.py`, so before any of our modules imports MJX or brax) wraps
 that one module's import: those two lines are dropped and anything else it prints passes through. Nothing is
 imported early: the hook acts only when something imports `mujoco.mjx`.

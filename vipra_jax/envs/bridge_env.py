@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
 from vipra_jax.envs import ik
@@ -91,7 +91,7 @@ class EnvConfig:
 
 
 # What `begin`, `advance` and every reader of `State.data` use of the physics state: an `mjx.Data`, or the same
-# fields filled from MuJoCo C (`native.NativeData`).
+# fields filled from MuJoCo C (`native.NativeData`) or from MuJoCo Warp (`warp.WarpData`).
 PhysicsData = Any
 
 
@@ -255,13 +255,21 @@ class BridgeEnv:
         # contacts blow up turns non-finite for good (seen on GPUs, where reductions are not ordered). Such a world
         # keeps its last finite physics state and its episode is flagged `diverged` and done, so NaN never reaches
         # observations, rewards or recorded actions.
-        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-        data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, state.data)
-        info["diverged"] = info["diverged"] | ~finite
+        ok = self._physics_ok(data)
+        data = jax.tree.map(lambda new, old: jnp.where(ok, new, old), data, state.data)
+        info["diverged"] = info["diverged"] | ~ok
         return self.advance(state, info, data)
 
-    # The pieces of `reset_to` and `step` around the physics, so that another engine (`native.py`: MuJoCo C) can run
-    # the physics between them and every bit of task logic stays here.
+    def _physics_ok(self, data: PhysicsData) -> Bool[Array, ""]:
+        """Whether a control period's physics state can be kept (finite; `warp.WarpEnv` adds its buffer check)."""
+        return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+
+    def _ik_data(self, data: PhysicsData) -> mjx.Data:
+        """The `mjx.Data` the `ik` controller solves on (`warp.WarpEnv` builds one from its view)."""
+        return data
+
+    # The pieces of `reset_to` and `step` around the physics, so that another engine (`native.py`: MuJoCo C; `warp.py`:
+    # MuJoCo Warp) can run the physics between them and every bit of task logic stays here.
     def initial(
         self,
         rng: Array,
@@ -337,7 +345,7 @@ class BridgeEnv:
         pos, rot, finger = apply_action(info["target_pos"], info["target_rot"], action, self.cfg.limits)
         info.update(target_pos=pos, target_rot=rot)
         if self.uses_ik:  # joint targets for the new pose, warm-started from the last ones
-            q = ik.solve(self.mjx_model, state.data, self.arm, info["arm_target"], pos, rot)
+            q = ik.solve(self.mjx_model, self._ik_data(state.data), self.arm, info["arm_target"], pos, rot)
             info["arm_target"] = q
             return info, {"ctrl": jnp.concatenate([finger[None], q])}
         return info, {"mocap_pos": pos[None], "mocap_quat": mat_to_quat(rot)[None], "ctrl": finger[None]}

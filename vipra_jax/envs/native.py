@@ -20,6 +20,7 @@ controller solves its IK on an `mjx.Data`.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
 from typing import Any
 
@@ -32,7 +33,7 @@ from mujoco import batch as mjbatch
 
 from vipra_jax.envs.scene import scene_xml
 
-BACKENDS = ("mjx", "native")
+BACKENDS = ("mjx", "native", "warp")  # warp: `warp.WarpEnv`, MuJoCo Warp inside the jit
 DISTANCE_CUTOFF = 0.01  # m: the sensors report min(distance, cutoff); the metrics look at distances <= 0.5 mm
 
 
@@ -61,6 +62,8 @@ def check_backend(backend: str, controller: str = "weld") -> None:
         raise ValueError(f"physics.backend: expected one of {BACKENDS}, got {backend!r}")
     if backend == "native" and controller != "weld":
         raise ValueError(f"physics.backend native: drives the weld controller only, got controller {controller!r}")
+    if backend == "warp" and importlib.util.find_spec("warp") is None:
+        raise ValueError("physics.backend warp: needs the warp-lang package (pip install -e '.[warp]'), not installed")
 
 
 def native_model(env) -> mujoco.MjModel:
