@@ -37,8 +37,9 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig, State
 from vipra_jax.envs.native import NativeData, check_backend, native_model
 
-# The full scene's worst world over the expert's episodes holds ~NNN contacts (constraint ones plus the distance
-# sensors' own, up to 8 for a box pair): docs/simulation.md. Rows: 4 a pyramidal contact, 6 the weld, the limits.
+# Per world, with room: on the full scene the expert's grid episodes (2 a task, 60 steps) peaked at 116 contacts (the
+# pairs' own plus the distance sensors', which Warp also keeps in its contact list: up to 8 for a box pair) and 199
+# constraint rows (4 a pyramidal contact, 6 the weld, the joint limits).
 CONTACTS_PER_WORLD = 256
 CONSTRAINTS_PER_WORLD = 512
 # MuJoCo Warp's `OverflowType` bits that mean dropped contacts or constraint rows (not solver iteration limits)
