@@ -3,6 +3,7 @@
     python benchmarks/controller_choice.py --episodes 24 --out results.jsonl             # every task's 24-grid
     python benchmarks/controller_choice.py --tasks spoon_on_towel --episodes 4           # a quick CPU look
     python benchmarks/controller_choice.py --controllers weld --backend native           # physics in MuJoCo C
+    python benchmarks/controller_choice.py --backend warp --episodes 4                   # MuJoCo Warp (warp-lang)
 
 For each controller (`PhysicsConfig.controller`), the expert runs each task's episodes of one variant (no pixels;
 default SIMPLER's grid) and the row reports:
@@ -31,6 +32,7 @@ from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.control import rotation_error  # noqa: E402
 from vipra_jax.envs.native import BACKENDS, NativeEnv, host_scan  # noqa: E402
 from vipra_jax.envs.scene import CONTROLLERS, PhysicsConfig  # noqa: E402
+from vipra_jax.envs.warp import WarpEnv  # noqa: E402
 
 
 def _record(env: BridgeEnv, s, ex) -> dict:
@@ -132,7 +134,8 @@ def main() -> None:
     steps = max(T.TASKS[t].max_steps for t in task_ids)
     device = jax.devices()[0]
     for controller in args.controllers:
-        env = BridgeEnv(EnvConfig(render=False, physics=PhysicsConfig(controller=controller, arm_kp=args.arm_kp)))
+        cfg = EnvConfig(render=False, physics=PhysicsConfig(controller=controller, arm_kp=args.arm_kp))
+        env = WarpEnv(cfg) if args.backend == "warp" else BridgeEnv(cfg)  # warp: the MJX code path on Warp's kernels
         variant = T.VARIANTS[args.variant]
         if args.backend == "native":
             fn = lambda k, env=env, v=variant: native_expert_trace(env, task, episode, steps, v, k)  # noqa: E731

@@ -11,12 +11,9 @@ row gives the deviation from the saved run after each control step: TCP position
 positions (mm, max over episodes), and whether the grasp metric agrees. `--x64` runs MJX in float64, which splits
 the MJX-vs-C gap into its float32 part and the rest (colliders, solver).
 
-`--backend warp` steps the physics with MJX's Warp implementation (`mjx.put_model(impl="warp")`, MuJoCo Warp
-kernels through XLA's FFI; needs `warp-lang`, on CPU or a CUDA GPU) and replays only: the env's metrics read
-MJX-JAX's per-pair contact arrays, which Warp's data holds as flat per-world lists (`contact__*`), so the expert
-(which reads the grasp metric) and `grasp_agree` are not available there; the TCP and objects are compared. The
-physics inputs of each control step (mocap target, finger) are the env's own `command`, so both impls follow the
-same targets from the same reset.
+`--backend warp` runs the env on MuJoCo Warp (`physics.backend warp`: `vipra_jax/envs/warp.py`, MJX's Warp
+implementation through XLA's FFI; needs `warp-lang`, on CPU or a CUDA GPU) in the same jitted scan as MJX, closed
+loop or replaying; its grasp metric is the contact test of the native backend (both pads within 0.5 mm).
 """
 
 from __future__ import annotations
@@ -33,12 +30,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from rows import emit  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
-from warp_data import warp_data  # noqa: E402
 
 from vipra_jax.envs import expert as X  # noqa: E402
 from vipra_jax.envs import tasks as T  # noqa: E402
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.native import NativeEnv  # noqa: E402
+from vipra_jax.envs.warp import WarpEnv  # noqa: E402
 
 
 def observe(env: BridgeEnv, s) -> dict:
@@ -56,52 +53,6 @@ def observe(env: BridgeEnv, s) -> dict:
     }
 
 
-def run_warp(env: BridgeEnv, keys, task, episode, steps: int, actions) -> dict:
-    """`run` with MJX's Warp implementation stepping the physics (replay only: see the module docstring)."""
-    from mujoco import mjx  # noqa: PLC0415
-
-    b = task.shape[0]
-    zeros = jnp.zeros(b, jnp.int32)
-    mw = mjx.put_model(env.mj_model, impl="warp")
-    s = jax.jit(jax.vmap(env.reset_to))(keys, task, zeros + T.GRID, episode, zeros)  # layouts and targets
-
-    def to_warp(d):  # the reset's physics inputs, then a forward pass (the first step's own would do the same)
-        w = warp_data(env.mj_model, b)
-        w = w.replace(qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat)
-        return mjx.forward(mw, w)
-
-    def substeps(w, command):
-        w = w.replace(**command)
-        return jax.lax.scan(lambda d, _: (mjx.step(mw, d), None), w, None, length=env.n_substeps)[0]
-
-    @jax.jit
-    def control_step(s, w, a):
-        info, command = jax.vmap(env.command)(s, a)
-        return s.replace(info=info), jax.vmap(substeps)(w, command)
-
-    def look(s, w):
-        body = np.asarray(env.object_body)
-        t = np.asarray(s.info["layout"].task)
-        src, tgt = body[np.asarray(T.SOURCE)[t]], body[np.asarray(T.TARGET)[t]]
-        xpos, site = np.asarray(w.xpos), np.asarray(w.site_xpos)
-        nan = np.full(b, np.nan, np.float32)
-        return {
-            "tcp": site[:, env.tcp_site],
-            "source": xpos[np.arange(b), src],
-            "target": xpos[np.arange(b), tgt],
-            "grasp": nan,
-            "success": nan,
-        }
-
-    w = jax.jit(jax.vmap(to_warp))(s.data)
-    records = [look(s, w)]
-    for t in range(steps):
-        s, w = control_step(s, w, jnp.asarray(actions[t], jnp.float32))
-        records.append(look(s, w))
-    out = {k: np.stack([r[k] for r in records]) for k in records[0]}
-    return out | {"action": np.asarray(actions[:steps])}
-
-
 def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=None) -> dict:
     """Per-step observations [T + 1, B, ...] (index 0: after reset) and the actions [T, B, 7]."""
     b = task.shape[0]
@@ -109,10 +60,8 @@ def run(env: BridgeEnv, backend: str, keys, task, episode, steps: int, actions=N
     experts = jax.vmap(lambda k: X.init(k, 1.0))(jax.random.split(jax.random.PRNGKey(1), b))
     act = jax.vmap(lambda s, e: X.act(s, e, env.object_body, env.tcp_site))
     look = jax.jit(lambda s: observe(env, s))
-    if backend == "warp":
-        if actions is None:
-            raise SystemExit("--backend warp: replays only; pass --actions FILE.npz (a saved MJX or native run)")
-        return run_warp(env, keys, task, episode, steps, actions)
+    if backend == "warp":  # the MJX path below, on MuJoCo Warp's kernels
+        env = WarpEnv(env.cfg)
     if backend == "native":
         native = NativeEnv(env, b, threads=0)
         s = native.reset_to(keys, task, zeros + T.GRID, episode, zeros)
@@ -177,8 +126,7 @@ def main() -> None:
             d = 1000 * np.linalg.norm(out[k][t] - ref[k][t], axis=-1)  # [B] mm
             row[f"{k}_mm_max"] = float(d.max())
             row[f"{k}_mm_by_task"] = [float(d[np.asarray(task) == i].max()) for i in range(len(T.TASKS))]
-        if args.backend != "warp":  # Warp's data has no per-pair contacts for the grasp metric (module docstring)
-            row["grasp_agree"] = float((out["grasp"][t] == ref["grasp"][t]).mean())
+        row["grasp_agree"] = float((out["grasp"][t] == ref["grasp"][t]).mean())
         emit(row, args.out)
 
 

@@ -12,11 +12,12 @@ Rows (one JSON object per line, printed and appended to --out):
                with --backend native, `NativePhysics.step` (40 mj_step per world on --threads threads, plus the
                copy-out of the fields the JAX code reads) from the randomised layouts of all four tasks; with
                --backend warp, the same jitted scan over MJX's Warp implementation (`impl="warp"`, needs
-               `warp-lang`; physics only: the env's metrics do not read Warp's contact layout yet)
+               `warp-lang`), on the env's model without its distance sensors
   render       the ray caster alone on N worlds
   solver       physics at N worlds for each (timestep, solver iterations) in SOLVER_SWEEP (speed side)
   env          BridgeEnv.step (5 Hz control: substeps + metrics + observation), with and without pixels
-               (--backend native: `NativeEnv.step`, the jitted JAX halves around the C substeps)
+               (--backend native: `NativeEnv.step`, the jitted JAX halves around the C substeps; --backend warp:
+               `WarpEnv.step`, the MJX env on MuJoCo Warp)
   loop         the closed loop of evals/closed_loop.py (`ClosedLoop.segment`, 64² pixels) with the no-op policy and
                with the scripted expert, for the --backend given (both: --backend mjx native)
   eval         wall time of a four-task x N-episode scripted-expert evaluation (60 steps; eggplant 120), one model
@@ -50,6 +51,7 @@ from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig  # noqa: E402
 from vipra_jax.envs.native import NativeEnv  # noqa: E402
 from vipra_jax.envs.rollout import expert_rollout  # noqa: E402
 from vipra_jax.envs.scene import PhysicsConfig, scene_xml  # noqa: E402
+from vipra_jax.envs.warp import WarpEnv  # noqa: E402
 
 # (timestep, solver iterations) pairs for --solver-sweep; the default PhysicsConfig is among them.
 SOLVER_SWEEP = ((0.005, 4), (0.005, 2), (0.005, 8), (0.0025, 4), (0.002, 4), (0.01, 4))
@@ -130,7 +132,7 @@ def bench_native_physics(n, threads, repeats=3):
 
 
 def bench_env(n, size, render, repeats=3, shadows=False, backend="mjx"):
-    env = BridgeEnv(EnvConfig(image_size=size, render=render, shadows=shadows))
+    env = (WarpEnv if backend == "warp" else BridgeEnv)(EnvConfig(image_size=size, render=render, shadows=shadows))
     tasks = jnp.arange(n) % 4
     action = jnp.tile(jnp.array([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]), (n, 1))
     if backend == "native":
@@ -353,7 +355,7 @@ def main() -> None:
                     "result": lambda n=n, size=size: bench_render(n, size, args.repeats),
                 }
             )
-    env_backends = [b for b in args.backend if b != "warp"]  # Warp: physics rows only (the env reads JAX's contacts)
+    env_backends = args.backend
     for n in args.env_worlds:
         for size in args.sizes:
             for backend in env_backends:

@@ -1,5 +1,6 @@
 """MJX's Warp implementation on the project's scene (`benchmarks/native_consistency.py --backend warp`): the scripted
-expert's MJX run replayed open loop through MuJoCo Warp's kernels stays on the MJX-JAX trajectory. Needs `warp-lang`
+expert's MJX run replayed open loop through the env on MuJoCo Warp (`physics.backend warp`) stays on the MJX-JAX
+trajectory. Needs `warp-lang`
 (`pip install -e '.[warp]'`; it runs on CPU as on a CUDA GPU); without it the test skips with one line."""
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def test_warp_replays_the_mjx_trajectory_within_a_millimetre(tmp_path):
     assert [r["step"] for r in got] == [0, 1, 2, 3, 4] and all(r["run"].startswith("warp") for r in got)
     assert got[0]["tcp_mm_max"] < 1e-2 and got[0]["source_mm_max"] < 1e-2  # the same reset
     for r in got:
-        assert len(r["tcp_mm_by_task"]) == 4 and "grasp_agree" not in r  # no per-pair contacts in Warp's data
+        assert len(r["tcp_mm_by_task"]) == 4 and r["grasp_agree"] == 1.0  # nothing grasped yet, in either
         assert r["tcp_mm_max"] < 0.5 and r["source_mm_max"] < 1.0 and r["target_mm_max"] < 1.0, r
     # the replay moved the arm: the comparison is of a trajectory, not of a resting scene
     ref = np.load(saved)
