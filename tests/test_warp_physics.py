@@ -1,7 +1,7 @@
 """MJX's Warp implementation on the project's scene (`benchmarks/native_consistency.py --backend warp`): the scripted
 expert's MJX run replayed open loop through the env on MuJoCo Warp (`physics.backend warp`) stays on the MJX-JAX
-trajectory. Needs `warp-lang`
-(`pip install -e '.[warp]'`; it runs on CPU as on a CUDA GPU); without it the test skips with one line."""
+trajectory. Needs `warp-lang` (`pip install -e '.[warp]'`; it runs on CPU as on a CUDA GPU); without it the test skips
+with one line."""
 
 from __future__ import annotations
 
