@@ -239,13 +239,16 @@ class BridgeEnv:
     ) -> State:
         """A new episode of `task` (index into `tasks.TASKS`); see `tasks.sample_layout` for the variants."""
         start = self.initial(rng, task, variant, episode, embodiment)
+        return self.begin(start, self._reset_physics(start))
+
+    def _reset_physics(self, start: Start) -> PhysicsData:
+        """The physics state of an episode's first step: poses and contacts (`warp.WarpEnv` runs its own pass)."""
         m = self.mjx_model
         data = mjx.make_data(m).replace(**self.initial_inputs(start))
         # Objects are placed resting on their supports (1 mm above), so no settling period is simulated. Poses and
         # contacts are what `begin` reads (metrics, pixels); the first `step` runs the forward dynamics itself, so
         # the constraint solve of a full `mjx.forward` here would only warm-start it, for twice the compile time.
-        data = mjx.collision(m, mjx.com_pos(m, mjx.kinematics(m, data)))
-        return self.begin(start, data)
+        return mjx.collision(m, mjx.com_pos(m, mjx.kinematics(m, data)))
 
     def step(self, state: State, action: Float[Array, "7"]) -> State:
         """One 5 Hz control step: move the TCP target by the action (weld or IK), run the physics substeps, observe."""

@@ -33,8 +33,7 @@ from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
-from vipra_jax.envs import tasks as T
-from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig, State
+from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig, Start
 from vipra_jax.envs.native import NativeData, check_backend, native_model
 
 # Per world, with room: on the full scene the expert's grid episodes (2 a task, 60 steps) peaked at 116 contacts (the
@@ -95,19 +94,10 @@ class WarpEnv(BridgeEnv):
         self._forward = per_world_buffers(self._forward_world)
         self._substeps = per_world_buffers(self._substeps_world)
 
-    def reset_to(
-        self,
-        rng: Array,
-        task: Int[Array, ""],
-        variant: Int[Array, ""] | int = T.GRID,
-        episode: Int[Array, ""] = 0,
-        embodiment: Int[Array, ""] = 0,
-    ) -> State:
-        """`BridgeEnv.reset_to` with a full Warp forward pass (poses, contacts, the distance sensors)."""
-        start = self.initial(rng, task, variant, episode, embodiment)
-        inputs = self.initial_inputs(start)
+    def _reset_physics(self, start: Start) -> WarpData:
+        """A full Warp forward pass at the episode's first state (poses, contacts, the distance sensors)."""
         zeros = jnp.zeros(self.mj_model.nv, jnp.float32)
-        return self.begin(start, self._forward(inputs | {"qvel": zeros, "qacc_warmstart": zeros}))
+        return self._forward(self.initial_inputs(start) | {"qvel": zeros, "qacc_warmstart": zeros})
 
     def _physics(self, data: WarpData) -> WarpData:
         return self._substeps({k: getattr(data, k) for k in STATE_FIELDS})
