@@ -5,6 +5,10 @@ line without it. One task's model (the carrot's) keeps the compiles short."""
 from __future__ import annotations
 
 import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +22,7 @@ from vipra_jax.envs import tasks as T
 from vipra_jax.envs import warp as W
 from vipra_jax.envs.bridge_env import BridgeEnv, EnvConfig
 
+ROOT = Path(__file__).resolve().parents[1]
 CFG = EnvConfig(render=False, tasks=("carrot_on_plate",))
 CARROT = T.TASK_INDEX["carrot_on_plate"]
 LAYOUTS = (0, 9, 17)  # grid episodes: three positions and yaws of the carrot and the plate
@@ -155,3 +160,24 @@ def test_a_world_whose_buffers_overflow_is_kept_and_flagged(monkeypatch):
     s1 = jax.jit(jax.vmap(env.step))(s0, jnp.tile(jnp.array([0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]), (2, 1)))
     assert s1.info["diverged"].tolist() == [True, True] and s1.done.tolist() == [1.0, 1.0]
     np.testing.assert_array_equal(s1.data.qpos, s0.data.qpos)  # the last state that came through whole
+
+
+EXIT_IN_FLIGHT = """
+import jax
+from vipra_jax.envs import warp as W
+from vipra_jax.envs.bridge_env import EnvConfig
+env = W.WarpEnv(EnvConfig(render=False, tasks=("carrot_on_plate",)))
+state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2))  # dispatched, never awaited
+print("dispatched", flush=True)
+"""
+
+
+@needs_warp
+@pytest.mark.slow
+def test_a_process_exits_with_warp_physics_in_flight():
+    """Without `warp._finish_in_flight` at exit this process hangs in the interpreter's shutdown (warp-lang 1.20.1)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+    done = subprocess.run(
+        [sys.executable, "-c", EXIT_IN_FLIGHT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0 and "dispatched" in done.stdout, done.stderr[-2000:]

@@ -22,6 +22,7 @@ keeps its last state and its episode is flagged `diverged` and done.
 
 from __future__ import annotations
 
+import atexit
 import functools
 from collections.abc import Callable
 from typing import Any
@@ -72,6 +73,14 @@ def per_world_buffers(fn: Callable[[int, Any], Any]) -> Callable[[Any], Any]:
     return f
 
 
+def _finish_in_flight() -> None:
+    """Wait for every array still being computed. On CPU, Warp's kernels call back into Python from XLA's threads:
+    a process that exits with one in flight hangs in the interpreter's shutdown instead of exiting (seen with
+    warp-lang 1.20.1), so this runs at exit, while those calls can still be served."""
+    for a in jax.live_arrays():
+        a.block_until_ready()
+
+
 class WarpEnv(BridgeEnv):
     """`BridgeEnv` on MuJoCo Warp (module docstring); the same constructor, contract and `State`."""
 
@@ -82,6 +91,8 @@ class WarpEnv(BridgeEnv):
         import warp  # noqa: PLC0415  (optional dependency)
 
         warp.config.log_level = warp.LOG_WARNING  # no line per kernel module loaded
+        atexit.unregister(_finish_in_flight)  # once per process, however many envs
+        atexit.register(_finish_in_flight)
         super().__init__(cfg)
         self.warp_mj_model = native_model(self)
         mw = mjx.put_model(self.warp_mj_model, impl="warp")
