@@ -262,6 +262,9 @@ def test_every_committed_plan_loads_and_its_pipeline_configs_parse(path):
             assert cfg.preset in ("tiny", "cpu", "small", "paper")
             parsed += 1
     assert parsed or not any("stages.pipeline" in s["cmd"] for s in plan["steps"])
+    # gpu_run.sh puts the carried wheels (/tmp/site) and the checkout on PYTHONPATH; a plan may add to it, not drop it
+    env = gpu_run._expand_env(plan["env"], {"PYTHONPATH": "/tmp/site:/repo", "PATH": os.environ["PATH"]})
+    assert env["PYTHONPATH"].split(":")[-2:] == ["/tmp/site", "/repo"], f"{path.name}: PYTHONPATH {env['PYTHONPATH']}"
 
 
 def test_the_plan_check_catches_a_mistyped_key(tmp_path):
