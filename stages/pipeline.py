@@ -2,7 +2,7 @@
 
     python -m stages.pipeline eval       [--preset P] [--seed S] [--store DIR] [--SECTION.KEY VALUE ...]
     python -m stages.pipeline report     ViPRA-FM/AR, Scratch-FM/AR and the baseline (without, with proprio)
-                                         evaluations -> the `report` artifact
+                                         evaluations -> the `report` artifact (`--roles`: some of them)
     python -m stages.pipeline ablations  ViPRA, -AC, -SP2, -LA, +SP3, Scratch -> the `ablations` artifact
     python -m stages.pipeline demo       collect -> ... -> eval for ViPRA-FM, Scratch-FM and the visuomotor
                                          baseline, and their report
@@ -111,7 +111,14 @@ def _report(stage, variants: Mapping[str, dict], cfg: Config, seed: int, store: 
 
 
 def report(cfg: Config, seed: int, store: Store, roles: Sequence[str] = tuple(REPORT_VARIANTS), log: Log = _stderr):
+    _check_roles("report", roles)
     return _report(evaluate.REPORT, {r: REPORT_VARIANTS[r] for r in roles}, cfg, seed, store, log)
+
+
+def _check_roles(command: str, roles: Sequence[str]) -> None:
+    unknown = [r for r in roles if r not in REPORT_VARIANTS]
+    if unknown or not roles:
+        raise ConfigError(f"{command} --roles: {unknown or 'none'}; expected some of {', '.join(REPORT_VARIANTS)}")
 
 
 def ablations(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> Artifact:
@@ -125,9 +132,7 @@ def budget(
     `finetune.run.snapshot_steps`, the baseline's at `finetune.visuomotor.run.snapshot_steps`) and an evaluation of
     each snapshot and of the final weights (`eval.snapshot_step`, a distinct eval artifact each); `out` gets
     budget.md (the table), budget.json and budget.png (the curves)."""
-    unknown = [r for r in roles if r not in REPORT_VARIANTS]
-    if unknown or not roles:
-        raise ConfigError(f"budget --roles: {unknown or 'none'}; expected some of {', '.join(REPORT_VARIANTS)}")
+    _check_roles("budget", roles)
     evals: dict[str, dict[int, Artifact]] = {}
     for role in roles:
         base = variant(cfg, REPORT_VARIANTS[role])
@@ -253,17 +258,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=seed_arg, default=0)
     add_store_arg(parser)
     parser.add_argument("--repro-dir", default=None, help="repro: parent of the two fresh stores (default: a temp dir)")
-    parser.add_argument("--roles", default="vipra_fm,scratch_fm", help="budget: the policies (report roles)")
+    parser.add_argument(
+        "--roles", default=None, help="budget (default vipra_fm,scratch_fm), report (default all): the report roles"
+    )
     parser.add_argument("--out", default="budget", help="budget: the directory for budget.md/json/png")
 
     def body() -> int:
         cfg, rest = config_lib.parse_args(argv)
         args = parser.parse_args(rest)
         store = store_from_arg(args.store)
+        roles = None if args.roles is None else [r.strip() for r in args.roles.split(",") if r.strip()]
         if args.command == "eval":
             _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
         elif args.command == "report":
-            art = report(cfg, args.seed, store)
+            art = report(cfg, args.seed, store, roles=tuple(REPORT_VARIANTS) if roles is None else roles)
             _print_file(art, "report.md")
             _print_pages(store, art)
         elif args.command == "demo":
@@ -277,8 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             _print_file(art, "ablations.md")
             _print_pages(store, art)
         elif args.command == "budget":
-            roles = [r.strip() for r in args.roles.split(",") if r.strip()]
-            budget(cfg, args.seed, store, roles, Path(args.out))
+            budget(cfg, args.seed, store, ["vipra_fm", "scratch_fm"] if roles is None else roles, Path(args.out))
             print((Path(args.out) / "budget.md").read_text())
         else:
             overrides = [a for a in argv if a not in ("repro",)]
