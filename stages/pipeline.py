@@ -56,7 +56,8 @@ def build_chain(
     cfg: Config, seed: int, store: Store, log: Log = _stderr, entries: tuple[StageEntry, ...] = STAGE_REGISTRY
 ) -> dict[str, Artifact]:
     """The registry's chain for `cfg.finetune.init`, in pipeline order, each input explicit: pretrained, collect ->
-    latent -> tokenizer -> pretrain -> finetune -> eval; scratch, the same without pretrain; visuomotor, demos ->
+    latent -> tokenizer -> pretrain -> finetune -> eval; scratch, collect -> tokenizer -> finetune -> eval (no LAM,
+    no video tokens: it reads neither); visuomotor, demos ->
     finetune_visuomotor -> eval_visuomotor. A stage's input of role r is the artifact just built of the stage its
     `Stage.inputs[r]` names (optional roles are left out). Keys: each entry's role (`policy`, `eval`) or name."""
     chain = stage_registry.chain(cfg.finetune.init, entries)

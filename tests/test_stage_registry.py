@@ -78,11 +78,13 @@ def test_the_docs_table_lists_every_registered_stage():
     ]
 
 
-def test_the_chains_are_the_ones_the_pipeline_always_built():
+def test_each_chain_builds_what_its_policy_reads_and_nothing_else():
     names = {init: [e.name for e in S.chain(init)] for init in S.CHAINS}
     trunk = ["videos", "demos", "latent", "labels", "tokenizer", "image_tokens", "demo_image_tokens"]
     assert names["pretrained"] == [*trunk, "pretrain", "finetune", "eval"]
-    assert names["scratch"] == [*trunk, "finetune_scratch", "eval_scratch"]
+    # Scratch reads no latent actions and no video tokens: its chain trains no LAM (on a shared store a Scratch worker
+    # builds the tokenizer while a ViPRA worker trains the LAM)
+    assert names["scratch"] == ["videos", "demos", "tokenizer", "demo_image_tokens", "finetune_scratch", "eval_scratch"]
     assert names["visuomotor"] == ["demos", "finetune_visuomotor", "eval_visuomotor"]
     with pytest.raises(ValueError, match="finetune.init: expected one of"):
         S.chain("teleop")

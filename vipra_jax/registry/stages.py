@@ -35,16 +35,17 @@ class StageEntry:
     role: str = ""
 
 
-_TRUNK = ("pretrained", "scratch")  # the token policies' chains, which share the upstream stages
+_TRUNK = ("pretrained", "scratch")  # the token policies' chains, which share the data and the image tokenizer
+_VIDEO = ("pretrained",)  # what only pretraining reads: the LAM, its labels, the videos' image tokens
 
 STAGES: tuple[StageEntry, ...] = (
     StageEntry("videos", "stages.collect", "VIDEOS", "data", _TRUNK),
     StageEntry("demos", "stages.collect", "DEMOS", "data", CHAINS),
-    StageEntry("latent", "stages.latent", "LATENT", "latent", _TRUNK),
-    StageEntry("labels", "stages.latent", "LABELS", "latent", _TRUNK),
+    StageEntry("latent", "stages.latent", "LATENT", "latent", _VIDEO),
+    StageEntry("labels", "stages.latent", "LABELS", "latent", _VIDEO),
     StageEntry("demo_labels", "stages.latent", "DEMO_LABELS", "latent"),
     StageEntry("tokenizer", "stages.tokenizer", "TOKENIZER", "tokenizer", _TRUNK),
-    StageEntry("image_tokens", "stages.tokenizer", "IMAGE_TOKENS", "tokenizer", _TRUNK),
+    StageEntry("image_tokens", "stages.tokenizer", "IMAGE_TOKENS", "tokenizer", _VIDEO),
     StageEntry("demo_image_tokens", "stages.tokenizer", "DEMO_IMAGE_TOKENS", "tokenizer", _TRUNK),
     StageEntry("pretrain", "stages.pretrain", "PRETRAIN", "pretrain", ("pretrained",)),
     StageEntry("finetune", "stages.finetune", "FINETUNE", "finetune", ("pretrained",), "policy"),
