@@ -83,8 +83,9 @@ def assemble(store: Store, report: Artifact, card: str, preset: str) -> dict:
     return out
 
 
-def gaps(tables: dict, a: str = "ViPRA-FM", b: str = "Scratch-FM") -> dict[str, dict]:
-    """Per variant: the average success of both, the difference in points and whether the intervals are apart."""
+def gaps(tables: dict, a: str = "ViPRA-FM", b: str = "Scratch-FM", paired: list | None = None) -> dict[str, dict]:
+    """Per variant: the average success of both, the difference in points, whether the intervals are apart and,
+    from the report's `gaps.json` where it has one, the paired interval of the difference over the same layouts."""
     out = {}
     if not tables or a not in tables or b not in tables:
         return out
@@ -98,6 +99,9 @@ def gaps(tables: dict, a: str = "ViPRA-FM", b: str = "Scratch-FM") -> dict[str, 
             "points": round(100 * (ra["rate"] - rb["rate"]), 2),
             "intervals_apart": bool(ra["lo"] > rb["hi"] or rb["lo"] > ra["hi"]),
         }
+        match = [g["paired"] for g in paired or () if (g["a"], g["b"], g["variant"]) == (a, b, variant)]
+        if match and match[0] is not None:
+            out[variant]["paired"] = match[0]
     return out
 
 
@@ -119,10 +123,13 @@ def main(argv=None) -> int:
         print(f"--store {args.store}: {e}", file=sys.stderr)
         return 2
     out = assemble(store, report, args.card, args.preset)
-    out["gaps"] = gaps(out["tables"])
+    out["gaps"] = gaps(out["tables"], paired=_json_file(report, "gaps.json"))
     args.out.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
     for variant, g in out["gaps"].items():
-        print(f"{variant}: ViPRA-FM − Scratch-FM = {g['points']:+.1f} points (intervals apart: {g['intervals_apart']})")
+        line = f"{variant}: ViPRA-FM − Scratch-FM = {g['points']:+.1f} points (intervals apart: {g['intervals_apart']}"
+        if "paired" in g:
+            line += f"; paired 95 %: [{100 * g['paired']['lo']:+.1f}, {100 * g['paired']['hi']:+.1f}]"
+        print(line + ")")
     return 0
 
 

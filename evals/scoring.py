@@ -16,7 +16,7 @@ the target counts in `success` but not here).
 Intervals (`aggregate`): Wilson 95 % where every episode draws its own layout (random, held_out); on the grid,
 whose 24 layouts per task are fixed so that repeats of a layout are not independent, a Wilson interval at the
 design-effect sample size of the clusters (`clustered_rate`; see docs/design.md,
-"Funnel, knobs, budgets, intervals").
+"Funnel, knobs, budgets, intervals"). Two policies' difference (`paired_difference`): paired over the same layouts.
 Everything here is numpy and pure.
 """
 
@@ -217,6 +217,40 @@ def aggregate(
         rows["average"] = avg
         out[VARIANT_NAMES[v]] = rows
     return out
+
+
+def paired_difference(
+    a: Sequence[Mapping], b: Sequence[Mapping], variant: str, metric: str = "success", z: float = 1.959964
+) -> dict | None:
+    """Policy a's average `metric` minus policy b's, over the same episodes, with a 95 % interval of the difference.
+
+    Both policies meet the same layouts (an episode's key is its variant, task, episode and repeat:
+    evals/closed_loop.py), so the difference is paired: per task the mean of the per-episode differences, averaged
+    over tasks (the AVG row's difference), its variance from cluster means of the differences, stratified by task: a
+    cluster is a grid layout (its repeats differ only in the policies' noise) or, where every episode draws its own
+    layout, one episode. The pairing removes the layouts' own difficulty from the comparison, so this interval is
+    narrower than the two policies' intervals side by side. `a`, `b`: episode rows (`episodes.jsonl`: variant, task,
+    episode, repeat, the metric). None when either has no episode of the variant or their episodes differ.
+    """
+    rows = []
+    for side in (a, b):
+        rows.append({(r["task"], r["episode"], r["repeat"]): float(r[metric]) for r in side if r["variant"] == variant})
+    if not rows[0] or rows[0].keys() != rows[1].keys():
+        return None
+    clustered = variant in CLUSTERED_VARIANTS
+    means, variances, clusters = [], [], 0
+    for task in sorted({k[0] for k in rows[0]}):
+        by_cluster: dict[tuple, list[float]] = {}
+        for k in rows[0]:
+            if k[0] == task:
+                by_cluster.setdefault(k[1] if clustered else k[1:], []).append(rows[0][k] - rows[1][k])
+        d = np.array([np.mean(v) for v in by_cluster.values()])
+        means.append(float(np.mean([x for v in by_cluster.values() for x in v])))
+        variances.append(float(d.var(ddof=1)) / d.size if d.size > 1 else 0.0)
+        clusters += d.size
+    diff = float(np.mean(means))
+    half = z * math.sqrt(sum(variances)) / len(means)
+    return {"diff": diff, "lo": diff - half, "hi": diff + half, "pairs": len(rows[0]), "clusters": clusters}
 
 
 HEADLINE_VARIANTS = ("random", "held_out")  # new layouts every episode: each variant one equal share

@@ -244,17 +244,51 @@ def _summaries(inputs: Mapping[str, Artifact], columns: Mapping[str, str]) -> di
     }
 
 
-def _gap(summaries: Mapping[str, dict], a: str, b: str, variant: str = "grid") -> str:
-    if a not in summaries or b not in summaries or variant not in summaries[a]["table"]:
-        return ""
-    ra, rb = (summaries[x]["table"][variant]["average"]["success"] for x in (a, b))
-    apart = ra["lo"] > rb["hi"] or rb["lo"] > ra["hi"]
-    kind = "clustered by layout" if "n_eff" in ra else "Wilson"
-    return (
-        f"{a} − {b}, average success ({variant}): {100 * (ra['rate'] - rb['rate']):+.1f} points; 95 % intervals "
-        f"({kind}) [{100 * ra['lo']:.0f}–{100 * ra['hi']:.0f}] vs [{100 * rb['lo']:.0f}–{100 * rb['hi']:.0f}]"
-        f" ({'do not overlap' if apart else 'overlap'}).\n"
-    )
+def _episodes(inputs: Mapping[str, Artifact], columns: Mapping[str, str]) -> dict[str, list[dict]]:
+    return {
+        label: [json.loads(line) for line in inputs[r].file("episodes.jsonl").read_text().splitlines() if line]
+        for r, label in columns.items()
+        if r in inputs
+    }
+
+
+def _gaps(summaries: Mapping[str, dict], episodes: Mapping[str, list[dict]], pairs) -> tuple[str, list[dict]]:
+    """Per pair (a, b) and variant: the difference of the average success, both policies' intervals side by side,
+    and the paired interval of the difference over the same layouts (`scoring.paired_difference`)."""
+    lines, rows = [], []
+    for a, b in pairs:
+        if a not in summaries or b not in summaries:
+            continue
+        for variant in sorted(summaries[a]["table"], key=lambda v: T.VARIANTS[v]):
+            if variant not in summaries[b]["table"]:
+                continue
+            ra, rb = (summaries[x]["table"][variant]["average"]["success"] for x in (a, b))
+            apart = ra["lo"] > rb["hi"] or rb["lo"] > ra["hi"]
+            kind = "clustered by layout" if "n_eff" in ra else "Wilson"
+            paired = scoring.paired_difference(episodes.get(a, []), episodes.get(b, []), variant)
+            line = (
+                f"{a} − {b}, average success ({variant}): {100 * (ra['rate'] - rb['rate']):+.1f} points; 95 % "
+                f"intervals ({kind}) [{100 * ra['lo']:.0f}–{100 * ra['hi']:.0f}] vs [{100 * rb['lo']:.0f}–"
+                f"{100 * rb['hi']:.0f}] ({'do not overlap' if apart else 'overlap'})"
+            )
+            if paired is not None:
+                sign = "excludes 0" if paired["lo"] > 0 or paired["hi"] < 0 else "includes 0"
+                line += (
+                    f"; paired over the same {paired['pairs']} episodes: [{100 * paired['lo']:+.1f}, "
+                    f"{100 * paired['hi']:+.1f}] ({sign})"
+                )
+            lines.append(line + ".\n")
+            rows.append(
+                {
+                    "a": a,
+                    "b": b,
+                    "variant": variant,
+                    "points": 100 * (ra["rate"] - rb["rate"]),
+                    "intervals_apart": bool(apart),
+                    "paired": paired,
+                }
+            )
+    return "".join(lines), rows
 
 
 def _tables(summaries: Mapping[str, dict], title: str) -> str:
@@ -273,10 +307,12 @@ def _tables(summaries: Mapping[str, dict], title: str) -> str:
 def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     summaries = _summaries(inputs, REPORT_COLUMNS)
     md = _tables(summaries, "SIMPLER Bridge: success and grasp rates (%, 95 % intervals; grid: clustered by layout)")
-    md += "\n" + _gap(summaries, "ViPRA-FM", "Scratch-FM") + _gap(summaries, "ViPRA-AR", "Scratch-AR")
-    md += _gap(summaries, "Baseline-FM", "ViPRA-FM") + _gap(summaries, "Baseline-FM+P", "Baseline-FM")
+    pairs = [("ViPRA-FM", "Scratch-FM"), ("ViPRA-AR", "Scratch-AR"), ("Baseline-FM", "ViPRA-FM")]
+    pairs += [("Baseline-FM", "Scratch-FM"), ("Baseline-FM+P", "Baseline-FM")]
+    gap_md, gaps = _gaps(summaries, _episodes(inputs, REPORT_COLUMNS), pairs)
+    md += "\n" + gap_md
     md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
-    files = {"report.md": md.encode(), "report.json": _json(summaries)}
+    files = {"report.md": md.encode(), "report.json": _json(summaries), "gaps.json": _json(gaps)}
     samples, jerk, task = {}, {}, None
     for role, label in REPORT_COLUMNS.items():
         if role not in inputs:
@@ -302,14 +338,18 @@ def run_report(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payloa
 def run_ablations(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
     summaries = _summaries(inputs, ABLATION_COLUMNS)
     md = _tables(summaries, "Ablations: success and grasp rates (%, 95 % intervals; grid: clustered by layout)")
-    md += "\n" + "".join(_gap(summaries, "ViPRA", label) for label in summaries if label != "ViPRA")
+    gap_md, gaps = _gaps(
+        summaries, _episodes(inputs, ABLATION_COLUMNS), [("ViPRA", label) for label in summaries if label != "ViPRA"]
+    )
+    md += "\n" + gap_md
     md += "\nSources: " + ", ".join(f"{label} = {s['policy']['artifact']}" for label, s in summaries.items()) + "\n"
     metrics = {
         f"success/{label}": s["table"]["grid"]["average"]["success"]["rate"]
         for label, s in summaries.items()
         if "grid" in s["table"]
     }
-    return Payload(files={"ablations.md": md.encode(), "ablations.json": _json(summaries)}, metrics=metrics)
+    files = {"ablations.md": md.encode(), "ablations.json": _json(summaries), "gaps.json": _json(gaps)}
+    return Payload(files=files, metrics=metrics)
 
 
 def _eval_stage(role: str) -> str:

@@ -272,8 +272,13 @@ def test_the_baseline_evaluation_stage_names_its_policy(baseline):
     assert summary["policy"]["init"] == "visuomotor"
     assert summary["episodes"] == 1 and summary["policy_calls"] == 1
     # the report's column (the same evaluation standing in for ViPRA-FM's, which the report requires)
-    md = eval_stage.run_report(cfg, {"vipra_fm": ev, "baseline_fm": ev}, 0).files["report.md"].decode()
+    payload = eval_stage.run_report(cfg, {"vipra_fm": ev, "baseline_fm": ev}, 0)
+    md = payload.files["report.md"].decode()
     assert "| task | Baseline-FM | ViPRA-FM |" in md and "Baseline-FM − ViPRA-FM" in md
+    # one evaluation against itself: the paired difference over its episodes is exactly 0
+    assert "paired over the same 1 episodes: [+0.0, +0.0] (includes 0)" in md
+    (gap,) = json.loads(payload.files["gaps.json"])
+    assert (gap["a"], gap["b"], gap["points"], gap["paired"]["diff"]) == ("Baseline-FM", "ViPRA-FM", 0.0, 0.0)
 
 
 def test_the_server_passes_the_request_state_to_a_policy_that_reads_proprio():

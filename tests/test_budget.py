@@ -201,7 +201,10 @@ def test_a_policy_starts_from_a_pretrain_snapshot(own_store):
 
 def test_report_and_budget_refuse_an_unknown_role_in_one_line(tmp_path, capsys):
     store, cfg = Store(tmp_path / "store"), C.preset("tiny")
-    for run in (lambda r: pipeline.report(cfg, 0, store, roles=r), lambda r: pipeline.budget(cfg, 0, store, r, tmp_path)):
+    for run in (
+        lambda r: pipeline.report(cfg, 0, store, roles=r),
+        lambda r: pipeline.budget(cfg, 0, store, r, tmp_path),
+    ):
         with pytest.raises(ConfigError, match=r"--roles: \['vipra_xx'\]; expected some of vipra_fm, vipra_ar, "):
             run(["vipra_fm", "vipra_xx"])
         with pytest.raises(ConfigError, match=r"--roles: none; expected"):
@@ -209,5 +212,7 @@ def test_report_and_budget_refuse_an_unknown_role_in_one_line(tmp_path, capsys):
     # the command line: `report --roles` takes a subset; a bad one is one line naming the flag, nothing built
     rc = pipeline.main(["report", "--preset", "tiny", "--store", str(tmp_path / "store"), "--roles", "scratch_fm,bad"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc != 0 and err[-1].endswith("report --roles: ['bad']; expected some of " + ", ".join(pipeline.REPORT_VARIANTS))
+    assert rc != 0 and err[-1].endswith(
+        "report --roles: ['bad']; expected some of " + ", ".join(pipeline.REPORT_VARIANTS)
+    )
     assert not (tmp_path / "store").exists() or Store(tmp_path / "store").list() == []

@@ -126,7 +126,9 @@ def test_command_line_round_trip_and_error_exit(tmp_path):
     r = cli("stash", call, tmp_path / "stash")
     assert r.returncode == 0 and "still missing: part-001" in r.stdout
     r = cli("join", tmp_path / "stash", tmp_path / "dl")
-    assert r.returncode == 2 and r.stderr.strip() == f"carry_parts: {tmp_path / 'stash'}: 1 of 2 parts missing: part-001"
+    assert (
+        r.returncode == 2 and r.stderr.strip() == f"carry_parts: {tmp_path / 'stash'}: 1 of 2 parts missing: part-001"
+    )
     cli("stash", _carry(tmp_path / "parts", ["part-001"], tmp_path / "c2"), tmp_path / "stash")
     assert "2 of 2 parts; missing: none" in cli("status", tmp_path / "stash").stdout
     r = cli("join", tmp_path / "stash", tmp_path / "dl")

@@ -176,6 +176,58 @@ def test_aggregate_clusters_the_grid_only_and_the_headline_weighs_variants_equal
     assert scoring.headline({"grid": table["grid"]}) is None
 
 
+def _rows(variant: str, success: np.ndarray, tasks=("spoon_on_towel", "stack_cube"), layouts=24, repeats=10):
+    """Episode rows as `episodes.jsonl` has them: for each task, `layouts` episodes x `repeats`, in that order."""
+    keys = [(t, e, r) for t in tasks for e in range(layouts) for r in range(repeats)]
+    return [
+        {"variant": variant, "task": t, "episode": e, "repeat": r, "success": float(v)}
+        for (t, e, r), v in zip(keys, success, strict=True)
+    ]
+
+
+def test_the_paired_difference_removes_the_layouts_difficulty():
+    rng = np.random.default_rng(0)
+    easy = np.repeat(rng.random(48) < 0.5, 10)  # 2 tasks x 24 layouts: both policies solve the easy ones, always
+    better = np.repeat(np.arange(48) % 8 == 0, 10)  # and a solves 6 of the hard layouts too
+    a, b = easy | better, easy
+    pa, pb = _rows("grid", a), _rows("grid", b)
+    d = scoring.paired_difference(pa, pb, "grid")
+    assert d["pairs"] == 480 and d["clusters"] == 48
+    assert d["diff"] == pytest.approx(a.mean() - b.mean())
+    # the same difference from the two clustered intervals side by side overlaps; the paired one excludes 0
+    ra, rb = (scoring.clustered_rate(x.astype(float), np.tile(np.repeat(np.arange(24), 10), 2)) for x in (a, b))
+    assert ra["lo"] < rb["hi"] and 0 < d["lo"] < d["diff"] < d["hi"]
+    # by hand: per task the cluster means of the differences (1 on the layouts only a solves, else 0), s^2 / C
+    per_task = [(a.astype(float) - b)[i * 240 : (i + 1) * 240 : 10] for i in range(2)]
+    var = sum(x.var(ddof=1) / 24 for x in per_task) / 4
+    assert d["hi"] - d["diff"] == pytest.approx(1.959964 * np.sqrt(var))
+    # a policy against itself: exactly 0, no width; the order of a and b flips the sign
+    assert scoring.paired_difference(pa, pa, "grid") == {
+        "diff": 0.0,
+        "lo": 0.0,
+        "hi": 0.0,
+        "pairs": 480,
+        "clusters": 48,
+    }
+    flipped = scoring.paired_difference(pb, pa, "grid")
+    assert flipped["diff"] == pytest.approx(-d["diff"]) and flipped["lo"] == pytest.approx(-d["hi"])
+
+
+def test_the_paired_difference_takes_each_held_out_episode_as_its_own_cluster_and_needs_the_same_episodes():
+    rng = np.random.default_rng(1)
+    a, b = rng.random(480) < 0.6, rng.random(480) < 0.4
+    d = scoring.paired_difference(_rows("held_out", a), _rows("held_out", b), "held_out")
+    assert d["clusters"] == 480 and d["diff"] == pytest.approx(a.mean() - b.mean())
+    # independent episodes: the variance of the mean difference is the per-task variance of the differences over n
+    diffs = a.astype(float) - b
+    var = sum(diffs[i * 240 : (i + 1) * 240].var(ddof=1) / 240 for i in range(2)) / 4
+    assert d["hi"] - d["diff"] == pytest.approx(1.959964 * np.sqrt(var))
+    # not paired: another variant, or other episodes (another eval config), gives None rather than a wrong number
+    assert scoring.paired_difference(_rows("held_out", a), _rows("held_out", b), "grid") is None
+    fewer = _rows("held_out", b[:240], tasks=("spoon_on_towel",))
+    assert scoring.paired_difference(_rows("held_out", a), fewer, "held_out") is None
+
+
 # ---------------------------------------------------------------------------------------------- eval-time knobs
 VIDEO = VideoModelShape(
     TransformerShape(width=32, depth=2, heads=4, kv_heads=2, mlp_dim=64),

@@ -76,3 +76,12 @@ def test_gaps_say_whether_the_intervals_are_apart():
     overlap = mod.gaps({"ViPRA-FM": col(0.45, 0.35, 0.55), "Scratch-FM": col(0.4, 0.3, 0.5)})
     assert overlap["grid"]["points"] == 5.0 and overlap["grid"]["intervals_apart"] is False
     assert mod.gaps({"ViPRA-FM": col(0.5, 0.4, 0.6)}) == {}
+    # the report's paired interval joins its variant's row; another pair's or variant's does not
+    pair = {"diff": 0.05, "lo": 0.01, "hi": 0.09, "pairs": 960, "clusters": 96}
+    rows = [
+        {"a": "ViPRA-FM", "b": "Scratch-FM", "variant": "grid", "paired": pair},
+        {"a": "Baseline-FM", "b": "Scratch-FM", "variant": "grid", "paired": {"diff": 1.0}},
+        {"a": "ViPRA-FM", "b": "Scratch-FM", "variant": "held_out", "paired": {"diff": 2.0}},
+    ]
+    got = mod.gaps({"ViPRA-FM": col(0.45, 0.35, 0.55), "Scratch-FM": col(0.4, 0.3, 0.5)}, paired=rows)
+    assert got["grid"]["paired"] == pair and got["grid"]["intervals_apart"] is False
