@@ -20,9 +20,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -120,6 +122,87 @@ def _check_roles(command: str, roles: Sequence[str]) -> None:
     unknown = [r for r in roles if r not in REPORT_VARIANTS]
     if unknown or not roles:
         raise ConfigError(f"{command} --roles: {unknown or 'none'}; expected some of {', '.join(REPORT_VARIANTS)}")
+
+
+def variant_args(keys: Mapping[str, object]) -> list[str]:
+    """A variant's dotted keys as command-line overrides (`--finetune.init scratch`, booleans `true`/`false`)."""
+    return [a for k, v in keys.items() for a in (f"--{k}", str(v).lower() if isinstance(v, bool) else str(v))]
+
+
+def run_parallel(
+    commands: Mapping[str, Sequence[str]], jobs: int, env: Mapping[str, str], log: Log = _stderr
+) -> list[str]:
+    """Run each named command (argv) as its own process, `jobs` at a time in the given order, every output line
+    passed on prefixed `[name]`; returns one line per command that failed, naming it, its exit status and its last
+    output lines."""
+    if jobs < 1:
+        raise ConfigError(f"--jobs: {jobs}; expected 1 or more")
+    pending, running, failed = list(commands.items()), [], []
+    tails: dict[str, list[str]] = {}
+
+    def pump(name: str, proc: subprocess.Popen) -> None:
+        tail = tails.setdefault(name, [])
+        for line in proc.stdout:
+            log(f"[{name}] {line.rstrip()}")
+            tail[:] = (tail + [line.rstrip()])[-5:]
+
+    while pending or running:
+        while pending and len(running) < jobs:
+            name, argv = pending.pop(0)
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(env))
+            thread = threading.Thread(target=pump, args=(name, proc), daemon=True)
+            thread.start()
+            running.append((name, proc, thread))
+        name, proc, thread = running[0]
+        for item in running:  # the first to finish, not the first started
+            if item[1].poll() is not None:
+                name, proc, thread = item
+                break
+        else:
+            time.sleep(0.2)
+            continue
+        thread.join()
+        running.remove((name, proc, thread))
+        if proc.returncode != 0:
+            failed.append(f"{name}: exit {proc.returncode}; last lines: " + " | ".join(tails.get(name, [])))
+    return failed
+
+
+# Flags of this command line that take a value and are not passed on to a child `eval` (--lock-timeout is)
+PIPELINE_FLAGS = ("--seed", "--store", "--repro-dir", "--roles", "--out", "--jobs")
+
+
+def build_evals_in_parallel(
+    argv: Sequence[str], roles: Sequence[str], seed: int, store: Store, jobs: int, log: Log = _stderr
+) -> None:
+    """Each role's chain (`eval` with its variant's keys) built by its own `python -m stages.pipeline eval` process,
+    `jobs` at a time, into one store (its locks build each shared upstream artifact once); the report that follows
+    then finds every evaluation built. On a GPU each process gets a `jobs`-th of the memory
+    (`XLA_PYTHON_CLIENT_MEM_FRACTION`, unless set)."""
+    _check_roles("report", roles)
+    overrides = _strip([a for a in argv if a not in ("report", "demo")], PIPELINE_FLAGS)
+    commands = {
+        role: [
+            sys.executable,
+            "-m",
+            "stages.pipeline",
+            "eval",
+            *overrides,
+            *variant_args(REPORT_VARIANTS[role]),
+            "--seed",
+            str(seed),
+            "--store",
+            str(store.root),
+        ]
+        for role in roles
+    }
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(jobs, len(roles)):.2f}")
+    t0 = time.perf_counter()
+    failed = run_parallel(commands, jobs, env, log)
+    log(f"[pipeline] {len(roles)} chains, {jobs} at a time: {time.perf_counter() - t0:.0f}s")
+    if failed:
+        raise ArtifactError("a chain failed: " + "; ".join(failed))
 
 
 def ablations(cfg: Config, seed: int, store: Store, log: Log = _stderr) -> Artifact:
@@ -263,6 +346,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--roles", default=None, help="budget (default vipra_fm,scratch_fm), report (default all): the report roles"
     )
     parser.add_argument("--out", default="budget", help="budget: the directory for budget.md/json/png")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="report, demo: build the policies' chains in this many processes at once (one GPU: 3 for demo)",
+    )
 
     def body() -> int:
         cfg, rest = config_lib.parse_args(argv)
@@ -272,11 +361,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "eval":
             _print_file(build_chain(cfg, args.seed, store)["eval"], "table.md")
         elif args.command == "report":
-            art = report(cfg, args.seed, store, roles=tuple(REPORT_VARIANTS) if roles is None else roles)
+            roles = tuple(REPORT_VARIANTS) if roles is None else roles
+            if args.jobs > 1:
+                build_evals_in_parallel(argv, roles, args.seed, store, args.jobs)
+            art = report(cfg, args.seed, store, roles=roles)
             _print_file(art, "report.md")
             _print_pages(store, art)
         elif args.command == "demo":
             t0 = time.perf_counter()
+            if args.jobs > 1:
+                build_evals_in_parallel(argv, DEMO_ROLES, args.seed, store, args.jobs)
             art = report(cfg, args.seed, store, roles=DEMO_ROLES)
             _print_file(art, "report.md")
             print(f"demo: {time.perf_counter() - t0:.0f}s")
@@ -290,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print((Path(args.out) / "budget.md").read_text())
         else:
             overrides = [a for a in argv if a not in ("repro",)]
-            overrides = _strip(overrides, ("--seed", "--store", "--repro-dir", "--roles", "--out"))
+            overrides = _strip(overrides, PIPELINE_FLAGS)
             with tempfile.TemporaryDirectory(dir=args.repro_dir) as tmp:
                 roots = [Path(tmp) / "a", Path(tmp) / "b"]
                 diffs = repro(overrides, roots, args.seed)

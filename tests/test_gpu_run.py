@@ -227,7 +227,7 @@ def test_the_builtin_gpu_plan_is_valid_and_puts_the_chain_first():
     assert all("--preset small" in s["cmd"] for s in plan["steps"] if s["name"] in ("vipra_fm", "scratch_fm"))
 
 
-PIPELINE_FLAGS = {"--store", "--seed", "--roles", "--out", "--repro-dir", "--lock-timeout"}
+PIPELINE_FLAGS = {"--store", "--seed", "--roles", "--out", "--repro-dir", "--lock-timeout", "--jobs"}
 
 
 def _pipeline_args(cmd: str) -> list[list[str]]:
