@@ -51,6 +51,7 @@ class ReportPage:
     curves: list[Curve] = field(default_factory=list)
     codes: list[tuple[str, dict]] = field(default_factory=list)  # (latent stage/id, codes.json)
     figures: dict[str, bytes] = field(default_factory=dict)  # file name -> png
+    gaps: list[dict] = field(default_factory=list)  # gaps.json: two policies' differences, paired over the layouts
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -74,9 +75,10 @@ def _jsonl(path: Path) -> list[dict]:
 def gather(store: Store, report: Artifact) -> ReportPage:
     """What the page shows, read from the report artifact and the artifacts upstream of it."""
 
-    def named(ext: str) -> str | None:  # report.json / ablations.json: the stage's own, else the first one
+    def named(ext: str) -> str | None:  # report.json / ablations.json: the stage's own, else the first other one
         own = f"{report.stage}{ext}"
-        return own if own in report.files else next((f for f in report.files if f.endswith(ext)), None)
+        rest = (f for f in report.files if f.endswith(ext) and f != "gaps.json")
+        return own if own in report.files else next(rest, None)
 
     data_file, md = named(".json"), named(".md")
     if data_file is None:
@@ -84,6 +86,8 @@ def gather(store: Store, report: Artifact) -> ReportPage:
     page = ReportPage(f"{report.stage}/{report.id}", json.loads(report.file(data_file).read_text()))
     page.markdown = report.file(md).read_text() if md else ""
     page.figures = {f: report.file(f).read_bytes() for f in report.files if f.endswith(".png")}
+    if "gaps.json" in report.files:
+        page.gaps = json.loads(report.file("gaps.json").read_text())
     index = {a.id: a for a in store.list()}
     free = dict(_summaries(page.data))  # columns not yet matched to an evaluation
     users: dict[str, list[str]] = {}  # artifact id -> the columns it is upstream of
@@ -419,12 +423,27 @@ def _media(page: ReportPage) -> str:
     return "<div class='grid'>" + "".join(out) + "</div>" if out else "<p>(no montages recorded)</p>"
 
 
+def _gaps(gaps: Sequence[dict]) -> str:
+    """Each pair's difference in average success per variant: the two intervals side by side, then paired."""
+    rows = []
+    for g in gaps:
+        p = g.get("paired")
+        paired = "–" if p is None else f"[{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}]"
+        verdict = "–" if p is None else ("excludes 0" if p["lo"] > 0 or p["hi"] < 0 else "includes 0")
+        side = "apart" if g["intervals_apart"] else "overlap"
+        rows.append((f"{g['a']} − {g['b']}", [g["variant"], f"{g['points']:+.1f}", side, paired, verdict]))
+    head = ["difference", "variant", "points", "intervals side by side", "paired 95 %", "paired"]
+    caption = "average success; paired over the same episodes (scoring.paired_difference)"
+    return _table(head, rows, caption)
+
+
 def render(page: ReportPage) -> str:
     """The whole page as one HTML string (scripts: none; media: data URIs)."""
     summaries = _summaries(page.data)
     others = {k: v for k, v in page.data.items() if k not in summaries}
     sections = [
         ("Success and grasp rates", _comparison(summaries) if summaries else "<p>(no evaluation summaries)</p>"),
+        *([("Differences", _gaps(page.gaps))] if page.gaps else []),
         ("Policies", _policies(summaries)),
         *([("More of the report's data", generic(others))] if others else []),
         ("Montages and figures", _media(page)),

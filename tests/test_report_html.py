@@ -80,7 +80,14 @@ def _toy_report(cfg, inputs, seed):
         data[{"vipra_fm": "ViPRA-FM", "scratch_fm": "Scratch-FM"}[role]] = s
     data["ViPRA-FM"]["funnel"] = {"grid": {"stack_cube": {"reached": 8, "grasped": 3, "placed": 1}}}
     data["Baseline"] = _summary("toy_policy/none", 0.2)  # a column no report stage has today
-    return Payload(files={"report.json": json.dumps(data).encode(), "report.md": b"# toy report\n"}, metrics={})
+    gaps = [
+        {"a": "ViPRA-FM", "b": "Scratch-FM", "variant": "grid", "points": 5.7, "intervals_apart": False,
+         "paired": {"diff": 0.057, "lo": 0.009, "hi": 0.106, "pairs": 960, "clusters": 96}},
+        {"a": "ViPRA-FM", "b": "Scratch-FM", "variant": "held_out", "points": -1.0, "intervals_apart": False,
+         "paired": None},
+    ]  # fmt: skip
+    files = {"report.json": json.dumps(data).encode(), "report.md": b"# toy report\n", "gaps.json": json.dumps(gaps)}
+    return Payload(files={k: v.encode() if isinstance(v, str) else v for k, v in files.items()}, metrics={})
 
 
 TRAIN = Stage("toy_policy", 1, (), {}, _toy_train)
@@ -132,6 +139,13 @@ def test_render_shows_every_column_row_and_extra_table_from_the_data(toy_report)
     assert doc.count("<video ") == 2 and doc.count("data:video/mp4;base64,") == 2
     assert "<polyline" in doc and "code usage over ? clips" in doc
     assert "http://" not in doc.replace("http://www.w3.org/2000/svg", "") and "https://" not in doc
+    # the report's differences: the paired interval and whether it clears 0, a dash where the episodes differ
+    assert "<h2>Differences</h2>" in doc
+    i = cells.index("ViPRA-FM − Scratch-FM")
+    assert cells[i : i + 12] == [
+        "ViPRA-FM − Scratch-FM", "grid", "+5.7", "overlap", "[+0.9, +10.6]", "excludes 0",
+        "ViPRA-FM − Scratch-FM", "held_out", "-1.0", "overlap", "–", "–",
+    ]  # fmt: skip
 
 
 def test_generic_tables_take_any_nesting():
@@ -152,7 +166,9 @@ VIDEO_STATE = """Promise.all([...document.querySelectorAll('video')].map(v => ne
   if (v.readyState >= 1 || v.error) return done();
   v.addEventListener('loadedmetadata', done); v.addEventListener('error', done); setTimeout(done, 20000);
 }))).then(videos => ({videos, tables: document.querySelectorAll('table').length,
-  svgs: document.querySelectorAll('svg').length, height: document.body.scrollHeight}))"""
+  svgs: document.querySelectorAll('svg').length, height: document.body.scrollHeight,
+  differences: [...document.querySelectorAll('h2')].filter(h => h.textContent === 'Differences')
+    .map(h => h.nextElementSibling.querySelector('tbody tr').innerText)}))"""
 
 
 def test_report_page_loads_in_chromium_and_its_videos_play(toy_report, tmp_path):
@@ -169,6 +185,10 @@ def test_report_page_loads_in_chromium_and_its_videos_play(toy_report, tmp_path)
     for v in videos:
         assert v["error"] is None and v["duration"] == pytest.approx(6 / 5, abs=0.05) and v["w"] == 64
     assert run.value["tables"] >= 7 and run.value["svgs"] >= 5
+    # the differences table as the browser lays it out: its first row, cell by cell
+    assert [c.strip() for c in run.value["differences"][0].split("\t")] == [
+        "ViPRA-FM − Scratch-FM", "grid", "+5.7", "overlap", "[+0.9, +10.6]", "excludes 0",
+    ]  # fmt: skip
     assert run.screenshot[:8] == b"\x89PNG\r\n\x1a\n" and len(run.screenshot) > 20_000
 
 
