@@ -47,19 +47,15 @@ FINISH = "finish"
 TIMEOUT_RC = 124
 
 # The small chain on one GPU; MiniLM's 88 MB of weights cannot travel with the 64 MiB tree, hence BPE text there.
-SMALL = "--preset small --pretrain.model.text_encoder bpe --store $STORE"
+# BPE text for pretraining and the baseline: MiniLM's weights cannot travel to a device without network
+SMALL = "--preset small --pretrain.model.text_encoder bpe --finetune.visuomotor.text_encoder bpe --store $STORE"
 
 
 def _chain(args: str, suffix: str = "") -> list[dict]:
-    """ViPRA-FM (the whole chain through its evaluation), Scratch-FM and the report, for one set of stage args."""
-    run = "python -m stages.pipeline"
-    return [
-        # `small` finetunes 6000 steps (issue 35): 517-693 s a policy on an H100 shared three ways; the
-        # baseline's 5000 steps run in the report step
-        {"name": f"vipra_fm{suffix}", "cmd": f"{run} eval {args}", "timeout": 1800},
-        {"name": f"scratch_fm{suffix}", "cmd": f"{run} eval {args} --finetune.init scratch", "timeout": 1200},
-        {"name": f"report{suffix}", "cmd": f"{run} demo {args}", "timeout": 900},
-    ]
+    """`make demo`'s report for one set of stage args: ViPRA-FM, Scratch-FM and the baseline built in three processes
+    at once (`--jobs 3`; one after another they do not fit a lease: the ViPRA-FM chain alone is ~20 min of it), then
+    the report. Three workers sharing an H100 built the `small` three in 1290 s (RESULTS.md, 2026-12-25)."""
+    return [{"name": f"demo{suffix}", "cmd": f"python -m stages.pipeline demo {args} --jobs 3", "timeout": 2400}]
 
 
 GPU_PLAN = {

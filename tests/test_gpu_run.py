@@ -223,8 +223,10 @@ def test_pack_fills_archives_within_the_limits_and_lists_what_it_left_out(tmp_pa
 def test_the_builtin_gpu_plan_is_valid_and_puts_the_chain_first():
     plan = gpu_run.load_plan("gpu")
     names = [s["name"] for s in plan["steps"]]
-    assert names.index("vipra_fm") < names.index("scratch_fm") < names.index("report") < names.index("latency_small")
-    assert all("--preset small" in s["cmd"] for s in plan["steps"] if s["name"] in ("vipra_fm", "scratch_fm"))
+    assert names[0] == "demo" and names.index("demo") < names.index("latency_small")
+    (demo,) = (s["cmd"] for s in plan["steps"] if s["name"] == "demo")
+    assert "stages.pipeline demo --preset small" in demo and demo.endswith("--jobs 3")
+    assert "--finetune.visuomotor.text_encoder bpe" in demo  # the baseline's text, too, without MiniLM's weights
 
 
 PIPELINE_FLAGS = {"--store", "--seed", "--roles", "--out", "--repro-dir", "--lock-timeout", "--jobs"}
