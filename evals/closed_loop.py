@@ -325,6 +325,8 @@ class Rollouts:
     timing: dict[str, float]
     replan: Float[np.ndarray, "E T"] | None = None  # 1 where the policy was asked for a chunk
     expert_actions: Float[np.ndarray, "E T 7"] | None = None  # the expert's action at each replan (`LoopConfig.expert`)
+    # each episode's layout at reset, robot frame: [source, target] x [x, y, yaw] (where the failures happen)
+    poses: Float[np.ndarray, "E 2 3"] | None = None
 
 
 def evaluate(
@@ -372,6 +374,7 @@ def evaluate(
     actions = np.zeros((n, t_max, ACTION_DIM), np.float32)
     proprio = np.zeros((n, t_max, PROPRIO_DIM), np.float32)
     calls = np.zeros(n, np.int32)
+    poses = np.zeros((n, 2, 3), np.float32)
     frames: dict[int, np.ndarray] = {}
     # the first batch's time includes compiling; throughput is measured over the later batches only
     timing = {"first_batch_seconds": 0.0, "run_seconds": 0.0, "env_steps": 0, "batches": 0}
@@ -388,6 +391,8 @@ def evaluate(
         tic = time.perf_counter()
         tasks, variants = as_i32([s.task for s in batch]), as_i32([s.variant for s in batch])
         state = cl.reset(keys, tasks, variants, as_i32([s.episode for s in batch]), text)
+        layout = state.env.info["layout"]
+        b_poses = np.stack(jax.device_get((layout.source_pose, layout.target_pose)), axis=1)  # [B, 2, 3]
         b_horizon = max(s.horizon for s in batch)
         records = []
         for _ in range(math.ceil(b_horizon / cl.length)):
@@ -411,13 +416,14 @@ def evaluate(
             actions[i, :h] = rec["action"][:h, j]
             proprio[i, :h] = rec["proprio"][:h, j]
             calls[i] = int(rec["replan"][:h].sum())
+            poses[i] = b_poses[j]
             if "image" in rec and j < cl.record:
                 frames[i] = rec["image"][:h, j]
         if log:
             log(f"[eval] batch {timing['batches']}: {real} episodes x {b_horizon} steps in {elapsed:.1f}s")
     if timing["run_seconds"] > 0:
         timing["env_steps_per_second"] = timing["env_steps"] / timing["run_seconds"]
-    return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing, replan, expert)
+    return Rollouts(specs, horizon, steps, actions, proprio, calls, frames, timing, replan, expert, poses)
 
 
 def record_first(n: int, record: int) -> list[int]:

@@ -143,6 +143,9 @@ def run_eval(cfg: Config, inputs: Mapping[str, Artifact], seed: int) -> Payload:
             "repeat": s.repeat,
             "horizon": int(out.horizon[i]),
             "policy_calls": int(out.policy_calls[i]),
+            # the layout at reset (robot frame, metres and radians): success against where the objects were
+            "source_pose": [round(float(v), 4) for v in out.poses[i, 0]],
+            "target_pose": [round(float(v), 4) for v in out.poses[i, 1]],
             **{k: (int(v[i]) if k == "first_success_step" else float(v[i])) for k, v in m.items()},
         }
         for i, s in enumerate(specs)

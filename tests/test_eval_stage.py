@@ -28,6 +28,14 @@ def test_make_eval_writes_rows_summary_table_and_montage(evaluated):
     assert len(rows) == summary["episodes"] == n == 8
     assert {r["horizon"] for r in rows} == {cfg.max_steps}
     assert {r["policy_calls"] for r in rows} == {-(-cfg.max_steps // cfg.execute_steps)}  # ceil(30 / 7) = 5
+    # each row's layout at reset: a grid episode's is its row of SIMPLER's grid; a held-out one's lies elsewhere
+    for r in rows:
+        want = np.asarray(T.GRIDS)[T.TASK_INDEX[r["task"]], r["episode"] % T.EPISODES_PER_GRID]
+        got = np.array(r["source_pose"] + r["target_pose"])
+        if r["variant"] == "grid":
+            np.testing.assert_allclose(got, want, atol=1e-4)
+        else:
+            assert got.shape == (6,) and np.abs(got[:2] - want[:2]).max() > 1e-3, r
     assert summary["policy"]["head"] == "fm" and summary["policy"]["artifact"] == f"finetune/{art.inputs['policy']}"
     # the summary is exactly the aggregate of the episode rows
     task = np.array([T.TASK_INDEX[r["task"]] for r in rows])
