@@ -24,9 +24,9 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from evals import report as R
@@ -137,35 +137,18 @@ def run_parallel(
     output lines."""
     if jobs < 1:
         raise ConfigError(f"--jobs: {jobs}; expected 1 or more")
-    pending, running, failed = list(commands.items()), [], []
-    tails: dict[str, list[str]] = {}
 
-    def pump(name: str, proc: subprocess.Popen) -> None:
-        tail = tails.setdefault(name, [])
-        for line in proc.stdout:
-            log(f"[{name}] {line.rstrip()}")
-            tail[:] = (tail + [line.rstrip()])[-5:]
+    def one(item: tuple[str, Sequence[str]]) -> str | None:
+        name, argv = item
+        tail: list[str] = []
+        with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(env)) as p:
+            for line in p.stdout:
+                log(f"[{name}] {line.rstrip()}")
+                tail = [*tail, line.rstrip()][-5:]
+        return None if p.returncode == 0 else f"{name}: exit {p.returncode}; last lines: " + " | ".join(tail)
 
-    while pending or running:
-        while pending and len(running) < jobs:
-            name, argv = pending.pop(0)
-            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(env))
-            thread = threading.Thread(target=pump, args=(name, proc), daemon=True)
-            thread.start()
-            running.append((name, proc, thread))
-        name, proc, thread = running[0]
-        for item in running:  # the first to finish, not the first started
-            if item[1].poll() is not None:
-                name, proc, thread = item
-                break
-        else:
-            time.sleep(0.2)
-            continue
-        thread.join()
-        running.remove((name, proc, thread))
-        if proc.returncode != 0:
-            failed.append(f"{name}: exit {proc.returncode}; last lines: " + " | ".join(tails.get(name, [])))
-    return failed
+    with ThreadPoolExecutor(max_workers=jobs) as pool:  # a thread a running process, started in the given order
+        return [f for f in pool.map(one, commands.items()) if f is not None]
 
 
 # Flags of this command line that take a value and are not passed on to a child `eval` (--lock-timeout is)
