@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from stages.runner import Payload, Stage
+from stages.runner import Payload, Stage, training_seed
 from stages.runner import main as runner_main
 from vipra_jax import config_cli
 from vipra_jax.artifacts import Artifact
@@ -145,6 +145,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     stats = ActionStats.fit(train_actions)
     # before the model: the AR head decodes with its bins (fitting takes no random draws)
     bins = fit_bins(cfg, stats.normalize(train_actions))
+    val_seed, seed = seed, training_seed(c.train_seed, seed)
     model, bpe = _base_model(cfg, inputs, seed, [instructions[i] for i in train_ids], bins)
     shape = model.video.shape
     table, rows = instruction_table(instructions)
@@ -181,7 +182,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         model, c.optim, loss_fn, train_batch, c.run, c.runtime, work_dir, seed=seed, section="finetune", frozen=frozen
     )
     # no validation demos (e.g. ingested ones): nothing to score, and eval.json says so
-    val = evaluate(trained, val_windows, stats, cfg, seed) if val_windows is not None else None
+    val = evaluate(trained, val_windows, stats, cfg, val_seed) if val_windows is not None else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
     files = {
         **policy_files(trained, stats, bpe),
@@ -196,6 +197,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
         "val_demos": len(val_files),
         "windows": len(train),
         "init": "pretrained" if "pretrain" in inputs else "scratch",
+        "train_seed": seed,
         **{
             f"train/{k}": float(np.asarray(v))
             for k, v in last.items()

@@ -175,6 +175,11 @@ def _write_payload(payload: Payload, build_dir: Path) -> None:
 SEED_MAX = 2**32 - 1  # a JAX PRNG key and numpy's generators take seeds of 32 bits
 
 
+def training_seed(train_seed: int, seed: int) -> int:
+    """The seed a policy's training draws from: `finetune.train_seed`, or the chain's `--seed` where that is -1."""
+    return seed if train_seed < 0 else train_seed
+
+
 def seed_arg(text: str) -> int:
     """`--seed`: an integer from 0 to 2**32 - 1 (argparse turns the refusal into one line naming the flag)."""
     try:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stages.runner import Payload, Stage
+from stages.runner import Payload, Stage, training_seed
 from vipra_jax.artifacts import Artifact
 from vipra_jax.config import Config
 from vipra_jax.data.clips import step_indices
@@ -85,6 +85,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
     stats = ActionStats.fit(train_actions)
     bpe = BPETokenizer.train([instructions[i] for i in train_ids], v.bpe_vocab) if v.text_encoder == "bpe" else None
     shape = visuomotor_shape(cfg, int(frames[0].shape[1]), bpe.vocab_size if bpe else 0)
+    val_seed, seed = seed, training_seed(c.train_seed, seed)  # validation keeps the chain's windows and draws
     model = visuomotor_head_from_config(cfg, shape, seed)
     if proprio is not None:
         train_proprio = np.concatenate([proprio[i] for i in train_ids])
@@ -121,7 +122,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
         section="finetune.visuomotor",
     )
     mean_action = stats.normalize(train_actions).mean(0).astype(np.float32)
-    val = evaluate(trained, windows(val_ids), stats, mean_action, cfg, seed) if val_ids else None
+    val = evaluate(trained, windows(val_ids), stats, mean_action, cfg, val_seed) if val_ids else None
     report = {"validation": val, "train_demos": train_files, "val_demos": val_files}
     files = {
         **visuomotor_files(trained, stats, bpe),
@@ -137,6 +138,7 @@ def run_finetune_visuomotor(cfg: Config, inputs: Mapping[str, Artifact], seed: i
         "windows": len(train),
         "init": "visuomotor",
         "proprio": bool(v.proprio),
+        "train_seed": seed,
         **{f"train/{k}": float(np.asarray(x)) for k, x in last.items() if k in ("loss", "fm")},
         **{f"val/{k}": x for k, x in (val or {}).items()},
     }

@@ -244,6 +244,7 @@ ADDED = {
     **{f"{s}.run.snapshot_steps": [] for s in ("latent", "tokenizer", "pretrain", "finetune")},
     "eval.snapshot_step": 0,
     "finetune.pretrain_step": 0,
+    "finetune.train_seed": -1,  # the chain's --seed
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

@@ -223,3 +223,50 @@ def test_augmented_finetuning_tokenises_pixels_in_the_step(pretrained, tokenized
     assert (again == b.frames.reshape(16, -1)).mean() > 0.98
     assert seen["frozen"] is not None  # the tokenizer's weights, passed to the step, never optimised
     assert np.isfinite(art.manifest["metrics"]["val/action_mse"])
+
+
+@pytest.mark.slow
+def test_a_training_seed_retrains_on_the_same_upstream_and_keeps_the_validation_draws(
+    pretrained, tokenized, collected, tmp_path, monkeypatch
+):
+    """`finetune.train_seed`: -1 trains with the chain's seed; the chain's own value gives the same weights (another
+    id: the config says so); another value other weights from the same inputs. Validation keeps the chain's seed."""
+    from stages import visuomotor
+
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    seen = {"train": [], "val": []}
+    for module in (finetune, visuomotor):
+        real_train, real_eval = module.train_model, module.evaluate
+
+        def spy_train(*args, _real=real_train, **kw):
+            seen["train"].append(kw["seed"])
+            return _real(*args, **kw)
+
+        def spy_eval(*args, _real=real_eval):
+            seen["val"].append(args[-1])
+            return _real(*args)
+
+        monkeypatch.setattr(module, "train_model", spy_train)
+        monkeypatch.setattr(module, "evaluate", spy_eval)
+    store = Store(tmp_path)
+    short = C.override(C.preset("tiny"), {"finetune.run.steps": 6, "finetune.visuomotor.run.steps": 6})
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    arts = {
+        k: build(finetune.FINETUNE, C.override(short, {"finetune.train_seed": k}), 0, store, inputs) for k in (-1, 0, 3)
+    }
+    assert seen == {"train": [0, 0, 3], "val": [0, 0, 0]}
+    params = {k: a.manifest["files"]["params.npz"]["sha256"] for k, a in arts.items()}
+    assert params[-1] == params[0] != params[3]
+    assert len({a.id for a in arts.values()}) == 3 and {a.manifest["metrics"]["train_seed"] for a in arts.values()} == {
+        0,
+        3,
+    }
+    assert arts[3].inputs == arts[-1].inputs  # the same upstream artifacts
+    vals = [json.loads(a.file("eval.json").read_text())["validation"] for a in arts.values()]
+    assert vals[0] == vals[1] and vals[2]["windows"] == vals[0]["windows"]
+    base = build(
+        visuomotor.FINETUNE_VISUOMOTOR, C.override(short, {"finetune.train_seed": 5}), 0, store, {"demos": demos}
+    )
+    assert seen["train"][-1] == 5 and seen["val"][-1] == 0 and base.manifest["metrics"]["train_seed"] == 5

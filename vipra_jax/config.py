@@ -55,6 +55,7 @@ Tasks = Annotated[tuple[str, ...], Members(SIMPLER_TASKS)]
 Variants = Annotated[tuple[str, ...], Members(EVAL_VARIANTS)]
 JpegQuality = Annotated[int, Bounds(1, 100, "from 1 to 100")]
 StepCap = Annotated[int, Bounds(1, INT_MAX, "from 1 to 2**31 - 1")]  # eval.max_steps 0 means SIMPLER's lengths
+TrainSeed = Annotated[int, Bounds(-1, INT_MAX, "-1 (the chain's --seed) or from 0 to 2**31 - 1")]
 ClipFrames = Annotated[int, Bounds(2, INT_MAX, "at least 2 (a clip has transitions)")]
 EulerSteps = Annotated[int, Bounds(0, INT_MAX, "0 (the policy's own) or more")]
 BpeVocab = Annotated[int, Bounds(4, INT_MAX, "at least 4 (3 special tokens and one more)")]
@@ -341,6 +342,10 @@ class FinetuneConfig:
     # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
     augment: bool = False
     eval_windows: AtLeast1 = 32  # windows of the validation demos whose sampled chunks are scored
+    # the training's own seed (initialisation, batch order, dropout, flow-matching draws); -1: the chain's --seed.
+    # Another value trains the same policy again on the same upstream artifacts: the spread over training seeds of
+    # one data draw. Validation keeps the chain's seed (the same windows and draws), so val metrics compare across it
+    train_seed: TrainSeed = -1
     visuomotor: VisuomotorConfig = _part(VisuomotorConfig)  # read by `finetune_visuomotor` only
 
 
