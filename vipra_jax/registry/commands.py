@@ -29,6 +29,7 @@ BENCHMARKS: tuple[tuple[str, str], ...] = (
     ("gpu_run", "a GPU plan (benchmarks/gpu_plans/*.json): its commands in order, logged"),
     ("lam_train", "LAM training step time"),
     ("paired_gaps", "paired differences of evaluations over the same layouts, from their episodes files"),
+    ("lease_results", "a GPU lease's packs into benchmarks/results/: kept files and one closed-loop row per eval"),
     ("native_consistency", "native MuJoCo vs MJX on the same episodes"),
     ("policy_latency", "policy inference latency per chunk"),
     ("ppo_reach", "PPO on a reach task in the Bridge env (a physics sanity check)"),
