@@ -100,11 +100,12 @@ def _manifests(files: Mapping[str, bytes]) -> dict[str, dict]:
     return out
 
 
-def _role(policy: Mapping) -> str:
-    """The report's role of a policy (`stages.pipeline.REPORT_VARIANTS`) from its summary's `policy` block."""
+def _role(policy: Mapping, proprio: bool = False) -> str:
+    """The report's role of a policy (`stages.pipeline.REPORT_VARIANTS`) from its summary's `policy` block and
+    (the baseline's) whether it reads proprio, which its manifest's metrics say."""
     init, head = policy.get("init"), policy.get("head", "fm")
     if init == "visuomotor":
-        return "baseline_fm_proprio" if policy.get("proprio") else "baseline_fm"
+        return "baseline_fm_proprio" if proprio else "baseline_fm"
     return f"{'vipra' if init == 'pretrained' else 'scratch'}_{head}"
 
 
@@ -119,7 +120,7 @@ def closed_loop_row(ev: Mapping, summary: Mapping, policy: Mapping | None, prese
         "seed": ev["seed"],
         "eval": f"{ev['stage']}/{ev['id']}",
         "policy": f"{policy['stage']}/{policy['id']}" if policy else summary["policy"].get("artifact"),
-        "role": _role(summary["policy"]),
+        "role": _role(summary["policy"], bool(policy and policy["metrics"].get("proprio"))),
         "preset": preset,
         "snapshot_step": e.get("snapshot_step", 0),
         "execute_steps": e.get("execute_steps"),

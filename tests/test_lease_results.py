@@ -165,3 +165,18 @@ def test_bad_inputs_are_one_line(tmp_path):
                 "small",
             ]
         )
+
+
+@pytest.mark.parametrize(
+    "block, proprio, role",
+    [
+        ({"init": "pretrained", "head": "ar"}, False, "vipra_ar"),
+        ({"init": "scratch", "head": "fm"}, False, "scratch_fm"),
+        ({"init": "visuomotor", "head": "fm"}, False, "baseline_fm"),
+        ({"init": "visuomotor", "head": "fm"}, True, "baseline_fm_proprio"),
+    ],
+)
+def test_the_role_of_each_policy_kind(block, proprio, role):
+    from stages.pipeline import REPORT_VARIANTS
+
+    assert lease_results._role(block, proprio) == role and role in REPORT_VARIANTS
