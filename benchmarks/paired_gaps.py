@@ -92,7 +92,7 @@ def gaps(evals: dict[str, list[dict]], diffs: list[tuple[str, str]], variants: l
                 )
             else:
                 row.update(paired=True, pairs=p["pairs"], clusters=p["clusters"])
-                row.update({k: round(100 * p[k], 2) for k in ("diff", "lo", "hi")})
+                row.update({k: round(100 * p[k], 4) for k in ("diff", "lo", "hi")})
             rows.append(row)
     return rows
 
