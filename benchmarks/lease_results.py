@@ -25,14 +25,14 @@ import tarfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
-EVAL_FILES = {"summary.json": "summary.json", "table.md": "table.md"}
-TRAIN_FILES = {"eval.json": "eval.json", "codes.json": "codes.json"}
+EVAL_FILES = ("summary.json", "table.md")
+TRAIN_FILES = ("eval.json", "codes.json")  # the trainings' validation, the LAM's code statistics
 VARIANTS = ("grid", "held_out", "random")
 FUNNEL = ("reach", "grasp", "lift", "carry")
 
 
 class LeaseError(SystemExit):
-    """One line naming the file and what was expected (argparse-style exit 2 is not used: this is a data error)."""
+    """One line naming the file and what was expected; exit status 1."""
 
 
 def archives(pack: Path) -> list[tuple[str, Path]]:
@@ -75,11 +75,11 @@ def kept_files(lease: str, worker: str, items: Iterable[tuple[str, bytes]]) -> d
             if fname == "manifest.json":
                 out[f"{stem}.manifest.json"] = data
             elif stage.startswith("eval") and fname in EVAL_FILES:
-                out[f"{stem}.{EVAL_FILES[fname]}"] = data
+                out[f"{stem}.{fname}"] = data
             elif stage.startswith("eval") and fname == "episodes.jsonl":
                 out[f"{stem}.episodes.jsonl.gz"] = _gzip(data)
             elif fname in TRAIN_FILES:
-                out[f"{stem}.{TRAIN_FILES[fname]}"] = data
+                out[f"{stem}.{fname}"] = data
         elif name == "steps.log":
             out[f"{lease}_{worker}.steps.log"] = data
         elif name == "stage_times.json":
@@ -183,18 +183,13 @@ def rows_of(files: Mapping[str, bytes], preset: str) -> list[dict]:
     manifests = _manifests(files)
     rows = []
     for m in sorted(manifests.values(), key=lambda m: str(m.get("created"))):
-        summary = files.get(f"{m['stage']}_{m['id']}.summary.json")
-        if not m["stage"].startswith("eval") or summary is None:
+        raw = files.get(f"{m['stage']}_{m['id']}.summary.json")
+        if not m["stage"].startswith("eval") or raw is None:
             continue
-        policy = manifests.get("/".join(_policy_key(m)))
-        rows.append(closed_loop_row(m, json.loads(summary), policy, preset))
+        summary = json.loads(raw)
+        policy = manifests.get(summary["policy"].get("artifact", ""))  # "finetune_scratch/<id>"
+        rows.append(closed_loop_row(m, summary, policy, preset))
     return rows
-
-
-def _policy_key(ev: Mapping) -> tuple[str, str]:
-    """The policy's stage/id of an evaluation (its input `policy`, an id; the stage from the eval's own stage)."""
-    stage = {"eval": "finetune", "eval_scratch": "finetune_scratch", "eval_visuomotor": "finetune_visuomotor"}
-    return stage.get(ev["stage"], "finetune"), ev["inputs"]["policy"]
 
 
 def append_rows(path: Path, rows: Sequence[dict]) -> list[dict]:

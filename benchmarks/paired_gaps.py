@@ -133,9 +133,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = gaps(evals, diffs, variants, args.metric)
     print(markdown(rows, variants), end="")
     if args.out:
-        for r in rows:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(r) + "\n")
+        with open(args.out, "a") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows)
     return rows
 
 
