@@ -134,6 +134,8 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     check_inputs(inputs)
     if c.pretrain_step and "pretrain" not in inputs:
         raise ConfigError(f"finetune.pretrain_step: {c.pretrain_step}, but a Scratch policy reads no pretrain weights")
+    if c.augment_frames != "each" and not c.augment:
+        raise ConfigError(f"finetune.augment_frames: {c.augment_frames!r} needs finetune.augment true (none augments)")
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
     # pixels where the step augments them (training demos) and where the policy reads them (every demo)
@@ -172,7 +174,7 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             )
     if c.augment:
         tok_graphdef, frozen = nnx.split(tokenizer)
-        loss_fn = with_augmented_frames(loss_fn, tok_graphdef)
+        loss_fn = with_augmented_frames(loss_fn, tok_graphdef, frames=c.augment_frames)
 
     def train_batch(step: int) -> tuple[Observation, Actions]:
         ids = step_indices(len(train), step, c.run.batch_size, seed)

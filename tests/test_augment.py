@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from vipra_jax.data import augment as A
@@ -153,3 +154,69 @@ def test_a_policy_with_a_pixel_encoder_reads_the_same_augmented_frames_as_uint8(
     assert not np.array_equal(np.asarray(got.images), images)  # augmented, not the raw frames
     loss, _ = with_augmented_frames(make_loss_fn(), graphdef)(model, (obs, actions), 0, key, state)
     assert np.isfinite(float(loss))
+
+
+def test_together_gives_a_samples_frames_one_draw_and_each_gives_every_image_its_own():
+    r = np.random.default_rng(2)
+    same = r.uniform(size=(2, 16, 16, 3)).astype(np.float32)  # two samples, each one image repeated
+    # [t-1, t of sample 0, t-1, t of sample 1, future of sample 0, future of sample 1]
+    x = jnp.asarray(np.concatenate([np.repeat(same, 2, axis=0), same]))
+    key = jax.random.key(7)
+    from vipra_jax.train.finetune_objective import augment_keys
+
+    together = np.asarray(A.augment_with_keys(augment_keys(key, 2, True, "together"), x))
+    for s in range(2):
+        np.testing.assert_array_equal(together[2 * s], together[2 * s + 1])  # frames t-1 and t alike
+        np.testing.assert_array_equal(together[2 * s], together[4 + s])  # and the future frame
+        assert not np.allclose(together[2 * s], same[s])  # augmented
+    assert not np.allclose(together[0], together[2])  # two samples, two draws (their images differ anyway)
+    k0 = augment_keys(key, 2, True, "together")
+    assert not np.array_equal(jax.random.key_data(k0[0]), jax.random.key_data(k0[2]))
+    each = np.asarray(A.augment_with_keys(augment_keys(key, 2, True, "each"), x))
+    # at 16 px the crop has 4 places and each colour transform fires half the time, so count over many samples
+    many = jnp.asarray(np.repeat(r.uniform(size=(16, 16, 16, 3)).astype(np.float32), 2, axis=0))
+    pairs = np.asarray(A.augment_with_keys(augment_keys(key, 16, False, "each"), many)).reshape(16, 2, -1)
+    assert sum(not np.array_equal(a, b) for a, b in pairs) >= 12
+    # `each` is the official loader's draw, unchanged: augment_images with the same key
+    np.testing.assert_array_equal(each, np.asarray(A.augment_images(key, x)))
+    assert augment_keys(key, 3, False, "together").shape == (6,)
+    with pytest.raises(ValueError, match=r"augment_frames: expected one of \('each', 'together'\), got 'pairs'"):
+        augment_keys(key, 2, False, "pairs")
+
+
+def test_the_step_with_augment_frames_together_keeps_still_frames_still():
+    """Frames t-1 and t of a still arm are one image: augmented together they stay one image (zero motion) and give
+    the same tokens; augmented each on its own they usually do not."""
+    tok, video = _tokenizer_and_video()
+    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
+    model = make_head(video, action, rngs=nnx.Rngs(0))
+    r = np.random.default_rng(3)
+    still = r.integers(0, 256, (4, 1, 16, 16, 3), dtype=np.uint8)
+    obs = Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(4, 4, 384)), jnp.float32),
+            "text_valid": jnp.ones((4, 4), bool),
+            "images": np.repeat(still, 2, axis=1),
+        }
+    )
+    actions = Actions(jnp.asarray(r.normal(size=(4, 14, 7)), jnp.float32))
+    graphdef, state = nnx.split(tok)
+    seen = {}
+
+    def inner(model, b, step, key, frozen):
+        seen["obs"] = b[0]
+        return jnp.float32(0), {}
+
+    key = jax.random.key(11)
+    with_augmented_frames(inner, graphdef, frames="together")(model, (obs, actions), 0, key, state)
+    got = np.asarray(seen["obs"].images)
+    np.testing.assert_array_equal(got[:, 0], got[:, 1])
+    np.testing.assert_array_equal(np.asarray(seen["obs"].frames[:, 0]), np.asarray(seen["obs"].frames[:, 1]))
+    assert not np.array_equal(got[:, 0], still[:, 0])
+    with_augmented_frames(inner, graphdef, frames="each")(model, (obs, actions), 0, key, state)
+    got = np.asarray(seen["obs"].images)
+    assert sum(not np.array_equal(got[i, 0], got[i, 1]) for i in range(4)) >= 3
+    loss, _ = with_augmented_frames(make_loss_fn(), graphdef, frames="together")(model, (obs, actions), 0, key, state)
+    assert np.isfinite(float(loss))
+    with pytest.raises(ValueError, match="finetune.augment_frames"):
+        with_augmented_frames(make_loss_fn(), graphdef, frames="both")

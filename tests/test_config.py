@@ -245,6 +245,7 @@ ADDED = {
     "eval.snapshot_step": 0,
     "finetune.pretrain_step": 0,
     "finetune.train_seed": -1,  # the chain's --seed
+    "finetune.augment_frames": "each",  # the official loader: every image its own augmentation draw
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

@@ -176,6 +176,18 @@ def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized
 
 
 @pytest.mark.slow
+def test_finetune_refuses_augment_frames_without_augmentation(pretrained, tokenized, collected, tmp_path):
+    _, _, pre = pretrained
+    _, tok, _, demo_tokens = tokenized
+    _, _, demos = collected
+    cfg = C.override(C.preset("tiny"), {"finetune.augment_frames": "together"})  # tiny: finetune.augment false
+    inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    with pytest.raises(C.ConfigError, match=r"augment_frames: .together. needs finetune.augment \(none augments\)"):
+        build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
+    assert not list(Store(tmp_path).list())  # nothing built
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides, chunk", [({"finetune.model.action_chunk": 1}, 1), ({"finetune.model.future_frame_loss": True}, 14)]
 )

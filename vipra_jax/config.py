@@ -341,6 +341,10 @@ class FinetuneConfig:
     sigma_min: Fraction = 0.001
     # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
     augment: bool = False
+    # which images share an augmentation draw: "each" on its own (the official loader: frames t-1 and t get two
+    # crops, so their difference is no longer the motion), "together" one draw for a sample's frames t-1, t and
+    # future frame (as the visuomotor baseline's shift). Read only with augment true
+    augment_frames: Literal["each", "together"] = "each"
     eval_windows: AtLeast1 = 32  # windows of the validation demos whose sampled chunks are scored
     # the training's own seed (initialisation, batch order, dropout, flow-matching draws); -1: the chain's --seed.
     # Another value trains the same policy again on the same upstream artifacts: the spread over training seeds of

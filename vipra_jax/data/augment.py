@@ -9,6 +9,8 @@ the future frame alike:
 - `HueSaturationValue(5, 20, 20)`, p = 0.5: in OpenCV's uint8 HSV (hue in [0, 180), saturation and value in
   [0, 255]) hue += U(+-5) (mod 180), saturation += U(+-20), value += U(+-20), clipped.
 Images here are float in [0, 1]; the shifts are scaled to that range. Evaluation never augments.
+`augment_with_keys` draws one transform a key, so the images of one sample can share a draw
+(`finetune.augment_frames together`: frames t-1, t and the future frame cropped and coloured alike).
 
 `random_shift` is the other policies' usual augmentation (DrQ, Diffusion Policy's random crop): pad by `pad` pixels
 with the border repeated, crop back to H x W at a uniform random offset; the visuomotor baseline's default.
@@ -88,12 +90,20 @@ def augment_images(
     key: Array, images: Float[Array, "N H W 3"], cfg: AugmentConfig = AugmentConfig()
 ) -> Float[Array, "N H W 3"]:
     """Crop-resize then colour-jitter every image on its own (one key each), images in [0, 1]."""
+    return augment_with_keys(jax.random.split(key, images.shape[0]), images, cfg)
+
+
+def augment_with_keys(
+    keys: Array, images: Float[Array, "N H W 3"], cfg: AugmentConfig = AugmentConfig()
+) -> Float[Array, "N H W 3"]:
+    """Crop-resize then colour-jitter image i with keys[i]: images given the same key get the same crop and colours
+    (the frames of one sample, so the motion between them survives)."""
 
     def one(k, image):
         k_crop, k_colour = jax.random.split(k)
         return colour_jitter(k_colour, random_resized_crop(k_crop, image, cfg.crop_area), cfg)
 
-    return jax.vmap(one)(jax.random.split(key, images.shape[0]), images)
+    return jax.vmap(one)(keys, images)
 
 
 def random_shift(key: Array, images: Float[Array, "N H W C"], pad: int) -> Float[Array, "N H W C"]:

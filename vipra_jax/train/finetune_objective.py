@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from vipra_jax.data.augment import AugmentConfig, augment_images
+from vipra_jax.data.augment import AugmentConfig, augment_with_keys
 from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.video_action_head import VideoActionHead
 
@@ -26,11 +26,32 @@ def make_loss_fn():
     return loss_fn
 
 
-def with_augmented_frames(loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: AugmentConfig | None = None):
+AUGMENT_FRAMES = ("each", "together")
+
+
+def augment_keys(key, batch: int, future: bool, frames: str):
+    """One key an image of [frames t-1, t of every sample, then every sample's future frame]: `each` draws every
+    image's own (the official loader), `together` gives a sample's images one draw, so the motion between frame
+    t-1 and t (and on to the future frame) is not mixed with two different crops."""
+    if frames not in AUGMENT_FRAMES:
+        raise ValueError(f"finetune.augment_frames: expected one of {AUGMENT_FRAMES}, got {frames!r}")
+    if frames == "each":
+        return jax.random.split(key, batch * (3 if future else 2))
+    per_sample = jax.random.split(key, batch)
+    keys = [jnp.repeat(per_sample, 2, axis=0)] + ([per_sample] if future else [])
+    return jnp.concatenate(keys)
+
+
+def with_augmented_frames(
+    loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: AugmentConfig | None = None, frames: str = "each"
+):
     """`loss_fn` on observations of pixels: `images` uint8 [B, 2, H, W, 3] (frames t-1, t) and, where present (+SP3),
-    `future_images` [B, H, W, 3]; each image is augmented on its own (`data.augment`), then tokenised by the frozen
-    tokenizer, whose weights come as the step's `frozen` argument (never optimised), into `frames` / `future`."""
+    `future_images` [B, H, W, 3]; the images are augmented (`data.augment`; `frames`: each on its own, or a sample's
+    together, `augment_keys`), then tokenised by the frozen tokenizer, whose weights come as the step's `frozen`
+    argument (never optimised), into `frames` / `future`."""
     cfg = cfg or AugmentConfig()
+    if frames not in AUGMENT_FRAMES:
+        raise ValueError(f"finetune.augment_frames: expected one of {AUGMENT_FRAMES}, got {frames!r}")
 
     def wrapped(model: VideoActionHead, batch: tuple[Observation, Actions], step, key, frozen):
         obs, actions = batch
@@ -39,7 +60,8 @@ def with_augmented_frames(loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: Augmen
         b = obs.images.shape[0]
         future = obs.future_images is not None
         pixels = [obs.images.reshape(b * 2, *obs.images.shape[2:])] + ([obs.future_images] if future else [])
-        x = augment_images(k_aug, jnp.concatenate(pixels).astype(jnp.float32) / 255.0, cfg)
+        keys = augment_keys(k_aug, b, future, frames)
+        x = augment_with_keys(keys, jnp.concatenate(pixels).astype(jnp.float32) / 255.0, cfg)
         tokens = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
         # a policy with a pixel encoder reads the same augmented frames t-1, t beside their tokens, as uint8 pixels
         # like the loop's frames (their rounding is below the tokenizer's and the encoder's resolution)
