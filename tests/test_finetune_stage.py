@@ -182,7 +182,7 @@ def test_finetune_refuses_augment_frames_without_augmentation(pretrained, tokeni
     _, _, demos = collected
     cfg = C.override(C.preset("tiny"), {"finetune.augment_frames": "together"})  # tiny: finetune.augment false
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
-    with pytest.raises(C.ConfigError, match=r"augment_frames: .together. needs finetune.augment \(none augments\)"):
+    with pytest.raises(C.ConfigError, match=r"augment_frames: .together. needs finetune.augment true"):
         build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     assert not list(Store(tmp_path).list())  # nothing built
 
