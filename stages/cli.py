@@ -11,6 +11,8 @@ vipra artifacts show ID                 the manifest (ID may be a prefix or stag
 vipra artifacts verify [ID ...]         re-hash every payload file (all artifacts if none given)
 vipra artifacts gc [--keep N] [--legacy] [--work] [--dry-run]   only in a marked store (docs/artifacts.md)
 vipra artifacts adopt                   mark an existing store made by an older version (and seal its manifests)
+vipra artifacts bundle ID ... --out F   the artifacts and every input they use, verified, as one tar (another store's)
+vipra artifacts unbundle F              add a bundle's artifacts to the store: each verified, nothing replaced
 vipra episodes validate PATH ... [--action-dim 7]   check MCAP episode files (or directories) against the format
 vipra ingest lerobot PATH [--kind K]     a LeRobot v2.1/v3.0 dataset -> a `videos` or `demos` artifact
 vipra ingest videos DIR --labels FILE   video clips + SSv2-style labels -> an actionless `videos` artifact
@@ -200,6 +202,28 @@ def _cmd_adopt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bundle(args: argparse.Namespace) -> int:
+    from vipra_jax.bundle import write_bundle  # noqa: PLC0415
+
+    entries = write_bundle(_store(args), args.ids, args.out)
+    for e in entries:
+        print(f"{e.stage}/{e.id}: {e.files} files, {e.bytes / 1e6:.1f} MB")
+    print(f"wrote {args.out}: {len(entries)} artifacts, {args.out.stat().st_size / 1e6:.1f} MB")
+    return 0
+
+
+def _cmd_unbundle(args: argparse.Namespace) -> int:
+    from vipra_jax.bundle import read_bundle  # noqa: PLC0415
+
+    store = store_from_arg(args.store)
+    results = read_bundle(args.file, store)
+    for e, how in results:
+        print(f"{how} {e.stage}/{e.id}")
+    added = sum(how == "added" for _, how in results)
+    print(f"{store.root}: {added} added, {len(results) - added} already there (identical)")
+    return 0
+
+
 MAX_ACTION_DIM = 64  # a robot's action vector; the project's is 7 (docs/data_format.md)
 
 
@@ -292,6 +316,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_gc)
     p = asub.add_parser("adopt", help=f"mark an existing store made by an older version ({STORE_MARKER})")
     p.set_defaults(fn=_cmd_adopt)
+    p = asub.add_parser("bundle", help="the artifacts and every input they use as one file (vipra_jax/bundle.py)")
+    p.add_argument("ids", nargs="+", help="artifact ids (prefix, or stage/prefix)")
+    p.add_argument("--out", type=Path, required=True, help="the bundle to write (a new file)")
+    p.set_defaults(fn=_cmd_bundle)
+    p = asub.add_parser("unbundle", help="add a bundle's artifacts to the store (verified, nothing replaced)")
+    p.add_argument("file", type=Path)
+    p.set_defaults(fn=_cmd_unbundle)
 
     sub.add_parser("ingest", help="bring outside data in (see `vipra ingest --help`)")
     exp = sub.add_parser("export", help="take artifacts out to other tools")
