@@ -134,8 +134,10 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     check_inputs(inputs)
     if c.pretrain_step and "pretrain" not in inputs:
         raise ConfigError(f"finetune.pretrain_step: {c.pretrain_step}, but a Scratch policy reads no pretrain weights")
-    if c.augment_frames != "each" and not c.augment:
-        raise ConfigError(f"finetune.augment_frames: {c.augment_frames!r} needs finetune.augment true (none augments)")
+    unset = type(c)()  # the defaults: what an augmentation key reads when nothing augments
+    for key in ("augment_frames", "augment_style", "augment_shift_pad"):
+        if getattr(c, key) != getattr(unset, key) and not c.augment:
+            raise ConfigError(f"finetune.{key}: {getattr(c, key)!r} needs finetune.augment true (none augments)")
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
     # pixels where the step augments them (training demos) and where the policy reads them (every demo)
@@ -174,7 +176,9 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
             )
     if c.augment:
         tok_graphdef, frozen = nnx.split(tokenizer)
-        loss_fn = with_augmented_frames(loss_fn, tok_graphdef, frames=c.augment_frames)
+        loss_fn = with_augmented_frames(
+            loss_fn, tok_graphdef, frames=c.augment_frames, style=c.augment_style, shift_pad=c.augment_shift_pad
+        )
 
     def train_batch(step: int) -> tuple[Observation, Actions]:
         ids = step_indices(len(train), step, c.run.batch_size, seed)

@@ -220,3 +220,60 @@ def test_the_step_with_augment_frames_together_keeps_still_frames_still():
     assert np.isfinite(float(loss))
     with pytest.raises(ValueError, match="finetune.augment_frames"):
         with_augmented_frames(make_loss_fn(), graphdef, frames="both")
+
+
+def test_the_shift_style_moves_a_samples_frames_by_one_integer_offset_and_changes_no_colour():
+    tok, video = _tokenizer_and_video()
+    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
+    model = make_head(video, action, rngs=nnx.Rngs(0))
+    r = np.random.default_rng(4)
+    images = r.integers(0, 256, (4, 2, 16, 16, 3), dtype=np.uint8)
+    obs = Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(4, 4, 384)), jnp.float32),
+            "text_valid": jnp.ones((4, 4), bool),
+            "images": images,
+        }
+    )
+    actions = Actions(jnp.asarray(r.normal(size=(4, 14, 7)), jnp.float32))
+    graphdef, state = nnx.split(tok)
+    seen = {}
+
+    def inner(model, b, step, key, frozen):
+        seen["obs"] = b[0]
+        return jnp.float32(0), {}
+
+    def offsets(src, got, pad):
+        """The (dy, dx) in [-pad, pad] that maps src to got with the border repeated, or None."""
+        padded = np.pad(src, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        hits = [
+            (y, x)
+            for y in range(2 * pad + 1)
+            for x in range(2 * pad + 1)
+            if np.array_equal(padded[y : y + 16, x : x + 16], got)
+        ]
+        return hits[0] if hits else None
+
+    key = jax.random.key(13)
+    wrapped = with_augmented_frames(inner, graphdef, frames="together", style="shift", shift_pad=3)
+    wrapped(model, (obs, actions), 0, key, state)
+    got = np.asarray(seen["obs"].images)
+    moved = []
+    for i in range(4):
+        a, b = offsets(images[i, 0], got[i, 0], 3), offsets(images[i, 1], got[i, 1], 3)
+        assert a is not None and a == b, (i, a, b)  # a pure shift (no colour), the same for both frames
+        moved.append(a)
+    assert len(set(moved)) > 1  # samples draw their own offsets
+    with_augmented_frames(inner, graphdef, frames="each", style="shift", shift_pad=3)(
+        model, (obs, actions), 0, key, state
+    )
+    got = np.asarray(seen["obs"].images)
+    pairs = [(offsets(images[i, 0], got[i, 0], 3), offsets(images[i, 1], got[i, 1], 3)) for i in range(4)]
+    assert all(a is not None and b is not None for a, b in pairs) and any(a != b for a, b in pairs)
+    # pad 0 leaves the frames as they are
+    with_augmented_frames(inner, graphdef, style="shift", shift_pad=0)(model, (obs, actions), 0, key, state)
+    np.testing.assert_array_equal(np.asarray(seen["obs"].images), images)
+    with pytest.raises(ValueError, match="finetune.augment_style: expected one of"):
+        with_augmented_frames(inner, graphdef, style="crop")
+    with pytest.raises(ValueError, match="finetune.augment_shift_pad: expected >= 0 pixels, got -1"):
+        with_augmented_frames(inner, graphdef, style="shift", shift_pad=-1)

@@ -246,6 +246,8 @@ ADDED = {
     "finetune.pretrain_step": 0,
     "finetune.train_seed": -1,  # the chain's --seed
     "finetune.augment_frames": "each",  # the official loader: every image its own augmentation draw
+    "finetune.augment_style": "official",
+    "finetune.augment_shift_pad": 4,
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

@@ -176,15 +176,30 @@ def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized
 
 
 @pytest.mark.slow
-def test_finetune_refuses_augment_frames_without_augmentation(pretrained, tokenized, collected, tmp_path):
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"finetune.augment_frames": "together"}, r"finetune.augment_frames: 'together' needs finetune.augment true"),
+        ({"finetune.augment_style": "shift"}, r"finetune.augment_style: 'shift' needs finetune.augment true"),
+        ({"finetune.augment_shift_pad": 2}, r"finetune.augment_shift_pad: 2 needs finetune.augment true"),
+    ],
+)
+def test_finetune_refuses_augmentation_keys_that_nothing_reads(
+    pretrained, tokenized, collected, tmp_path, overrides, message
+):
     _, _, pre = pretrained
     _, tok, _, demo_tokens = tokenized
     _, _, demos = collected
-    cfg = C.override(C.preset("tiny"), {"finetune.augment_frames": "together"})  # tiny: finetune.augment false
+    cfg = C.override(C.preset("tiny"), overrides)  # tiny: finetune.augment false
     inputs = {"pretrain": pre, "demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
-    with pytest.raises(C.ConfigError, match=r"augment_frames: .together. needs finetune.augment true"):
+    with pytest.raises(C.ConfigError, match=message):
         build(finetune.FINETUNE, cfg, 0, Store(tmp_path), inputs)
     assert not list(Store(tmp_path).list())  # nothing built
+
+
+def test_a_negative_shift_pad_is_refused_where_it_is_set():
+    with pytest.raises(C.ConfigError, match=r"finetune.augment_shift_pad: -2; expected from 0 to"):
+        C.override(C.preset("tiny"), {"finetune.augment": True, "finetune.augment_shift_pad": -2})
 
 
 @pytest.mark.slow

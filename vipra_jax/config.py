@@ -345,6 +345,10 @@ class FinetuneConfig:
     # crops, so their difference is no longer the motion), "together" one draw for a sample's frames t-1, t and
     # future frame (as the visuomotor baseline's shift). Read only with augment true
     augment_frames: Literal["each", "together"] = "each"
+    # what the augmentation is: "official" (crop-resize + colour jitter, the official img_aug) or "shift" (pad by
+    # augment_shift_pad px, border repeated, crop back at a random integer offset: the visuomotor baseline's)
+    augment_style: Literal["official", "shift"] = "official"
+    augment_shift_pad: int = 4
     eval_windows: AtLeast1 = 32  # windows of the validation demos whose sampled chunks are scored
     # the training's own seed (initialisation, batch order, dropout, flow-matching draws); -1: the chain's --seed.
     # Another value trains the same policy again on the same upstream artifacts: the spread over training seeds of

@@ -109,6 +109,11 @@ def augment_with_keys(
 def random_shift(key: Array, images: Float[Array, "N H W C"], pad: int) -> Float[Array, "N H W C"]:
     """Each image shifted by its own uniform integer offset in [-pad, pad] per axis, the border repeated (stack
     frames on the channel axis to shift them together)."""
+    return shift_with_keys(jax.random.split(key, images.shape[0]), images, pad)
+
+
+def shift_with_keys(keys: Array, images: Float[Array, "N H W C"], pad: int) -> Float[Array, "N H W C"]:
+    """Image i shifted by the offset keys[i] draws (`random_shift`): images given the same key move together."""
     if pad == 0:
         return images
     _, h, w, _ = images.shape
@@ -118,4 +123,4 @@ def random_shift(key: Array, images: Float[Array, "N H W C"], pad: int) -> Float
         y0, x0 = jax.random.randint(k, (2,), 0, 2 * pad + 1)
         return jax.lax.dynamic_slice(padded, (y0, x0, 0), (h, w, image.shape[-1]))
 
-    return jax.vmap(one)(jax.random.split(key, images.shape[0]), images)
+    return jax.vmap(one)(keys, images)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from vipra_jax.data.augment import AugmentConfig, augment_with_keys
+from vipra_jax.data.augment import AugmentConfig, augment_with_keys, shift_with_keys
 from vipra_jax.models.batch import Actions, Observation
 from vipra_jax.models.video_action_head import VideoActionHead
 
@@ -27,6 +27,7 @@ def make_loss_fn():
 
 
 AUGMENT_FRAMES = ("each", "together")
+AUGMENT_STYLES = ("official", "shift")
 
 
 def augment_keys(key, batch: int, future: bool, frames: str):
@@ -43,15 +44,25 @@ def augment_keys(key, batch: int, future: bool, frames: str):
 
 
 def with_augmented_frames(
-    loss_fn, tokenizer_graphdef: nnx.GraphDef, cfg: AugmentConfig | None = None, frames: str = "each"
+    loss_fn,
+    tokenizer_graphdef: nnx.GraphDef,
+    cfg: AugmentConfig | None = None,
+    frames: str = "each",
+    style: str = "official",
+    shift_pad: int = 4,
 ):
     """`loss_fn` on observations of pixels: `images` uint8 [B, 2, H, W, 3] (frames t-1, t) and, where present (+SP3),
-    `future_images` [B, H, W, 3]; the images are augmented (`data.augment`; `frames`: each on its own, or a sample's
-    together, `augment_keys`), then tokenised by the frozen tokenizer, whose weights come as the step's `frozen`
-    argument (never optimised), into `frames` / `future`."""
+    `future_images` [B, H, W, 3]; the images are augmented (`data.augment`; `style` official: crop-resize and colour
+    jitter, shift: an integer shift of up to `shift_pad` px, the visuomotor baseline's; `frames`: each image its own
+    draw, or a sample's images one, `augment_keys`), then tokenised by the frozen tokenizer, whose weights come as
+    the step's `frozen` argument (never optimised), into `frames` / `future`."""
     cfg = cfg or AugmentConfig()
     if frames not in AUGMENT_FRAMES:
         raise ValueError(f"finetune.augment_frames: expected one of {AUGMENT_FRAMES}, got {frames!r}")
+    if style not in AUGMENT_STYLES:
+        raise ValueError(f"finetune.augment_style: expected one of {AUGMENT_STYLES}, got {style!r}")
+    if shift_pad < 0:
+        raise ValueError(f"finetune.augment_shift_pad: expected >= 0 pixels, got {shift_pad}")
 
     def wrapped(model: VideoActionHead, batch: tuple[Observation, Actions], step, key, frozen):
         obs, actions = batch
@@ -61,7 +72,8 @@ def with_augmented_frames(
         future = obs.future_images is not None
         pixels = [obs.images.reshape(b * 2, *obs.images.shape[2:])] + ([obs.future_images] if future else [])
         keys = augment_keys(k_aug, b, future, frames)
-        x = augment_with_keys(keys, jnp.concatenate(pixels).astype(jnp.float32) / 255.0, cfg)
+        x = jnp.concatenate(pixels).astype(jnp.float32) / 255.0
+        x = augment_with_keys(keys, x, cfg) if style == "official" else shift_with_keys(keys, x, shift_pad)
         tokens = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
         # a policy with a pixel encoder reads the same augmented frames t-1, t beside their tokens, as uint8 pixels
         # like the loop's frames (their rounding is below the tokenizer's and the encoder's resolution)
