@@ -123,25 +123,9 @@ def test_the_augmented_step_tokenises_the_augmented_frames_with_the_frozen_token
 
 
 def test_a_policy_with_a_pixel_encoder_reads_the_same_augmented_frames_as_uint8():
-    tok, video = _tokenizer_and_video()
-    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
-    model = make_head(video, action, rngs=nnx.Rngs(0))
-    r = np.random.default_rng(1)
-    images = r.integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
-    obs = Observation.from_dict(
-        {
-            "text_features": jnp.asarray(r.normal(size=(3, 4, 384)), jnp.float32),
-            "text_valid": jnp.ones((3, 4), bool),
-            "images": images,
-        }
-    )
-    actions = Actions(jnp.asarray(r.normal(size=(3, 14, 7)), jnp.float32))
-    graphdef, state = nnx.split(tok)
-    seen = {}
-
-    def inner(model, b, step, key, frozen):
-        seen["obs"] = b[0]
-        return jnp.float32(0), {}
+    images = np.random.default_rng(1).integers(0, 256, (3, 2, 16, 16, 3), dtype=np.uint8)
+    model, (obs, actions), graphdef, state, inner, seen = _pixel_policy_batch(images, 1)
+    tok = nnx.merge(graphdef, state)
 
     key = jax.random.key(5)
     with_augmented_frames(inner, graphdef)(model, (obs, actions), 0, key, state)
@@ -187,26 +171,8 @@ def test_together_gives_a_samples_frames_one_draw_and_each_gives_every_image_its
 def test_the_step_with_augment_frames_together_keeps_still_frames_still():
     """Frames t-1 and t of a still arm are one image: augmented together they stay one image (zero motion) and give
     the same tokens; augmented each on its own they usually do not."""
-    tok, video = _tokenizer_and_video()
-    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
-    model = make_head(video, action, rngs=nnx.Rngs(0))
-    r = np.random.default_rng(3)
-    still = r.integers(0, 256, (4, 1, 16, 16, 3), dtype=np.uint8)
-    obs = Observation.from_dict(
-        {
-            "text_features": jnp.asarray(r.normal(size=(4, 4, 384)), jnp.float32),
-            "text_valid": jnp.ones((4, 4), bool),
-            "images": np.repeat(still, 2, axis=1),
-        }
-    )
-    actions = Actions(jnp.asarray(r.normal(size=(4, 14, 7)), jnp.float32))
-    graphdef, state = nnx.split(tok)
-    seen = {}
-
-    def inner(model, b, step, key, frozen):
-        seen["obs"] = b[0]
-        return jnp.float32(0), {}
-
+    still = np.random.default_rng(3).integers(0, 256, (4, 1, 16, 16, 3), dtype=np.uint8)
+    model, (obs, actions), graphdef, state, inner, seen = _pixel_policy_batch(np.repeat(still, 2, axis=1), 3)
     key = jax.random.key(11)
     with_augmented_frames(inner, graphdef, frames="together")(model, (obs, actions), 0, key, state)
     got = np.asarray(seen["obs"].images)
@@ -223,25 +189,8 @@ def test_the_step_with_augment_frames_together_keeps_still_frames_still():
 
 
 def test_the_shift_style_moves_a_samples_frames_by_one_integer_offset_and_changes_no_colour():
-    tok, video = _tokenizer_and_video()
-    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
-    model = make_head(video, action, rngs=nnx.Rngs(0))
-    r = np.random.default_rng(4)
-    images = r.integers(0, 256, (4, 2, 16, 16, 3), dtype=np.uint8)
-    obs = Observation.from_dict(
-        {
-            "text_features": jnp.asarray(r.normal(size=(4, 4, 384)), jnp.float32),
-            "text_valid": jnp.ones((4, 4), bool),
-            "images": images,
-        }
-    )
-    actions = Actions(jnp.asarray(r.normal(size=(4, 14, 7)), jnp.float32))
-    graphdef, state = nnx.split(tok)
-    seen = {}
-
-    def inner(model, b, step, key, frozen):
-        seen["obs"] = b[0]
-        return jnp.float32(0), {}
+    images = np.random.default_rng(4).integers(0, 256, (4, 2, 16, 16, 3), dtype=np.uint8)
+    model, (obs, actions), graphdef, state, inner, seen = _pixel_policy_batch(images, 4)
 
     def offsets(src, got, pad):
         """The (dy, dx) in [-pad, pad] that maps src to got with the border repeated, or None."""
@@ -277,3 +226,29 @@ def test_the_shift_style_moves_a_samples_frames_by_one_integer_offset_and_change
         with_augmented_frames(inner, graphdef, style="crop")
     with pytest.raises(ValueError, match="finetune.augment_shift_pad: expected >= 0 pixels, got -1"):
         with_augmented_frames(inner, graphdef, style="shift", shift_pad=-1)
+
+
+def _pixel_policy_batch(images: np.ndarray, seed: int):
+    """A pixel-encoder policy, a batch of `images` uint8 [B, 2, 16, 16, 3] (frames t-1, t) and a spy loss that keeps
+    the observation the step hands it: (model, batch, tokenizer graphdef, its state, spy, seen)."""
+    tok, video = _tokenizer_and_video()
+    action = ActionShape(dropout=0.0, pixel_encoder="resnet", pixel_widths=(8,), pixel_keypoints=2, pixel_tokens=2)
+    model = make_head(video, action, rngs=nnx.Rngs(0))
+    r = np.random.default_rng(seed)
+    b = images.shape[0]
+    obs = Observation.from_dict(
+        {
+            "text_features": jnp.asarray(r.normal(size=(b, 4, 384)), jnp.float32),
+            "text_valid": jnp.ones((b, 4), bool),
+            "images": images,
+        }
+    )
+    actions = Actions(jnp.asarray(r.normal(size=(b, 14, 7)), jnp.float32))
+    graphdef, state = nnx.split(tok)
+    seen = {}
+
+    def spy(model, batch, step, key, frozen):
+        seen["obs"] = batch[0]
+        return jnp.float32(0), {}
+
+    return model, (obs, actions), graphdef, state, spy, seen
