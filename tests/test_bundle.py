@@ -151,6 +151,11 @@ def test_a_corrupt_or_foreign_bundle_adds_nothing(chain, tmp_path):
             lambda n, d: ("videos/../../evil" if n.endswith("videos/" + videos.id + "/data.bin") else n, d),
             "is not a regular file inside one of the artifacts",
         ),
+        # a folder that only starts like a listed artifact's
+        "sibling": (
+            lambda n, d: (f"videos/{videos.id}0/data.bin" if n == f"videos/{videos.id}/data.bin" else n, d),
+            "is not a regular file inside one of the artifacts",
+        ),
         # an artifact listed in the index whose files were left out
         "dropped": (lambda n, d: None if n.startswith(f"tokenizer/{tok.id}/") else (n, d), "listed in bundle.json"),
         "not a bundle": (lambda n, d: None if n == "bundle.json" else (n, d), "not a bundle"),
@@ -182,3 +187,17 @@ def test_a_store_holding_another_artifact_of_that_id_keeps_it(chain, tmp_path):
     with pytest.raises(BundleError, match=rf"already has videos/{videos.id} with another manifest; nothing replaced"):
         read_bundle(out, fresh)
     assert held.read_bytes() == before
+
+
+def test_a_folder_of_that_id_without_a_manifest_is_left_alone(chain, tmp_path):
+    store, videos, latent, *_ = chain
+    out = tmp_path / "lat.tar"
+    write_bundle(store, [latent.id], out)
+    fresh = Store(tmp_path / "b")
+    fresh.ensure_marked()
+    busy = fresh.path_of("latent", latent.id)
+    busy.mkdir(parents=True)
+    (busy / "half-written.bin").write_bytes(b"x")  # e.g. what a crashed copy left
+    with pytest.raises(BundleError, match=rf"latent/{latent.id}: cannot be added as {busy}"):
+        read_bundle(out, fresh)
+    assert sorted(p.name for p in busy.iterdir()) == ["half-written.bin"]

@@ -28,11 +28,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from vipra_jax.artifacts import MANIFEST, MANIFEST_DIGEST, Artifact, ArtifactError, Store
+from vipra_jax.artifacts import MANIFEST, MANIFEST_DIGEST, Artifact, ArtifactError, Store, disk_error_message
 
 FORMAT = "vipra-bundle/1"
 INDEX = "bundle.json"
-_FOLDER = re.compile(r"([a-z][a-z0-9_]*)/([0-9a-f]{16})")
+_MEMBER = re.compile(r"([a-z][a-z0-9_]*/[0-9a-f]{16})/(.+)")
 
 
 class BundleError(ArtifactError):
@@ -103,14 +103,18 @@ def write_bundle(store: Store, refs: Iterable[str], out: Path) -> list[Entry]:
     index = json.dumps({"format": FORMAT, "artifacts": [e.__dict__ for e in entries]}, indent=1).encode() + b"\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
-    with tarfile.open(tmp, "w", format=tarfile.PAX_FORMAT) as tar:
-        tar.addfile(_info(INDEX, len(index)), io.BytesIO(index))
-        for art in arts:
-            for rel in _members(art):
-                path = art.path / rel
-                with path.open("rb") as f:
-                    tar.addfile(_info(f"{art.stage}/{art.id}/{rel}", path.stat().st_size), f)
-    os.replace(tmp, out)
+    try:
+        with tarfile.open(tmp, "w", format=tarfile.PAX_FORMAT) as tar:
+            tar.addfile(_info(INDEX, len(index)), io.BytesIO(index))
+            for art in arts:
+                for rel in _members(art):
+                    path = art.path / rel
+                    with path.open("rb") as f:
+                        tar.addfile(_info(f"{art.stage}/{art.id}/{rel}", path.stat().st_size), f)
+        os.replace(tmp, out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise BundleError(disk_error_message(e, f"writing the bundle {out}")) from None
     return entries
 
 
@@ -147,9 +151,8 @@ def read_bundle(path: Path, store: Store) -> list[tuple[Entry, str]]:
                 entries = _read_index(tar, path)
                 wanted = {f"{e.stage}/{e.id}" for e in entries}
                 for m in tar.getmembers()[1:]:  # after the index
-                    folder = _FOLDER.match(m.name)
-                    rel = m.name[folder.end() + 1 :] if folder else ""
-                    if not folder or folder.group(0) not in wanted or not m.isfile() or not _plain(rel):
+                    member = _MEMBER.fullmatch(m.name)
+                    if not member or member.group(1) not in wanted or not m.isfile() or not _plain(member.group(2)):
                         raise BundleError(
                             f"{path}: member {m.name!r} is not a regular file inside one of the artifacts "
                             f"{INDEX} lists (expected <stage>/<16 hex id>/<relative path>)"
@@ -184,8 +187,12 @@ def read_bundle(path: Path, store: Store) -> list[tuple[Entry, str]]:
                 results.append((e, "added"))
         for e, how in results:
             if how == "added":
-                (store.root / e.stage).mkdir(exist_ok=True)
-                os.rename(staging / e.stage / e.id, store.path_of(e.stage, e.id))
+                target = store.path_of(e.stage, e.id)
+                try:
+                    target.parent.mkdir(exist_ok=True)
+                    os.rename(staging / e.stage / e.id, target)
+                except OSError as err:  # e.g. a folder of that name without a manifest (a build in progress)
+                    raise BundleError(f"{path}: {e.stage}/{e.id}: cannot be added as {target} ({err})") from None
                 store.verify(e.stage, e.id, deep=True)
         return results
     finally:
