@@ -23,6 +23,7 @@ TOP_MODULES = {
     "vipra_jax.artifacts": "store",
     "vipra_jax.code_version": "store",
     "vipra_jax.store_env": "store",
+    "vipra_jax.bundle": "store",
 }
 SUBPACKAGES = ("registry", "models", "envs", "data", "train", "policy", "serving", "loaders")
 LAYER_ROW = re.compile(r"^\|\s*`(\w+)`\s*\|.*\|\s*([^|]*?)\s*\|\s*$")
