@@ -53,7 +53,7 @@ def closure(store: Store, refs: Iterable[str]) -> list[Artifact]:
     order: list[Artifact] = []
     seen: set[str] = set()
 
-    def visit(art: Artifact, path: tuple[str, ...]) -> None:
+    def visit(art: Artifact) -> None:
         if art.id in seen:
             return
         for role, input_id in sorted(art.inputs.items()):
@@ -64,12 +64,12 @@ def closure(store: Store, refs: Iterable[str]) -> list[Artifact]:
                     f"{art.stage}/{art.id}: its input {role} = {input_id} is not in {store.root}, so the bundle "
                     "would not be complete"
                 ) from None
-            visit(dep, (*path, art.id))
+            visit(dep)
         seen.add(art.id)
         order.append(art)
 
     for ref in refs:
-        visit(store.find(ref, verify=False), ())
+        visit(store.find(ref, verify=False))
     return order
 
 

@@ -339,7 +339,8 @@ class FinetuneConfig:
     time_beta_a: Positive = 1.5  # B ~ Beta(a, b), t = (1 - sigma_min)(1 - B); x_t = (1 - (1 - sigma) t) eps + t a
     time_beta_b: Positive = 1.0
     sigma_min: Fraction = 0.001
-    # random crop-resize + colour jitter of the training frames before tokenising (official img_aug); never at eval
+    # augmentation of the training frames before tokenising (what and how it is drawn: the three keys below);
+    # never at eval
     augment: bool = False
     # which images share an augmentation draw: "each" on its own (the official loader: frames t-1 and t get two
     # crops, so their difference is no longer the motion), "together" one draw for a sample's frames t-1, t and
