@@ -134,6 +134,11 @@ def closed_loop_row(ev: Mapping, summary: Mapping, policy: Mapping | None, prese
         run = ft["visuomotor"]["run"] if visuomotor else ft["run"]
         row.update(lr=optim["lr"], train_seed=policy["metrics"].get("train_seed", ev["seed"]))
         row.update(init=policy["metrics"].get("init"), train_steps=run["steps"])
+        if not visuomotor:  # the token policies' augmentation (manifests older than its keys: their defaults)
+            on = bool(ft.get("augment"))
+            for key, default in (("augment_frames", "each"), ("augment_style", "official"), ("augment_tokens", True)):
+                row[key] = ft.get(key, default) if on else None
+            row["augment"] = on
         row["val_action_mse"] = policy["metrics"].get("val/action_mse")
     for v in VARIANTS:
         if v in summary["table"]:

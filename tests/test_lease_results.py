@@ -31,7 +31,16 @@ def _store(root: Path) -> Path:
     policy = {
         "seed": 0,
         "created": "2026-12-25T09:17:13+00:00",
-        "config": {"finetune": {"optim": {"lr": 3e-4}, "run": {"steps": 6000}, "visuomotor": {}}},
+        # augmentation keys as a manifest from before `augment_style` has them: the style reads as its default
+        "config": {
+            "finetune": {
+                "optim": {"lr": 3e-4},
+                "run": {"steps": 6000},
+                "visuomotor": {},
+                "augment": True,
+                "augment_frames": "together",
+            }
+        },
         "metrics": {"init": "pretrained", "train_seed": 2, "val/action_mse": 0.174},
         "inputs": {},
     }
@@ -111,6 +120,10 @@ def test_two_workers_packs_become_one_results_folder_and_one_row(tmp_path, capsy
         "train_seed": 2,
         "init": "pretrained",
         "train_steps": 6000,
+        "augment_frames": "together",
+        "augment_style": "official",
+        "augment_tokens": True,
+        "augment": True,
         "val_action_mse": 0.174,
         "grid": 0.273,
         "grid_lo": 0.22,
