@@ -135,9 +135,14 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     if c.pretrain_step and "pretrain" not in inputs:
         raise ConfigError(f"finetune.pretrain_step: {c.pretrain_step}, but a Scratch policy reads no pretrain weights")
     unset = type(c)()  # the defaults: what an augmentation key reads when nothing augments
-    for key in ("augment_frames", "augment_style", "augment_shift_pad"):
+    for key in ("augment_frames", "augment_style", "augment_shift_pad", "augment_tokens"):
         if getattr(c, key) != getattr(unset, key) and not c.augment:
             raise ConfigError(f"finetune.{key}: {getattr(c, key)!r} needs finetune.augment true (none augments)")
+    if not c.augment_tokens and c.model.pixel_encoder == "none":
+        raise ConfigError(
+            "finetune.augment_tokens: false augments only the pixel encoder's frames, "
+            "and finetune.model.pixel_encoder is 'none' (nothing would be augmented)"
+        )
     train_files, val_files = demo_files(inputs["demos"], c.num_demos)
     names = train_files + val_files
     # pixels where the step augments them (training demos) and where the policy reads them (every demo)
@@ -177,7 +182,12 @@ def run_finetune(cfg: Config, inputs: Mapping[str, Artifact], seed: int, *, work
     if c.augment:
         tok_graphdef, frozen = nnx.split(tokenizer)
         loss_fn = with_augmented_frames(
-            loss_fn, tok_graphdef, frames=c.augment_frames, style=c.augment_style, shift_pad=c.augment_shift_pad
+            loss_fn,
+            tok_graphdef,
+            frames=c.augment_frames,
+            style=c.augment_style,
+            shift_pad=c.augment_shift_pad,
+            tokens=c.augment_tokens,
         )
 
     def train_batch(step: int) -> tuple[Observation, Actions]:

@@ -252,3 +252,30 @@ def _pixel_policy_batch(images: np.ndarray, seed: int):
         return jnp.float32(0), {}
 
     return model, (obs, actions), graphdef, state, spy, seen
+
+
+def test_augment_tokens_false_keeps_the_batchs_tokens_and_augments_only_the_pixels():
+    """`finetune.augment_tokens false`: the tokens the policy reads are the batch's own (the un-augmented frames',
+    as validation and the loop see them); the pixel encoder's frames are augmented as with true."""
+    images = np.random.default_rng(5).integers(0, 256, (4, 2, 16, 16, 3), dtype=np.uint8)
+    model, (obs, actions), graphdef, state, inner, seen = _pixel_policy_batch(images, 5)
+    own = np.random.default_rng(6).integers(0, 16, (4, 2, 4)).astype(np.int32)
+    obs = obs.replace(frames=jnp.asarray(own))
+    key = jax.random.key(17)
+    with_augmented_frames(inner, graphdef, tokens=False)(model, (obs, actions), 0, key, state)
+    kept = seen["obs"]
+    np.testing.assert_array_equal(np.asarray(kept.frames), own)
+    with_augmented_frames(inner, graphdef)(model, (obs, actions), 0, key, state)
+    retokenised = seen["obs"]
+    # the pixels are augmented with the same draw either way; only the tokens differ
+    np.testing.assert_array_equal(np.asarray(kept.images), np.asarray(retokenised.images))
+    assert not np.array_equal(np.asarray(kept.images), images)
+    assert not np.array_equal(np.asarray(retokenised.frames), own)
+    loss, _ = with_augmented_frames(make_loss_fn(), graphdef, tokens=False)(model, (obs, actions), 0, key, state)
+    assert np.isfinite(float(loss))
+    # a policy without a pixel encoder would be augmented nowhere
+    tok, video = _tokenizer_and_video()
+    tokens_only = make_head(video, ActionShape(dropout=0.0), rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="finetune.augment_tokens: false, but the policy reads no pixels"):
+        with_augmented_frames(inner, graphdef, tokens=False)(tokens_only, (obs, actions), 0, key, state)
+

@@ -248,6 +248,7 @@ ADDED = {
     "finetune.augment_frames": "each",  # the official loader: every image its own augmentation draw
     "finetune.augment_style": "official",
     "finetune.augment_shift_pad": 4,
+    "finetune.augment_tokens": True,  # the official loader: the tokens of the augmented frames
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

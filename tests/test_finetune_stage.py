@@ -182,6 +182,12 @@ def test_finetune_refuses_more_demos_than_the_artifact_has(pretrained, tokenized
         ({"finetune.augment_frames": "together"}, r"finetune.augment_frames: 'together' needs finetune.augment true"),
         ({"finetune.augment_style": "shift"}, r"finetune.augment_style: 'shift' needs finetune.augment true"),
         ({"finetune.augment_shift_pad": 2}, r"finetune.augment_shift_pad: 2 needs finetune.augment true"),
+        ({"finetune.augment_tokens": False}, r"finetune.augment_tokens: False needs finetune.augment true"),
+        (
+            {"finetune.augment": True, "finetune.augment_tokens": False},
+            r"finetune.augment_tokens: false augments only the pixel encoder's frames, and "
+            r"finetune.model.pixel_encoder is 'none'",
+        ),
     ],
 )
 def test_finetune_refuses_augmentation_keys_that_nothing_reads(

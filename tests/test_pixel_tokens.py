@@ -16,6 +16,7 @@ from evals.closed_loop import EpisodeSpec, LoopConfig, PolicyAdapter, evaluate
 from stages import finetune
 from stages.runner import build
 from vipra_jax import config as C
+from vipra_jax.artifacts import Store
 from vipra_jax.config import ConfigError
 from vipra_jax.data import episode_paths, read_episode
 from vipra_jax.envs import tasks as T
@@ -321,6 +322,43 @@ def test_a_scratch_fm_with_pixel_tokens_learns_and_its_policy_reads_the_frames(p
     out = evaluate(env, PolicyAdapter(policy), spec, seed=0, num_envs=1, loop=loop)
     assert out.actions.shape == (1, 8, 7) and np.isfinite(out.actions).all()
     assert int(out.policy_calls[0]) == 2  # steps 0 and 7
+
+
+@pytest.mark.slow
+def test_augment_tokens_false_trains_on_the_demos_own_tokens_and_augmented_pixels(
+    collected, tokenized, tmp_path, monkeypatch
+):
+    """`finetune.augment_tokens false` in the stage: the step keeps the batch's precomputed tokens (the un-augmented
+    frames', what validation and the loop read) and hands the pixel encoder augmented frames."""
+    _, _, demos = collected
+    _, tok, _, demo_tokens = tokenized
+    seen = {}
+    real_train, real_loss = finetune.train_model, finetune.make_loss_fn
+
+    def spy_loss():
+        inner = real_loss()
+
+        def loss(model, batch, step, key, frozen):
+            seen.setdefault("obs", batch[0])  # the first, eager call below
+            return inner(model, batch, step, key, frozen)
+
+        return loss
+
+    def spy_train(model, optim, loss_fn, batch_fn, *args, **kw):
+        seen["batch"] = batch_fn(0)
+        seen["loss"], _ = loss_fn(model, seen["batch"], 0, jax.random.key(0), kw.get("frozen"))
+        return real_train(model, optim, loss_fn, batch_fn, *args, **kw)
+
+    monkeypatch.setattr(finetune, "make_loss_fn", spy_loss)
+    monkeypatch.setattr(finetune, "train_model", spy_train)
+    cfg = C.override(PIXEL_SCRATCH, {"finetune.run.steps": 3, "finetune.augment": True, "finetune.augment_tokens": False})
+    inputs = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
+    art = build(finetune.FINETUNE_SCRATCH, cfg, 0, Store(tmp_path), inputs)
+    given, stepped = seen["batch"][0], seen["obs"]
+    np.testing.assert_array_equal(np.asarray(stepped.frames), np.asarray(given.frames))  # the demos' own tokens
+    assert stepped.images.shape == given.images.shape and stepped.images.dtype == np.uint8
+    assert not np.array_equal(np.asarray(stepped.images), np.asarray(given.images))  # the pixels are augmented
+    assert np.isfinite(float(seen["loss"])) and np.isfinite(art.manifest["metrics"]["val/action_mse"])
 
 
 # ------------------------------------------------------------------------------------------------ pretrain -> finetune

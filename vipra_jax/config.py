@@ -350,6 +350,11 @@ class FinetuneConfig:
     # augment_shift_pad px, border repeated, crop back at a random integer offset: the visuomotor baseline's)
     augment_style: Literal["official", "shift"] = "official"
     augment_shift_pad: int = 4
+    # whether the image tokens are the augmented frames' (true: the official loader's, tokenised by the frozen
+    # tokenizer in the step) or the un-augmented frames' tokens, the ones validation and the loop read (false: the
+    # augmentation reaches only the pixel encoder's frames, so it needs finetune.model.pixel_encoder). The preset's
+    # augmentation changes ~80 % of a frame's tokens (benchmarks/RESULTS.md, "Augmented frames' tokens...")
+    augment_tokens: bool = True
     eval_windows: AtLeast1 = 32  # windows of the validation demos whose sampled chunks are scored
     # the training's own seed (initialisation, batch order, dropout, flow-matching draws); -1: the chain's --seed.
     # Another value trains the same policy again on the same upstream artifacts: the spread over training seeds of

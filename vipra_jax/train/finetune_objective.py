@@ -50,12 +50,15 @@ def with_augmented_frames(
     frames: str = "each",
     style: str = "official",
     shift_pad: int = 4,
+    tokens: bool = True,
 ):
     """`loss_fn` on observations of pixels: `images` uint8 [B, 2, H, W, 3] (frames t-1, t) and, where present (+SP3),
     `future_images` [B, H, W, 3]; the images are augmented (`data.augment`; `style` official: crop-resize and colour
     jitter, shift: an integer shift of up to `shift_pad` px, the visuomotor baseline's; `frames`: each image its own
     draw, or a sample's images one, `augment_keys`), then tokenised by the frozen tokenizer, whose weights come as
-    the step's `frozen` argument (never optimised), into `frames` / `future`."""
+    the step's `frozen` argument (never optimised), into `frames` / `future`. With `tokens` false the batch's own
+    tokens (the un-augmented frames', as validation and the loop see them) stay, and only the pixels a pixel encoder
+    reads (frames t-1, t) are augmented."""
     cfg = cfg or AugmentConfig()
     if frames not in AUGMENT_FRAMES:
         raise ValueError(f"finetune.augment_frames: expected one of {AUGMENT_FRAMES}, got {frames!r}")
@@ -68,22 +71,21 @@ def with_augmented_frames(
         obs, actions = batch
         k_aug, k_loss = jax.random.split(key)
         tokenizer = nnx.merge(tokenizer_graphdef, frozen)
+        if not (tokens or model.reads_pixels):
+            raise ValueError("finetune.augment_tokens: false, but the policy reads no pixels: nothing is augmented")
         b = obs.images.shape[0]
-        future = obs.future_images is not None
+        future = tokens and obs.future_images is not None  # un-augmented tokens: the future frame's stay too
         pixels = [obs.images.reshape(b * 2, *obs.images.shape[2:])] + ([obs.future_images] if future else [])
         keys = augment_keys(k_aug, b, future, frames)
         x = jnp.concatenate(pixels).astype(jnp.float32) / 255.0
         x = augment_with_keys(keys, x, cfg) if style == "official" else shift_with_keys(keys, x, shift_pad)
-        tokens = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
+        if tokens:
+            ids = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
+            obs = obs.replace(frames=ids[: 2 * b].reshape(b, 2, -1), future=ids[2 * b :] if future else obs.future)
         # a policy with a pixel encoder reads the same augmented frames t-1, t beside their tokens, as uint8 pixels
         # like the loop's frames (their rounding is below the tokenizer's and the encoder's resolution)
         pixels = jnp.round(x[: 2 * b] * 255.0).astype(jnp.uint8).reshape(obs.images.shape)
-        obs = obs.replace(
-            frames=tokens[: 2 * b].reshape(b, 2, -1),
-            future=tokens[2 * b :] if future else obs.future,
-            images=pixels if model.reads_pixels else None,
-            future_images=None,
-        )
+        obs = obs.replace(images=pixels if model.reads_pixels else None, future_images=None)
         return loss_fn(model, (obs, actions), step, k_loss, None)
 
     return wrapped
