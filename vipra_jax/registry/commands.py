@@ -22,6 +22,7 @@ EVALS: tuple[tuple[str, str], ...] = (
 BENCHMARKS: tuple[tuple[str, str], ...] = (
     ("attention_kernels", "XLA vs cuDNN attention in the policy's sampling"),
     ("augment_motion", "how much of the frame pair's difference is motion under finetune augmentation"),
+    ("augment_tokens", "how many of a frame's image tokens finetune augmentation changes, against the motion"),
     ("carry_parts", "a file over a device call's 64 MiB carried in verified parts (split, stash, join)"),
     ("collect_repro", "does data collection repeat: two collects' videos and demos compared file by file"),
     ("controller_choice", "the Bridge controller's choices on the scripted expert"),
