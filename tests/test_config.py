@@ -249,6 +249,7 @@ ADDED = {
     "finetune.augment_style": "official",
     "finetune.augment_shift_pad": 4,
     "finetune.augment_tokens": True,  # the official loader: the tokens of the augmented frames
+    "finetune.model.image_tokens": "read",  # the paper's prefix: the frames' tokens
     "eval.flow_steps": 0,
     "eval.noise": 1.0,
     "eval.reach_distance": 0.03,

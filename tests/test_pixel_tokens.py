@@ -232,6 +232,35 @@ def test_a_policy_of_another_pixel_layout_is_refused_in_one_line(field, value, s
     assert "\n" not in str(e.value)
 
 
+def test_blank_image_tokens_take_the_frames_tokens_out_of_the_prefix_and_keep_the_pixels():
+    """`finetune.model.image_tokens blank`: the prefix no longer depends on the frames' tokens (token 0 in every
+    image-token position, the layout unchanged); a pixel policy still reads the pixels; `read` is the model before."""
+    obs = _obs()
+    other_tokens = obs.replace(frames=(obs.frames + 5) % 16)
+    read, blank = _model(**PIXELS), _model(**PIXELS, image_tokens="blank")
+    p_read, p_blank = read.embed_prefix(obs), blank.embed_prefix(obs)
+    assert p_blank.shape == p_read.shape  # the same positions
+    np.testing.assert_array_equal(np.asarray(blank.embed_prefix(other_tokens)), np.asarray(p_blank))
+    np.testing.assert_array_equal(
+        np.asarray(p_blank), np.asarray(read.embed_prefix(obs.replace(frames=jnp.zeros_like(obs.frames))))
+    )
+    assert np.abs(np.asarray(read.embed_prefix(other_tokens)) - np.asarray(p_read)).max() > 1e-4
+    assert np.abs(np.asarray(blank.embed_prefix(_other_images(obs))) - np.asarray(p_blank)).max() > 1e-4
+    # the same weights: "blank" changes what the prefix reads, not the parameters
+    for a, b in zip(jax.tree.leaves(nnx.state(read)), jax.tree.leaves(nnx.state(blank)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # action.json: the file it was for "read", the setting kept for "blank" (so the loop blanks too)
+    assert "image_tokens" not in json.loads(ActionShape(**PIXELS).to_json())
+    shape = ActionShape(**PIXELS, image_tokens="blank")
+    assert json.loads(shape.to_json())["image_tokens"] == "blank"
+    assert ActionShape.from_json(shape.to_json().decode()) == shape
+    assert ActionShape.from_json(ActionShape().to_json().decode()).image_tokens == "read"
+    with pytest.raises(
+        ConfigError, match=r"^finetune\.model\.image_tokens: expected one of 'read', 'blank', got 'none'$"
+    ):
+        C.override(C.preset("tiny"), {"finetune.model.image_tokens": "none"})
+
+
 # ------------------------------------------------------------------------------------------------ the config
 
 TINY = C.preset("tiny")
@@ -351,7 +380,9 @@ def test_augment_tokens_false_trains_on_the_demos_own_tokens_and_augmented_pixel
 
     monkeypatch.setattr(finetune, "make_loss_fn", spy_loss)
     monkeypatch.setattr(finetune, "train_model", spy_train)
-    cfg = C.override(PIXEL_SCRATCH, {"finetune.run.steps": 3, "finetune.augment": True, "finetune.augment_tokens": False})
+    cfg = C.override(
+        PIXEL_SCRATCH, {"finetune.run.steps": 3, "finetune.augment": True, "finetune.augment_tokens": False}
+    )
     inputs = {"demos": demos, "demo_image_tokens": demo_tokens, "tokenizer": tok}
     art = build(finetune.FINETUNE_SCRATCH, cfg, 0, Store(tmp_path), inputs)
     given, stepped = seen["batch"][0], seen["obs"]

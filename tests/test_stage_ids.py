@@ -100,5 +100,11 @@ def test_the_scratch_id_holds_the_video_model_shape_and_not_pretrain_training():
     on = C.override(TINY, {"pretrain.model.pixel_encoder": "resnet", "pretrain.model.pixel_widths": (8, 16, 32)})
     assert finetune.FINETUNE_SCRATCH.config_of(on) == got
     assert got["latent"] == {"model": {"codebook_size": 8, "code_grid": 2}}
-    assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f not in ("runtime", "visuomotor")}
+    # less the options whose off value keeps them out of every id (config._OFF_SWITCHES)
+    off = ("runtime", "visuomotor", "augment_tokens")
+    assert set(got["finetune"]) == {f for f in C.to_dict(TINY.finetune) if f not in off}
+    assert "image_tokens" not in got["finetune"]["model"]
+    blank = C.override(TINY, {"finetune.model.image_tokens": "blank", "finetune.augment_tokens": False})
+    assert finetune.FINETUNE_SCRATCH.config_of(blank)["finetune"]["model"]["image_tokens"] == "blank"
+    assert finetune.FINETUNE_SCRATCH.config_of(blank)["finetune"]["augment_tokens"] is False
     assert got["data"] == {"horizon": 14, "action_dim": 7}

@@ -94,6 +94,11 @@ class ActionModelConfig:
     pixel_groups: AtLeast1 = 4  # GroupNorm groups (every width a multiple of it)
     pixel_stem_stride: AtLeast1 = 1
     pixel_keypoints: AtLeast1 = 16  # spatial-softmax keypoints per frame
+    # What the prefix's image-token positions carry (a diagnostic: docs/design.md, "Blank image tokens"): "read", frames
+    # t-1 and t's tokens (the paper's); "blank", token 0 in every one of them, in training and in the loop, so the
+    # policy sees the frames only through its pixel encoder (or not at all without one). Out of every id while
+    # "read" (config._OFF_SWITCHES), and out of action.json
+    image_tokens: Literal["read", "blank"] = "read"
 
 
 @dataclass(frozen=True)

@@ -517,6 +517,8 @@ _OFF_SWITCHES: tuple[tuple[str, Any, str], ...] = (
     ("finetune.model.pixel_encoder", "none", "pixel_"),
     ("pretrain.model.pixel_encoder", "none", "pixel_"),
     ("latent.action_weight", 0.0, "action_"),
+    ("finetune.model.image_tokens", "read", "image_tokens"),
+    ("finetune.augment_tokens", True, "augment_tokens"),
 )
 
 

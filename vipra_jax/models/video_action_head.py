@@ -72,6 +72,8 @@ class ActionShape(ActionModelConfig):
         d = {_FILE_NAMES.get(k, k): v for k, v in dataclasses.asdict(self).items()}
         if self.pixel_encoder == "none":
             d = {k: v for k, v in d.items() if not k.startswith("pixel_")}
+        if self.image_tokens == "read":
+            d.pop("image_tokens")
         return json.dumps(d, indent=1, sort_keys=True).encode()
 
     @classmethod
@@ -186,7 +188,10 @@ class VideoActionHead(nnx.Module, abc.ABC):
 
     def embed_prefix(self, obs: Observation) -> Float[Array, "B Tp D"]:
         """[text][frame t-1][frame t] as pretrained, then (with a pixel encoder) its tokens of `obs.images`: after
-        the image tokens, so the prefix's causal mask and KV cache cover them like any prefix position."""
+        the image tokens, so the prefix's causal mask and KV cache cover them like any prefix position. With
+        `image_tokens` "blank" every image-token position holds token 0 (the layout stays, the frames' tokens go)."""
+        if self.action.image_tokens == "blank":
+            obs = obs.replace(frames=jnp.zeros_like(obs.frames))
         x = self.video.embed_prefix(obs)
         if not self.reads_pixels:
             return x
