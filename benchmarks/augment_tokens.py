@@ -24,9 +24,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from augment_motion import frame_pairs  # benchmarks/ is on sys.path when run as a script
+from jax import Array
 from jaxtyping import Float, Int
 
-from augment_motion import frame_pairs  # benchmarks/ is on sys.path when run as a script
 from vipra_jax.artifacts import ArtifactError
 from vipra_jax.data.augment import AugmentConfig, augment_with_keys, shift_with_keys
 from vipra_jax.loaders.tokenizer import load_tokenizer
@@ -46,7 +47,7 @@ WAYS = (
 CHUNK = 128  # frames tokenised a call
 
 
-def augment(keys, x: Float[Array, "N H W 3"], what) -> Float[Array, "N H W 3"]:  # noqa: F821
+def augment(keys, x: Float[Array, "N H W 3"], what) -> Float[Array, "N H W 3"]:
     if what is None:
         return x
     return shift_with_keys(keys, x, what) if isinstance(what, int) else augment_with_keys(keys, x, what)
@@ -114,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for r in rows:
         r.update(demos=demos.id, tokenizer=tok_art.id)
-    print(f"demos/{demos.id}, tokenizer/{tok_art.id}: {rows[0]['pairs']} frame pairs, {rows[0]['tokens_per_frame']} tokens a frame")
+    head = f"demos/{demos.id}, tokenizer/{tok_art.id}: {rows[0]['pairs']} frame pairs"
+    print(f"{head}, {rows[0]['tokens_per_frame']} tokens a frame")
     print(table(rows))
     if args.out:
         with args.out.open("a") as f:

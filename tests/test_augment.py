@@ -278,4 +278,3 @@ def test_augment_tokens_false_keeps_the_batchs_tokens_and_augments_only_the_pixe
     tokens_only = make_head(video, ActionShape(dropout=0.0), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="finetune.augment_tokens: false, but the policy reads no pixels"):
         with_augmented_frames(inner, graphdef, tokens=False)(tokens_only, (obs, actions), 0, key, state)
-

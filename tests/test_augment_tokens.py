@@ -30,7 +30,10 @@ def test_the_shares_are_the_changed_tokens_and_one_draw_keeps_a_still_pair_still
     motion = float((tok[:, 1] != tok[:, 0]).mean())
     none = by["none"]
     assert none["frame_changed"] == 0
-    assert none["pair_changed_each"] == pytest.approx(motion) and none["pair_changed_together"] == none["pair_changed_each"]
+    assert (
+        none["pair_changed_each"] == pytest.approx(motion)
+        and none["pair_changed_together"] == none["pair_changed_each"]
+    )
     assert none["tokens_per_frame"] == 64 * 64 and none["pairs"] == len(pairs)
     assert by["crop + colour (finetune.augment)"]["frame_changed"] > 0.2  # the crop moves most pixels' levels
     # a still pair (frame t twice): with one draw its two frames' tokens stay equal, with two they do not
@@ -54,4 +57,6 @@ def test_the_command_reads_the_stores_tokenizer_and_appends_rows(tokenized, coll
     assert len(rows) == len(T.WAYS) and {(r["demos"], r["tokenizer"]) for r in rows} == {(demos.id, tok.id)}
     assert rows[0]["frame_changed"] == 0 and all(0 <= r["pair_changed_each"] <= 1 for r in rows)
     assert T.main([*argv[:4], "--tokenizer", "ffffffff"]) == 2
-    assert capsys.readouterr().err.strip() == f"error: tokenizer/ffffffff: no artifact id starts with this in {store.root}"
+    assert (
+        capsys.readouterr().err.strip() == f"error: tokenizer/ffffffff: no artifact id starts with this in {store.root}"
+    )
