@@ -107,16 +107,30 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def pair_args(doc: str, argv: list[str] | None, extra=lambda ap: None) -> argparse.Namespace:
+    """The frame-pair benchmarks' command line (this one's, `augment_tokens.py`'s): --store, --demos, --pairs,
+    --seed, --out, and what `extra` adds."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     add_store_arg(ap)
     ap.add_argument("--demos", default=None, help="a demos artifact id (prefix); default: the store's latest")
+    extra(ap)
     ap.add_argument("--pairs", type=int, default=512)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="append the rows as JSON lines")
     args = ap.parse_args(argv)
     if args.pairs < 1:
         ap.error(f"--pairs: expected >= 1, got {args.pairs}")
+    return args
+
+
+def append_rows(out: Path | None, rows: list[dict]) -> None:
+    if out:
+        with out.open("a") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = pair_args(__doc__, argv)
     store = store_from_arg(args.store)
     try:
         demos = store.find(f"demos/{args.demos}") if args.demos else store.latest("demos")
@@ -128,9 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         r["demos"] = demos.id
     print(f"demos/{demos.id}: {rows[0]['pairs']} frame pairs of its training demos")
     print(table(rows))
-    if args.out:
-        with args.out.open("a") as f:
-            f.writelines(json.dumps(r) + "\n" for r in rows)
+    append_rows(args.out, rows)
     return 0
 
 

@@ -15,23 +15,20 @@ The row `none` gives the motion's own share (the un-augmented pair), the scale t
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from augment_motion import frame_pairs  # benchmarks/ is on sys.path when run as a script
+from augment_motion import append_rows, frame_pairs, pair_args  # benchmarks/ is on sys.path as a script
 from jax import Array
 from jaxtyping import Float, Int
 
 from vipra_jax.artifacts import ArtifactError
 from vipra_jax.data.augment import AugmentConfig, augment_with_keys, shift_with_keys
 from vipra_jax.loaders.tokenizer import load_tokenizer
-from vipra_jax.store_env import add_store_arg, store_from_arg
+from vipra_jax.store_env import store_from_arg
 from vipra_jax.train.finetune_objective import augment_keys
 
 # (name, what: an AugmentConfig or a shift in px, or None for no augmentation)
@@ -93,17 +90,12 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_store_arg(ap)
-    ap.add_argument("--demos", default=None, help="a demos artifact id (prefix); default: the store's latest")
+def _tokenizer_arg(ap) -> None:
     ap.add_argument("--tokenizer", default=None, help="a tokenizer artifact id (prefix); default: the store's latest")
-    ap.add_argument("--pairs", type=int, default=512)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=None, help="append the rows as JSON lines")
-    args = ap.parse_args(argv)
-    if args.pairs < 1:
-        ap.error(f"--pairs: expected >= 1, got {args.pairs}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = pair_args(__doc__, argv, _tokenizer_arg)
     store = store_from_arg(args.store)
     try:
         demos = store.find(f"demos/{args.demos}") if args.demos else store.latest("demos")
@@ -118,9 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     head = f"demos/{demos.id}, tokenizer/{tok_art.id}: {rows[0]['pairs']} frame pairs"
     print(f"{head}, {rows[0]['tokens_per_frame']} tokens a frame")
     print(table(rows))
-    if args.out:
-        with args.out.open("a") as f:
-            f.writelines(json.dumps(r) + "\n" for r in rows)
+    append_rows(args.out, rows)
     return 0
 
 
