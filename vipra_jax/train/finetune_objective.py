@@ -70,7 +70,6 @@ def with_augmented_frames(
     def wrapped(model: VideoActionHead, batch: tuple[Observation, Actions], step, key, frozen):
         obs, actions = batch
         k_aug, k_loss = jax.random.split(key)
-        tokenizer = nnx.merge(tokenizer_graphdef, frozen)
         if not (tokens or model.reads_pixels):
             raise ValueError("finetune.augment_tokens: false, but the policy reads no pixels: nothing is augmented")
         b = obs.images.shape[0]
@@ -79,7 +78,8 @@ def with_augmented_frames(
         keys = augment_keys(k_aug, b, future, frames)
         x = jnp.concatenate(pixels).astype(jnp.float32) / 255.0
         x = augment_with_keys(keys, x, cfg) if style == "official" else shift_with_keys(keys, x, shift_pad)
-        if tokens:
+        if tokens:  # the frozen tokenizer, only where the step tokenises
+            tokenizer = nnx.merge(tokenizer_graphdef, frozen)
             ids = jax.lax.stop_gradient(tokenizer.tokenize(x)).reshape(x.shape[0], -1).astype(jnp.int32)
             obs = obs.replace(frames=ids[: 2 * b].reshape(b, 2, -1), future=ids[2 * b :] if future else obs.future)
         # a policy with a pixel encoder reads the same augmented frames t-1, t beside their tokens, as uint8 pixels
